@@ -1,0 +1,158 @@
+//! shaders/conv2d.wgsl against reference::conv.
+
+use odgpu::kernels::conv2d as k;
+use odgpu::reference::conv::{self as cpu, ConvDims};
+
+use crate::common::*;
+
+fn cases() -> Vec<ConvDims> {
+    let c = |batch, in_h, in_w, cin, cout, kh, stride, pad| ConvDims {
+        batch,
+        in_h,
+        in_w,
+        cin,
+        cout,
+        kh,
+        kw: kh,
+        stride,
+        pad,
+    };
+    vec![
+        c(1, 1, 1, 1, 1, 1, 1, 0), // one element
+        c(2, 5, 7, 3, 5, 1, 1, 0), // 1x1
+        c(1, 6, 5, 4, 3, 3, 1, 1), // 3x3 pad 1
+        c(2, 7, 9, 5, 6, 3, 1, 1),
+        c(1, 7, 8, 3, 4, 3, 2, 1), // 3x3 stride 2 (odd and even sizes)
+        c(1, 6, 6, 2, 2, 3, 2, 1),
+        c(1, 14, 28, 3, 4, 14, 14, 0), // the patch embedding as a conv
+    ]
+}
+
+#[test]
+fn conv2d_forward_and_backward_match_reference() {
+    with_gpu(|gpu| {
+        for (i, d) in cases().into_iter().enumerate() {
+            let x = rounded(&rand_vec(d.batch * d.in_h * d.in_w * d.cin, i as u64));
+            let w = rounded(&rand_vec(d.kh * d.kw * d.cin * d.cout, 100 + i as u64));
+            let b = rounded(&rand_vec(d.cout, 200 + i as u64));
+            let tx = upload(gpu, &[d.batch, d.in_h, d.in_w, d.cin], &x);
+            let tw = upload(gpu, &[d.kh, d.kw, d.cin, d.cout], &w);
+            let y = k::conv2d_forward(
+                gpu,
+                &tx,
+                &tw,
+                Some(&upload(gpu, &[d.cout], &b)),
+                d.stride,
+                d.pad,
+            )
+            .unwrap();
+            assert_eq!(y.shape(), &[d.batch, d.out_h(), d.out_w(), d.cout]);
+            let what = format!("conv2d_forward {d:?}");
+            let taps = (d.kh * d.kw * d.cin) as f64;
+            assert_close(
+                &what,
+                &read(gpu, &y),
+                &cpu::conv2d_forward(&d, &x, &w, Some(&b)),
+                1e-6 * taps.sqrt(),
+                1e-5,
+            );
+            let dy = rounded(&rand_vec(y.numel(), 300 + i as u64));
+            let (rdx, rdw, rdb) = cpu::conv2d_backward(&d, &x, &w, &dy);
+            let (dx, dw, db) = (
+                gpu.empty(tx.shape()).unwrap(),
+                gpu.empty(tw.shape()).unwrap(),
+                gpu.zeros(&[d.cout]).unwrap(),
+            );
+            let tdy = upload(gpu, y.shape(), &dy);
+            k::conv2d_backward(
+                gpu,
+                &tx,
+                &tw,
+                &tdy,
+                d.stride,
+                d.pad,
+                Some((&dx, false)),
+                Some((&dw, false)),
+                Some((&db, true)),
+            )
+            .unwrap();
+            assert_close(
+                &format!("conv2d_backward dx {d:?}"),
+                &read(gpu, &dx),
+                &rdx,
+                1e-5,
+                1e-4,
+            );
+            assert_close(
+                &format!("conv2d_backward dweight {d:?}"),
+                &read(gpu, &dw),
+                &rdw,
+                1e-4,
+                1e-4,
+            );
+            assert_close(
+                &format!("conv2d_backward dbias {d:?}"),
+                &read(gpu, &db),
+                &rdb,
+                1e-4,
+                1e-5,
+            );
+        }
+    });
+}
+
+#[test]
+fn conv2d_rejects_mismatched_channels() {
+    with_gpu(|gpu| {
+        let x = gpu.zeros(&[1, 4, 4, 3]).unwrap();
+        let w = gpu.zeros(&[3, 3, 5, 2]).unwrap();
+        assert!(k::conv2d_forward(gpu, &x, &w, None, 1, 1).is_err());
+    });
+}
+
+#[test]
+fn conv2d_cpu_backward_matches_finite_differences() {
+    let d = ConvDims {
+        batch: 1,
+        in_h: 4,
+        in_w: 5,
+        cin: 2,
+        cout: 2,
+        kh: 3,
+        kw: 3,
+        stride: 2,
+        pad: 1,
+    };
+    let x = rand_vec(40, 1);
+    let w = rand_vec(36, 2);
+    let b = rand_vec(2, 3);
+    let r = rand_vec(d.out_h() * d.out_w() * 2, 4);
+    let (dx, dw, db) = cpu::conv2d_backward(&d, &x, &w, &r);
+    assert_close64(
+        "dx",
+        &dx,
+        &finite_diff(&x, 1e-6, |x| {
+            dot(&r, &cpu::conv2d_forward(&d, x, &w, Some(&b)))
+        }),
+        1e-7,
+        1e-6,
+    );
+    assert_close64(
+        "dw",
+        &dw,
+        &finite_diff(&w, 1e-6, |w| {
+            dot(&r, &cpu::conv2d_forward(&d, &x, w, Some(&b)))
+        }),
+        1e-7,
+        1e-6,
+    );
+    assert_close64(
+        "db",
+        &db,
+        &finite_diff(&b, 1e-6, |b| {
+            dot(&r, &cpu::conv2d_forward(&d, &x, &w, Some(b)))
+        }),
+        1e-7,
+        1e-6,
+    );
+}

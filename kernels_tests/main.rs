@@ -1,0 +1,24 @@
+#![allow(clippy::too_many_arguments, clippy::type_complexity)]
+
+//! Kernel tests: every GPU kernel against its CPU reference (src/reference) on awkward shapes,
+//! every CPU backward against finite differences, the autograd graph on composites, and naga
+//! validation of every shader. One module per op family, named as the shader.
+//!
+//! These tests need a GPU adapter (lavapipe is enough) and fail, never skip, without one.
+
+mod common;
+
+mod attention;
+mod autograd;
+mod conv2d;
+mod conv_transpose2d;
+mod elementwise;
+mod layernorm;
+mod loss;
+mod matmul;
+mod optim;
+mod reduce;
+mod resample;
+mod shaders;
+mod softmax;
+mod tokens;

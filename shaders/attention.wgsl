@@ -1,0 +1,174 @@
+// Fused multi-head scaled dot-product attention straight from the fused qkv projection.
+// qkv: [B, N, 3*D] with D = H * HD, q in columns [0, D), k in [D, 2D), v in [2D, 3D), head h
+// in columns h*HD .. h*HD+HD-1 of each. out: [B, N, D] with the same head layout.
+//
+// The forward streams over the keys with an online softmax (running max and sum), so no N x N
+// score matrix ever exists in memory: it keeps one row's log-sum-exp, [B, H, N], for the
+// backward. The backward recomputes the probabilities from it: one kernel per query row (dq and
+// D_i = dO_i . O_i), one per key row (dk, dv).
+//
+// Prepended by src/kernels/attention.rs: const HD4 (head dim / 4).
+
+struct Params {
+    batch: u32,
+    tokens: u32,
+    heads: u32,
+    accumulate: u32,
+    scale: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> qkv: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read_write> out: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> lse: array<f32>;
+// backward
+@group(0) @binding(4) var<storage, read> o_in: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> dout: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> lse_in: array<f32>;
+@group(0) @binding(7) var<storage, read_write> delta: array<f32>;
+@group(0) @binding(8) var<storage, read_write> dqkv: array<vec4<f32>>;
+@group(0) @binding(9) var<storage, read> delta_in: array<f32>;
+
+// vec4 index of row `t` of batch `b`, section `sec` (0 q, 1 k, 2 v), head `h`.
+fn qkv_at(b: u32, t: u32, sec: u32, h: u32) -> u32 {
+    let d4 = p.heads * HD4;
+    return (b * p.tokens + t) * 3u * d4 + sec * d4 + h * HD4;
+}
+
+fn out_at(b: u32, t: u32, h: u32) -> u32 {
+    return (b * p.tokens + t) * p.heads * HD4 + h * HD4;
+}
+
+@compute @workgroup_size(64)
+fn attention_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+    let i = gid.x;
+    let bh = wid.y;
+    let b = bh / p.heads;
+    let h = bh % p.heads;
+    if (i >= p.tokens) { return; }
+    var q: array<vec4<f32>, HD4>;
+    var o: array<vec4<f32>, HD4>;
+    let qa = qkv_at(b, i, 0u, h);
+    for (var d = 0u; d < HD4; d = d + 1u) {
+        q[d] = qkv[qa + d] * p.scale;
+        o[d] = vec4<f32>(0.0);
+    }
+    var m = -3.0e38;
+    var l = 0.0;
+    for (var j = 0u; j < p.tokens; j = j + 1u) {
+        let ka = qkv_at(b, j, 1u, h);
+        var s = 0.0;
+        for (var d = 0u; d < HD4; d = d + 1u) {
+            s = s + dot(q[d], qkv[ka + d]);
+        }
+        let m_new = max(m, s);
+        let corr = exp(m - m_new);
+        let pj = exp(s - m_new);
+        l = l * corr + pj;
+        let va = ka + p.heads * HD4;
+        for (var d = 0u; d < HD4; d = d + 1u) {
+            o[d] = o[d] * corr + pj * qkv[va + d];
+        }
+        m = m_new;
+    }
+    let inv = 1.0 / l;
+    let oa = out_at(b, i, h);
+    for (var d = 0u; d < HD4; d = d + 1u) {
+        out[oa + d] = o[d] * inv;
+    }
+    lse[bh * p.tokens + i] = m + log(l);
+}
+
+fn store_grad(at: u32, v: vec4<f32>) {
+    if (p.accumulate == 1u) {
+        dqkv[at] = dqkv[at] + v;
+    } else {
+        dqkv[at] = v;
+    }
+}
+
+// Per query row i: D_i = dO_i . O_i, dq_i = scale * sum_j P_ij (dO_i . v_j - D_i) k_j.
+@compute @workgroup_size(64)
+fn attention_backward_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+    let i = gid.x;
+    let bh = wid.y;
+    let b = bh / p.heads;
+    let h = bh % p.heads;
+    if (i >= p.tokens) { return; }
+    var q: array<vec4<f32>, HD4>;
+    var g: array<vec4<f32>, HD4>;
+    var dq: array<vec4<f32>, HD4>;
+    let qa = qkv_at(b, i, 0u, h);
+    let oa = out_at(b, i, h);
+    var di = 0.0;
+    for (var d = 0u; d < HD4; d = d + 1u) {
+        q[d] = qkv[qa + d] * p.scale;
+        g[d] = dout[oa + d];
+        di = di + dot(g[d], o_in[oa + d]);
+        dq[d] = vec4<f32>(0.0);
+    }
+    let lse_i = lse_in[bh * p.tokens + i];
+    for (var j = 0u; j < p.tokens; j = j + 1u) {
+        let ka = qkv_at(b, j, 1u, h);
+        let va = ka + p.heads * HD4;
+        var s = 0.0;
+        var dp = 0.0;
+        for (var d = 0u; d < HD4; d = d + 1u) {
+            s = s + dot(q[d], qkv[ka + d]);
+            dp = dp + dot(g[d], qkv[va + d]);
+        }
+        let ds = exp(s - lse_i) * (dp - di);
+        for (var d = 0u; d < HD4; d = d + 1u) {
+            dq[d] = dq[d] + ds * qkv[ka + d];
+        }
+    }
+    for (var d = 0u; d < HD4; d = d + 1u) {
+        store_grad(qa + d, dq[d] * p.scale);
+    }
+    delta[bh * p.tokens + i] = di;
+}
+
+// Per key row j: dv_j = sum_i P_ij dO_i, dk_j = scale * sum_i P_ij (dO_i . v_j - D_i) q_i.
+@compute @workgroup_size(64)
+fn attention_backward_key(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+    let j = gid.x;
+    let bh = wid.y;
+    let b = bh / p.heads;
+    let h = bh % p.heads;
+    if (j >= p.tokens) { return; }
+    var k: array<vec4<f32>, HD4>;
+    var v: array<vec4<f32>, HD4>;
+    var dk: array<vec4<f32>, HD4>;
+    var dv: array<vec4<f32>, HD4>;
+    let ka = qkv_at(b, j, 1u, h);
+    let va = ka + p.heads * HD4;
+    for (var d = 0u; d < HD4; d = d + 1u) {
+        k[d] = qkv[ka + d] * p.scale;
+        v[d] = qkv[va + d];
+        dk[d] = vec4<f32>(0.0);
+        dv[d] = vec4<f32>(0.0);
+    }
+    for (var i = 0u; i < p.tokens; i = i + 1u) {
+        let qa = qkv_at(b, i, 0u, h);
+        let oa = out_at(b, i, h);
+        var s = 0.0;
+        var dp = 0.0;
+        for (var d = 0u; d < HD4; d = d + 1u) {
+            s = s + dot(k[d], qkv[qa + d]);
+            dp = dp + dot(v[d], dout[oa + d]);
+        }
+        let pij = exp(s - lse_in[bh * p.tokens + i]);
+        let ds = pij * (dp - delta_in[bh * p.tokens + i]);
+        for (var d = 0u; d < HD4; d = d + 1u) {
+            dv[d] = dv[d] + pij * dout[oa + d];
+            dk[d] = dk[d] + ds * qkv[qa + d];
+        }
+    }
+    for (var d = 0u; d < HD4; d = d + 1u) {
+        store_grad(ka + d, dk[d] * p.scale);
+        store_grad(va + d, dv[d]);
+    }
+}

@@ -1,0 +1,125 @@
+// 2-D convolution, channels last: x [B, H, W, Cin], weight [KH, KW, Cin, Cout] (HWIO; the model
+// loader permutes PyTorch's [Cout, Cin, KH, KW]), bias [Cout], y [B, OH, OW, Cout] with
+// OH = (H + 2*pad - KH) / stride + 1. Zero padding.
+// Backward: dx by gathering over the output positions each input feeds; dweight as per-chunk
+// partial sums over output pixels ([chunks, KH*KW*Cin*Cout]), reduced by reduce.wgsl sum_rows.
+
+struct Params {
+    batch: u32,
+    in_h: u32,
+    in_w: u32,
+    cin: u32,
+    out_h: u32,
+    out_w: u32,
+    cout: u32,
+    kh: u32,
+    kw: u32,
+    stride: u32,
+    pad: u32,
+    has_bias: u32,
+    accumulate: u32,
+    chunk: u32,   // backward_weight: output pixels per partial
+    total: u32,   // invocations that do work
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> weight: array<f32>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read_write> y: array<f32>;
+@group(0) @binding(5) var<storage, read> dy: array<f32>;
+@group(0) @binding(6) var<storage, read_write> dx: array<f32>;
+@group(0) @binding(7) var<storage, read_write> partials: array<f32>;
+
+fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return gid.x + gid.y * nwg.x * 64u;
+}
+
+// One output element per invocation, output channel fastest.
+@compute @workgroup_size(64)
+fn conv2d_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total) { return; }
+    let co = idx % p.cout;
+    let pix = idx / p.cout;
+    let ox = pix % p.out_w;
+    let oy = (pix / p.out_w) % p.out_h;
+    let b = pix / (p.out_w * p.out_h);
+    var acc = 0.0;
+    if (p.has_bias == 1u) { acc = bias[co]; }
+    for (var ky = 0u; ky < p.kh; ky = ky + 1u) {
+        let iy = i32(oy * p.stride + ky) - i32(p.pad);
+        if (iy < 0 || iy >= i32(p.in_h)) { continue; }
+        for (var kx = 0u; kx < p.kw; kx = kx + 1u) {
+            let ix = i32(ox * p.stride + kx) - i32(p.pad);
+            if (ix < 0 || ix >= i32(p.in_w)) { continue; }
+            let xa = ((b * p.in_h + u32(iy)) * p.in_w + u32(ix)) * p.cin;
+            let wa = (ky * p.kw + kx) * p.cin * p.cout + co;
+            for (var ci = 0u; ci < p.cin; ci = ci + 1u) {
+                acc = acc + x[xa + ci] * weight[wa + ci * p.cout];
+            }
+        }
+    }
+    y[idx] = acc;
+}
+
+// dx[b, iy, ix, ci] = sum over (ky, kx, co) with iy = oy*stride + ky - pad of dy * w.
+@compute @workgroup_size(64)
+fn conv2d_backward_input(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total) { return; }
+    let ci = idx % p.cin;
+    let pix = idx / p.cin;
+    let ix = pix % p.in_w;
+    let iy = (pix / p.in_w) % p.in_h;
+    let b = pix / (p.in_w * p.in_h);
+    var acc = 0.0;
+    for (var ky = 0u; ky < p.kh; ky = ky + 1u) {
+        let ty = i32(iy + p.pad) - i32(ky);
+        if (ty < 0 || ty % i32(p.stride) != 0) { continue; }
+        let oy = u32(ty) / p.stride;
+        if (oy >= p.out_h) { continue; }
+        for (var kx = 0u; kx < p.kw; kx = kx + 1u) {
+            let tx = i32(ix + p.pad) - i32(kx);
+            if (tx < 0 || tx % i32(p.stride) != 0) { continue; }
+            let ox = u32(tx) / p.stride;
+            if (ox >= p.out_w) { continue; }
+            let ya = ((b * p.out_h + oy) * p.out_w + ox) * p.cout;
+            let wa = ((ky * p.kw + kx) * p.cin + ci) * p.cout;
+            for (var co = 0u; co < p.cout; co = co + 1u) {
+                acc = acc + dy[ya + co] * weight[wa + co];
+            }
+        }
+    }
+    if (p.accumulate == 1u) { dx[idx] = dx[idx] + acc; } else { dx[idx] = acc; }
+}
+
+// partials[chunk, w] = sum over the chunk's output pixels of x[input under w] * dy[pixel, co].
+@compute @workgroup_size(64)
+fn conv2d_backward_weight(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total) { return; }
+    let wn = p.kh * p.kw * p.cin * p.cout;
+    let w = idx % wn;
+    let chunk = idx / wn;
+    let co = w % p.cout;
+    let ci = (w / p.cout) % p.cin;
+    let kx = (w / (p.cout * p.cin)) % p.kw;
+    let ky = w / (p.cout * p.cin * p.kw);
+    let npix = p.batch * p.out_h * p.out_w;
+    let start = chunk * p.chunk;
+    let stop = min(start + p.chunk, npix);
+    var acc = 0.0;
+    for (var pix = start; pix < stop; pix = pix + 1u) {
+        let ox = pix % p.out_w;
+        let oy = (pix / p.out_w) % p.out_h;
+        let b = pix / (p.out_w * p.out_h);
+        let iy = i32(oy * p.stride + ky) - i32(p.pad);
+        let ix = i32(ox * p.stride + kx) - i32(p.pad);
+        if (iy < 0 || iy >= i32(p.in_h) || ix < 0 || ix >= i32(p.in_w)) { continue; }
+        let xa = ((b * p.in_h + u32(iy)) * p.in_w + u32(ix)) * p.cin + ci;
+        acc = acc + x[xa] * dy[pix * p.cout + co];
+    }
+    partials[idx] = acc;
+}

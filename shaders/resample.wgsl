@@ -1,0 +1,168 @@
+// Resizing, channels last: x [B, H, W, C] -> y [B, OH, OW, C], one output element per invocation.
+// Bilinear follows PyTorch's interpolate (align_corners true or false); its backward gathers, for
+// each input element, the output positions whose taps touch it (no atomics, deterministic).
+// Bicubic (A = -0.75, align_corners false, edge-clamped taps) takes explicit inverse scales so
+// that DINOv2's position-embedding resize with its 0.1 offset is reproduced exactly.
+
+struct Params {
+    batch: u32,
+    in_h: u32,
+    in_w: u32,
+    out_h: u32,
+    out_w: u32,
+    channels: u32,
+    align_corners: u32,
+    accumulate: u32,
+    total: u32,
+    inv_scale_h: f32,   // bicubic: source step per output pixel
+    inv_scale_w: f32,
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read_write> y: array<f32>;
+
+fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return gid.x + gid.y * nwg.x * 64u;
+}
+
+fn linear_scale(in_size: u32, out_size: u32) -> f32 {
+    if (p.align_corners == 1u) {
+        if (out_size <= 1u) { return 0.0; }
+        return f32(in_size - 1u) / f32(out_size - 1u);
+    }
+    return f32(in_size) / f32(out_size);
+}
+
+fn linear_src(dst: u32, scale: f32) -> f32 {
+    if (p.align_corners == 1u) { return scale * f32(dst); }
+    return max(scale * (f32(dst) + 0.5) - 0.5, 0.0);
+}
+
+// Taps (i0, i1) and the weight of i1 for output coordinate dst.
+struct Taps { i0: u32, i1: u32, w1: f32 }
+
+fn linear_taps(dst: u32, in_size: u32, scale: f32) -> Taps {
+    let src = linear_src(dst, scale);
+    let i0 = min(u32(floor(src)), in_size - 1u);
+    let i1 = min(i0 + 1u, in_size - 1u);
+    return Taps(i0, i1, src - f32(i0));
+}
+
+@compute @workgroup_size(64)
+fn resize_bilinear_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total) { return; }
+    let c = idx % p.channels;
+    let pix = idx / p.channels;
+    let ox = pix % p.out_w;
+    let oy = (pix / p.out_w) % p.out_h;
+    let b = pix / (p.out_w * p.out_h);
+    let ty = linear_taps(oy, p.in_h, linear_scale(p.in_h, p.out_h));
+    let tx = linear_taps(ox, p.in_w, linear_scale(p.in_w, p.out_w));
+    let row0 = (b * p.in_h + ty.i0) * p.in_w;
+    let row1 = (b * p.in_h + ty.i1) * p.in_w;
+    let v00 = x[(row0 + tx.i0) * p.channels + c];
+    let v01 = x[(row0 + tx.i1) * p.channels + c];
+    let v10 = x[(row1 + tx.i0) * p.channels + c];
+    let v11 = x[(row1 + tx.i1) * p.channels + c];
+    let top = (1.0 - tx.w1) * v00 + tx.w1 * v01;
+    let bot = (1.0 - tx.w1) * v10 + tx.w1 * v11;
+    y[idx] = (1.0 - ty.w1) * top + ty.w1 * bot;
+}
+
+// Weight with which output coordinate dst reads input coordinate i.
+fn tap_weight(t: Taps, i: u32) -> f32 {
+    return select(0.0, 1.0 - t.w1, t.i0 == i) + select(0.0, t.w1, t.i1 == i);
+}
+
+// Range of output coordinates that may read input coordinate i (a superset; tap_weight decides).
+fn candidates(i: u32, in_size: u32, out_size: u32, scale: f32) -> vec2<u32> {
+    if (in_size == 1u || scale <= 0.0) { return vec2<u32>(0u, out_size - 1u); }
+    var lo_f: f32;
+    var hi_f: f32;
+    if (p.align_corners == 1u) {
+        lo_f = (f32(i) - 1.0) / scale;
+        hi_f = (f32(i) + 1.0) / scale;
+    } else {
+        lo_f = (f32(i) - 0.5) / scale - 0.5;
+        hi_f = (f32(i) + 1.5) / scale - 0.5;
+    }
+    let lo = u32(max(floor(lo_f) - 1.0, 0.0));
+    let hi = u32(clamp(ceil(hi_f) + 1.0, 0.0, f32(out_size - 1u)));
+    return vec2<u32>(min(lo, out_size - 1u), hi);
+}
+
+// x here is dy [B, OH, OW, C]; y is dx [B, H, W, C]; one dx element per invocation.
+@compute @workgroup_size(64)
+fn resize_bilinear_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total) { return; }
+    let c = idx % p.channels;
+    let pix = idx / p.channels;
+    let ix = pix % p.in_w;
+    let iy = (pix / p.in_w) % p.in_h;
+    let b = pix / (p.in_w * p.in_h);
+    let sh = linear_scale(p.in_h, p.out_h);
+    let sw = linear_scale(p.in_w, p.out_w);
+    let ry = candidates(iy, p.in_h, p.out_h, sh);
+    let rx = candidates(ix, p.in_w, p.out_w, sw);
+    var acc = 0.0;
+    for (var oy = ry.x; oy <= ry.y; oy = oy + 1u) {
+        let wy = tap_weight(linear_taps(oy, p.in_h, sh), iy);
+        if (wy == 0.0) { continue; }
+        for (var ox = rx.x; ox <= rx.y; ox = ox + 1u) {
+            let wx = tap_weight(linear_taps(ox, p.in_w, sw), ix);
+            if (wx == 0.0) { continue; }
+            acc = acc + wy * wx * x[((b * p.out_h + oy) * p.out_w + ox) * p.channels + c];
+        }
+    }
+    if (p.accumulate == 1u) { y[idx] = y[idx] + acc; } else { y[idx] = acc; }
+}
+
+const CUBIC_A: f32 = -0.75;
+
+fn cubic_near(t: f32) -> f32 { // |t| <= 1
+    return ((CUBIC_A + 2.0) * t - (CUBIC_A + 3.0)) * t * t + 1.0;
+}
+
+fn cubic_far(t: f32) -> f32 { // 1 < |t| < 2
+    return ((CUBIC_A * t - 5.0 * CUBIC_A) * t + 8.0 * CUBIC_A) * t - 4.0 * CUBIC_A;
+}
+
+fn cubic_weights(t: f32) -> vec4<f32> {
+    return vec4<f32>(cubic_far(t + 1.0), cubic_near(t), cubic_near(1.0 - t), cubic_far(2.0 - t));
+}
+
+fn clamp_tap(i: i32, size: u32) -> u32 {
+    return u32(clamp(i, 0, i32(size) - 1));
+}
+
+@compute @workgroup_size(64)
+fn resize_bicubic_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total) { return; }
+    let c = idx % p.channels;
+    let pix = idx / p.channels;
+    let ox = pix % p.out_w;
+    let oy = (pix / p.out_w) % p.out_h;
+    let b = pix / (p.out_w * p.out_h);
+    let sy = p.inv_scale_h * (f32(oy) + 0.5) - 0.5;
+    let sx = p.inv_scale_w * (f32(ox) + 0.5) - 0.5;
+    let fy = floor(sy);
+    let fx = floor(sx);
+    let wy = cubic_weights(sy - fy);
+    let wx = cubic_weights(sx - fx);
+    var acc = 0.0;
+    for (var j = 0; j < 4; j = j + 1) {
+        let yy = clamp_tap(i32(fy) - 1 + j, p.in_h);
+        var row = 0.0;
+        for (var i = 0; i < 4; i = i + 1) {
+            let xx = clamp_tap(i32(fx) - 1 + i, p.in_w);
+            row = row + wx[i] * x[((b * p.in_h + yy) * p.in_w + xx) * p.channels + c];
+        }
+        acc = acc + wy[j] * row;
+    }
+    y[idx] = acc;
+}

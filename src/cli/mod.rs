@@ -1,0 +1,177 @@
+//! The `odgpu` command line.
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+use odgpu::gpu::{context::ADAPTER_ENV, list_adapters, Gpu};
+
+#[derive(Parser)]
+#[command(
+    name = "odgpu",
+    version,
+    about = "Metric monocular depth for orchards and vineyards, on any Vulkan GPU"
+)]
+struct Cli {
+    /// GPU adapter: an index from `odgpu info` or part of its name (also ODGPU_ADAPTER).
+    #[arg(long, global = true)]
+    adapter: Option<String>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the GPU adapters, the chosen one, its limits and the optional features in use.
+    Info,
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchWhat,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchWhat {
+    /// Time per kernel at ViT-S and DPT sizes.
+    Kernels {
+        /// Timed repetitions per kernel (the median is printed).
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+        /// Only kernels whose name contains this.
+        #[arg(long)]
+        filter: Option<String>,
+    },
+}
+
+fn open_gpu(adapter: &Option<String>) -> Result<Gpu> {
+    match adapter {
+        Some(a) => Gpu::with_adapter(Some(a)),
+        None => Gpu::new(),
+    }
+}
+
+pub fn run() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Info => info(&cli.adapter),
+        Command::Bench {
+            what: BenchWhat::Kernels { reps, filter },
+        } => {
+            let gpu = open_gpu(&cli.adapter)?;
+            print_adapter_line(&gpu);
+            let rows = odgpu::bench::bench_kernels(&gpu, reps.max(1), filter.as_deref())?;
+            println!(
+                "{:<20} {:<44} {:>10} {:>14}",
+                "kernel", "shape", "ms", "rate"
+            );
+            for r in rows {
+                let rate = r
+                    .rate
+                    .map(|(v, u)| format!("{v:.2} {u}"))
+                    .unwrap_or_default();
+                println!(
+                    "{:<20} {:<44} {:>10.3} {:>14}",
+                    r.name,
+                    r.shape,
+                    r.seconds * 1e3,
+                    rate
+                );
+            }
+            Ok(())
+        }
+    }
+}
+
+fn print_adapter_line(gpu: &Gpu) {
+    let r = &gpu.report;
+    let timing = if gpu.features.timestamps {
+        "GPU timestamps"
+    } else {
+        "host wall clock"
+    };
+    println!(
+        "adapter [{}] {} ({}, {}), subgroup kernels {}, timing by {}",
+        r.index,
+        r.name,
+        r.backend,
+        r.device_type,
+        match gpu.subgroup_size {
+            Some(s) => format!("on (size {s})"),
+            None => "off".into(),
+        },
+        timing
+    );
+}
+
+fn info(adapter: &Option<String>) -> Result<()> {
+    let all = list_adapters();
+    println!(
+        "adapters found ({} to choose with --adapter or {ADAPTER_ENV}):",
+        all.len()
+    );
+    for a in &all {
+        println!(
+            "  [{}] {} ({}, {}; driver {} {})",
+            a.index, a.name, a.backend, a.device_type, a.driver, a.driver_info
+        );
+    }
+    let gpu = open_gpu(adapter)?;
+    let r = &gpu.report;
+    println!("chosen: [{}] {}", r.index, r.name);
+    let l = &gpu.limits;
+    println!("limits:");
+    println!(
+        "  max_buffer_size                      {} MiB",
+        l.max_buffer_size >> 20
+    );
+    println!(
+        "  max_storage_buffer_binding_size      {} MiB",
+        (l.max_storage_buffer_binding_size as u64) >> 20
+    );
+    println!(
+        "  max_storage_buffers_per_shader_stage {}",
+        l.max_storage_buffers_per_shader_stage
+    );
+    println!(
+        "  max_compute_workgroup_storage_size   {} KiB",
+        l.max_compute_workgroup_storage_size >> 10
+    );
+    println!(
+        "  max_compute_invocations_per_workgroup {}",
+        l.max_compute_invocations_per_workgroup
+    );
+    println!(
+        "  max_compute_workgroups_per_dimension {}",
+        l.max_compute_workgroups_per_dimension
+    );
+    println!(
+        "  subgroup size                        {}..{}",
+        r.subgroup_min_size, r.subgroup_max_size
+    );
+    println!("features in use:");
+    println!(
+        "  subgroups        {}",
+        match gpu.subgroup_size {
+            Some(s) => format!("yes (fast matmul specialised for {s} lanes)"),
+            None if gpu.features.subgroups => "available, size not fixed: fallback kernels".into(),
+            None => "no: fallback kernels".into(),
+        }
+    );
+    println!(
+        "  timestamp queries {}",
+        if gpu.features.timestamps {
+            "yes"
+        } else {
+            "no (benchmarks use the host clock)"
+        }
+    );
+    println!(
+        "  shader f16       {}",
+        if gpu.features.f16_available {
+            "available, not used (all kernels are f32)"
+        } else {
+            "not available"
+        }
+    );
+    Ok(())
+}

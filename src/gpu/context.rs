@@ -1,0 +1,604 @@
+//! The one place that owns the wgpu device. Every version-sensitive wgpu call lives in this file:
+//! instance and adapter selection, buffers, pipelines, bind groups, command recording, readback
+//! and timestamp queries. Everything above it (tensors, kernels, autograd) speaks in `Tensor`s
+//! and `Kernel`s.
+
+use std::cell::{Cell, RefCell};
+use std::collections::HashMap;
+use std::rc::Rc;
+
+use anyhow::{anyhow, bail, Context, Result};
+
+use super::pool::BufferPool;
+use super::shaders::{KernelKey, ShaderSource};
+
+/// Environment variable naming the adapter to use (an index from `odgpu info` or a substring of
+/// the adapter's name, case-insensitive). `--adapter` on the command line sets the same thing.
+pub const ADAPTER_ENV: &str = "ODGPU_ADAPTER";
+/// Set to `1` to ignore subgroup operations even where the adapter has them (tests use it to
+/// exercise the fallback kernels).
+pub const NO_SUBGROUPS_ENV: &str = "ODGPU_NO_SUBGROUPS";
+
+/// How a storage buffer is bound: read-only or read-write.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Access {
+    Read,
+    ReadWrite,
+}
+
+/// One bound storage buffer in a dispatch.
+pub struct Bind<'a> {
+    /// Binding number in group 0 (0 is the uniform parameters).
+    pub binding: u32,
+    pub buffer: &'a wgpu::Buffer,
+    /// Bytes bound from the start of the buffer.
+    pub size: u64,
+    pub access: Access,
+}
+
+/// What the chosen adapter is and what it can do; printed by `odgpu info`.
+#[derive(Clone, Debug)]
+pub struct AdapterReport {
+    pub index: usize,
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    pub driver_info: String,
+    pub subgroup_min_size: u32,
+    pub subgroup_max_size: u32,
+}
+
+/// Optional features that odgpu uses when the adapter has them.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct FeaturesInUse {
+    pub subgroups: bool,
+    pub timestamps: bool,
+    /// Reported only: no kernel uses f16 yet.
+    pub f16_available: bool,
+}
+
+struct Recorder {
+    encoder: Option<wgpu::CommandEncoder>,
+    pass: Option<wgpu::ComputePass<'static>>,
+    /// Next free byte in the uniform ring for this submission.
+    uniform_cursor: u64,
+    dispatches: u32,
+}
+
+/// The GPU: device, queue, pipeline cache, buffer pool and the command recorder.
+///
+/// Kernel launches are recorded into one open compute pass and submitted in batches, so that the
+/// per-dispatch cost stays at the few microseconds a dispatch costs on lavapipe. Uploads and
+/// readbacks flush the batch first, so the host always sees the stream in program order.
+pub struct Gpu {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    pub report: AdapterReport,
+    pub limits: wgpu::Limits,
+    pub features: FeaturesInUse,
+    /// Subgroup size the fast kernels are specialised for; `None` where subgroups are off or the
+    /// adapter's size is not fixed (then the fallback kernels run).
+    pub subgroup_size: Option<u32>,
+    pipelines: RefCell<HashMap<KernelKey, Rc<Pipeline>>>,
+    layouts: RefCell<HashMap<Vec<(u32, Access)>, Rc<wgpu::BindGroupLayout>>>,
+    pub(crate) pool: Rc<RefCell<BufferPool>>,
+    uniform_ring: wgpu::Buffer,
+    uniform_align: u64,
+    recorder: RefCell<Recorder>,
+    submissions: Cell<u64>,
+}
+
+struct Pipeline {
+    pipeline: wgpu::ComputePipeline,
+    layout: Rc<wgpu::BindGroupLayout>,
+}
+
+const UNIFORM_RING_BYTES: u64 = 1 << 20;
+/// Submit after this many recorded dispatches so the device starts while the host records.
+const DISPATCHES_PER_SUBMIT: u32 = 256;
+
+fn instance() -> wgpu::Instance {
+    // Vulkan first (every Linux GPU and lavapipe), Metal and DX12 where they are the native API.
+    // GL is left out: on llvmpipe it shadows the Vulkan device and has no compute subgroups.
+    let backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+    desc.backends = wgpu::Backends::from_env().unwrap_or(backends);
+    wgpu::Instance::new(desc)
+}
+
+fn describe(index: usize, info: &wgpu::AdapterInfo) -> AdapterReport {
+    AdapterReport {
+        index,
+        name: info.name.clone(),
+        backend: format!("{:?}", info.backend),
+        device_type: format!("{:?}", info.device_type),
+        driver: info.driver.clone(),
+        driver_info: info.driver_info.clone(),
+        subgroup_min_size: info.subgroup_min_size,
+        subgroup_max_size: info.subgroup_max_size,
+    }
+}
+
+/// Every adapter the instance finds, in the order `--adapter N` indexes them.
+pub fn list_adapters() -> Vec<AdapterReport> {
+    let inst = instance();
+    pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()))
+        .iter()
+        .enumerate()
+        .map(|(i, a)| describe(i, &a.get_info()))
+        .collect()
+}
+
+fn no_adapter_message(found: &[AdapterReport], wanted: Option<&str>) -> String {
+    let mut msg = match wanted {
+        Some(w) => format!("no GPU adapter matches '{w}' (from --adapter or {ADAPTER_ENV})."),
+        None => "no usable GPU adapter was found.".to_string(),
+    };
+    if found.is_empty() {
+        msg.push_str(
+            " No adapter at all: install a Vulkan driver (on Debian/Ubuntu without a GPU, \
+             `apt-get install mesa-vulkan-drivers` gives the lavapipe CPU device).",
+        );
+    } else {
+        msg.push_str(" Adapters found:");
+        for a in found {
+            msg.push_str(&format!(
+                "\n  [{}] {} ({}, {})",
+                a.index, a.name, a.backend, a.device_type
+            ));
+        }
+    }
+    msg
+}
+
+impl Gpu {
+    /// Opens the adapter named by `ODGPU_ADAPTER`, or the best one found (a discrete GPU before an
+    /// integrated one before a CPU device).
+    pub fn new() -> Result<Gpu> {
+        let wanted = std::env::var(ADAPTER_ENV)
+            .ok()
+            .filter(|s| !s.trim().is_empty());
+        Gpu::with_adapter(wanted.as_deref())
+    }
+
+    pub fn with_adapter(wanted: Option<&str>) -> Result<Gpu> {
+        let no_subgroups = std::env::var(NO_SUBGROUPS_ENV)
+            .map(|v| v == "1")
+            .unwrap_or(false);
+        Gpu::with_options(wanted, !no_subgroups)
+    }
+
+    /// `allow_subgroups` false runs the fallback kernels even where subgroups exist.
+    pub fn with_options(wanted: Option<&str>, allow_subgroups: bool) -> Result<Gpu> {
+        let inst = instance();
+        let adapters = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
+        let reports: Vec<AdapterReport> = adapters
+            .iter()
+            .enumerate()
+            .map(|(i, a)| describe(i, &a.get_info()))
+            .collect();
+        let rank = |t: wgpu::DeviceType| match t {
+            wgpu::DeviceType::DiscreteGpu => 0,
+            wgpu::DeviceType::IntegratedGpu => 1,
+            wgpu::DeviceType::VirtualGpu => 2,
+            wgpu::DeviceType::Cpu => 3,
+            wgpu::DeviceType::Other => 4,
+        };
+        let chosen = match wanted {
+            Some(w) => {
+                let w = w.trim();
+                let by_index = w.parse::<usize>().ok().filter(|&i| i < adapters.len());
+                by_index.or_else(|| {
+                    let lw = w.to_lowercase();
+                    reports
+                        .iter()
+                        .position(|r| r.name.to_lowercase().contains(&lw))
+                })
+            }
+            None => (0..adapters.len())
+                .filter(|&i| adapters[i].get_info().backend != wgpu::Backend::Gl)
+                .min_by_key(|&i| rank(adapters[i].get_info().device_type)),
+        };
+        let Some(index) = chosen else {
+            bail!(no_adapter_message(&reports, wanted));
+        };
+        let adapter = &adapters[index];
+        let info = adapter.get_info();
+        let available = adapter.features();
+        let mut features = wgpu::Features::empty();
+        let subgroups = available.contains(wgpu::Features::SUBGROUP) && allow_subgroups;
+        if subgroups {
+            features |= wgpu::Features::SUBGROUP;
+        }
+        let timestamps = available.contains(wgpu::Features::TIMESTAMP_QUERY);
+        if timestamps {
+            features |= wgpu::Features::TIMESTAMP_QUERY;
+        }
+        // Ask for everything the adapter has: wgpu's defaults (256 MiB buffers, 8 storage buffers
+        // per stage, 16 KiB of workgroup memory) are far below a real device's.
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("odgpu"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .with_context(|| format!("opening device on adapter '{}'", info.name))?;
+        let fixed_subgroup = info.subgroup_min_size == info.subgroup_max_size;
+        let subgroup_size = (subgroups && fixed_subgroup && info.subgroup_min_size >= 4)
+            .then_some(info.subgroup_min_size);
+        let uniform_align = limits.min_uniform_buffer_offset_alignment as u64;
+        let uniform_ring = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("uniform ring"),
+            size: UNIFORM_RING_BYTES,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Ok(Gpu {
+            report: describe(index, &info),
+            features: FeaturesInUse {
+                subgroups,
+                timestamps,
+                f16_available: available.contains(wgpu::Features::SHADER_F16),
+            },
+            subgroup_size,
+            limits,
+            pipelines: RefCell::new(HashMap::new()),
+            layouts: RefCell::new(HashMap::new()),
+            pool: Rc::new(RefCell::new(BufferPool::default())),
+            uniform_ring,
+            uniform_align,
+            recorder: RefCell::new(Recorder {
+                encoder: None,
+                pass: None,
+                uniform_cursor: 0,
+                dispatches: 0,
+            }),
+            submissions: Cell::new(0),
+            device,
+            queue,
+        })
+    }
+
+    /// Largest number of bytes one storage binding may cover on this device.
+    pub fn max_binding_bytes(&self) -> u64 {
+        self.limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size)
+    }
+
+    /// A new storage buffer (used by the pool; everything else asks the pool).
+    pub(crate) fn create_storage_buffer(&self, bytes: u64) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: None,
+            size: bytes,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+
+    fn layout_for(&self, access: &[(u32, Access)]) -> Rc<wgpu::BindGroupLayout> {
+        if let Some(l) = self.layouts.borrow().get(access) {
+            return l.clone();
+        }
+        let mut entries = vec![wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        }];
+        for &(binding, a) in access {
+            entries.push(wgpu::BindGroupLayoutEntry {
+                binding,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage {
+                        read_only: a == Access::Read,
+                    },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            });
+        }
+        let layout = Rc::new(self.device.create_bind_group_layout(
+            &wgpu::BindGroupLayoutDescriptor {
+                label: None,
+                entries: &entries,
+            },
+        ));
+        self.layouts
+            .borrow_mut()
+            .insert(access.to_vec(), layout.clone());
+        layout
+    }
+
+    fn pipeline(&self, key: &KernelKey, access: &[(u32, Access)]) -> Rc<Pipeline> {
+        if let Some(p) = self.pipelines.borrow().get(key) {
+            return p.clone();
+        }
+        let source: ShaderSource = key.source();
+        let desc = wgpu::ShaderModuleDescriptor {
+            label: Some(key.entry),
+            source: wgpu::ShaderSource::Wgsl(source.text.into()),
+        };
+        let module = self.device.create_shader_module(desc);
+        let layout = self.layout_for(access);
+        let pl = self
+            .device
+            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: None,
+                bind_group_layouts: &[Some(&layout)],
+                immediate_size: 0,
+            });
+        let pipeline = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(key.entry),
+                layout: Some(&pl),
+                module: &module,
+                entry_point: Some(key.entry),
+                compilation_options: wgpu::PipelineCompilationOptions {
+                    constants: &[],
+                    // The zero-initialisation polyfill is slow (wgpu issue 5508) and no kernel reads
+                    // workgroup memory before writing it.
+                    zero_initialize_workgroup_memory: false,
+                },
+                cache: None,
+            });
+        let p = Rc::new(Pipeline { pipeline, layout });
+        self.pipelines.borrow_mut().insert(key.clone(), p.clone());
+        p
+    }
+
+    /// Number of distinct pipelines created so far (each costs an LLVM compile on lavapipe).
+    pub fn pipeline_count(&self) -> usize {
+        self.pipelines.borrow().len()
+    }
+
+    /// Records one dispatch of `key` with uniform `params` (binding 0) and `binds` (bindings 1..).
+    pub fn dispatch(
+        &self,
+        key: &KernelKey,
+        params: &[u8],
+        binds: &[Bind],
+        groups: [u32; 3],
+    ) -> Result<()> {
+        let max = self.limits.max_compute_workgroups_per_dimension;
+        if groups.iter().any(|&g| g > max) {
+            bail!(
+                "kernel {}: dispatch {:?} exceeds the device's {} workgroups per dimension",
+                key.entry,
+                groups,
+                max
+            );
+        }
+        if groups.contains(&0) {
+            return Ok(());
+        }
+        for b in binds {
+            if b.size > self.max_binding_bytes() {
+                bail!(
+                    "kernel {}: a {} MiB buffer exceeds this device's {} MiB storage binding limit; \
+                     use a smaller input size",
+                    key.entry,
+                    b.size >> 20,
+                    self.max_binding_bytes() >> 20
+                );
+            }
+        }
+        let access: Vec<(u32, Access)> = binds.iter().map(|b| (b.binding, b.access)).collect();
+        let pipeline = self.pipeline(key, &access);
+        let param_bytes = (params.len() as u64).max(16).next_multiple_of(16);
+        let slot = param_bytes.next_multiple_of(self.uniform_align);
+        if self.recorder.borrow().uniform_cursor + slot > UNIFORM_RING_BYTES {
+            self.flush();
+        }
+        let mut rec = self.recorder.borrow_mut();
+        let offset = rec.uniform_cursor;
+        rec.uniform_cursor += slot;
+        let mut padded = params.to_vec();
+        padded.resize(param_bytes as usize, 0);
+        // Ordered before this submission's commands; every dispatch of the submission has its own slot.
+        self.queue.write_buffer(&self.uniform_ring, offset, &padded);
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: &self.uniform_ring,
+                offset,
+                size: wgpu::BufferSize::new(param_bytes),
+            }),
+        }];
+        for b in binds {
+            entries.push(wgpu::BindGroupEntry {
+                binding: b.binding,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: b.buffer,
+                    offset: 0,
+                    size: wgpu::BufferSize::new(b.size.max(4)),
+                }),
+            });
+        }
+        let bind_group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &pipeline.layout,
+            entries: &entries,
+        });
+        if rec.encoder.is_none() {
+            rec.encoder = Some(self.device.create_command_encoder(&Default::default()));
+        }
+        if rec.pass.is_none() {
+            let enc = rec.encoder.as_mut().unwrap();
+            let pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: None,
+                timestamp_writes: None,
+            });
+            rec.pass = Some(pass.forget_lifetime());
+        }
+        let pass = rec.pass.as_mut().unwrap();
+        pass.set_pipeline(&pipeline.pipeline);
+        pass.set_bind_group(0, &bind_group, &[]);
+        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        rec.dispatches += 1;
+        let full = rec.dispatches >= DISPATCHES_PER_SUBMIT;
+        drop(rec);
+        if full {
+            self.flush();
+        }
+        Ok(())
+    }
+
+    /// Submits everything recorded so far.
+    pub fn flush(&self) {
+        let mut rec = self.recorder.borrow_mut();
+        rec.pass = None;
+        if let Some(enc) = rec.encoder.take() {
+            self.queue.submit([enc.finish()]);
+            self.submissions.set(self.submissions.get() + 1);
+        }
+        rec.uniform_cursor = 0;
+        rec.dispatches = 0;
+    }
+
+    /// Blocks until the device has finished all submitted work.
+    pub fn sync(&self) -> Result<()> {
+        self.flush();
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: None,
+                timeout: None,
+            })
+            .map_err(|e| anyhow!("waiting for the GPU: {e}"))?;
+        Ok(())
+    }
+
+    /// Writes `data` at the start of `buffer`, after all work recorded so far.
+    pub(crate) fn write(&self, buffer: &wgpu::Buffer, data: &[u8]) {
+        // queue.write_buffer lands before the commands of the next submission: flush what is
+        // recorded so that earlier readers of a recycled buffer see its old contents.
+        self.flush();
+        self.queue.write_buffer(buffer, 0, data);
+    }
+
+    /// Records a fill of `bytes` bytes with zeros.
+    pub(crate) fn clear(&self, buffer: &wgpu::Buffer, bytes: u64) {
+        let mut rec = self.recorder.borrow_mut();
+        rec.pass = None;
+        let enc = rec
+            .encoder
+            .get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+        enc.clear_buffer(buffer, 0, Some(bytes.next_multiple_of(4)));
+    }
+
+    /// Records a copy of `bytes` bytes between two storage buffers.
+    pub(crate) fn copy(&self, src: &wgpu::Buffer, dst: &wgpu::Buffer, bytes: u64) {
+        let mut rec = self.recorder.borrow_mut();
+        rec.pass = None;
+        let enc = rec
+            .encoder
+            .get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+        enc.copy_buffer_to_buffer(src, 0, dst, 0, Some(bytes));
+    }
+
+    /// Reads `bytes` bytes from the start of `buffer` (waits for all recorded work).
+    pub(crate) fn read(&self, buffer: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+        let size = bytes.next_multiple_of(4).max(4);
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        {
+            let mut rec = self.recorder.borrow_mut();
+            rec.pass = None;
+            let enc = rec
+                .encoder
+                .get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+            enc.copy_buffer_to_buffer(buffer, 0, &staging, 0, Some(size));
+        }
+        self.flush();
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        self.sync()?;
+        rx.recv()
+            .map_err(|_| anyhow!("readback callback was dropped"))?
+            .map_err(|e| anyhow!("mapping a readback buffer: {e}"))?;
+        let view = staging
+            .get_mapped_range(..)
+            .map_err(|e| anyhow!("reading a mapped buffer: {e:?}"))?;
+        let mut out = view.to_vec();
+        drop(view);
+        staging.unmap();
+        out.truncate(bytes as usize);
+        Ok(out)
+    }
+
+    /// Runs `work` between two GPU timestamps and returns the device time in seconds, or the host
+    /// wall time around a full sync where the adapter has no timestamp queries.
+    pub fn time<F: FnOnce() -> Result<()>>(&self, work: F) -> Result<f64> {
+        self.sync()?;
+        if !self.features.timestamps {
+            let t = std::time::Instant::now();
+            work()?;
+            self.sync()?;
+            return Ok(t.elapsed().as_secs_f64());
+        }
+        let set = self.device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: None,
+            ty: wgpu::QueryType::Timestamp,
+            count: 2,
+        });
+        let resolve = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: None,
+            size: 16,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        self.timestamp_pass(&set, 0);
+        work()?;
+        self.timestamp_pass(&set, 1);
+        {
+            let mut rec = self.recorder.borrow_mut();
+            rec.pass = None;
+            let enc = rec
+                .encoder
+                .get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+            enc.resolve_query_set(&set, 0..2, &resolve, 0);
+        }
+        let bytes = self.read(&resolve, 16)?;
+        let t: &[u64] = bytemuck::cast_slice(&bytes);
+        let period = self.queue.get_timestamp_period() as f64;
+        Ok(t[1].saturating_sub(t[0]) as f64 * period * 1e-9)
+    }
+
+    /// An empty compute pass whose only job is to write timestamp `index` (timestamp writes on
+    /// pass boundaries need only TIMESTAMP_QUERY, not the inside-pass feature).
+    fn timestamp_pass(&self, set: &wgpu::QuerySet, index: u32) {
+        let mut rec = self.recorder.borrow_mut();
+        rec.pass = None;
+        let enc = rec
+            .encoder
+            .get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+        let pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: None,
+            timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                query_set: set,
+                beginning_of_pass_write_index: Some(index),
+                end_of_pass_write_index: None,
+            }),
+        });
+        drop(pass);
+    }
+}

@@ -1,0 +1,10 @@
+//! The GPU layer: device ownership, tensors, buffer pool, shader table and pipeline cache.
+
+pub mod context;
+pub mod pool;
+pub mod shaders;
+pub mod tensor;
+
+pub use context::{list_adapters, Access, AdapterReport, Bind, Gpu};
+pub use shaders::KernelKey;
+pub use tensor::Tensor;

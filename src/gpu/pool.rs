@@ -1,0 +1,97 @@
+//! Recycles storage buffers by size class so that a training loop allocates nothing after its
+//! first step: a dropped tensor's buffer goes back to its class and the next tensor of that
+//! class takes it.
+
+use std::collections::HashMap;
+
+/// Free buffers by size class, and what the pool holds on the device.
+#[derive(Default)]
+pub struct BufferPool {
+    free: HashMap<u64, Vec<wgpu::Buffer>>,
+    /// Bytes held on the device, in use or free.
+    pub held_bytes: u64,
+    /// Bytes in tensors that are alive now, and the most there ever were.
+    pub live_bytes: u64,
+    pub peak_live_bytes: u64,
+    /// Buffers created (a steady training loop stops creating them after its first step).
+    pub created: u64,
+}
+
+/// Rounds a request up to its class: 256-byte granules below 64 KiB, then eight classes per
+/// power of two (at most 12.5 % slack).
+pub fn size_class(bytes: u64) -> u64 {
+    let b = bytes.max(16);
+    if b <= 65536 {
+        return b.next_multiple_of(256);
+    }
+    let top = 63 - b.leading_zeros() as u64; // 2^top <= b < 2^(top+1)
+    let step = 1u64 << (top - 3);
+    b.next_multiple_of(step)
+}
+
+impl BufferPool {
+    pub fn take(&mut self, class: u64) -> Option<wgpu::Buffer> {
+        let b = self.free.get_mut(&class).and_then(|v| v.pop());
+        if b.is_some() {
+            self.note_live(class as i64);
+        }
+        b
+    }
+
+    pub fn note_created(&mut self, class: u64) {
+        self.created += 1;
+        self.held_bytes += class;
+        self.note_live(class as i64);
+    }
+
+    pub fn give_back(&mut self, class: u64, buffer: wgpu::Buffer) {
+        self.note_live(-(class as i64));
+        self.free.entry(class).or_default().push(buffer);
+    }
+
+    fn note_live(&mut self, delta: i64) {
+        self.live_bytes = (self.live_bytes as i64 + delta) as u64;
+        self.peak_live_bytes = self.peak_live_bytes.max(self.live_bytes);
+    }
+
+    /// Releases every free buffer to the driver.
+    pub fn trim(&mut self) {
+        for (class, bufs) in self.free.drain() {
+            self.held_bytes -= class * bufs.len() as u64;
+        }
+    }
+
+    pub fn reset_peak(&mut self) {
+        self.peak_live_bytes = self.live_bytes;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::size_class;
+
+    #[test]
+    fn classes_cover_the_request_with_bounded_slack() {
+        for bytes in [
+            1u64,
+            16,
+            255,
+            256,
+            257,
+            65536,
+            65537,
+            1 << 20,
+            (1 << 20) + 1,
+            123_456_789,
+        ] {
+            let c = size_class(bytes);
+            assert!(c >= bytes, "{bytes} -> {c}");
+            assert!(
+                c as f64 <= (bytes.max(256) as f64) * 1.126 + 256.0,
+                "{bytes} -> {c}"
+            );
+            assert_eq!(c % 4, 0);
+        }
+        assert_eq!(size_class(1000), size_class(1024));
+    }
+}

@@ -1,0 +1,211 @@
+//! GPU tensors: an f32 storage buffer from the pool plus a row-major shape.
+
+use std::cell::RefCell;
+use std::rc::Rc;
+
+use anyhow::{bail, Result};
+
+use super::context::{Access, Bind, Gpu};
+use super::pool::{size_class, BufferPool};
+
+struct Storage {
+    buffer: Option<wgpu::Buffer>,
+    class: u64,
+    pool: Rc<RefCell<BufferPool>>,
+}
+
+impl Drop for Storage {
+    fn drop(&mut self) {
+        if let Some(b) = self.buffer.take() {
+            self.pool.borrow_mut().give_back(self.class, b);
+        }
+    }
+}
+
+/// An f32 tensor on the GPU. Clones share the buffer; `reshape` is free.
+#[derive(Clone)]
+pub struct Tensor {
+    storage: Rc<Storage>,
+    shape: Vec<usize>,
+}
+
+impl std::fmt::Debug for Tensor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Tensor{:?}", self.shape)
+    }
+}
+
+impl Tensor {
+    pub fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+    pub fn bytes(&self) -> u64 {
+        self.numel() as u64 * 4
+    }
+    pub fn buffer(&self) -> &wgpu::Buffer {
+        self.storage
+            .buffer
+            .as_ref()
+            .expect("live tensor has a buffer")
+    }
+    /// Size of dimension `i`, counting from the end when negative.
+    pub fn dim(&self, i: isize) -> usize {
+        let n = self.shape.len() as isize;
+        self.shape[if i < 0 { n + i } else { i } as usize]
+    }
+    /// The same data under another shape with as many elements.
+    pub fn reshape(&self, shape: &[usize]) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        if n != self.numel() {
+            bail!(
+                "cannot reshape {:?} ({} elements) to {:?} ({} elements)",
+                self.shape,
+                self.numel(),
+                shape,
+                n
+            );
+        }
+        Ok(Tensor {
+            storage: self.storage.clone(),
+            shape: shape.to_vec(),
+        })
+    }
+    /// A view of the first `n` elements as a vector (binds the start of the same buffer).
+    pub fn prefix(&self, n: usize) -> Result<Tensor> {
+        if n > self.numel() {
+            bail!("prefix of {n} elements of a tensor with {}", self.numel());
+        }
+        Ok(Tensor {
+            storage: self.storage.clone(),
+            shape: vec![n],
+        })
+    }
+    /// True when both tensors use the same buffer.
+    pub fn same_storage(&self, other: &Tensor) -> bool {
+        Rc::ptr_eq(&self.storage, &other.storage)
+    }
+    /// Binds the tensor read-only at `binding`.
+    pub fn ro(&self, binding: u32) -> Bind<'_> {
+        Bind {
+            binding,
+            buffer: self.buffer(),
+            size: self.bytes(),
+            access: Access::Read,
+        }
+    }
+    /// Binds the tensor read-write at `binding`.
+    pub fn rw(&self, binding: u32) -> Bind<'_> {
+        Bind {
+            binding,
+            buffer: self.buffer(),
+            size: self.bytes(),
+            access: Access::ReadWrite,
+        }
+    }
+}
+
+impl Gpu {
+    /// A tensor with undefined contents (every kernel writes its whole output).
+    pub fn empty(&self, shape: &[usize]) -> Result<Tensor> {
+        let numel: usize = shape.iter().product();
+        let bytes = numel as u64 * 4;
+        if bytes > self.limits.max_buffer_size {
+            bail!(
+                "a tensor of shape {:?} needs {} MiB, over this device's {} MiB buffer limit",
+                shape,
+                bytes >> 20,
+                self.limits.max_buffer_size >> 20
+            );
+        }
+        let class = size_class(bytes);
+        let taken = self.pool.borrow_mut().take(class);
+        let buffer = match taken {
+            Some(b) => b,
+            None => {
+                let b = self.create_storage_buffer(class);
+                self.pool.borrow_mut().note_created(class);
+                b
+            }
+        };
+        Ok(Tensor {
+            storage: Rc::new(Storage {
+                buffer: Some(buffer),
+                class,
+                pool: self.pool.clone(),
+            }),
+            shape: shape.to_vec(),
+        })
+    }
+
+    pub fn zeros(&self, shape: &[usize]) -> Result<Tensor> {
+        let t = self.empty(shape)?;
+        self.clear(t.buffer(), t.bytes());
+        Ok(t)
+    }
+
+    pub fn upload(&self, shape: &[usize], data: &[f32]) -> Result<Tensor> {
+        let numel: usize = shape.iter().product();
+        if numel != data.len() {
+            bail!(
+                "upload: shape {:?} has {} elements but {} values were given",
+                shape,
+                numel,
+                data.len()
+            );
+        }
+        let t = self.empty(shape)?;
+        if numel > 0 {
+            self.write(t.buffer(), bytemuck::cast_slice(data));
+        }
+        Ok(t)
+    }
+
+    /// Overwrites a tensor's contents from the host (same number of elements).
+    pub fn overwrite(&self, t: &Tensor, data: &[f32]) -> Result<()> {
+        if data.len() != t.numel() {
+            bail!(
+                "overwrite: tensor {:?} has {} elements but {} values were given",
+                t.shape(),
+                t.numel(),
+                data.len()
+            );
+        }
+        if !data.is_empty() {
+            self.write(t.buffer(), bytemuck::cast_slice(data));
+        }
+        Ok(())
+    }
+
+    /// Copies the tensor to the host (waits for the work that writes it).
+    pub fn to_vec(&self, t: &Tensor) -> Result<Vec<f32>> {
+        if t.numel() == 0 {
+            return Ok(Vec::new());
+        }
+        let bytes = self.read(t.buffer(), t.bytes())?;
+        Ok(bytemuck::pod_collect_to_vec(&bytes))
+    }
+
+    /// A new tensor with the same contents.
+    pub fn duplicate(&self, t: &Tensor) -> Result<Tensor> {
+        let out = self.empty(t.shape())?;
+        if t.numel() > 0 {
+            self.copy(t.buffer(), out.buffer(), t.bytes());
+        }
+        Ok(out)
+    }
+
+    /// Bytes the pool holds now and the peak of live tensor bytes since the last reset.
+    pub fn memory(&self) -> (u64, u64) {
+        let p = self.pool.borrow();
+        (p.held_bytes, p.peak_live_bytes)
+    }
+    pub fn reset_peak_memory(&self) {
+        self.pool.borrow_mut().reset_peak();
+    }
+    pub fn buffers_created(&self) -> u64 {
+        self.pool.borrow().created
+    }
+}

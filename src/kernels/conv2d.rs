@@ -1,0 +1,183 @@
+//! Launchers for shaders/conv2d.wgsl (channels last, HWIO weights).
+
+use anyhow::{bail, Result};
+use bytemuck::{Pod, Zeroable};
+
+use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
+use crate::gpu::{Gpu, KernelKey, Tensor};
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    batch: u32,
+    in_h: u32,
+    in_w: u32,
+    cin: u32,
+    out_h: u32,
+    out_w: u32,
+    cout: u32,
+    kh: u32,
+    kw: u32,
+    stride: u32,
+    pad: u32,
+    has_bias: u32,
+    accumulate: u32,
+    chunk: u32,
+    total: u32,
+    _pad: u32,
+}
+
+/// Geometry of one convolution: x [B, H, W, Cin], weight [KH, KW, Cin, Cout].
+#[derive(Clone, Copy, Debug)]
+pub struct Conv2dShape {
+    pub batch: usize,
+    pub in_h: usize,
+    pub in_w: usize,
+    pub cin: usize,
+    pub cout: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl Conv2dShape {
+    pub fn of(x: &Tensor, weight: &Tensor, stride: usize, pad: usize) -> Result<Conv2dShape> {
+        let (xs, ws) = (x.shape(), weight.shape());
+        if xs.len() != 4 || ws.len() != 4 || xs[3] != ws[2] {
+            bail!("conv2d: x must be [B, H, W, Cin] and weight [KH, KW, Cin, Cout]; got {:?} and {:?}", xs, ws);
+        }
+        if stride == 0 || xs[1] + 2 * pad < ws[0] || xs[2] + 2 * pad < ws[1] {
+            bail!("conv2d: a {}x{} kernel with stride {stride} and padding {pad} does not fit a {}x{} input", ws[0], ws[1], xs[1], xs[2]);
+        }
+        Ok(Conv2dShape {
+            batch: xs[0],
+            in_h: xs[1],
+            in_w: xs[2],
+            cin: xs[3],
+            cout: ws[3],
+            kh: ws[0],
+            kw: ws[1],
+            stride,
+            pad,
+        })
+    }
+    pub fn out_h(&self) -> usize {
+        (self.in_h + 2 * self.pad - self.kh) / self.stride + 1
+    }
+    pub fn out_w(&self) -> usize {
+        (self.in_w + 2 * self.pad - self.kw) / self.stride + 1
+    }
+    pub fn out_shape(&self) -> [usize; 4] {
+        [self.batch, self.out_h(), self.out_w(), self.cout]
+    }
+    pub fn weight_len(&self) -> usize {
+        self.kh * self.kw * self.cin * self.cout
+    }
+    pub fn flops(&self) -> f64 {
+        2.0 * (self.batch * self.out_h() * self.out_w() * self.cout * self.kh * self.kw * self.cin)
+            as f64
+    }
+    fn params(
+        &self,
+        total: usize,
+        has_bias: bool,
+        accumulate: bool,
+        chunk: usize,
+    ) -> Result<Params> {
+        ensure_u32(
+            "conv2d",
+            (self.batch * self.in_h * self.in_w * self.cin).max(total),
+        )?;
+        Ok(Params {
+            batch: self.batch as u32,
+            in_h: self.in_h as u32,
+            in_w: self.in_w as u32,
+            cin: self.cin as u32,
+            out_h: self.out_h() as u32,
+            out_w: self.out_w() as u32,
+            cout: self.cout as u32,
+            kh: self.kh as u32,
+            kw: self.kw as u32,
+            stride: self.stride as u32,
+            pad: self.pad as u32,
+            has_bias: flag(has_bias),
+            accumulate: flag(accumulate),
+            chunk: chunk as u32,
+            total: ensure_u32("conv2d", total)?,
+            _pad: 0,
+        })
+    }
+}
+
+pub fn conv2d_forward(
+    gpu: &Gpu,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+) -> Result<Tensor> {
+    let s = Conv2dShape::of(x, weight, stride, pad)?;
+    if let Some(b) = bias {
+        ensure_numel("conv2d bias", b, s.cout)?;
+    }
+    let y = gpu.empty(&s.out_shape())?;
+    let p = s.params(y.numel(), bias.is_some(), false, 0)?;
+    gpu.dispatch(
+        &KernelKey::new("conv2d", "conv2d_forward"),
+        bytemuck::bytes_of(&p),
+        &[x.ro(1), weight.ro(2), bias.unwrap_or(weight).ro(3), y.rw(4)],
+        grid_1d(y.numel(), 64),
+    )?;
+    Ok(y)
+}
+
+/// Output pixels per partial sum in the weight gradient: the partials stay small and there are
+/// enough of them to keep every core busy.
+const WEIGHT_CHUNK: usize = 1024;
+
+/// Writes (or adds) dx when given, and adds (or writes) dweight and dbias when given.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_backward(
+    gpu: &Gpu,
+    x: &Tensor,
+    weight: &Tensor,
+    dy: &Tensor,
+    stride: usize,
+    pad: usize,
+    dx: Option<(&Tensor, bool)>,
+    dweight: Option<(&Tensor, bool)>,
+    dbias: Option<(&Tensor, bool)>,
+) -> Result<()> {
+    let s = Conv2dShape::of(x, weight, stride, pad)?;
+    ensure_shape("conv2d_backward dy", dy, &s.out_shape())?;
+    if let Some((dx, acc)) = dx {
+        ensure_shape("conv2d_backward dx", dx, x.shape())?;
+        let p = s.params(x.numel(), false, acc, 0)?;
+        gpu.dispatch(
+            &KernelKey::new("conv2d", "conv2d_backward_input"),
+            bytemuck::bytes_of(&p),
+            &[weight.ro(2), dy.ro(5), dx.rw(6)],
+            grid_1d(x.numel(), 64),
+        )?;
+    }
+    if let Some((dw, acc)) = dweight {
+        ensure_shape("conv2d_backward dweight", dw, weight.shape())?;
+        let npix = s.batch * s.out_h() * s.out_w();
+        let chunks = npix.div_ceil(WEIGHT_CHUNK).max(1);
+        let partials = gpu.empty(&[chunks, s.weight_len()])?;
+        let p = s.params(partials.numel(), false, false, WEIGHT_CHUNK)?;
+        gpu.dispatch(
+            &KernelKey::new("conv2d", "conv2d_backward_weight"),
+            bytemuck::bytes_of(&p),
+            &[x.ro(1), dy.ro(5), partials.rw(7)],
+            grid_1d(partials.numel(), 64),
+        )?;
+        reduce::sum_rows_into(gpu, &partials, s.weight_len(), dw, acc)?;
+    }
+    if let Some((db, acc)) = dbias {
+        reduce::sum_rows_into(gpu, dy, s.cout, db, acc)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,151 @@
+//! Launchers for shaders/conv_transpose2d.wgsl (kernel == stride; channels last).
+
+use anyhow::{bail, Result};
+use bytemuck::{Pod, Zeroable};
+
+use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
+use crate::gpu::{Gpu, KernelKey, Tensor};
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    batch: u32,
+    in_h: u32,
+    in_w: u32,
+    cin: u32,
+    cout: u32,
+    k: u32,
+    has_bias: u32,
+    accumulate: u32,
+    chunk: u32,
+    total: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+/// x [B, H, W, Cin], weight [K, K, Cin, Cout] -> [B, H*K, W*K, Cout].
+#[derive(Clone, Copy, Debug)]
+pub struct ConvTransposeShape {
+    pub batch: usize,
+    pub in_h: usize,
+    pub in_w: usize,
+    pub cin: usize,
+    pub cout: usize,
+    pub k: usize,
+}
+
+impl ConvTransposeShape {
+    pub fn of(x: &Tensor, weight: &Tensor) -> Result<ConvTransposeShape> {
+        let (xs, ws) = (x.shape(), weight.shape());
+        if xs.len() != 4 || ws.len() != 4 || ws[0] != ws[1] || xs[3] != ws[2] || ws[0] == 0 {
+            bail!("conv_transpose2d: x must be [B, H, W, Cin] and weight [K, K, Cin, Cout]; got {:?} and {:?}", xs, ws);
+        }
+        Ok(ConvTransposeShape {
+            batch: xs[0],
+            in_h: xs[1],
+            in_w: xs[2],
+            cin: xs[3],
+            cout: ws[3],
+            k: ws[0],
+        })
+    }
+    pub fn out_shape(&self) -> [usize; 4] {
+        [
+            self.batch,
+            self.in_h * self.k,
+            self.in_w * self.k,
+            self.cout,
+        ]
+    }
+    fn params(
+        &self,
+        total: usize,
+        has_bias: bool,
+        accumulate: bool,
+        chunk: usize,
+    ) -> Result<Params> {
+        ensure_u32(
+            "conv_transpose2d",
+            self.out_shape().iter().product::<usize>().max(total),
+        )?;
+        Ok(Params {
+            batch: self.batch as u32,
+            in_h: self.in_h as u32,
+            in_w: self.in_w as u32,
+            cin: self.cin as u32,
+            cout: self.cout as u32,
+            k: self.k as u32,
+            has_bias: flag(has_bias),
+            accumulate: flag(accumulate),
+            chunk: chunk as u32,
+            total: total as u32,
+            _pad0: 0,
+            _pad1: 0,
+        })
+    }
+}
+
+pub fn conv_transpose2d_forward(
+    gpu: &Gpu,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+) -> Result<Tensor> {
+    let s = ConvTransposeShape::of(x, weight)?;
+    if let Some(b) = bias {
+        ensure_numel("conv_transpose2d bias", b, s.cout)?;
+    }
+    let y = gpu.empty(&s.out_shape())?;
+    let p = s.params(y.numel(), bias.is_some(), false, 0)?;
+    gpu.dispatch(
+        &KernelKey::new("conv_transpose2d", "conv_transpose2d_forward"),
+        bytemuck::bytes_of(&p),
+        &[x.ro(1), weight.ro(2), bias.unwrap_or(weight).ro(3), y.rw(4)],
+        grid_1d(y.numel(), 64),
+    )?;
+    Ok(y)
+}
+
+const WEIGHT_CHUNK: usize = 1024;
+
+#[allow(clippy::too_many_arguments)]
+pub fn conv_transpose2d_backward(
+    gpu: &Gpu,
+    x: &Tensor,
+    weight: &Tensor,
+    dy: &Tensor,
+    dx: Option<(&Tensor, bool)>,
+    dweight: Option<(&Tensor, bool)>,
+    dbias: Option<(&Tensor, bool)>,
+) -> Result<()> {
+    let s = ConvTransposeShape::of(x, weight)?;
+    ensure_shape("conv_transpose2d_backward dy", dy, &s.out_shape())?;
+    if let Some((dx, acc)) = dx {
+        ensure_shape("conv_transpose2d_backward dx", dx, x.shape())?;
+        let p = s.params(x.numel(), false, acc, 0)?;
+        gpu.dispatch(
+            &KernelKey::new("conv_transpose2d", "conv_transpose2d_backward_input"),
+            bytemuck::bytes_of(&p),
+            &[weight.ro(2), dy.ro(5), dx.rw(6)],
+            grid_1d(x.numel(), 64),
+        )?;
+    }
+    if let Some((dw, acc)) = dweight {
+        ensure_shape("conv_transpose2d_backward dweight", dw, weight.shape())?;
+        let wn = s.k * s.k * s.cin * s.cout;
+        let chunks = (s.batch * s.in_h * s.in_w).div_ceil(WEIGHT_CHUNK).max(1);
+        let partials = gpu.empty(&[chunks, wn])?;
+        let p = s.params(partials.numel(), false, false, WEIGHT_CHUNK)?;
+        gpu.dispatch(
+            &KernelKey::new("conv_transpose2d", "conv_transpose2d_backward_weight"),
+            bytemuck::bytes_of(&p),
+            &[x.ro(1), dy.ro(5), partials.rw(7)],
+            grid_1d(partials.numel(), 64),
+        )?;
+        reduce::sum_rows_into(gpu, &partials, wn, dw, acc)?;
+    }
+    if let Some((db, acc)) = dbias {
+        reduce::sum_rows_into(gpu, dy, s.cout, db, acc)?;
+    }
+    Ok(())
+}

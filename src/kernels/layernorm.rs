@@ -1,0 +1,104 @@
+//! Launchers for shaders/layernorm.wgsl.
+
+use anyhow::Result;
+use bytemuck::{Pod, Zeroable};
+
+use super::{ensure_numel, ensure_u32, flag, grid_1d, reduce};
+use crate::gpu::{Gpu, KernelKey, Tensor};
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    rows: u32,
+    cols: u32,
+    eps: f32,
+    accumulate: u32,
+}
+
+/// What the backward needs from the forward: per-row mean and 1/std.
+pub struct LayerNormSaved {
+    pub mean: Tensor,
+    pub rstd: Tensor,
+}
+
+/// LayerNorm over the last dimension.
+pub fn layernorm_forward(
+    gpu: &Gpu,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f32,
+) -> Result<(Tensor, LayerNormSaved)> {
+    let cols = x.dim(-1);
+    let rows = x.numel() / cols.max(1);
+    ensure_numel("layernorm_forward weight", weight, cols)?;
+    ensure_numel("layernorm_forward bias", bias, cols)?;
+    let p = Params {
+        rows: ensure_u32("layernorm", rows)?,
+        cols: cols as u32,
+        eps,
+        accumulate: 0,
+    };
+    let y = gpu.empty(x.shape())?;
+    let mean = gpu.empty(&[rows])?;
+    let rstd = gpu.empty(&[rows])?;
+    gpu.dispatch(
+        &KernelKey::new("layernorm", "layernorm_forward"),
+        bytemuck::bytes_of(&p),
+        &[
+            x.ro(1),
+            weight.ro(2),
+            bias.ro(3),
+            y.rw(4),
+            mean.rw(5),
+            rstd.rw(6),
+        ],
+        grid_1d(rows, 1),
+    )?;
+    Ok((y, LayerNormSaved { mean, rstd }))
+}
+
+/// Writes (or adds) dx; adds the weight and bias gradients to `dweight`, `dbias` when given
+/// (`accumulate_params` false overwrites them instead).
+#[allow(clippy::too_many_arguments)]
+pub fn layernorm_backward(
+    gpu: &Gpu,
+    x: &Tensor,
+    weight: &Tensor,
+    saved: &LayerNormSaved,
+    dy: &Tensor,
+    dx: &Tensor,
+    accumulate: bool,
+    dparams: Option<(&Tensor, &Tensor, bool)>,
+) -> Result<()> {
+    let cols = x.dim(-1);
+    let rows = x.numel() / cols.max(1);
+    ensure_numel("layernorm_backward dy", dy, x.numel())?;
+    ensure_numel("layernorm_backward dx", dx, x.numel())?;
+    let p = Params {
+        rows: ensure_u32("layernorm", rows)?,
+        cols: cols as u32,
+        eps: 0.0,
+        accumulate: flag(accumulate),
+    };
+    let dy_xhat = gpu.empty(x.shape())?;
+    gpu.dispatch(
+        &KernelKey::new("layernorm", "layernorm_backward"),
+        bytemuck::bytes_of(&p),
+        &[
+            x.ro(1),
+            weight.ro(2),
+            dy.ro(7),
+            saved.mean.ro(8),
+            saved.rstd.ro(9),
+            dx.rw(10),
+            dy_xhat.rw(11),
+        ],
+        grid_1d(rows, 1),
+    )?;
+    if let Some((dweight, dbias, acc)) = dparams {
+        reduce::sum_rows_into(gpu, &dy_xhat, cols, dweight, acc)?;
+        reduce::sum_rows_into(gpu, dy, cols, dbias, acc)?;
+    }
+    Ok(())
+}

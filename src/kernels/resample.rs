@@ -1,0 +1,141 @@
+//! Launchers for shaders/resample.wgsl (channels last).
+
+use anyhow::{bail, Result};
+use bytemuck::{Pod, Zeroable};
+
+use super::{ensure_shape, ensure_u32, flag, grid_1d};
+use crate::gpu::{Gpu, KernelKey, Tensor};
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    batch: u32,
+    in_h: u32,
+    in_w: u32,
+    out_h: u32,
+    out_w: u32,
+    channels: u32,
+    align_corners: u32,
+    accumulate: u32,
+    total: u32,
+    inv_scale_h: f32,
+    inv_scale_w: f32,
+    _pad: u32,
+}
+
+fn nhwc(what: &str, x: &Tensor) -> Result<[usize; 4]> {
+    match x.shape() {
+        [b, h, w, c] if *h > 0 && *w > 0 => Ok([*b, *h, *w, *c]),
+        s => bail!("{what}: expected a [B, H, W, C] tensor, got {:?}", s),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn params(
+    i: [usize; 4],
+    oh: usize,
+    ow: usize,
+    align_corners: bool,
+    accumulate: bool,
+    total: usize,
+    inv: (f32, f32),
+) -> Result<Params> {
+    Ok(Params {
+        batch: i[0] as u32,
+        in_h: i[1] as u32,
+        in_w: i[2] as u32,
+        out_h: oh as u32,
+        out_w: ow as u32,
+        channels: i[3] as u32,
+        align_corners: flag(align_corners),
+        accumulate: flag(accumulate),
+        total: ensure_u32("resize", total.max(i.iter().product()))?,
+        inv_scale_h: inv.0,
+        inv_scale_w: inv.1,
+        _pad: 0,
+    })
+}
+
+/// Bilinear resize to (out_h, out_w), as torch.nn.functional.interpolate(mode="bilinear").
+pub fn resize_bilinear_forward(
+    gpu: &Gpu,
+    x: &Tensor,
+    out_h: usize,
+    out_w: usize,
+    align_corners: bool,
+) -> Result<Tensor> {
+    let i = nhwc("resize_bilinear", x)?;
+    if out_h == 0 || out_w == 0 {
+        bail!("resize_bilinear: output size {out_h}x{out_w} is empty");
+    }
+    let y = gpu.empty(&[i[0], out_h, out_w, i[3]])?;
+    let p = params(i, out_h, out_w, align_corners, false, y.numel(), (0.0, 0.0))?;
+    gpu.dispatch(
+        &KernelKey::new("resample", "resize_bilinear_forward"),
+        bytemuck::bytes_of(&p),
+        &[x.ro(1), y.rw(2)],
+        grid_1d(y.numel(), 64),
+    )?;
+    Ok(y)
+}
+
+/// Writes (or adds) dx [B, H, W, C] from dy [B, OH, OW, C].
+pub fn resize_bilinear_backward(
+    gpu: &Gpu,
+    dy: &Tensor,
+    dx: &Tensor,
+    align_corners: bool,
+    accumulate: bool,
+) -> Result<()> {
+    let i = nhwc("resize_bilinear_backward dx", dx)?;
+    let o = nhwc("resize_bilinear_backward dy", dy)?;
+    ensure_shape("resize_bilinear_backward dy", dy, &[i[0], o[1], o[2], i[3]])?;
+    let p = params(
+        i,
+        o[1],
+        o[2],
+        align_corners,
+        accumulate,
+        dy.numel(),
+        (0.0, 0.0),
+    )?;
+    gpu.dispatch(
+        &KernelKey::new("resample", "resize_bilinear_backward"),
+        bytemuck::bytes_of(&p),
+        &[dy.ro(1), dx.rw(2)],
+        grid_1d(dx.numel(), 64),
+    )
+}
+
+/// Bicubic resize (A = -0.75, align_corners false) with explicit source steps per output pixel:
+/// PyTorch's `interpolate(scale_factor=s)` uses 1/s, a `size=` call uses in/out.
+pub fn resize_bicubic_forward(
+    gpu: &Gpu,
+    x: &Tensor,
+    out_h: usize,
+    out_w: usize,
+    inv_scale_h: f32,
+    inv_scale_w: f32,
+) -> Result<Tensor> {
+    let i = nhwc("resize_bicubic", x)?;
+    if out_h == 0 || out_w == 0 {
+        bail!("resize_bicubic: output size {out_h}x{out_w} is empty");
+    }
+    let y = gpu.empty(&[i[0], out_h, out_w, i[3]])?;
+    let p = params(
+        i,
+        out_h,
+        out_w,
+        false,
+        false,
+        y.numel(),
+        (inv_scale_h, inv_scale_w),
+    )?;
+    gpu.dispatch(
+        &KernelKey::new("resample", "resize_bicubic_forward"),
+        bytemuck::bytes_of(&p),
+        &[x.ro(1), y.rw(2)],
+        grid_1d(y.numel(), 64),
+    )?;
+    Ok(y)
+}

@@ -1,0 +1,13 @@
+//! odgpu: metric monocular depth for orchards and vineyards, on any Vulkan GPU.
+//!
+//! Layers, bottom up: `gpu` owns the device (the only code with version-sensitive wgpu calls),
+//! `kernels` launches the WGSL in `shaders/`, `reference` holds the plain CPU twin of every
+//! kernel, `autograd` records a tape of kernel calls and walks it backwards.
+
+#![allow(clippy::too_many_arguments, clippy::type_complexity)]
+
+pub mod autograd;
+pub mod bench;
+pub mod gpu;
+pub mod kernels;
+pub mod reference;
