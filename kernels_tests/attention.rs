@@ -9,58 +9,22 @@ use crate::common::*;
 fn attention_forward_and_backward_match_reference() {
     with_gpu(|gpu| {
         // Token counts around the 64-wide workgroup, one token, batch > 1, head dims 4..64.
-        for &(batch, tokens, heads, hd) in &[
-            (1, 1, 1, 4),
-            (2, 5, 3, 8),
-            (1, 63, 2, 16),
-            (1, 65, 1, 64),
-            (2, 17, 6, 64),
-        ] {
-            let d = Dims {
-                batch,
-                tokens,
-                heads,
-                head_dim: hd,
-            };
+        for &(batch, tokens, heads, hd) in &[(1, 1, 1, 4), (2, 5, 3, 8), (1, 63, 2, 16), (1, 65, 1, 64), (2, 17, 6, 64)]
+        {
+            let d = Dims { batch, tokens, heads, head_dim: hd };
             let width = 3 * heads * hd;
-            let qkv: Vec<f64> = rounded(
-                &rand_vec(batch * tokens * width, tokens as u64)
-                    .iter()
-                    .map(|v| v * 2.0)
-                    .collect::<Vec<_>>(),
-            );
+            let qkv: Vec<f64> =
+                rounded(&rand_vec(batch * tokens * width, tokens as u64).iter().map(|v| v * 2.0).collect::<Vec<_>>());
             let t = upload(gpu, &[batch, tokens, width], &qkv);
             let (out, lse) = k::attention_forward(gpu, &t, heads).unwrap();
             assert_eq!(lse.shape(), &[batch, heads, tokens]);
             let what = format!("attention_forward {batch}x{tokens} {heads}x{hd}");
-            assert_close(
-                &what,
-                &read(gpu, &out),
-                &cpu::attention_forward(&d, &qkv),
-                1e-5,
-                1e-4,
-            );
+            assert_close(&what, &read(gpu, &out), &cpu::attention_forward(&d, &qkv), 1e-5, 1e-4);
             let dout = rounded(&rand_vec(batch * tokens * heads * hd, 99));
             let dqkv = gpu.empty(&[batch, tokens, width]).unwrap();
-            k::attention_backward(
-                gpu,
-                &t,
-                &out,
-                &lse,
-                &upload(gpu, out.shape(), &dout),
-                heads,
-                &dqkv,
-                false,
-            )
-            .unwrap();
+            k::attention_backward(gpu, &t, &out, &lse, &upload(gpu, out.shape(), &dout), heads, &dqkv, false).unwrap();
             let what = format!("attention_backward {batch}x{tokens} {heads}x{hd}");
-            assert_close(
-                &what,
-                &read(gpu, &dqkv),
-                &cpu::attention_backward(&d, &qkv, &dout),
-                1e-4,
-                1e-3,
-            );
+            assert_close(&what, &read(gpu, &dqkv), &cpu::attention_backward(&d, &qkv, &dout), 1e-4, 1e-3);
         }
     });
 }
@@ -77,15 +41,8 @@ fn attention_memory_is_linear_in_tokens() {
         let (out, lse) = k::attention_forward(gpu, &qkv, heads).unwrap();
         let grown = gpu.memory().1 - before;
         let linear = out.bytes() + lse.bytes();
-        assert!(
-            grown <= linear * 9 / 8 + 4096,
-            "attention allocated {grown} bytes; its outputs need {linear}"
-        );
-        assert!(
-            (grown as usize) < tokens * tokens * 4,
-            "an N x N buffer would be {} bytes",
-            tokens * tokens * 4
-        );
+        assert!(grown <= linear * 9 / 8 + 4096, "attention allocated {grown} bytes; its outputs need {linear}");
+        assert!((grown as usize) < tokens * tokens * 4, "an N x N buffer would be {} bytes", tokens * tokens * 4);
     });
 }
 
@@ -93,34 +50,17 @@ fn attention_memory_is_linear_in_tokens() {
 fn attention_rejects_bad_shapes() {
     with_gpu(|gpu| {
         let qkv = gpu.zeros(&[1, 4, 30]).unwrap();
-        assert!(
-            k::attention_forward(gpu, &qkv, 4).is_err(),
-            "30 columns are not 3 * 4 heads"
-        );
+        assert!(k::attention_forward(gpu, &qkv, 4).is_err(), "30 columns are not 3 * 4 heads");
         let qkv = gpu.zeros(&[1, 4, 18]).unwrap();
-        assert!(
-            k::attention_forward(gpu, &qkv, 2).is_err(),
-            "head dim 3 is not a multiple of 4"
-        );
+        assert!(k::attention_forward(gpu, &qkv, 2).is_err(), "head dim 3 is not a multiple of 4");
     });
 }
 
 #[test]
 fn attention_cpu_backward_matches_finite_differences() {
-    let d = Dims {
-        batch: 1,
-        tokens: 3,
-        heads: 2,
-        head_dim: 2,
-    };
+    let d = Dims { batch: 1, tokens: 3, heads: 2, head_dim: 2 };
     let qkv = rand_vec(3 * 12, 1);
     let r = rand_vec(3 * 4, 2);
     let fd = finite_diff(&qkv, 1e-6, |q| dot(&r, &cpu::attention_forward(&d, q)));
-    assert_close64(
-        "attention dqkv",
-        &cpu::attention_backward(&d, &qkv, &r),
-        &fd,
-        1e-7,
-        1e-5,
-    );
+    assert_close64("attention dqkv", &cpu::attention_backward(&d, &qkv, &r), &fd, 1e-7, 1e-5);
 }

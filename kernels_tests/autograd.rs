@@ -8,9 +8,7 @@ use std::rc::Rc;
 use odgpu::autograd::{Graph, Param, Var};
 use odgpu::gpu::Gpu;
 use odgpu::kernels::matmul::MatmulShape;
-use odgpu::reference::{
-    attention as att, conv, elementwise as ew, layernorm as ln, matmul as mm, resample,
-};
+use odgpu::reference::{attention as att, conv, elementwise as ew, layernorm as ln, matmul as mm, resample};
 
 use crate::common::*;
 
@@ -31,12 +29,7 @@ impl Params {
             let v: Vec<f64> = rand_vec(n, 1000 + i as u64)
                 .iter()
                 .map(|x| {
-                    x * scale
-                        + if name.ends_with("norm1.weight") || name.ends_with("norm2.weight") {
-                            1.0
-                        } else {
-                            0.0
-                        }
+                    x * scale + if name.ends_with("norm1.weight") || name.ends_with("norm2.weight") { 1.0 } else { 0.0 }
                 })
                 .collect();
             values.push(rounded(&v));
@@ -44,19 +37,11 @@ impl Params {
         Params { names, values }
     }
     fn get<'a>(&self, values: &'a [Vec<f64>], name: &str) -> &'a [f64] {
-        let i = self
-            .names
-            .iter()
-            .position(|(n, _)| n == name)
-            .unwrap_or_else(|| panic!("no param {name}"));
+        let i = self.names.iter().position(|(n, _)| n == name).unwrap_or_else(|| panic!("no param {name}"));
         &values[i]
     }
     fn upload(&self, gpu: &Gpu) -> Vec<Rc<Param>> {
-        self.names
-            .iter()
-            .zip(&self.values)
-            .map(|((n, s), v)| Param::new(n.clone(), upload(gpu, s, v)))
-            .collect()
+        self.names.iter().zip(&self.values).map(|((n, s), v)| Param::new(n.clone(), upload(gpu, s, v))).collect()
     }
 }
 
@@ -93,10 +78,7 @@ fn vit_params() -> Params {
 
 fn linear_cpu(x: &[f64], w: &[f64], b: &[f64], n: usize) -> Vec<f64> {
     let k = w.len() / n;
-    let s = MatmulShape {
-        trans_b: true,
-        ..MatmulShape::new(x.len() / k, n, k)
-    };
+    let s = MatmulShape { trans_b: true, ..MatmulShape::new(x.len() / k, n, k) };
     mm::matmul_forward(&s, x, w, Some(b))
 }
 
@@ -104,53 +86,26 @@ fn vit_block_cpu(p: &Params, v: &[Vec<f64>], x: &[f64]) -> Vec<f64> {
     let g = |n: &str| p.get(v, n);
     let h = ln::layernorm_forward(x, g("norm1.weight"), g("norm1.bias"), 1e-6);
     let qkv = linear_cpu(&h, g("attn.qkv.weight"), g("attn.qkv.bias"), 3 * D);
-    let a = att::attention_forward(
-        &att::Dims {
-            batch: BATCH,
-            tokens: TOKENS,
-            heads: HEADS,
-            head_dim: D / HEADS,
-        },
-        &qkv,
-    );
+    let a =
+        att::attention_forward(&att::Dims { batch: BATCH, tokens: TOKENS, heads: HEADS, head_dim: D / HEADS }, &qkv);
     let a = linear_cpu(&a, g("attn.proj.weight"), g("attn.proj.bias"), D);
     let x = ew::add_forward(x, &ew::mul_forward(&a, g("ls1.gamma")));
     let h = ln::layernorm_forward(&x, g("norm2.weight"), g("norm2.bias"), 1e-6);
-    let h = ew::gelu_forward(&linear_cpu(
-        &h,
-        g("mlp.fc1.weight"),
-        g("mlp.fc1.bias"),
-        HIDDEN,
-    ));
+    let h = ew::gelu_forward(&linear_cpu(&h, g("mlp.fc1.weight"), g("mlp.fc1.bias"), HIDDEN));
     let h = linear_cpu(&h, g("mlp.fc2.weight"), g("mlp.fc2.bias"), D);
     ew::add_forward(&x, &ew::mul_forward(&h, g("ls2.gamma")))
 }
 
 fn vit_block_gpu(gr: &Graph, ps: &[Rc<Param>], x: &Var) -> Var {
     let p = |n: &str| gr.param(find(ps, n));
-    let h = gr
-        .layernorm(x, &p("norm1.weight"), &p("norm1.bias"), 1e-6)
-        .unwrap();
-    let qkv = gr
-        .linear(&h, &p("attn.qkv.weight"), Some(&p("attn.qkv.bias")))
-        .unwrap();
+    let h = gr.layernorm(x, &p("norm1.weight"), &p("norm1.bias"), 1e-6).unwrap();
+    let qkv = gr.linear(&h, &p("attn.qkv.weight"), Some(&p("attn.qkv.bias"))).unwrap();
     let a = gr.attention(&qkv, HEADS).unwrap();
-    let a = gr
-        .linear(&a, &p("attn.proj.weight"), Some(&p("attn.proj.bias")))
-        .unwrap();
+    let a = gr.linear(&a, &p("attn.proj.weight"), Some(&p("attn.proj.bias"))).unwrap();
     let x = gr.add(x, &gr.mul(&a, &p("ls1.gamma")).unwrap()).unwrap();
-    let h = gr
-        .layernorm(&x, &p("norm2.weight"), &p("norm2.bias"), 1e-6)
-        .unwrap();
-    let h = gr
-        .gelu(
-            &gr.linear(&h, &p("mlp.fc1.weight"), Some(&p("mlp.fc1.bias")))
-                .unwrap(),
-        )
-        .unwrap();
-    let h = gr
-        .linear(&h, &p("mlp.fc2.weight"), Some(&p("mlp.fc2.bias")))
-        .unwrap();
+    let h = gr.layernorm(&x, &p("norm2.weight"), &p("norm2.bias"), 1e-6).unwrap();
+    let h = gr.gelu(&gr.linear(&h, &p("mlp.fc1.weight"), Some(&p("mlp.fc1.bias"))).unwrap()).unwrap();
+    let h = gr.linear(&h, &p("mlp.fc2.weight"), Some(&p("mlp.fc2.bias"))).unwrap();
     gr.add(&x, &gr.mul(&h, &p("ls2.gamma")).unwrap()).unwrap()
 }
 
@@ -172,15 +127,7 @@ fn gpu_loss_and_grads(
     let dx = read(gpu, grads.get(&xv).expect("input gradient"));
     let dps = ps
         .iter()
-        .map(|p| {
-            read(
-                gpu,
-                p.grad
-                    .borrow()
-                    .as_ref()
-                    .unwrap_or_else(|| panic!("no gradient for {}", p.name)),
-            )
-        })
+        .map(|p| read(gpu, p.grad.borrow().as_ref().unwrap_or_else(|| panic!("no gradient for {}", p.name))))
         .collect();
     (read(gpu, &loss.value)[0], dx, dps)
 }
@@ -216,14 +163,7 @@ fn vit_block_gradients_match_finite_differences() {
         let x = rounded(&rand_vec(BATCH * TOKENS * D, 1));
         let r = rounded(&rand_vec(BATCH * TOKENS * D, 2));
         let got = gpu_loss_and_grads(gpu, &ps, &x, &[BATCH, TOKENS, D], &r, vit_block_gpu);
-        check_against_fd(
-            &p,
-            &x,
-            &r,
-            |v, x| vit_block_cpu(&p, v, x),
-            got,
-            (2e-4, 2e-3),
-        );
+        check_against_fd(&p, &x, &r, |v, x| vit_block_cpu(&p, v, x), got, (2e-4, 2e-3));
     });
 }
 
@@ -250,38 +190,14 @@ fn fusion_params() -> Params {
 }
 
 fn conv_cpu(x: &[f64], w: &[f64], b: &[f64], k: usize, h: usize, wd: usize) -> Vec<f64> {
-    let d = conv::ConvDims {
-        batch: 1,
-        in_h: h,
-        in_w: wd,
-        cin: F,
-        cout: F,
-        kh: k,
-        kw: k,
-        stride: 1,
-        pad: k / 2,
-    };
+    let d = conv::ConvDims { batch: 1, in_h: h, in_w: wd, cin: F, cout: F, kh: k, kw: k, stride: 1, pad: k / 2 };
     conv::conv2d_forward(&d, x, w, Some(b))
 }
 
 fn rcu_cpu(p: &Params, v: &[Vec<f64>], unit: &str, x: &[f64]) -> Vec<f64> {
     let g = |n: &str| p.get(v, &format!("{unit}.{n}"));
-    let h = conv_cpu(
-        &ew::relu_forward(x),
-        g("conv1.weight"),
-        g("conv1.bias"),
-        3,
-        H,
-        W,
-    );
-    let h = conv_cpu(
-        &ew::relu_forward(&h),
-        g("conv2.weight"),
-        g("conv2.bias"),
-        3,
-        H,
-        W,
-    );
+    let h = conv_cpu(&ew::relu_forward(x), g("conv1.weight"), g("conv1.bias"), 3, H, W);
+    let h = conv_cpu(&ew::relu_forward(&h), g("conv2.weight"), g("conv2.bias"), 3, H, W);
     ew::add_forward(&h, x)
 }
 
@@ -291,45 +207,14 @@ fn fusion_cpu(p: &Params, v: &[Vec<f64>], x: &[f64]) -> Vec<f64> {
     let out = ew::add_forward(x0, &rcu_cpu(p, v, "resConfUnit1", x1));
     let out = rcu_cpu(p, v, "resConfUnit2", &out);
     let out = resample::resize_bilinear_forward([1, H, W, F], &out, 2 * H, 2 * W, true);
-    let d = conv::ConvDims {
-        batch: 1,
-        in_h: 2 * H,
-        in_w: 2 * W,
-        cin: F,
-        cout: F,
-        kh: 1,
-        kw: 1,
-        stride: 1,
-        pad: 0,
-    };
-    conv::conv2d_forward(
-        &d,
-        &out,
-        p.get(v, "out_conv.weight"),
-        Some(p.get(v, "out_conv.bias")),
-    )
+    let d = conv::ConvDims { batch: 1, in_h: 2 * H, in_w: 2 * W, cin: F, cout: F, kh: 1, kw: 1, stride: 1, pad: 0 };
+    conv::conv2d_forward(&d, &out, p.get(v, "out_conv.weight"), Some(p.get(v, "out_conv.bias")))
 }
 
 fn rcu_gpu(gr: &Graph, ps: &[Rc<Param>], unit: &str, x: &Var) -> Var {
     let p = |n: &str| gr.param(find(ps, &format!("{unit}.{n}")));
-    let h = gr
-        .conv2d(
-            &gr.relu(x).unwrap(),
-            &p("conv1.weight"),
-            Some(&p("conv1.bias")),
-            1,
-            1,
-        )
-        .unwrap();
-    let h = gr
-        .conv2d(
-            &gr.relu(&h).unwrap(),
-            &p("conv2.weight"),
-            Some(&p("conv2.bias")),
-            1,
-            1,
-        )
-        .unwrap();
+    let h = gr.conv2d(&gr.relu(x).unwrap(), &p("conv1.weight"), Some(&p("conv1.bias")), 1, 1).unwrap();
+    let h = gr.conv2d(&gr.relu(&h).unwrap(), &p("conv2.weight"), Some(&p("conv2.bias")), 1, 1).unwrap();
     gr.add(&h, x).unwrap()
 }
 
@@ -337,25 +222,16 @@ fn fusion_gpu(gr: &Graph, ps: &[Rc<Param>], x: &Var) -> Var {
     // x is [2, H, W, F]: the two inputs stacked; split them as rows of a [2, H*W*F] view.
     let flat = gr.reshape(x, &[2, 1, H * W * F]).unwrap();
     let x0 = gr
-        .reshape(
-            &gr.slice_rows(&gr.reshape(&flat, &[1, 2, H * W * F]).unwrap(), 0, 1)
-                .unwrap(),
-            &[1, H, W, F],
-        )
+        .reshape(&gr.slice_rows(&gr.reshape(&flat, &[1, 2, H * W * F]).unwrap(), 0, 1).unwrap(), &[1, H, W, F])
         .unwrap();
     let x1 = gr
-        .reshape(
-            &gr.slice_rows(&gr.reshape(&flat, &[1, 2, H * W * F]).unwrap(), 1, 1)
-                .unwrap(),
-            &[1, H, W, F],
-        )
+        .reshape(&gr.slice_rows(&gr.reshape(&flat, &[1, 2, H * W * F]).unwrap(), 1, 1).unwrap(), &[1, H, W, F])
         .unwrap();
     let out = gr.add(&x0, &rcu_gpu(gr, ps, "resConfUnit1", &x1)).unwrap();
     let out = rcu_gpu(gr, ps, "resConfUnit2", &out);
     let out = gr.resize_bilinear(&out, 2 * H, 2 * W, true).unwrap();
     let p = |n: &str| gr.param(find(ps, n));
-    gr.conv2d(&out, &p("out_conv.weight"), Some(&p("out_conv.bias")), 1, 0)
-        .unwrap()
+    gr.conv2d(&out, &p("out_conv.weight"), Some(&p("out_conv.bias")), 1, 0).unwrap()
 }
 
 #[test]
@@ -399,10 +275,7 @@ fn frozen_parameters_record_nothing_and_trainable_gradients_accumulate() {
             gr.backward(&loss).unwrap();
         };
         run();
-        let once: Vec<Vec<f32>> = ps
-            .iter()
-            .map(|q| read(gpu, q.grad.borrow().as_ref().unwrap()))
-            .collect();
+        let once: Vec<Vec<f32>> = ps.iter().map(|q| read(gpu, q.grad.borrow().as_ref().unwrap())).collect();
         run();
         for (q, g1) in ps.iter().zip(&once) {
             let twice: Vec<f64> = g1.iter().map(|&v| 2.0 * v as f64).collect();

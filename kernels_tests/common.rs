@@ -14,10 +14,7 @@ fn open(subgroups: bool) -> &'static Gpu {
     match Gpu::with_options(std::env::var("ODGPU_ADAPTER").ok().as_deref(), subgroups) {
         Ok(g) => Box::leak(Box::new(g)),
         // Never a skip: without an adapter every GPU test fails (CI installs lavapipe).
-        Err(e) => panic!(
-            "kernel tests need a GPU adapter (CI={}): {e:#}",
-            std::env::var("CI").unwrap_or_default()
-        ),
+        Err(e) => panic!("kernel tests need a GPU adapter (CI={}): {e:#}", std::env::var("CI").unwrap_or_default()),
     }
 }
 
@@ -37,9 +34,7 @@ pub fn with_each_gpu(mut f: impl FnMut(&Gpu)) {
 
 /// Deterministic values in [-1, 1).
 pub fn rand_vec(n: usize, seed: u64) -> Vec<f64> {
-    let mut s = seed
-        .wrapping_mul(0x9E3779B97F4A7C15)
-        .wrapping_add(0x632BE59BD9B4E019);
+    let mut s = seed.wrapping_mul(0x9E3779B97F4A7C15).wrapping_add(0x632BE59BD9B4E019);
     (0..n)
         .map(|_| {
             s ^= s << 13;
@@ -70,13 +65,7 @@ pub fn read(gpu: &Gpu, t: &Tensor) -> Vec<f32> {
 /// Asserts |got - want| <= abs + rel * |want| everywhere (non-finite references are skipped),
 /// printing the first mismatches.
 pub fn assert_close(what: &str, got: &[f32], want: &[f64], abs: f64, rel: f64) {
-    assert_eq!(
-        got.len(),
-        want.len(),
-        "{what}: {} values, expected {}",
-        got.len(),
-        want.len()
-    );
+    assert_eq!(got.len(), want.len(), "{what}: {} values, expected {}", got.len(), want.len());
     let mut bad = 0;
     let mut worst = 0.0f64;
     for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
@@ -114,11 +103,7 @@ pub fn assert_close64(what: &str, got: &[f64], want: &[f64], abs: f64, rel: f64)
             bad += 1;
         }
     }
-    assert!(
-        bad == 0,
-        "{what}: {bad} of {} values outside tolerance",
-        got.len()
-    );
+    assert!(bad == 0, "{what}: {bad} of {} values outside tolerance", got.len());
 }
 
 /// Gradient of `f` at `x` by central differences.

@@ -37,32 +37,15 @@ fn conv2d_forward_and_backward_match_reference() {
             let b = rounded(&rand_vec(d.cout, 200 + i as u64));
             let tx = upload(gpu, &[d.batch, d.in_h, d.in_w, d.cin], &x);
             let tw = upload(gpu, &[d.kh, d.kw, d.cin, d.cout], &w);
-            let y = k::conv2d_forward(
-                gpu,
-                &tx,
-                &tw,
-                Some(&upload(gpu, &[d.cout], &b)),
-                d.stride,
-                d.pad,
-            )
-            .unwrap();
+            let y = k::conv2d_forward(gpu, &tx, &tw, Some(&upload(gpu, &[d.cout], &b)), d.stride, d.pad).unwrap();
             assert_eq!(y.shape(), &[d.batch, d.out_h(), d.out_w(), d.cout]);
             let what = format!("conv2d_forward {d:?}");
             let taps = (d.kh * d.kw * d.cin) as f64;
-            assert_close(
-                &what,
-                &read(gpu, &y),
-                &cpu::conv2d_forward(&d, &x, &w, Some(&b)),
-                1e-6 * taps.sqrt(),
-                1e-5,
-            );
+            assert_close(&what, &read(gpu, &y), &cpu::conv2d_forward(&d, &x, &w, Some(&b)), 1e-6 * taps.sqrt(), 1e-5);
             let dy = rounded(&rand_vec(y.numel(), 300 + i as u64));
             let (rdx, rdw, rdb) = cpu::conv2d_backward(&d, &x, &w, &dy);
-            let (dx, dw, db) = (
-                gpu.empty(tx.shape()).unwrap(),
-                gpu.empty(tw.shape()).unwrap(),
-                gpu.zeros(&[d.cout]).unwrap(),
-            );
+            let (dx, dw, db) =
+                (gpu.empty(tx.shape()).unwrap(), gpu.empty(tw.shape()).unwrap(), gpu.zeros(&[d.cout]).unwrap());
             let tdy = upload(gpu, y.shape(), &dy);
             k::conv2d_backward(
                 gpu,
@@ -76,27 +59,9 @@ fn conv2d_forward_and_backward_match_reference() {
                 Some((&db, true)),
             )
             .unwrap();
-            assert_close(
-                &format!("conv2d_backward dx {d:?}"),
-                &read(gpu, &dx),
-                &rdx,
-                1e-5,
-                1e-4,
-            );
-            assert_close(
-                &format!("conv2d_backward dweight {d:?}"),
-                &read(gpu, &dw),
-                &rdw,
-                1e-4,
-                1e-4,
-            );
-            assert_close(
-                &format!("conv2d_backward dbias {d:?}"),
-                &read(gpu, &db),
-                &rdb,
-                1e-4,
-                1e-5,
-            );
+            assert_close(&format!("conv2d_backward dx {d:?}"), &read(gpu, &dx), &rdx, 1e-5, 1e-4);
+            assert_close(&format!("conv2d_backward dweight {d:?}"), &read(gpu, &dw), &rdw, 1e-4, 1e-4);
+            assert_close(&format!("conv2d_backward dbias {d:?}"), &read(gpu, &db), &rdb, 1e-4, 1e-5);
         }
     });
 }
@@ -112,17 +77,7 @@ fn conv2d_rejects_mismatched_channels() {
 
 #[test]
 fn conv2d_cpu_backward_matches_finite_differences() {
-    let d = ConvDims {
-        batch: 1,
-        in_h: 4,
-        in_w: 5,
-        cin: 2,
-        cout: 2,
-        kh: 3,
-        kw: 3,
-        stride: 2,
-        pad: 1,
-    };
+    let d = ConvDims { batch: 1, in_h: 4, in_w: 5, cin: 2, cout: 2, kh: 3, kw: 3, stride: 2, pad: 1 };
     let x = rand_vec(40, 1);
     let w = rand_vec(36, 2);
     let b = rand_vec(2, 3);
@@ -131,27 +86,21 @@ fn conv2d_cpu_backward_matches_finite_differences() {
     assert_close64(
         "dx",
         &dx,
-        &finite_diff(&x, 1e-6, |x| {
-            dot(&r, &cpu::conv2d_forward(&d, x, &w, Some(&b)))
-        }),
+        &finite_diff(&x, 1e-6, |x| dot(&r, &cpu::conv2d_forward(&d, x, &w, Some(&b)))),
         1e-7,
         1e-6,
     );
     assert_close64(
         "dw",
         &dw,
-        &finite_diff(&w, 1e-6, |w| {
-            dot(&r, &cpu::conv2d_forward(&d, &x, w, Some(&b)))
-        }),
+        &finite_diff(&w, 1e-6, |w| dot(&r, &cpu::conv2d_forward(&d, &x, w, Some(&b)))),
         1e-7,
         1e-6,
     );
     assert_close64(
         "db",
         &db,
-        &finite_diff(&b, 1e-6, |b| {
-            dot(&r, &cpu::conv2d_forward(&d, &x, &w, Some(b)))
-        }),
+        &finite_diff(&b, 1e-6, |b| dot(&r, &cpu::conv2d_forward(&d, &x, &w, Some(b)))),
         1e-7,
         1e-6,
     );

@@ -9,41 +9,21 @@ use crate::common::*;
 fn conv_transpose2d_forward_and_backward_match_reference() {
     with_gpu(|gpu| {
         // (batch, h, w, cin, cout, k): the DPT k4 s4 and k2 s2 upsamplers, and a 1x1 edge.
-        for (i, &(b, h, w, cin, cout, kk)) in [
-            (1, 1, 1, 1, 1, 1),
-            (2, 3, 5, 4, 3, 4),
-            (1, 5, 4, 6, 5, 2),
-            (1, 7, 7, 3, 8, 4),
-        ]
-        .iter()
-        .enumerate()
+        for (i, &(b, h, w, cin, cout, kk)) in
+            [(1, 1, 1, 1, 1, 1), (2, 3, 5, 4, 3, 4), (1, 5, 4, 6, 5, 2), (1, 7, 7, 3, 8, 4)].iter().enumerate()
         {
             let x = rounded(&rand_vec(b * h * w * cin, i as u64));
             let wt = rounded(&rand_vec(kk * kk * cin * cout, 10 + i as u64));
             let bias = rounded(&rand_vec(cout, 20 + i as u64));
-            let (tx, tw) = (
-                upload(gpu, &[b, h, w, cin], &x),
-                upload(gpu, &[kk, kk, cin, cout], &wt),
-            );
-            let y = k::conv_transpose2d_forward(gpu, &tx, &tw, Some(&upload(gpu, &[cout], &bias)))
-                .unwrap();
+            let (tx, tw) = (upload(gpu, &[b, h, w, cin], &x), upload(gpu, &[kk, kk, cin, cout], &wt));
+            let y = k::conv_transpose2d_forward(gpu, &tx, &tw, Some(&upload(gpu, &[cout], &bias))).unwrap();
             assert_eq!(y.shape(), &[b, h * kk, w * kk, cout]);
             let want = cpu::conv_transpose2d_forward(b, h, w, cin, cout, kk, &x, &wt, Some(&bias));
-            assert_close(
-                "conv_transpose2d_forward",
-                &read(gpu, &y),
-                &want,
-                1e-6,
-                1e-5,
-            );
+            assert_close("conv_transpose2d_forward", &read(gpu, &y), &want, 1e-6, 1e-5);
             let dy = rounded(&rand_vec(y.numel(), 30 + i as u64));
-            let (rdx, rdw, rdb) =
-                cpu::conv_transpose2d_backward(b, h, w, cin, cout, kk, &x, &wt, &dy);
-            let (dx, dw, db) = (
-                gpu.empty(tx.shape()).unwrap(),
-                gpu.empty(tw.shape()).unwrap(),
-                gpu.empty(&[cout]).unwrap(),
-            );
+            let (rdx, rdw, rdb) = cpu::conv_transpose2d_backward(b, h, w, cin, cout, kk, &x, &wt, &dy);
+            let (dx, dw, db) =
+                (gpu.empty(tx.shape()).unwrap(), gpu.empty(tw.shape()).unwrap(), gpu.empty(&[cout]).unwrap());
             let tdy = upload(gpu, y.shape(), &dy);
             k::conv_transpose2d_backward(
                 gpu,
@@ -55,27 +35,9 @@ fn conv_transpose2d_forward_and_backward_match_reference() {
                 Some((&db, false)),
             )
             .unwrap();
-            assert_close(
-                "conv_transpose2d_backward dx",
-                &read(gpu, &dx),
-                &rdx,
-                1e-5,
-                1e-4,
-            );
-            assert_close(
-                "conv_transpose2d_backward dweight",
-                &read(gpu, &dw),
-                &rdw,
-                1e-5,
-                1e-4,
-            );
-            assert_close(
-                "conv_transpose2d_backward dbias",
-                &read(gpu, &db),
-                &rdb,
-                1e-5,
-                1e-5,
-            );
+            assert_close("conv_transpose2d_backward dx", &read(gpu, &dx), &rdx, 1e-5, 1e-4);
+            assert_close("conv_transpose2d_backward dweight", &read(gpu, &dw), &rdw, 1e-5, 1e-4);
+            assert_close("conv_transpose2d_backward dbias", &read(gpu, &db), &rdb, 1e-5, 1e-5);
         }
     });
 }
@@ -88,31 +50,10 @@ fn conv_transpose2d_cpu_backward_matches_finite_differences() {
     let bias = rand_vec(cout, 3);
     let r = rand_vec(b * h * kk * w * kk * cout, 4);
     let f = |x: &[f64], wt: &[f64], bias: &[f64]| {
-        dot(
-            &r,
-            &cpu::conv_transpose2d_forward(b, h, w, cin, cout, kk, x, wt, Some(bias)),
-        )
+        dot(&r, &cpu::conv_transpose2d_forward(b, h, w, cin, cout, kk, x, wt, Some(bias)))
     };
     let (dx, dw, db) = cpu::conv_transpose2d_backward(b, h, w, cin, cout, kk, &x, &wt, &r);
-    assert_close64(
-        "dx",
-        &dx,
-        &finite_diff(&x, 1e-6, |x| f(x, &wt, &bias)),
-        1e-7,
-        1e-6,
-    );
-    assert_close64(
-        "dw",
-        &dw,
-        &finite_diff(&wt, 1e-6, |wt| f(&x, wt, &bias)),
-        1e-7,
-        1e-6,
-    );
-    assert_close64(
-        "db",
-        &db,
-        &finite_diff(&bias, 1e-6, |bias| f(&x, &wt, bias)),
-        1e-7,
-        1e-6,
-    );
+    assert_close64("dx", &dx, &finite_diff(&x, 1e-6, |x| f(x, &wt, &bias)), 1e-7, 1e-6);
+    assert_close64("dw", &dw, &finite_diff(&wt, 1e-6, |wt| f(&x, wt, &bias)), 1e-7, 1e-6);
+    assert_close64("db", &db, &finite_diff(&bias, 1e-6, |bias| f(&x, &wt, bias)), 1e-7, 1e-6);
 }

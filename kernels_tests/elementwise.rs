@@ -12,12 +12,7 @@ const SIZES: &[usize] = &[1, 7, 255, 256, 257, 1000];
 fn unary_forward_matches_reference() {
     with_gpu(|gpu| {
         for &n in SIZES {
-            let x: Vec<f64> = rounded(
-                &rand_vec(n, n as u64)
-                    .iter()
-                    .map(|v| v * 6.0)
-                    .collect::<Vec<_>>(),
-            );
+            let x: Vec<f64> = rounded(&rand_vec(n, n as u64).iter().map(|v| v * 6.0).collect::<Vec<_>>());
             let t = upload(gpu, &[n], &x);
             assert_close(
                 "gelu_forward",
@@ -41,13 +36,7 @@ fn unary_forward_matches_reference() {
                 1e-6,
             );
             let want: Vec<f64> = x.iter().map(|v| v * -1.5).collect();
-            assert_close(
-                "scale_forward",
-                &read(gpu, &k::scale_forward(gpu, &t, -1.5).unwrap()),
-                &want,
-                0.0,
-                1e-7,
-            );
+            assert_close("scale_forward", &read(gpu, &k::scale_forward(gpu, &t, -1.5).unwrap()), &want, 0.0, 1e-7);
         }
     });
 }
@@ -56,25 +45,15 @@ fn unary_forward_matches_reference() {
 fn gelu_erf_is_accurate_over_its_range() {
     // The issue asks |err| < 1e-6 for the erf approximation: check GELU/x over a fine grid.
     with_gpu(|gpu| {
-        let x: Vec<f64> = rounded(
-            &(0..4001)
-                .map(|i| -10.0 + i as f64 * 0.005)
-                .collect::<Vec<_>>(),
-        );
-        let y = read(
-            gpu,
-            &k::gelu_forward(gpu, &upload(gpu, &[x.len()], &x)).unwrap(),
-        );
+        let x: Vec<f64> = rounded(&(0..4001).map(|i| -10.0 + i as f64 * 0.005).collect::<Vec<_>>());
+        let y = read(gpu, &k::gelu_forward(gpu, &upload(gpu, &[x.len()], &x)).unwrap());
         for (i, &xi) in x.iter().enumerate() {
             if xi.abs() > 1e-3 {
                 let erf_gpu = 2.0 * y[i] as f64 / xi - 1.0;
                 let erf_ref = cpu::erf(xi / std::f64::consts::SQRT_2);
                 // f32 rounding of y bounds what can be recovered: allow 2 ulps of y relative to x.
                 let tol = 1e-6 + 2.0 * f32::EPSILON as f64 * (y[i] as f64 / xi).abs() * 2.0;
-                assert!(
-                    (erf_gpu - erf_ref).abs() < tol,
-                    "x={xi}: erf {erf_gpu} vs {erf_ref}"
-                );
+                assert!((erf_gpu - erf_ref).abs() < tol, "x={xi}: erf {erf_gpu} vs {erf_ref}");
             }
         }
     });
@@ -104,10 +83,7 @@ fn binary_forward_with_broadcast_matches_reference() {
         }
         let a = gpu.zeros(&[2, 3]).unwrap();
         let b = gpu.zeros(&[4]).unwrap();
-        assert!(
-            k::add_forward(gpu, &a, &b).is_err(),
-            "a [4] does not broadcast over [2, 3]"
-        );
+        assert!(k::add_forward(gpu, &a, &b).is_err(), "a [4] does not broadcast over [2, 3]");
     });
 }
 
@@ -128,11 +104,9 @@ fn unary_backward_matches_reference_and_accumulates() {
                 ("relu_backward", cpu::relu_backward(&x, &dy), &|dst, acc| {
                     k::relu_backward(gpu, &tx, &tdy, dst, acc).unwrap()
                 }),
-                (
-                    "sigmoid_backward",
-                    cpu::sigmoid_backward(&rounded(&y), &dy),
-                    &|dst, acc| k::sigmoid_backward(gpu, &ty, &tdy, dst, acc).unwrap(),
-                ),
+                ("sigmoid_backward", cpu::sigmoid_backward(&rounded(&y), &dy), &|dst, acc| {
+                    k::sigmoid_backward(gpu, &ty, &tdy, dst, acc).unwrap()
+                }),
             ];
             for (name, want, run) in cases {
                 let dst = upload(gpu, &[n], &prior);
@@ -140,13 +114,7 @@ fn unary_backward_matches_reference_and_accumulates() {
                 assert_close(name, &read(gpu, &dst), &want, 1e-6, 1e-5);
                 run(&dst, true);
                 let twice: Vec<f64> = want.iter().map(|v| 2.0 * v).collect();
-                assert_close(
-                    &format!("{name} accumulate"),
-                    &read(gpu, &dst),
-                    &twice,
-                    2e-6,
-                    1e-5,
-                );
+                assert_close(&format!("{name} accumulate"), &read(gpu, &dst), &twice, 2e-6, 1e-5);
             }
         }
     });
@@ -159,29 +127,11 @@ fn cpu_backward_matches_finite_differences() {
     let fd = finite_diff(&x, 1e-6, |x| dot(&r, &cpu::gelu_forward(x)));
     assert_close64("gelu", &cpu::gelu_backward(&x, &r), &fd, 1e-7, 1e-6);
     let fd = finite_diff(&x, 1e-6, |x| dot(&r, &cpu::sigmoid_forward(x)));
-    assert_close64(
-        "sigmoid",
-        &cpu::sigmoid_backward(&cpu::sigmoid_forward(&x), &r),
-        &fd,
-        1e-7,
-        1e-6,
-    );
+    assert_close64("sigmoid", &cpu::sigmoid_backward(&cpu::sigmoid_forward(&x), &r), &fd, 1e-7, 1e-6);
     let fd = finite_diff(&x, 1e-6, |x| dot(&r, &cpu::relu_forward(x)));
     assert_close64("relu", &cpu::relu_backward(&x, &r), &fd, 1e-7, 1e-6);
     let b = rand_vec(8, 11);
     let (da, db) = cpu::mul_backward(&x, &b, &r);
-    assert_close64(
-        "mul da",
-        &da,
-        &finite_diff(&x, 1e-6, |x| dot(&r, &cpu::mul_forward(x, &b))),
-        1e-7,
-        1e-6,
-    );
-    assert_close64(
-        "mul db",
-        &db,
-        &finite_diff(&b, 1e-6, |b| dot(&r, &cpu::mul_forward(&x, b))),
-        1e-7,
-        1e-6,
-    );
+    assert_close64("mul da", &da, &finite_diff(&x, 1e-6, |x| dot(&r, &cpu::mul_forward(x, &b))), 1e-7, 1e-6);
+    assert_close64("mul db", &db, &finite_diff(&b, 1e-6, |b| dot(&r, &cpu::mul_forward(&x, b))), 1e-7, 1e-6);
 }

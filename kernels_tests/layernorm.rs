@@ -10,33 +10,15 @@ fn layernorm_forward_and_backward_match_reference() {
     with_gpu(|gpu| {
         for &(rows, cols) in &[(1, 1), (1, 3), (5, 64), (9, 65), (300, 384), (2, 1025)] {
             // A large row mean checks that the variance is computed without cancellation.
-            let x: Vec<f64> = rounded(
-                &rand_vec(rows * cols, 1)
-                    .iter()
-                    .map(|v| v * 3.0 + 50.0)
-                    .collect::<Vec<_>>(),
-            );
+            let x: Vec<f64> = rounded(&rand_vec(rows * cols, 1).iter().map(|v| v * 3.0 + 50.0).collect::<Vec<_>>());
             let w = rounded(&rand_vec(cols, 2));
             let b = rounded(&rand_vec(cols, 3));
-            let (tx, tw, tb) = (
-                upload(gpu, &[rows, cols], &x),
-                upload(gpu, &[cols], &w),
-                upload(gpu, &[cols], &b),
-            );
+            let (tx, tw, tb) = (upload(gpu, &[rows, cols], &x), upload(gpu, &[cols], &w), upload(gpu, &[cols], &b));
             let (y, saved) = k::layernorm_forward(gpu, &tx, &tw, &tb, 1e-6).unwrap();
-            assert_close(
-                "layernorm_forward",
-                &read(gpu, &y),
-                &cpu::layernorm_forward(&x, &w, &b, 1e-6),
-                2e-5,
-                1e-4,
-            );
+            assert_close("layernorm_forward", &read(gpu, &y), &cpu::layernorm_forward(&x, &w, &b, 1e-6), 2e-5, 1e-4);
             let dy = rounded(&rand_vec(rows * cols, 4));
-            let (dx, dw, db) = (
-                gpu.empty(&[rows, cols]).unwrap(),
-                gpu.zeros(&[cols]).unwrap(),
-                gpu.zeros(&[cols]).unwrap(),
-            );
+            let (dx, dw, db) =
+                (gpu.empty(&[rows, cols]).unwrap(), gpu.zeros(&[cols]).unwrap(), gpu.zeros(&[cols]).unwrap());
             k::layernorm_backward(
                 gpu,
                 &tx,
@@ -53,13 +35,7 @@ fn layernorm_forward_and_backward_match_reference() {
                 assert_close("layernorm_backward dx", &read(gpu, &dx), &rdx, 1e-4, 1e-3);
             }
             let tol = 1e-5 * (rows as f64).sqrt();
-            assert_close(
-                "layernorm_backward dweight",
-                &read(gpu, &dw),
-                &rdw,
-                tol * 10.0,
-                1e-3,
-            );
+            assert_close("layernorm_backward dweight", &read(gpu, &dw), &rdw, tol * 10.0, 1e-3);
             assert_close("layernorm_backward dbias", &read(gpu, &db), &rdb, tol, 1e-5);
         }
     });
@@ -76,27 +52,21 @@ fn layernorm_cpu_backward_matches_finite_differences() {
     assert_close64(
         "dx",
         &dx,
-        &finite_diff(&x, 1e-6, |x| {
-            dot(&r, &cpu::layernorm_forward(x, &w, &b, 1e-6))
-        }),
+        &finite_diff(&x, 1e-6, |x| dot(&r, &cpu::layernorm_forward(x, &w, &b, 1e-6))),
         1e-6,
         1e-5,
     );
     assert_close64(
         "dw",
         &dw,
-        &finite_diff(&w, 1e-6, |w| {
-            dot(&r, &cpu::layernorm_forward(&x, w, &b, 1e-6))
-        }),
+        &finite_diff(&w, 1e-6, |w| dot(&r, &cpu::layernorm_forward(&x, w, &b, 1e-6))),
         1e-6,
         1e-5,
     );
     assert_close64(
         "db",
         &db,
-        &finite_diff(&b, 1e-6, |b| {
-            dot(&r, &cpu::layernorm_forward(&x, &w, b, 1e-6))
-        }),
+        &finite_diff(&b, 1e-6, |b| dot(&r, &cpu::layernorm_forward(&x, &w, b, 1e-6))),
         1e-6,
         1e-5,
     );

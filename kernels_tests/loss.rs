@@ -6,29 +6,15 @@ use odgpu::reference::loss as cpu;
 use crate::common::*;
 
 fn depths(n: usize, seed: u64) -> Vec<f64> {
-    rounded(
-        &rand_vec(n, seed)
-            .iter()
-            .map(|v| 10.0 * (v + 1.05))
-            .collect::<Vec<_>>(),
-    )
+    rounded(&rand_vec(n, seed).iter().map(|v| 10.0 * (v + 1.05)).collect::<Vec<_>>())
 }
 
 #[test]
 fn silog_forward_and_backward_match_reference() {
     with_gpu(|gpu| {
         for variant in [SilogVariant::Paper, SilogVariant::Sqrt] {
-            let lambda = if variant == SilogVariant::Paper {
-                0.3
-            } else {
-                0.5
-            };
-            let cfg = SilogConfig {
-                variant,
-                lambda,
-                min_depth: 1e-3,
-                max_depth: 18.0,
-            };
+            let lambda = if variant == SilogVariant::Paper { 0.3 } else { 0.5 };
+            let cfg = SilogConfig { variant, lambda, min_depth: 1e-3, max_depth: 18.0 };
             for &n in &[1usize, 7, 256, 257, 5000, 70_001] {
                 let pred = depths(n, 1);
                 let mut gt = depths(n, 2);
@@ -45,13 +31,7 @@ fn silog_forward_and_backward_match_reference() {
                 let stats = k::silog_forward(gpu, &tp, &tg, &cfg).unwrap();
                 let want = cpu::silog_forward(&cfg, &pred, &gt);
                 let got = read(gpu, &stats);
-                assert_close(
-                    &format!("silog_forward {variant:?} n={n}"),
-                    &got[..1],
-                    &[want],
-                    1e-5,
-                    1e-4,
-                );
+                assert_close(&format!("silog_forward {variant:?} n={n}"), &got[..1], &[want], 1e-5, 1e-4);
                 let dloss = upload(gpu, &[1], &[0.7]);
                 let dpred = gpu.empty(&[n]).unwrap();
                 k::silog_backward(gpu, &tp, &tg, &stats, &dloss, &cfg, &dpred, false).unwrap();
@@ -72,28 +52,13 @@ fn silog_forward_and_backward_match_reference() {
 #[test]
 fn silog_with_no_valid_pixel_is_zero_with_zero_gradient() {
     with_gpu(|gpu| {
-        let cfg = SilogConfig {
-            variant: SilogVariant::Paper,
-            lambda: 0.3,
-            min_depth: 1e-3,
-            max_depth: 80.0,
-        };
+        let cfg = SilogConfig { variant: SilogVariant::Paper, lambda: 0.3, min_depth: 1e-3, max_depth: 80.0 };
         let pred = upload(gpu, &[4], &[1.0, 2.0, 3.0, 4.0]);
         let gt = gpu.zeros(&[4]).unwrap();
         let stats = k::silog_forward(gpu, &pred, &gt, &cfg).unwrap();
         assert_eq!(read(gpu, &stats)[..2], [0.0, 0.0]);
         let dpred = gpu.empty(&[4]).unwrap();
-        k::silog_backward(
-            gpu,
-            &pred,
-            &gt,
-            &stats,
-            &upload(gpu, &[1], &[1.0]),
-            &cfg,
-            &dpred,
-            false,
-        )
-        .unwrap();
+        k::silog_backward(gpu, &pred, &gt, &stats, &upload(gpu, &[1], &[1.0]), &cfg, &dpred, false).unwrap();
         assert_eq!(read(gpu, &dpred), vec![0.0; 4]);
     });
 }
@@ -101,22 +66,11 @@ fn silog_with_no_valid_pixel_is_zero_with_zero_gradient() {
 #[test]
 fn silog_cpu_backward_matches_finite_differences() {
     for variant in [SilogVariant::Paper, SilogVariant::Sqrt] {
-        let cfg = SilogConfig {
-            variant,
-            lambda: 0.3,
-            min_depth: 1e-3,
-            max_depth: 80.0,
-        };
+        let cfg = SilogConfig { variant, lambda: 0.3, min_depth: 1e-3, max_depth: 80.0 };
         let pred = depths(30, 3);
         let mut gt = depths(30, 4);
         gt[3] = 0.0;
         let fd = finite_diff(&pred, 1e-6, |p| cpu::silog_forward(&cfg, p, &gt));
-        assert_close64(
-            &format!("silog {variant:?}"),
-            &cpu::silog_backward(&cfg, &pred, &gt, 1.0),
-            &fd,
-            1e-8,
-            1e-5,
-        );
+        assert_close64(&format!("silog {variant:?}"), &cpu::silog_backward(&cfg, &pred, &gt, 1.0), &fd, 1e-8, 1e-5);
     }
 }

@@ -12,97 +12,35 @@ fn check(gpu: &odgpu::gpu::Gpu, s: MatmulShape, with_bias: bool, accumulate: boo
     let b = rounded(&rand_vec(bb * s.k * s.n, seed + 1));
     let bias = rounded(&rand_vec(s.n, seed + 2));
     let c0 = rounded(&rand_vec(s.batch * s.m * s.n, seed + 3));
-    let ta = upload(
-        gpu,
-        &[
-            ba,
-            if s.trans_a { s.k } else { s.m },
-            if s.trans_a { s.m } else { s.k },
-        ],
-        &a,
-    );
-    let tb = upload(
-        gpu,
-        &[
-            bb,
-            if s.trans_b { s.n } else { s.k },
-            if s.trans_b { s.k } else { s.n },
-        ],
-        &b,
-    );
+    let ta = upload(gpu, &[ba, if s.trans_a { s.k } else { s.m }, if s.trans_a { s.m } else { s.k }], &a);
+    let tb = upload(gpu, &[bb, if s.trans_b { s.n } else { s.k }, if s.trans_b { s.k } else { s.n }], &b);
     let tbias = upload(gpu, &[s.n], &bias);
     let tc = upload(gpu, &[s.batch, s.m, s.n], &c0);
     let alpha = 0.75;
-    matmul::matmul_into(
-        gpu,
-        &s,
-        &ta,
-        &tb,
-        with_bias.then_some(&tbias),
-        &tc,
-        alpha,
-        accumulate,
-    )
-    .unwrap();
+    matmul::matmul_into(gpu, &s, &ta, &tb, with_bias.then_some(&tbias), &tc, alpha, accumulate).unwrap();
     let prod = cpu::matmul_forward(&s, &a, &b, None);
     let want: Vec<f64> = (0..prod.len())
         .map(|i| {
-            alpha as f64 * prod[i]
-                + if with_bias { bias[i % s.n] } else { 0.0 }
-                + if accumulate { c0[i] } else { 0.0 }
+            alpha as f64 * prod[i] + if with_bias { bias[i % s.n] } else { 0.0 } + if accumulate { c0[i] } else { 0.0 }
         })
         .collect();
-    let what = format!(
-        "matmul {:?} bias={with_bias} acc={accumulate} subgroups={:?}",
-        s, gpu.subgroup_size
-    );
+    let what = format!("matmul {:?} bias={with_bias} acc={accumulate} subgroups={:?}", s, gpu.subgroup_size);
     // f32 sums of k products of values in [-1, 1]: error grows like sqrt(k) ulps.
-    assert_close(
-        &what,
-        &read(gpu, &tc),
-        &want,
-        1e-5 * (s.k as f64).sqrt() + 1e-6,
-        1e-5,
-    );
+    assert_close(&what, &read(gpu, &tc), &want, 1e-5 * (s.k as f64).sqrt() + 1e-6, 1e-5);
 }
 
 /// Shapes that are not multiples of the 12-row tile, the 4*SG column tile, the 4*SG K chunk or
 /// of 4 at all; one-element edges; batches with and without broadcast operands.
 fn awkward() -> Vec<MatmulShape> {
     let mut v = Vec::new();
-    for &(m, n, k) in &[
-        (1, 1, 1),
-        (13, 36, 40),
-        (25, 33, 17),
-        (7, 5, 3),
-        (12, 32, 32),
-        (37, 100, 68),
-        (2, 130, 257),
-    ] {
+    for &(m, n, k) in &[(1, 1, 1), (13, 36, 40), (25, 33, 17), (7, 5, 3), (12, 32, 32), (37, 100, 68), (2, 130, 257)] {
         for &(ta, tb) in &[(false, false), (false, true), (true, false), (true, true)] {
-            v.push(MatmulShape {
-                trans_a: ta,
-                trans_b: tb,
-                ..MatmulShape::new(m, n, k)
-            });
+            v.push(MatmulShape { trans_a: ta, trans_b: tb, ..MatmulShape::new(m, n, k) });
         }
     }
-    v.push(MatmulShape {
-        batch: 3,
-        ..MatmulShape::new(14, 20, 24)
-    });
-    v.push(MatmulShape {
-        batch: 3,
-        broadcast_b: true,
-        trans_b: true,
-        ..MatmulShape::new(9, 12, 28)
-    });
-    v.push(MatmulShape {
-        batch: 2,
-        broadcast_a: true,
-        trans_a: true,
-        ..MatmulShape::new(5, 8, 6)
-    });
+    v.push(MatmulShape { batch: 3, ..MatmulShape::new(14, 20, 24) });
+    v.push(MatmulShape { batch: 3, broadcast_b: true, trans_b: true, ..MatmulShape::new(9, 12, 28) });
+    v.push(MatmulShape { batch: 2, broadcast_a: true, trans_a: true, ..MatmulShape::new(5, 8, 6) });
     v
 }
 
@@ -119,16 +57,7 @@ fn matmul_forward_matches_reference_on_awkward_shapes() {
 fn matmul_forward_matches_reference_at_vit_width() {
     // A ViT-S-like slice: K a multiple of the chunk, N of the column tile, M not of the row tile.
     with_gpu(|gpu| {
-        check(
-            gpu,
-            MatmulShape {
-                trans_b: true,
-                ..MatmulShape::new(50, 384, 96)
-            },
-            true,
-            false,
-            3,
-        );
+        check(gpu, MatmulShape { trans_b: true, ..MatmulShape::new(50, 384, 96) }, true, false, 3);
         check(gpu, MatmulShape::new(29, 64, 384), false, true, 4);
     });
 }
@@ -140,13 +69,7 @@ fn transpose_forward_matches_reference() {
             let x = rand_vec(b * r * c, 7);
             let t = matmul::transpose_forward(gpu, &upload(gpu, &[b, r, c], &x), b, r, c).unwrap();
             assert_eq!(t.shape(), &[b, c, r]);
-            assert_close(
-                "transpose",
-                &read(gpu, &t),
-                &rounded(&cpu::transpose_forward(&x, b, r, c)),
-                0.0,
-                0.0,
-            );
+            assert_close("transpose", &read(gpu, &t), &rounded(&cpu::transpose_forward(&x, b, r, c)), 0.0, 0.0);
         }
     });
 }
@@ -156,8 +79,18 @@ fn matmul_rejects_mismatched_operands() {
     with_gpu(|gpu| {
         let a = gpu.zeros(&[3, 4]).unwrap();
         let b = gpu.zeros(&[5, 6]).unwrap();
-        let err =
-            matmul::matmul_forward(gpu, &MatmulShape::new(3, 6, 4), &a, &b, None).unwrap_err();
+        let err = matmul::matmul_forward(gpu, &MatmulShape::new(3, 6, 4), &a, &b, None).unwrap_err();
         assert!(err.to_string().contains("B has shape"), "{err}");
+    });
+}
+
+#[test]
+fn matmul_splits_operands_larger_than_a_texture() {
+    // Past the device's texture side (16384 on lavapipe) the subgroup path tiles M and
+    // accumulates over K chunks; both must give the same result as one pass.
+    with_gpu(|gpu| {
+        let side = gpu.max_texture_side() as usize;
+        check(gpu, MatmulShape::new(side + 37, 12, 20), true, false, 21);
+        check(gpu, MatmulShape { trans_a: true, ..MatmulShape::new(5, 8, side + 100) }, true, true, 22);
     });
 }

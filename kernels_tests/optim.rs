@@ -9,10 +9,7 @@ use crate::common::*;
 #[test]
 fn adamw_update_matches_reference_over_steps() {
     with_gpu(|gpu| {
-        let cfg = AdamW {
-            lr: 1e-2,
-            ..AdamW::default()
-        };
+        let cfg = AdamW { lr: 1e-2, ..AdamW::default() };
         for &n in &[1usize, 255, 1000] {
             let mut p = rounded(&rand_vec(n, 1));
             let (mut m, mut v) = (vec![0.0; n], vec![0.0; n]);

@@ -33,23 +33,14 @@ fn sum_and_mean_match_reference() {
 #[test]
 fn sum_squares_accumulates_a_global_norm() {
     with_gpu(|gpu| {
-        let parts: Vec<Vec<f64>> = [3usize, 1000, 70_000]
-            .iter()
-            .map(|&n| rounded(&rand_vec(n, n as u64)))
-            .collect();
+        let parts: Vec<Vec<f64>> = [3usize, 1000, 70_000].iter().map(|&n| rounded(&rand_vec(n, n as u64))).collect();
         let acc = gpu.empty(&[1]).unwrap();
         for (i, p) in parts.iter().enumerate() {
             k::sum_squares_into(gpu, &upload(gpu, &[p.len()], p), &acc, i > 0).unwrap();
         }
         let refs: Vec<&[f64]> = parts.iter().map(|p| p.as_slice()).collect();
         let norm = cpu::l2_norm(&refs);
-        assert_close(
-            "global norm^2",
-            &read(gpu, &acc),
-            &[norm * norm],
-            1e-3,
-            1e-5,
-        );
+        assert_close("global norm^2", &read(gpu, &acc), &[norm * norm], 1e-3, 1e-5);
     });
 }
 
@@ -65,13 +56,7 @@ fn sum_rows_matches_reference_and_accumulates() {
             assert_close("sum_rows", &read(gpu, &out), &want, tol, 1e-6);
             k::sum_rows_into(gpu, &t, cols, &out, true).unwrap();
             let twice: Vec<f64> = want.iter().map(|v| 2.0 * v).collect();
-            assert_close(
-                "sum_rows accumulate",
-                &read(gpu, &out),
-                &twice,
-                2.0 * tol,
-                1e-6,
-            );
+            assert_close("sum_rows accumulate", &read(gpu, &out), &twice, 2.0 * tol, 1e-6);
         }
     });
 }

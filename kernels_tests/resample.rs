@@ -23,21 +23,12 @@ fn bilinear_forward_and_backward_match_reference() {
                 let x = rounded(&rand_vec(n, i as u64));
                 let t = upload(gpu, &dims, &x);
                 let y = k::resize_bilinear_forward(gpu, &t, oh, ow, align).unwrap();
-                let what =
-                    format!("resize_bilinear_forward {dims:?} -> {oh}x{ow} align_corners={align}");
-                assert_close(
-                    &what,
-                    &read(gpu, &y),
-                    &cpu::resize_bilinear_forward(dims, &x, oh, ow, align),
-                    1e-6,
-                    1e-5,
-                );
+                let what = format!("resize_bilinear_forward {dims:?} -> {oh}x{ow} align_corners={align}");
+                assert_close(&what, &read(gpu, &y), &cpu::resize_bilinear_forward(dims, &x, oh, ow, align), 1e-6, 1e-5);
                 let dy = rounded(&rand_vec(y.numel(), 50 + i as u64));
                 let dx = gpu.empty(&dims).unwrap();
-                k::resize_bilinear_backward(gpu, &upload(gpu, y.shape(), &dy), &dx, align, false)
-                    .unwrap();
-                let what =
-                    format!("resize_bilinear_backward {dims:?} -> {oh}x{ow} align_corners={align}");
+                k::resize_bilinear_backward(gpu, &upload(gpu, y.shape(), &dy), &dx, align, false).unwrap();
+                let what = format!("resize_bilinear_backward {dims:?} -> {oh}x{ow} align_corners={align}");
                 assert_close(
                     &what,
                     &read(gpu, &dx),
@@ -54,27 +45,16 @@ fn bilinear_forward_and_backward_match_reference() {
 fn bicubic_forward_matches_reference_with_position_embedding_scales() {
     with_gpu(|gpu| {
         // DINOv2's resize of the 37x37 grid to 37x49 (518x686) with the 0.1 offset, and a downsize.
-        let cases = [
-            ([1, 37, 37, 3], 37, 49),
-            ([1, 37, 37, 2], 74, 74),
-            ([1, 37, 37, 2], 16, 20),
-            ([2, 3, 4, 1], 5, 2),
-        ];
+        let cases =
+            [([1, 37, 37, 3], 37, 49), ([1, 37, 37, 2], 74, 74), ([1, 37, 37, 2], 16, 20), ([2, 3, 4, 1], 5, 2)];
         for (i, &(dims, oh, ow)) in cases.iter().enumerate() {
             let n: usize = dims.iter().product();
             let x = rounded(&rand_vec(n, i as u64));
             let inv_h = (dims[1] as f64 / (oh as f64 + 0.1)) as f32;
             let inv_w = (dims[2] as f64 / (ow as f64 + 0.1)) as f32;
-            let y = k::resize_bicubic_forward(gpu, &upload(gpu, &dims, &x), oh, ow, inv_h, inv_w)
-                .unwrap();
+            let y = k::resize_bicubic_forward(gpu, &upload(gpu, &dims, &x), oh, ow, inv_h, inv_w).unwrap();
             let want = cpu::resize_bicubic_forward(dims, &x, oh, ow, inv_h, inv_w);
-            assert_close(
-                &format!("resize_bicubic_forward {dims:?} -> {oh}x{ow}"),
-                &read(gpu, &y),
-                &want,
-                2e-6,
-                1e-5,
-            );
+            assert_close(&format!("resize_bicubic_forward {dims:?} -> {oh}x{ow}"), &read(gpu, &y), &want, 2e-6, 1e-5);
         }
     });
 }
@@ -101,15 +81,7 @@ fn bilinear_cpu_backward_matches_finite_differences() {
         let dims = [1, 3, 4, 2];
         let x = rand_vec(24, 1);
         let r = rand_vec(5 * 7 * 2, 2);
-        let fd = finite_diff(&x, 1e-6, |x| {
-            dot(&r, &cpu::resize_bilinear_forward(dims, x, 5, 7, align))
-        });
-        assert_close64(
-            "bilinear dx",
-            &cpu::resize_bilinear_backward(dims, &r, 5, 7, align),
-            &fd,
-            1e-8,
-            1e-6,
-        );
+        let fd = finite_diff(&x, 1e-6, |x| dot(&r, &cpu::resize_bilinear_forward(dims, x, 5, 7, align)));
+        assert_close64("bilinear dx", &cpu::resize_bilinear_backward(dims, &r, 5, 7, align), &fd, 1e-8, 1e-6);
     }
 }

@@ -5,13 +5,8 @@ use odgpu::gpu::shaders::{KernelKey, SHADER_FILES};
 use odgpu::kernels::matmul::subgroup_key;
 
 fn validate(what: &str, text: &str, subgroups: bool) -> naga::Module {
-    let module = naga::front::wgsl::parse_str(text)
-        .unwrap_or_else(|e| panic!("{what}: {}", e.emit_to_string(text)));
-    let caps = if subgroups {
-        naga::valid::Capabilities::SUBGROUP
-    } else {
-        naga::valid::Capabilities::empty()
-    };
+    let module = naga::front::wgsl::parse_str(text).unwrap_or_else(|e| panic!("{what}: {}", e.emit_to_string(text)));
+    let caps = if subgroups { naga::valid::Capabilities::SUBGROUP } else { naga::valid::Capabilities::empty() };
     naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps)
         .validate(&module)
         .unwrap_or_else(|e| panic!("{what}: {}", e.emit_to_string(text)));
@@ -43,29 +38,17 @@ fn every_shader_validates_with_naga() {
 #[test]
 fn subgroup_matmul_validates_for_every_subgroup_size() {
     for sg in [4, 8, 16, 32, 64, 128] {
-        for trans_b in [false, true] {
-            for b_vec in [false, true] {
-                let key = subgroup_key(sg, trans_b, b_vec);
-                let m = validate(
-                    &format!("matmul_subgroup sg={sg} trans_b={trans_b} b_vec={b_vec}"),
-                    &key.source().text,
-                    true,
-                );
-                assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
-            }
-        }
+        let m = validate(&format!("matmul_subgroup sg={sg}"), &subgroup_key(sg).source().text, true);
+        assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
     }
 }
 
 #[test]
 fn subgroup_matmul_needs_the_subgroup_capability() {
     // The fallback exists because this kernel cannot run without subgroups.
-    let text = subgroup_key(8, false, true).source().text;
+    let text = subgroup_key(8).source().text;
     let module = naga::front::wgsl::parse_str(&text).unwrap();
-    let r = naga::valid::Validator::new(
-        naga::valid::ValidationFlags::all(),
-        naga::valid::Capabilities::empty(),
-    )
-    .validate(&module);
+    let r = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
+        .validate(&module);
     assert!(r.is_err());
 }

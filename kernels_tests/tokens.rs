@@ -8,22 +8,11 @@ use crate::common::*;
 #[test]
 fn patchify_forward_and_backward_match_reference() {
     with_gpu(|gpu| {
-        for &(dims, p) in &[
-            ([1, 3, 14, 14], 14),
-            ([2, 3, 28, 42], 14),
-            ([1, 2, 6, 4], 2),
-            ([1, 1, 1, 1], 1),
-        ] {
+        for &(dims, p) in &[([1, 3, 14, 14], 14), ([2, 3, 28, 42], 14), ([1, 2, 6, 4], 2), ([1, 1, 1, 1], 1)] {
             let n: usize = dims.iter().product();
             let x = rand_vec(n, 1);
             let y = k::patchify_forward(gpu, &upload(gpu, &dims, &x), p).unwrap();
-            assert_close(
-                "patchify_forward",
-                &read(gpu, &y),
-                &rounded(&cpu::patchify_forward(dims, &x, p)),
-                0.0,
-                0.0,
-            );
+            assert_close("patchify_forward", &read(gpu, &y), &rounded(&cpu::patchify_forward(dims, &x, p)), 0.0, 0.0);
             let dy = rand_vec(n, 2);
             let dx = gpu.empty(&dims).unwrap();
             k::patchify_backward(gpu, &upload(gpu, y.shape(), &dy), &dx, p, false).unwrap();
@@ -75,9 +64,6 @@ fn slice_and_concat_rows_match_reference() {
             0.0,
             0.0,
         );
-        assert!(
-            k::slice_rows_forward(gpu, &tx, 3, 3).is_err(),
-            "rows 3..6 of 5"
-        );
+        assert!(k::slice_rows_forward(gpu, &tx, 3, 3).is_err(), "rows 3..6 of 5");
     });
 }

@@ -1,46 +1,44 @@
-// Fast batched matmul by subgroup broadcast (see ../shared/docs/lavapipe.md):
-// C[b] = alpha * A[b] @ op(B[b]) (+ bias[n]) (+ C[b] when accumulating), A stored [M, K],
-// op(B) = B stored [K, N], or B stored [N, K] when TRANS_B.
+// Fast matmul by subgroup broadcast from textures (see ../shared/docs/lavapipe.md):
+// C[c_row0 + r, n] (+)= alpha * sum_k A[r, k] * B[k, n] (+ bias[n]) for one tile of rows.
+// A and B come pre-packed by matmul_pack.wgsl: ta texel (x, y) = A[y, 4x .. 4x+3] and
+// tb texel (x, y) = B[y, 4x .. 4x+3], both zero-padded to whole tiles.
 //
-// One workgroup is one subgroup of SG lanes and computes ROWS rows x 4*SG columns of C; lane l
-// owns the vec4 of columns col0 = 4*l. Per K chunk of 4*SG, lane l loads a *different* vec4 of
+// One workgroup is one subgroup of SG lanes and computes ROWS rows x 4*SG columns; lane l owns
+// the four columns 4*(wid.x*SG + l) ... Per K chunk of 4*SG, lane l loads a *different* texel of
 // each A row (k = k0 + 4l .. +3); subgroupBroadcast from each constant lane j then hands every
-// lane the A values for k = k0 + 4j .. +3, which it multiplies with its own B vec4s. On llvmpipe
-// only this keeps loads off the slow per-lane path; on real GPUs it is a register-blocked GEMM.
+// lane the A values of k0 + 4j .. +3, which meet the lane's own B texels. Textures, not storage
+// buffers: on llvmpipe a texture load is vectorised, while a storage-buffer load whose address
+// differs between lanes is a per-lane scalar loop (measured 5x slower for this kernel).
 //
-// Prepended by src/kernels/matmul.rs: const SG, ROWS and the declarations of `a`, `b` with
-// load_a4 / load_b4 (vec4 loads where the strides allow, scalar loads otherwise). The body marked
-// GENERATED is written out there fully unrolled (rows and broadcast lanes): llvmpipe keeps
-// private arrays indexed in loops in memory, and subgroupBroadcast needs constant lanes.
+// Prepended by src/kernels/matmul.rs: const SG, ROWS. The body marked GENERATED is written out
+// there, unrolled over rows and lanes: subgroupBroadcast needs a constant lane, and llvmpipe
+// keeps private arrays indexed in loops in memory.
 
 struct Params {
-    m: u32,
+    m: u32,        // rows of this tile that exist
     n: u32,
-    k: u32,
-    trans_a: u32,    // always 0 here (transposed A runs through transpose_forward first)
-    trans_b: u32,
+    kpad: u32,     // K padded to a multiple of 4*SG
     has_bias: u32,
     accumulate: u32,
     alpha: f32,
-    batch_stride_a: u32,
-    batch_stride_b: u32,
-    batch_stride_c: u32,
-    _pad: u32,
+    c_base: u32,   // first element of this batch entry's C
+    c_row0: u32,   // first C row of this tile
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
+@group(0) @binding(5) var ta: texture_2d<f32>;
+@group(0) @binding(6) var tb: texture_2d<f32>;
 
-// Writes the 4 columns col0.. of one C row (alpha, bias, accumulate, edge guards).
-fn store4(base_c: u32, row: u32, col0: u32, v: vec4<f32>) {
+fn store4(row: u32, col0: u32, v: vec4<f32>) {
     if (row >= p.m) { return; }
     for (var j = 0u; j < 4u; j = j + 1u) {
         let col = col0 + j;
         if (col >= p.n) { return; }
         var x = p.alpha * v[j];
         if (p.has_bias == 1u) { x = x + bias[col]; }
-        let o = base_c + row * p.n + col;
+        let o = p.c_base + (p.c_row0 + row) * p.n + col;
         if (p.accumulate == 1u) { x = x + c[o]; }
         c[o] = x;
     }

@@ -5,61 +5,60 @@ use anyhow::Result;
 
 use crate::gpu::{Gpu, Tensor};
 use crate::kernels::matmul::MatmulShape;
-use crate::kernels::{
-    attention, conv2d, conv_transpose2d, elementwise, layernorm, matmul, resample, softmax,
-};
+use crate::kernels::{attention, conv2d, conv_transpose2d, elementwise, layernorm, matmul, resample, softmax};
 
 pub struct BenchRow {
     pub name: String,
     pub shape: String,
+    /// Median host wall time per run, each run waited for (the rate uses this).
     pub seconds: f64,
+    /// Median device time between GPU timestamps, where the adapter has them.
+    pub gpu_seconds: Option<f64>,
     /// (amount, unit): GFLOP/s or GB/s.
     pub rate: Option<(f64, &'static str)>,
 }
 
 fn random(gpu: &Gpu, shape: &[usize], seed: u64) -> Result<Tensor> {
     let n: usize = shape.iter().product();
-    let mut s = seed
-        .wrapping_mul(6364136223846793005)
-        .wrapping_add(1442695040888963407);
+    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
     let data: Vec<f32> = (0..n)
         .map(|_| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
         })
         .collect();
     gpu.upload(shape, &data)
 }
 
-/// Median seconds of `reps` timed runs after one untimed warm-up (which pays the pipeline compile).
-fn time_it(gpu: &Gpu, reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+/// Median wall and GPU-timestamp seconds of `reps` runs after one untimed warm-up (which pays
+/// the pipeline compile). Both are shown: on lavapipe the wall clock is the truth (the device is
+/// the CPU); on a real GPU the timestamps leave out submit latency.
+fn time_it(gpu: &Gpu, reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, Option<f64>)> {
     f()?;
     gpu.sync()?;
-    let mut times = Vec::with_capacity(reps);
+    let (mut wall, mut dev) = (Vec::with_capacity(reps), Vec::with_capacity(reps));
     for _ in 0..reps {
-        times.push(gpu.time(&mut f)?);
+        let t = std::time::Instant::now();
+        let d = gpu.time(&mut f)?;
+        wall.push(t.elapsed().as_secs_f64());
+        dev.push(d);
     }
-    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    Ok(times[times.len() / 2])
+    Ok((median(wall), gpu.features.timestamps.then(|| median(dev))))
 }
 
 pub fn bench_kernels(gpu: &Gpu, reps: usize, filter: Option<&str>) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
     let want = |name: &str| filter.is_none_or(|f| name.contains(f));
-    let mut push =
-        |name: &str, shape: String, seconds: f64, flops: Option<f64>, bytes: Option<f64>| {
-            let rate = flops
-                .map(|f| (f / seconds * 1e-9, "GFLOP/s"))
-                .or(bytes.map(|b| (b / seconds * 1e-9, "GB/s")));
-            rows.push(BenchRow {
-                name: name.to_string(),
-                shape,
-                seconds,
-                rate,
-            });
-        };
+    let mut push = |name: &str, shape: String, t: (f64, Option<f64>), flops: Option<f64>, bytes: Option<f64>| {
+        let (seconds, gpu_seconds) = t;
+        let rate = flops.map(|f| (f / seconds * 1e-9, "GFLOP/s")).or(bytes.map(|b| (b / seconds * 1e-9, "GB/s")));
+        rows.push(BenchRow { name: name.to_string(), shape, seconds, gpu_seconds, rate });
+    };
 
     let matmuls = [
         ("matmul", 1369, 1536, 384, false, "ViT-S fc1, B [K,N]"),
@@ -72,40 +71,21 @@ pub fn bench_kernels(gpu: &Gpu, reps: usize, filter: Option<&str>) -> Result<Vec
         if !want(name) {
             continue;
         }
-        let s = MatmulShape {
-            trans_b: tb,
-            ..MatmulShape::new(m, n, k)
-        };
+        let s = MatmulShape { trans_b: tb, ..MatmulShape::new(m, n, k) };
         let a = random(gpu, &[m, k], 1)?;
         let b_shape = if tb { [n, k] } else { [k, n] };
         let b = random(gpu, &b_shape, 2)?;
         let c = gpu.empty(&[m, n])?;
-        let t = time_it(gpu, reps, || {
-            matmul::matmul_into(gpu, &s, &a, &b, None, &c, 1.0, false)
-        })?;
-        push(
-            name,
-            format!("{m}x{k} @ {k}x{n} ({what})"),
-            t,
-            Some(s.flops()),
-            None,
-        );
+        let t = time_it(gpu, reps, || matmul::matmul_into(gpu, &s, &a, &b, None, &c, 1.0, false))?;
+        push(name, format!("{m}x{k} @ {k}x{n} ({what})"), t, Some(s.flops()), None);
     }
     if want("matmul_general") {
         let s = MatmulShape::new(1369, 1536, 384);
         let a = random(gpu, &[1369, 384], 1)?;
         let b = random(gpu, &[384, 1536], 2)?;
         let c = gpu.empty(&[1369, 1536])?;
-        let t = time_it(gpu, reps, || {
-            matmul::matmul_general_into(gpu, &s, &a, &b, None, &c, 1.0, false)
-        })?;
-        push(
-            "matmul_general",
-            "1369x384 @ 384x1536 (fallback kernel)".into(),
-            t,
-            Some(s.flops()),
-            None,
-        );
+        let t = time_it(gpu, reps, || matmul::matmul_general_into(gpu, &s, &a, &b, None, &c, 1.0, false))?;
+        push("matmul_general", "1369x384 @ 384x1536 (fallback kernel)".into(), t, Some(s.flops()), None);
     }
     if want("matmul_backward") {
         // Linear backward of fc1: dx = dy @ W and dW = dy^T @ x (transposed A).
@@ -116,111 +96,46 @@ pub fn bench_kernels(gpu: &Gpu, reps: usize, filter: Option<&str>) -> Result<Vec
         let dx = gpu.empty(&[m, k])?;
         let dw = gpu.empty(&[n, k])?;
         let sx = MatmulShape::new(m, k, n);
-        let sw = MatmulShape {
-            trans_a: true,
-            ..MatmulShape::new(n, k, m)
-        };
+        let sw = MatmulShape { trans_a: true, ..MatmulShape::new(n, k, m) };
         let t = time_it(gpu, reps, || {
             matmul::matmul_into(gpu, &sx, &dy, &w, None, &dx, 1.0, false)?;
             matmul::matmul_into(gpu, &sw, &dy, &x, None, &dw, 1.0, false)
         })?;
-        push(
-            "matmul_backward",
-            "fc1 dx + dW".into(),
-            t,
-            Some(sx.flops() + sw.flops()),
-            None,
-        );
+        push("matmul_backward", "fc1 dx + dW".into(), t, Some(sx.flops() + sw.flops()), None);
     }
     if want("attention") {
         let qkv = random(gpu, &[1, 1369, 3 * 384], 6)?;
         let s = attention::AttentionShape::of(&qkv, 6)?;
-        let t = time_it(gpu, reps, || {
-            attention::attention_forward(gpu, &qkv, 6).map(|_| ())
-        })?;
-        push(
-            "attention_forward",
-            "1369 tokens, 6 heads x 64".into(),
-            t,
-            Some(s.flops()),
-            None,
-        );
+        let t = time_it(gpu, reps, || attention::attention_forward(gpu, &qkv, 6).map(|_| ()))?;
+        push("attention_forward", "1369 tokens, 6 heads x 64".into(), t, Some(s.flops()), None);
         let (out, lse) = attention::attention_forward(gpu, &qkv, 6)?;
         let dout = random(gpu, out.shape(), 7)?;
         let dqkv = gpu.empty(qkv.shape())?;
-        let t = time_it(gpu, reps, || {
-            attention::attention_backward(gpu, &qkv, &out, &lse, &dout, 6, &dqkv, false)
-        })?;
-        push(
-            "attention_backward",
-            "1369 tokens, 6 heads x 64".into(),
-            t,
-            Some(2.0 * s.flops()),
-            None,
-        );
+        let t = time_it(gpu, reps, || attention::attention_backward(gpu, &qkv, &out, &lse, &dout, 6, &dqkv, false))?;
+        push("attention_backward", "1369 tokens, 6 heads x 64".into(), t, Some(2.0 * s.flops()), None);
     }
     if want("layernorm") {
         let x = random(gpu, &[1369, 384], 8)?;
         let w = random(gpu, &[384], 9)?;
         let b = random(gpu, &[384], 10)?;
-        let t = time_it(gpu, reps, || {
-            layernorm::layernorm_forward(gpu, &x, &w, &b, 1e-6).map(|_| ())
-        })?;
-        push(
-            "layernorm_forward",
-            "1369x384".into(),
-            t,
-            None,
-            Some(2.0 * x.bytes() as f64),
-        );
+        let t = time_it(gpu, reps, || layernorm::layernorm_forward(gpu, &x, &w, &b, 1e-6).map(|_| ()))?;
+        push("layernorm_forward", "1369x384".into(), t, None, Some(2.0 * x.bytes() as f64));
     }
     if want("gelu") {
         let x = random(gpu, &[1369, 1536], 11)?;
         let t = time_it(gpu, reps, || elementwise::gelu_forward(gpu, &x).map(|_| ()))?;
-        push(
-            "gelu_forward",
-            "1369x1536".into(),
-            t,
-            None,
-            Some(2.0 * x.bytes() as f64),
-        );
+        push("gelu_forward", "1369x1536".into(), t, None, Some(2.0 * x.bytes() as f64));
     }
     if want("softmax") {
         let x = random(gpu, &[6 * 1369, 1369], 12)?;
         let t = time_it(gpu, reps, || softmax::softmax_forward(gpu, &x).map(|_| ()))?;
-        push(
-            "softmax_forward",
-            "8214x1369".into(),
-            t,
-            None,
-            Some(2.0 * x.bytes() as f64),
-        );
+        push("softmax_forward", "8214x1369".into(), t, None, Some(2.0 * x.bytes() as f64));
     }
     let convs = [
-        (
-            "conv2d_3x3",
-            148,
-            148,
-            64,
-            64,
-            3,
-            1,
-            1,
-            "refinenet RCU at 1/4",
-        ),
+        ("conv2d_3x3", 148, 148, 64, 64, 3, 1, 1, "refinenet RCU at 1/4"),
         ("conv2d_3x3", 296, 296, 64, 32, 3, 1, 1, "output_conv1"),
         ("conv2d_1x1", 37, 37, 384, 48, 1, 1, 0, "projects[0]"),
-        (
-            "conv2d_3x3_s2",
-            37,
-            37,
-            384,
-            384,
-            3,
-            2,
-            1,
-            "resize_layers[3]",
-        ),
+        ("conv2d_3x3_s2", 37, 37, 384, 384, 3, 2, 1, "resize_layers[3]"),
     ];
     for (name, h, w, cin, cout, k, stride, pad, what) in convs {
         if !want(name) {
@@ -230,16 +145,8 @@ pub fn bench_kernels(gpu: &Gpu, reps: usize, filter: Option<&str>) -> Result<Vec
         let wt = random(gpu, &[k, k, cin, cout], 14)?;
         let b = random(gpu, &[cout], 15)?;
         let s = conv2d::Conv2dShape::of(&x, &wt, stride, pad)?;
-        let t = time_it(gpu, reps, || {
-            conv2d::conv2d_forward(gpu, &x, &wt, Some(&b), stride, pad).map(|_| ())
-        })?;
-        push(
-            name,
-            format!("{h}x{w}x{cin} -> {cout} ({what})"),
-            t,
-            Some(s.flops()),
-            None,
-        );
+        let t = time_it(gpu, reps, || conv2d::conv2d_forward(gpu, &x, &wt, Some(&b), stride, pad).map(|_| ()))?;
+        push(name, format!("{h}x{w}x{cin} -> {cout} ({what})"), t, Some(s.flops()), None);
     }
     if want("conv2d_backward") {
         let x = random(gpu, &[1, 148, 148, 64], 16)?;
@@ -249,52 +156,20 @@ pub fn bench_kernels(gpu: &Gpu, reps: usize, filter: Option<&str>) -> Result<Vec
         let dx = gpu.empty(x.shape())?;
         let dw = gpu.empty(wt.shape())?;
         let t = time_it(gpu, reps, || {
-            conv2d::conv2d_backward(
-                gpu,
-                &x,
-                &wt,
-                &dy,
-                1,
-                1,
-                Some((&dx, false)),
-                Some((&dw, false)),
-                None,
-            )
+            conv2d::conv2d_backward(gpu, &x, &wt, &dy, 1, 1, Some((&dx, false)), Some((&dw, false)), None)
         })?;
-        push(
-            "conv2d_backward",
-            "148x148x64 -> 64, dx + dW".into(),
-            t,
-            Some(2.0 * s.flops()),
-            None,
-        );
+        push("conv2d_backward", "148x148x64 -> 64, dx + dW".into(), t, Some(2.0 * s.flops()), None);
     }
     if want("conv_transpose2d") {
         let x = random(gpu, &[1, 37, 37, 48], 19)?;
         let wt = random(gpu, &[4, 4, 48, 48], 20)?;
-        let t = time_it(gpu, reps, || {
-            conv_transpose2d::conv_transpose2d_forward(gpu, &x, &wt, None).map(|_| ())
-        })?;
-        push(
-            "conv_transpose2d",
-            "37x37x48 k4 s4 -> 48".into(),
-            t,
-            Some(2.0 * (148 * 148 * 48 * 48) as f64),
-            None,
-        );
+        let t = time_it(gpu, reps, || conv_transpose2d::conv_transpose2d_forward(gpu, &x, &wt, None).map(|_| ()))?;
+        push("conv_transpose2d", "37x37x48 k4 s4 -> 48".into(), t, Some(2.0 * (148 * 148 * 48 * 48) as f64), None);
     }
     if want("resize_bilinear") {
         let x = random(gpu, &[1, 148, 148, 64], 21)?;
-        let t = time_it(gpu, reps, || {
-            resample::resize_bilinear_forward(gpu, &x, 296, 296, true).map(|_| ())
-        })?;
-        push(
-            "resize_bilinear",
-            "148x148x64 -> 296x296".into(),
-            t,
-            None,
-            Some(5.0 * x.bytes() as f64),
-        );
+        let t = time_it(gpu, reps, || resample::resize_bilinear_forward(gpu, &x, 296, 296, true).map(|_| ()))?;
+        push("resize_bilinear", "148x148x64 -> 296x296".into(), t, None, Some(5.0 * x.bytes() as f64));
     }
     Ok(rows)
 }

@@ -7,8 +7,7 @@ use super::{Op, Sink};
 use crate::gpu::{Gpu, Tensor};
 use crate::kernels::matmul::MatmulShape;
 use crate::kernels::{
-    attention, conv2d, conv_transpose2d, elementwise, layernorm, loss, matmul, reduce, resample,
-    tokens,
+    attention, conv2d, conv_transpose2d, elementwise, layernorm, loss, matmul, reduce, resample, tokens,
 };
 
 pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Result<()> {
@@ -19,34 +18,21 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
             if sink.wants(0) {
                 // dx [M, K] = dy [M, N] @ w [N, K]
                 let s = MatmulShape::new(m, k, n);
-                sink.add_with(0, x.shape(), |dst, acc| {
-                    matmul::matmul_into(gpu, &s, g, w, None, dst, 1.0, acc)
-                })?;
+                sink.add_with(0, x.shape(), |dst, acc| matmul::matmul_into(gpu, &s, g, w, None, dst, 1.0, acc))?;
             }
             if sink.wants(1) {
                 // dw [N, K] = dy^T [N, M] @ x [M, K]
-                let s = MatmulShape {
-                    trans_a: true,
-                    ..MatmulShape::new(n, k, m)
-                };
-                sink.add_with(1, w.shape(), |dst, acc| {
-                    matmul::matmul_into(gpu, &s, g, x, None, dst, 1.0, acc)
-                })?;
+                let s = MatmulShape { trans_a: true, ..MatmulShape::new(n, k, m) };
+                sink.add_with(1, w.shape(), |dst, acc| matmul::matmul_into(gpu, &s, g, x, None, dst, 1.0, acc))?;
             }
             if sink.wants(2) {
-                sink.add_with(2, &[n], |dst, acc| {
-                    reduce::sum_rows_into(gpu, g, n, dst, acc)
-                })?;
+                sink.add_with(2, &[n], |dst, acc| reduce::sum_rows_into(gpu, g, n, dst, acc))?;
             }
         }
         Op::Matmul { s, a, b } => matmul_backward(gpu, s, a, b, g, sink)?,
         Op::LayerNorm { x, weight, saved } => {
             let c = x.dim(-1);
-            let dx = if sink.wants(0) {
-                Some(gpu.empty(x.shape())?)
-            } else {
-                None
-            };
+            let dx = if sink.wants(0) { Some(gpu.empty(x.shape())?) } else { None };
             let scratch;
             let dxt = match &dx {
                 Some(t) => t,
@@ -56,94 +42,49 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
                 }
             };
             let (dw, db) = (gpu.empty(&[c])?, gpu.empty(&[c])?);
-            layernorm::layernorm_backward(
-                gpu,
-                x,
-                weight,
-                saved,
-                g,
-                dxt,
-                false,
-                Some((&dw, &db, false)),
-            )?;
+            layernorm::layernorm_backward(gpu, x, weight, saved, g, dxt, false, Some((&dw, &db, false)))?;
             if let Some(dx) = dx {
                 sink.add_tensor(0, dx)?;
             }
             sink.add_tensor(1, dw)?;
             sink.add_tensor(2, db)?;
         }
-        Op::Gelu { x } => sink.add_with(0, x.shape(), |dst, acc| {
-            elementwise::gelu_backward(gpu, x, g, dst, acc)
-        })?,
-        Op::Relu { x } => sink.add_with(0, x.shape(), |dst, acc| {
-            elementwise::relu_backward(gpu, x, g, dst, acc)
-        })?,
-        Op::Sigmoid { y } => sink.add_with(0, y.shape(), |dst, acc| {
-            elementwise::sigmoid_backward(gpu, y, g, dst, acc)
-        })?,
+        Op::Gelu { x } => sink.add_with(0, x.shape(), |dst, acc| elementwise::gelu_backward(gpu, x, g, dst, acc))?,
+        Op::Relu { x } => sink.add_with(0, x.shape(), |dst, acc| elementwise::relu_backward(gpu, x, g, dst, acc))?,
+        Op::Sigmoid { y } => {
+            sink.add_with(0, y.shape(), |dst, acc| elementwise::sigmoid_backward(gpu, y, g, dst, acc))?
+        }
         Op::Add { nb } => {
             // Input 0 takes g itself; input 1 gets its own copy, since a gradient handed to two
             // inputs would change under one of them when the other accumulates into it.
             if sink.wants(1) {
                 if *nb == g.numel() {
-                    sink.add_with(1, g.shape(), |dst, acc| {
-                        elementwise::scale_into(gpu, g, 1.0, dst, acc)
-                    })?;
+                    sink.add_with(1, g.shape(), |dst, acc| elementwise::scale_into(gpu, g, 1.0, dst, acc))?;
                 } else {
-                    sink.add_with(1, &[*nb], |dst, acc| {
-                        reduce::sum_rows_into(gpu, g, *nb, dst, acc)
-                    })?;
+                    sink.add_with(1, &[*nb], |dst, acc| reduce::sum_rows_into(gpu, g, *nb, dst, acc))?;
                 }
             }
             sink.add_tensor(0, g.clone())?;
         }
         Op::Mul { a, b } => {
             if sink.wants(0) {
-                sink.add_with(0, a.shape(), |dst, acc| {
-                    elementwise::mul_into(gpu, g, b, dst, acc)
-                })?;
+                sink.add_with(0, a.shape(), |dst, acc| elementwise::mul_into(gpu, g, b, dst, acc))?;
             }
             if sink.wants(1) {
                 let ga = elementwise::mul_forward(gpu, g, a)?;
                 let nb = b.numel();
-                sink.add_with(1, b.shape(), |dst, acc| {
-                    reduce::sum_rows_into(gpu, &ga, nb, dst, acc)
-                })?;
+                sink.add_with(1, b.shape(), |dst, acc| reduce::sum_rows_into(gpu, &ga, nb, dst, acc))?;
             }
         }
-        Op::Scale { s } => sink.add_with(0, g.shape(), |dst, acc| {
-            elementwise::scale_into(gpu, g, *s, dst, acc)
-        })?,
-        Op::Attention {
-            qkv,
-            out,
-            lse,
-            heads,
-        } => sink.add_with(0, qkv.shape(), |dst, acc| {
+        Op::Scale { s } => sink.add_with(0, g.shape(), |dst, acc| elementwise::scale_into(gpu, g, *s, dst, acc))?,
+        Op::Attention { qkv, out, lse, heads } => sink.add_with(0, qkv.shape(), |dst, acc| {
             attention::attention_backward(gpu, qkv, out, lse, g, *heads, dst, acc)
         })?,
-        Op::Conv2d {
-            x,
-            weight,
-            stride,
-            pad,
-        } => {
+        Op::Conv2d { x, weight, stride, pad } => {
             let cout = weight.dim(3);
-            let dx = if sink.wants(0) {
-                Some(gpu.empty(x.shape())?)
-            } else {
-                None
-            };
-            let dw = if sink.wants(1) {
-                Some(gpu.empty(weight.shape())?)
-            } else {
-                None
-            };
-            let db = if sink.wants(2) {
-                Some(gpu.empty(&[cout])?)
-            } else {
-                None
-            };
+            let dx = if sink.wants(0) { Some(gpu.empty(x.shape())?) } else { None };
+            let dw = if sink.wants(1) { Some(gpu.empty(weight.shape())?) } else { None };
+            let db = if sink.wants(2) { Some(gpu.empty(&[cout])?) } else { None };
             conv2d::conv2d_backward(
                 gpu,
                 x,
@@ -163,21 +104,9 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
         }
         Op::ConvTranspose2d { x, weight } => {
             let cout = weight.dim(3);
-            let dx = if sink.wants(0) {
-                Some(gpu.empty(x.shape())?)
-            } else {
-                None
-            };
-            let dw = if sink.wants(1) {
-                Some(gpu.empty(weight.shape())?)
-            } else {
-                None
-            };
-            let db = if sink.wants(2) {
-                Some(gpu.empty(&[cout])?)
-            } else {
-                None
-            };
+            let dx = if sink.wants(0) { Some(gpu.empty(x.shape())?) } else { None };
+            let dw = if sink.wants(1) { Some(gpu.empty(weight.shape())?) } else { None };
+            let db = if sink.wants(2) { Some(gpu.empty(&[cout])?) } else { None };
             conv_transpose2d::conv_transpose2d_backward(
                 gpu,
                 x,
@@ -193,18 +122,15 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
                 }
             }
         }
-        Op::ResizeBilinear {
-            in_shape,
-            align_corners,
-        } => sink.add_with(0, in_shape, |dst, acc| {
-            resample::resize_bilinear_backward(gpu, g, dst, *align_corners, acc)
-        })?,
-        Op::Patchify { image_shape, patch } => sink.add_with(0, image_shape, |dst, acc| {
-            tokens::patchify_backward(gpu, g, dst, *patch, acc)
-        })?,
-        Op::SliceRows { in_shape, start } => sink.add_with(0, in_shape, |dst, acc| {
-            tokens::slice_rows_backward(gpu, g, dst, *start, acc)
-        })?,
+        Op::ResizeBilinear { in_shape, align_corners } => {
+            sink.add_with(0, in_shape, |dst, acc| resample::resize_bilinear_backward(gpu, g, dst, *align_corners, acc))?
+        }
+        Op::Patchify { image_shape, patch } => {
+            sink.add_with(0, image_shape, |dst, acc| tokens::patchify_backward(gpu, g, dst, *patch, acc))?
+        }
+        Op::SliceRows { in_shape, start } => {
+            sink.add_with(0, in_shape, |dst, acc| tokens::slice_rows_backward(gpu, g, dst, *start, acc))?
+        }
         Op::ConcatRows { a_shape, b_shape } => {
             let (ba, ra, c) = (a_shape[0], a_shape[1], a_shape[2]);
             let batch = b_shape[0];
@@ -212,9 +138,7 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
                 let da = tokens::slice_rows_forward(gpu, g, 0, ra)?;
                 if ba == 1 && batch > 1 {
                     // a was broadcast over the batch: its gradient sums over it.
-                    sink.add_with(0, a_shape, |dst, acc| {
-                        reduce::sum_rows_into(gpu, &da, ra * c, dst, acc)
-                    })?;
+                    sink.add_with(0, a_shape, |dst, acc| reduce::sum_rows_into(gpu, &da, ra * c, dst, acc))?;
                 } else {
                     sink.add_tensor(0, da.reshape(a_shape)?)?;
                 }
@@ -224,35 +148,21 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
             }
         }
         Op::Reshape { in_shape } => sink.add_tensor(0, g.reshape(in_shape)?)?,
-        Op::Silog {
-            pred,
-            gt,
-            stats,
-            cfg,
-        } => sink.add_with(0, pred.shape(), |dst, acc| {
-            loss::silog_backward(gpu, pred, gt, stats, g, cfg, dst, acc)
-        })?,
+        Op::Silog { pred, gt, stats, cfg } => {
+            sink.add_with(0, pred.shape(), |dst, acc| loss::silog_backward(gpu, pred, gt, stats, g, cfg, dst, acc))?
+        }
         Op::Sum { shape } => {
             // d(sum)/dx = 1 everywhere: broadcast the one-element gradient.
             let n: usize = shape.iter().product();
             let ones = gpu.upload(shape, &vec![1.0; n])?;
-            sink.add_with(0, shape, |dst, acc| {
-                elementwise::mul_into(gpu, &ones, g, dst, acc)
-            })?;
+            sink.add_with(0, shape, |dst, acc| elementwise::mul_into(gpu, &ones, g, dst, acc))?;
         }
     }
     Ok(())
 }
 
 /// dA and dB of C = op(A) @ op(B); a broadcast operand's gradient is summed over the batch.
-fn matmul_backward(
-    gpu: &Gpu,
-    s: &MatmulShape,
-    a: &Tensor,
-    b: &Tensor,
-    g: &Tensor,
-    sink: &mut Sink,
-) -> Result<()> {
+fn matmul_backward(gpu: &Gpu, s: &MatmulShape, a: &Tensor, b: &Tensor, g: &Tensor, sink: &mut Sink) -> Result<()> {
     let batched = |broadcast: bool| s.batch > 1 && broadcast;
     if sink.wants(0) {
         // Stored A is [M, K]: dA = dC @ op(B)^T. Stored [K, M]: dA = op(B) @ dC^T.
@@ -327,12 +237,8 @@ fn reduce_into(
     if over_batch {
         let per = gpu.empty(&[ds.batch, ds.m * ds.n])?;
         matmul::matmul_into(gpu, ds, x, y, None, &per, 1.0, false)?;
-        sink.add_with(i, like.shape(), |dst, acc| {
-            reduce::sum_rows_into(gpu, &per, ds.m * ds.n, dst, acc)
-        })
+        sink.add_with(i, like.shape(), |dst, acc| reduce::sum_rows_into(gpu, &per, ds.m * ds.n, dst, acc))
     } else {
-        sink.add_with(i, like.shape(), |dst, acc| {
-            matmul::matmul_into(gpu, ds, x, y, None, dst, 1.0, acc)
-        })
+        sink.add_with(i, like.shape(), |dst, acc| matmul::matmul_into(gpu, ds, x, y, None, dst, 1.0, acc))
     }
 }

@@ -28,12 +28,7 @@ pub struct Param {
 
 impl Param {
     pub fn new(name: impl Into<String>, value: Tensor) -> Rc<Param> {
-        Rc::new(Param {
-            name: name.into(),
-            value,
-            grad: RefCell::new(None),
-            trainable: Cell::new(true),
-        })
+        Rc::new(Param { name: name.into(), value, grad: RefCell::new(None), trainable: Cell::new(true) })
     }
     pub fn zero_grad(&self) {
         self.grad.replace(None);
@@ -81,28 +76,19 @@ pub struct Grads {
 
 impl Grads {
     pub fn get(&self, v: &Var) -> Option<&Tensor> {
-        v.id.and_then(|i| self.by_id.get(i))
-            .and_then(|g| g.as_ref())
+        v.id.and_then(|i| self.by_id.get(i)).and_then(|g| g.as_ref())
     }
 }
 
 impl<'g> Graph<'g> {
     /// A graph that records ops for a backward pass.
     pub fn new(gpu: &'g Gpu) -> Graph<'g> {
-        Graph {
-            gpu,
-            records: RefCell::new(Vec::new()),
-            slots: RefCell::new(Vec::new()),
-            recording: true,
-        }
+        Graph { gpu, records: RefCell::new(Vec::new()), slots: RefCell::new(Vec::new()), recording: true }
     }
 
     /// A graph that records nothing: inference, or a frozen part of a model.
     pub fn no_grad(gpu: &'g Gpu) -> Graph<'g> {
-        Graph {
-            recording: false,
-            ..Graph::new(gpu)
-        }
+        Graph { recording: false, ..Graph::new(gpu) }
     }
 
     fn new_slot(&self, slot: Slot) -> usize {
@@ -124,12 +110,8 @@ impl<'g> Graph<'g> {
 
     /// A parameter: tracked when it is trainable and the graph records.
     pub fn param(&self, p: &Rc<Param>) -> Var {
-        let id =
-            (self.recording && p.trainable.get()).then(|| self.new_slot(Slot::Param(p.clone())));
-        Var {
-            value: p.value.clone(),
-            id,
-        }
+        let id = (self.recording && p.trainable.get()).then(|| self.new_slot(Slot::Param(p.clone())));
+        Var { value: p.value.clone(), id }
     }
 
     /// Records `op` producing `value` when any input needs a gradient.
@@ -138,15 +120,8 @@ impl<'g> Graph<'g> {
             return Var { value, id: None };
         }
         let output = self.new_slot(Slot::Activation);
-        self.records.borrow_mut().push(Record {
-            op: op(),
-            inputs: inputs.iter().map(|v| v.id).collect(),
-            output,
-        });
-        Var {
-            value,
-            id: Some(output),
-        }
+        self.records.borrow_mut().push(Record { op: op(), inputs: inputs.iter().map(|v| v.id).collect(), output });
+        Var { value, id: Some(output) }
     }
 
     /// Number of recorded ops (a frozen encoder adds none).
@@ -156,14 +131,9 @@ impl<'g> Graph<'g> {
 
     /// Back-propagates from a one-element `loss`, consuming the tape.
     pub fn backward(&self, loss: &Var) -> Result<Grads> {
-        let Some(root) = loss.id else {
-            bail!("backward: the loss does not depend on anything that needs a gradient")
-        };
+        let Some(root) = loss.id else { bail!("backward: the loss does not depend on anything that needs a gradient") };
         if loss.value.numel() != 1 {
-            bail!(
-                "backward: the loss must have one element, got shape {:?}",
-                loss.shape()
-            );
+            bail!("backward: the loss must have one element, got shape {:?}", loss.shape());
         }
         let mut grads: Vec<Option<Tensor>> = (0..self.slots.borrow().len()).map(|_| None).collect();
         grads[root] = Some(self.gpu.upload(&[1], &[1.0])?);
@@ -172,11 +142,7 @@ impl<'g> Graph<'g> {
             let Some(g) = grads[rec.output].take() else {
                 continue;
             };
-            let mut sink = Sink {
-                graph: self,
-                grads: &mut grads,
-                inputs: &rec.inputs,
-            };
+            let mut sink = Sink { graph: self, grads: &mut grads, inputs: &rec.inputs };
             backward::backward(self.gpu, &rec.op, &g, &mut sink)?;
         }
         Ok(Grads { by_id: grads })
@@ -254,8 +220,6 @@ impl Sink<'_, '_> {
         }
         let gpu = self.graph.gpu;
         let shape = g.shape().to_vec();
-        self.add_with(i, &shape, |dst, acc| {
-            crate::kernels::elementwise::scale_into(gpu, &g, 1.0, dst, acc)
-        })
+        self.add_with(i, &shape, |dst, acc| crate::kernels::elementwise::scale_into(gpu, &g, 1.0, dst, acc))
     }
 }

@@ -8,8 +8,7 @@ use crate::kernels::layernorm::LayerNormSaved;
 use crate::kernels::loss::SilogConfig;
 use crate::kernels::matmul::MatmulShape;
 use crate::kernels::{
-    attention, conv2d, conv_transpose2d, elementwise, layernorm, loss, matmul, reduce, resample,
-    tokens,
+    attention, conv2d, conv_transpose2d, elementwise, layernorm, loss, matmul, reduce, resample, tokens,
 };
 
 /// One recorded op with the tensors its backward reads. Input order is the order of the
@@ -112,49 +111,26 @@ impl Graph<'_> {
             s => bail!("linear: weight must be [out, in], got {:?}", s),
         };
         if wk != k {
-            bail!(
-                "linear: input has {k} features, weight {:?} expects {wk}",
-                w.shape()
-            );
+            bail!("linear: input has {k} features, weight {:?} expects {wk}", w.shape());
         }
         let m = x.value.numel() / k.max(1);
-        let s = MatmulShape {
-            trans_b: true,
-            ..MatmulShape::new(m, n, k)
-        };
+        let s = MatmulShape { trans_b: true, ..MatmulShape::new(m, n, k) };
         let mut shape = x.shape().to_vec();
         *shape.last_mut().unwrap() = n;
         let y = self.gpu.empty(&shape)?;
-        matmul::matmul_into(
-            self.gpu,
-            &s,
-            &x.value,
-            &w.value,
-            b.map(|b| &b.value),
-            &y,
-            1.0,
-            false,
-        )?;
+        matmul::matmul_into(self.gpu, &s, &x.value, &w.value, b.map(|b| &b.value), &y, 1.0, false)?;
         let none = self.constant(x.value.clone());
         let inputs = [x, w, b.unwrap_or(&none)];
-        Ok(self.record(y, &inputs, || Op::Linear {
-            x: x.value.clone(),
-            w: w.value.clone(),
-        }))
+        Ok(self.record(y, &inputs, || Op::Linear { x: x.value.clone(), w: w.value.clone() }))
     }
 
     pub fn matmul(&self, s: &MatmulShape, a: &Var, b: &Var) -> Result<Var> {
         let y = matmul::matmul_forward(self.gpu, s, &a.value, &b.value, None)?;
-        Ok(self.record(y, &[a, b], || Op::Matmul {
-            s: *s,
-            a: a.value.clone(),
-            b: b.value.clone(),
-        }))
+        Ok(self.record(y, &[a, b], || Op::Matmul { s: *s, a: a.value.clone(), b: b.value.clone() }))
     }
 
     pub fn layernorm(&self, x: &Var, weight: &Var, bias: &Var, eps: f32) -> Result<Var> {
-        let (y, saved) =
-            layernorm::layernorm_forward(self.gpu, &x.value, &weight.value, &bias.value, eps)?;
+        let (y, saved) = layernorm::layernorm_forward(self.gpu, &x.value, &weight.value, &bias.value, eps)?;
         Ok(self.record(y, &[x, weight, bias], || Op::LayerNorm {
             x: x.value.clone(),
             weight: weight.value.clone(),
@@ -188,10 +164,7 @@ impl Graph<'_> {
     /// a * b, b repeated over a when smaller (LayerScale).
     pub fn mul(&self, a: &Var, b: &Var) -> Result<Var> {
         let y = elementwise::mul_forward(self.gpu, &a.value, &b.value)?;
-        Ok(self.record(y, &[a, b], || Op::Mul {
-            a: a.value.clone(),
-            b: b.value.clone(),
-        }))
+        Ok(self.record(y, &[a, b], || Op::Mul { a: a.value.clone(), b: b.value.clone() }))
     }
 
     pub fn scale(&self, x: &Var, s: f32) -> Result<Var> {
@@ -203,117 +176,58 @@ impl Graph<'_> {
     pub fn attention(&self, qkv: &Var, heads: usize) -> Result<Var> {
         let (out, lse) = attention::attention_forward(self.gpu, &qkv.value, heads)?;
         let saved = out.clone();
-        Ok(self.record(out, &[qkv], || Op::Attention {
-            qkv: qkv.value.clone(),
-            out: saved,
-            lse,
-            heads,
-        }))
+        Ok(self.record(out, &[qkv], || Op::Attention { qkv: qkv.value.clone(), out: saved, lse, heads }))
     }
 
-    pub fn conv2d(
-        &self,
-        x: &Var,
-        weight: &Var,
-        bias: Option<&Var>,
-        stride: usize,
-        pad: usize,
-    ) -> Result<Var> {
-        let y = conv2d::conv2d_forward(
-            self.gpu,
-            &x.value,
-            &weight.value,
-            bias.map(|b| &b.value),
-            stride,
-            pad,
-        )?;
+    pub fn conv2d(&self, x: &Var, weight: &Var, bias: Option<&Var>, stride: usize, pad: usize) -> Result<Var> {
+        let y = conv2d::conv2d_forward(self.gpu, &x.value, &weight.value, bias.map(|b| &b.value), stride, pad)?;
         let none = self.constant(weight.value.clone());
         let inputs = [x, weight, bias.unwrap_or(&none)];
-        Ok(self.record(y, &inputs, || Op::Conv2d {
-            x: x.value.clone(),
-            weight: weight.value.clone(),
-            stride,
-            pad,
-        }))
+        Ok(self.record(y, &inputs, || Op::Conv2d { x: x.value.clone(), weight: weight.value.clone(), stride, pad }))
     }
 
     pub fn conv_transpose2d(&self, x: &Var, weight: &Var, bias: Option<&Var>) -> Result<Var> {
-        let y = conv_transpose2d::conv_transpose2d_forward(
-            self.gpu,
-            &x.value,
-            &weight.value,
-            bias.map(|b| &b.value),
-        )?;
+        let y = conv_transpose2d::conv_transpose2d_forward(self.gpu, &x.value, &weight.value, bias.map(|b| &b.value))?;
         let none = self.constant(weight.value.clone());
         let inputs = [x, weight, bias.unwrap_or(&none)];
-        Ok(self.record(y, &inputs, || Op::ConvTranspose2d {
-            x: x.value.clone(),
-            weight: weight.value.clone(),
-        }))
+        Ok(self.record(y, &inputs, || Op::ConvTranspose2d { x: x.value.clone(), weight: weight.value.clone() }))
     }
 
-    pub fn resize_bilinear(
-        &self,
-        x: &Var,
-        out_h: usize,
-        out_w: usize,
-        align_corners: bool,
-    ) -> Result<Var> {
+    pub fn resize_bilinear(&self, x: &Var, out_h: usize, out_w: usize, align_corners: bool) -> Result<Var> {
         let y = resample::resize_bilinear_forward(self.gpu, &x.value, out_h, out_w, align_corners)?;
-        Ok(self.record(y, &[x], || Op::ResizeBilinear {
-            in_shape: x.shape().to_vec(),
-            align_corners,
-        }))
+        Ok(self.record(y, &[x], || Op::ResizeBilinear { in_shape: x.shape().to_vec(), align_corners }))
     }
 
     pub fn patchify(&self, image: &Var, patch: usize) -> Result<Var> {
         let y = tokens::patchify_forward(self.gpu, &image.value, patch)?;
-        Ok(self.record(y, &[image], || Op::Patchify {
-            image_shape: image.shape().to_vec(),
-            patch,
-        }))
+        Ok(self.record(y, &[image], || Op::Patchify { image_shape: image.shape().to_vec(), patch }))
     }
 
     pub fn slice_rows(&self, x: &Var, start: usize, len: usize) -> Result<Var> {
         let y = tokens::slice_rows_forward(self.gpu, &x.value, start, len)?;
-        Ok(self.record(y, &[x], || Op::SliceRows {
-            in_shape: x.shape().to_vec(),
-            start,
-        }))
+        Ok(self.record(y, &[x], || Op::SliceRows { in_shape: x.shape().to_vec(), start }))
     }
 
     pub fn concat_rows(&self, a: &Var, b: &Var) -> Result<Var> {
         let y = tokens::concat_rows_forward(self.gpu, &a.value, &b.value)?;
-        Ok(self.record(y, &[a, b], || Op::ConcatRows {
-            a_shape: a.shape().to_vec(),
-            b_shape: b.shape().to_vec(),
-        }))
+        Ok(self.record(y, &[a, b], || Op::ConcatRows { a_shape: a.shape().to_vec(), b_shape: b.shape().to_vec() }))
     }
 
     pub fn reshape(&self, x: &Var, shape: &[usize]) -> Result<Var> {
         let y = x.value.reshape(shape)?;
-        Ok(self.record(y, &[x], || Op::Reshape {
-            in_shape: x.shape().to_vec(),
-        }))
+        Ok(self.record(y, &[x], || Op::Reshape { in_shape: x.shape().to_vec() }))
     }
 
     /// The masked SiLog loss of pred against a constant gt, a one-element Var.
     pub fn silog(&self, pred: &Var, gt: &Tensor, cfg: &SilogConfig) -> Result<Var> {
         let stats = loss::silog_forward(self.gpu, &pred.value, gt, cfg)?;
         let l = stats.prefix(1)?;
-        Ok(self.record(l, &[pred], || Op::Silog {
-            pred: pred.value.clone(),
-            gt: gt.clone(),
-            stats,
-            cfg: *cfg,
-        }))
+        Ok(self.record(l, &[pred], || Op::Silog { pred: pred.value.clone(), gt: gt.clone(), stats, cfg: *cfg }))
     }
 
     /// Sum of all elements, a one-element Var.
     pub fn sum(&self, x: &Var) -> Result<Var> {
         let y = reduce::sum_forward(self.gpu, &x.value)?;
-        Ok(self.record(y, &[x], || Op::Sum {
-            shape: x.shape().to_vec(),
-        }))
+        Ok(self.record(y, &[x], || Op::Sum { shape: x.shape().to_vec() }))
     }
 }

@@ -6,11 +6,7 @@ use clap::{Parser, Subcommand};
 use odgpu::gpu::{context::ADAPTER_ENV, list_adapters, Gpu};
 
 #[derive(Parser)]
-#[command(
-    name = "odgpu",
-    version,
-    about = "Metric monocular depth for orchards and vineyards, on any Vulkan GPU"
-)]
+#[command(name = "odgpu", version, about = "Metric monocular depth for orchards and vineyards, on any Vulkan GPU")]
 struct Cli {
     /// GPU adapter: an index from `odgpu info` or part of its name (also ODGPU_ADAPTER).
     #[arg(long, global = true)]
@@ -54,28 +50,15 @@ pub fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Info => info(&cli.adapter),
-        Command::Bench {
-            what: BenchWhat::Kernels { reps, filter },
-        } => {
+        Command::Bench { what: BenchWhat::Kernels { reps, filter } } => {
             let gpu = open_gpu(&cli.adapter)?;
             print_adapter_line(&gpu);
             let rows = odgpu::bench::bench_kernels(&gpu, reps.max(1), filter.as_deref())?;
-            println!(
-                "{:<20} {:<44} {:>10} {:>14}",
-                "kernel", "shape", "ms", "rate"
-            );
+            println!("{:<20} {:<44} {:>10} {:>10} {:>15}", "kernel", "shape", "wall ms", "gpu ms", "rate (wall)");
             for r in rows {
-                let rate = r
-                    .rate
-                    .map(|(v, u)| format!("{v:.2} {u}"))
-                    .unwrap_or_default();
-                println!(
-                    "{:<20} {:<44} {:>10.3} {:>14}",
-                    r.name,
-                    r.shape,
-                    r.seconds * 1e3,
-                    rate
-                );
+                let rate = r.rate.map(|(v, u)| format!("{v:.2} {u}")).unwrap_or_default();
+                let gpu = r.gpu_seconds.map(|g| format!("{:.3}", g * 1e3)).unwrap_or_else(|| "-".into());
+                println!("{:<20} {:<44} {:>10.3} {:>10} {:>15}", r.name, r.shape, r.seconds * 1e3, gpu, rate);
             }
             Ok(())
         }
@@ -84,31 +67,20 @@ pub fn run() -> Result<()> {
 
 fn print_adapter_line(gpu: &Gpu) {
     let r = &gpu.report;
-    let timing = if gpu.features.timestamps {
-        "GPU timestamps"
-    } else {
-        "host wall clock"
+    let subgroups = match gpu.subgroup_size {
+        Some(s) => format!("on (size {s})"),
+        None => "off".into(),
     };
+    let stamps = if gpu.features.timestamps { "yes" } else { "no" };
     println!(
-        "adapter [{}] {} ({}, {}), subgroup kernels {}, timing by {}",
-        r.index,
-        r.name,
-        r.backend,
-        r.device_type,
-        match gpu.subgroup_size {
-            Some(s) => format!("on (size {s})"),
-            None => "off".into(),
-        },
-        timing
+        "adapter [{}] {} ({}, {}), subgroup kernels {subgroups}, GPU timestamps {stamps}",
+        r.index, r.name, r.backend, r.device_type
     );
 }
 
 fn info(adapter: &Option<String>) -> Result<()> {
     let all = list_adapters();
-    println!(
-        "adapters found ({} to choose with --adapter or {ADAPTER_ENV}):",
-        all.len()
-    );
+    println!("adapters found ({} to choose with --adapter or {ADAPTER_ENV}):", all.len());
     for a in &all {
         println!(
             "  [{}] {} ({}, {}; driver {} {})",
@@ -120,34 +92,13 @@ fn info(adapter: &Option<String>) -> Result<()> {
     println!("chosen: [{}] {}", r.index, r.name);
     let l = &gpu.limits;
     println!("limits:");
-    println!(
-        "  max_buffer_size                      {} MiB",
-        l.max_buffer_size >> 20
-    );
-    println!(
-        "  max_storage_buffer_binding_size      {} MiB",
-        (l.max_storage_buffer_binding_size as u64) >> 20
-    );
-    println!(
-        "  max_storage_buffers_per_shader_stage {}",
-        l.max_storage_buffers_per_shader_stage
-    );
-    println!(
-        "  max_compute_workgroup_storage_size   {} KiB",
-        l.max_compute_workgroup_storage_size >> 10
-    );
-    println!(
-        "  max_compute_invocations_per_workgroup {}",
-        l.max_compute_invocations_per_workgroup
-    );
-    println!(
-        "  max_compute_workgroups_per_dimension {}",
-        l.max_compute_workgroups_per_dimension
-    );
-    println!(
-        "  subgroup size                        {}..{}",
-        r.subgroup_min_size, r.subgroup_max_size
-    );
+    println!("  max_buffer_size                      {} MiB", l.max_buffer_size >> 20);
+    println!("  max_storage_buffer_binding_size      {} MiB", (l.max_storage_buffer_binding_size as u64) >> 20);
+    println!("  max_storage_buffers_per_shader_stage {}", l.max_storage_buffers_per_shader_stage);
+    println!("  max_compute_workgroup_storage_size   {} KiB", l.max_compute_workgroup_storage_size >> 10);
+    println!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
+    println!("  max_compute_workgroups_per_dimension {}", l.max_compute_workgroups_per_dimension);
+    println!("  subgroup size                        {}..{}", r.subgroup_min_size, r.subgroup_max_size);
     println!("features in use:");
     println!(
         "  subgroups        {}",
@@ -159,19 +110,11 @@ fn info(adapter: &Option<String>) -> Result<()> {
     );
     println!(
         "  timestamp queries {}",
-        if gpu.features.timestamps {
-            "yes"
-        } else {
-            "no (benchmarks use the host clock)"
-        }
+        if gpu.features.timestamps { "yes" } else { "no (benchmarks use the host clock)" }
     );
     println!(
         "  shader f16       {}",
-        if gpu.features.f16_available {
-            "available, not used (all kernels are f32)"
-        } else {
-            "not available"
-        }
+        if gpu.features.f16_available { "available, not used (all kernels are f32)" } else { "not available" }
     );
     Ok(())
 }

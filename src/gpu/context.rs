@@ -11,6 +11,7 @@ use anyhow::{anyhow, bail, Context, Result};
 
 use super::pool::BufferPool;
 use super::shaders::{KernelKey, ShaderSource};
+use super::texture::TexturePool;
 
 /// Environment variable naming the adapter to use (an index from `odgpu info` or a substring of
 /// the adapter's name, case-insensitive). `--adapter` on the command line sets the same thing.
@@ -19,20 +20,26 @@ pub const ADAPTER_ENV: &str = "ODGPU_ADAPTER";
 /// exercise the fallback kernels).
 pub const NO_SUBGROUPS_ENV: &str = "ODGPU_NO_SUBGROUPS";
 
-/// How a storage buffer is bound: read-only or read-write.
+/// How a resource is bound: a storage buffer read-only or read-write, or an rgba32float
+/// texture read with textureLoad or written as a storage texture.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Access {
     Read,
     ReadWrite,
+    TextureRead,
+    TextureWrite,
 }
 
-/// One bound storage buffer in a dispatch.
+pub enum Resource<'a> {
+    Buffer { buffer: &'a wgpu::Buffer, size: u64 },
+    Texture(&'a wgpu::TextureView),
+}
+
+/// One bound resource in a dispatch.
 pub struct Bind<'a> {
     /// Binding number in group 0 (0 is the uniform parameters).
     pub binding: u32,
-    pub buffer: &'a wgpu::Buffer,
-    /// Bytes bound from the start of the buffer.
-    pub size: u64,
+    pub resource: Resource<'a>,
     pub access: Access,
 }
 
@@ -83,6 +90,7 @@ pub struct Gpu {
     pipelines: RefCell<HashMap<KernelKey, Rc<Pipeline>>>,
     layouts: RefCell<HashMap<Vec<(u32, Access)>, Rc<wgpu::BindGroupLayout>>>,
     pub(crate) pool: Rc<RefCell<BufferPool>>,
+    pub(crate) textures: Rc<RefCell<TexturePool>>,
     uniform_ring: wgpu::Buffer,
     uniform_align: u64,
     recorder: RefCell<Recorder>,
@@ -143,10 +151,7 @@ fn no_adapter_message(found: &[AdapterReport], wanted: Option<&str>) -> String {
     } else {
         msg.push_str(" Adapters found:");
         for a in found {
-            msg.push_str(&format!(
-                "\n  [{}] {} ({}, {})",
-                a.index, a.name, a.backend, a.device_type
-            ));
+            msg.push_str(&format!("\n  [{}] {} ({}, {})", a.index, a.name, a.backend, a.device_type));
         }
     }
     msg
@@ -156,16 +161,12 @@ impl Gpu {
     /// Opens the adapter named by `ODGPU_ADAPTER`, or the best one found (a discrete GPU before an
     /// integrated one before a CPU device).
     pub fn new() -> Result<Gpu> {
-        let wanted = std::env::var(ADAPTER_ENV)
-            .ok()
-            .filter(|s| !s.trim().is_empty());
+        let wanted = std::env::var(ADAPTER_ENV).ok().filter(|s| !s.trim().is_empty());
         Gpu::with_adapter(wanted.as_deref())
     }
 
     pub fn with_adapter(wanted: Option<&str>) -> Result<Gpu> {
-        let no_subgroups = std::env::var(NO_SUBGROUPS_ENV)
-            .map(|v| v == "1")
-            .unwrap_or(false);
+        let no_subgroups = std::env::var(NO_SUBGROUPS_ENV).map(|v| v == "1").unwrap_or(false);
         Gpu::with_options(wanted, !no_subgroups)
     }
 
@@ -173,11 +174,8 @@ impl Gpu {
     pub fn with_options(wanted: Option<&str>, allow_subgroups: bool) -> Result<Gpu> {
         let inst = instance();
         let adapters = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
-        let reports: Vec<AdapterReport> = adapters
-            .iter()
-            .enumerate()
-            .map(|(i, a)| describe(i, &a.get_info()))
-            .collect();
+        let reports: Vec<AdapterReport> =
+            adapters.iter().enumerate().map(|(i, a)| describe(i, &a.get_info())).collect();
         let rank = |t: wgpu::DeviceType| match t {
             wgpu::DeviceType::DiscreteGpu => 0,
             wgpu::DeviceType::IntegratedGpu => 1,
@@ -191,9 +189,7 @@ impl Gpu {
                 let by_index = w.parse::<usize>().ok().filter(|&i| i < adapters.len());
                 by_index.or_else(|| {
                     let lw = w.to_lowercase();
-                    reports
-                        .iter()
-                        .position(|r| r.name.to_lowercase().contains(&lw))
+                    reports.iter().position(|r| r.name.to_lowercase().contains(&lw))
                 })
             }
             None => (0..adapters.len())
@@ -228,8 +224,8 @@ impl Gpu {
         }))
         .with_context(|| format!("opening device on adapter '{}'", info.name))?;
         let fixed_subgroup = info.subgroup_min_size == info.subgroup_max_size;
-        let subgroup_size = (subgroups && fixed_subgroup && info.subgroup_min_size >= 4)
-            .then_some(info.subgroup_min_size);
+        let subgroup_size =
+            (subgroups && fixed_subgroup && info.subgroup_min_size >= 4).then_some(info.subgroup_min_size);
         let uniform_align = limits.min_uniform_buffer_offset_alignment as u64;
         let uniform_ring = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("uniform ring"),
@@ -249,14 +245,10 @@ impl Gpu {
             pipelines: RefCell::new(HashMap::new()),
             layouts: RefCell::new(HashMap::new()),
             pool: Rc::new(RefCell::new(BufferPool::default())),
+            textures: Rc::new(RefCell::new(TexturePool::default())),
             uniform_ring,
             uniform_align,
-            recorder: RefCell::new(Recorder {
-                encoder: None,
-                pass: None,
-                uniform_cursor: 0,
-                dispatches: 0,
-            }),
+            recorder: RefCell::new(Recorder { encoder: None, pass: None, uniform_cursor: 0, dispatches: 0 }),
             submissions: Cell::new(0),
             device,
             queue,
@@ -265,9 +257,29 @@ impl Gpu {
 
     /// Largest number of bytes one storage binding may cover on this device.
     pub fn max_binding_bytes(&self) -> u64 {
-        self.limits
-            .max_storage_buffer_binding_size
-            .min(self.limits.max_buffer_size)
+        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
+    }
+
+    /// A new rgba32float texture that kernels read with textureLoad and write as a storage
+    /// texture (used by the texture pool).
+    pub(crate) fn create_texture(&self, width: u32, height: u32) -> (wgpu::Texture, wgpu::TextureView) {
+        let texture = self.device.create_texture(&wgpu::TextureDescriptor {
+            label: None,
+            size: wgpu::Extent3d { width, height, depth_or_array_layers: 1 },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Float,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::STORAGE_BINDING,
+            view_formats: &[],
+        });
+        let view = texture.create_view(&Default::default());
+        (texture, view)
+    }
+
+    /// Largest width or height of a 2-D texture on this device.
+    pub fn max_texture_side(&self) -> u32 {
+        self.limits.max_texture_dimension_2d
     }
 
     /// A new storage buffer (used by the pool; everything else asks the pool).
@@ -275,9 +287,7 @@ impl Gpu {
         self.device.create_buffer(&wgpu::BufferDescriptor {
             label: None,
             size: bytes,
-            usage: wgpu::BufferUsages::STORAGE
-                | wgpu::BufferUsages::COPY_SRC
-                | wgpu::BufferUsages::COPY_DST,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         })
     }
@@ -297,28 +307,34 @@ impl Gpu {
             count: None,
         }];
         for &(binding, a) in access {
-            entries.push(wgpu::BindGroupLayoutEntry {
-                binding,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Storage {
-                        read_only: a == Access::Read,
-                    },
+            let ty = match a {
+                Access::Read | Access::ReadWrite => wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage { read_only: a == Access::Read },
                     has_dynamic_offset: false,
                     min_binding_size: None,
                 },
+                Access::TextureRead => wgpu::BindingType::Texture {
+                    sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                    view_dimension: wgpu::TextureViewDimension::D2,
+                    multisampled: false,
+                },
+                Access::TextureWrite => wgpu::BindingType::StorageTexture {
+                    access: wgpu::StorageTextureAccess::WriteOnly,
+                    format: wgpu::TextureFormat::Rgba32Float,
+                    view_dimension: wgpu::TextureViewDimension::D2,
+                },
+            };
+            entries.push(wgpu::BindGroupLayoutEntry {
+                binding,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty,
                 count: None,
             });
         }
-        let layout = Rc::new(self.device.create_bind_group_layout(
-            &wgpu::BindGroupLayoutDescriptor {
-                label: None,
-                entries: &entries,
-            },
-        ));
-        self.layouts
-            .borrow_mut()
-            .insert(access.to_vec(), layout.clone());
+        let layout = Rc::new(
+            self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: None, entries: &entries }),
+        );
+        self.layouts.borrow_mut().insert(access.to_vec(), layout.clone());
         layout
     }
 
@@ -333,28 +349,24 @@ impl Gpu {
         };
         let module = self.device.create_shader_module(desc);
         let layout = self.layout_for(access);
-        let pl = self
-            .device
-            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: None,
-                bind_group_layouts: &[Some(&layout)],
-                immediate_size: 0,
-            });
-        let pipeline = self
-            .device
-            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(key.entry),
-                layout: Some(&pl),
-                module: &module,
-                entry_point: Some(key.entry),
-                compilation_options: wgpu::PipelineCompilationOptions {
-                    constants: &[],
-                    // The zero-initialisation polyfill is slow (wgpu issue 5508) and no kernel reads
-                    // workgroup memory before writing it.
-                    zero_initialize_workgroup_memory: false,
-                },
-                cache: None,
-            });
+        let pl = self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: None,
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(key.entry),
+            layout: Some(&pl),
+            module: &module,
+            entry_point: Some(key.entry),
+            compilation_options: wgpu::PipelineCompilationOptions {
+                constants: &[],
+                // The zero-initialisation polyfill is slow (wgpu issue 5508) and no kernel reads
+                // workgroup memory before writing it.
+                zero_initialize_workgroup_memory: false,
+            },
+            cache: None,
+        });
         let p = Rc::new(Pipeline { pipeline, layout });
         self.pipelines.borrow_mut().insert(key.clone(), p.clone());
         p
@@ -366,34 +378,25 @@ impl Gpu {
     }
 
     /// Records one dispatch of `key` with uniform `params` (binding 0) and `binds` (bindings 1..).
-    pub fn dispatch(
-        &self,
-        key: &KernelKey,
-        params: &[u8],
-        binds: &[Bind],
-        groups: [u32; 3],
-    ) -> Result<()> {
+    pub fn dispatch(&self, key: &KernelKey, params: &[u8], binds: &[Bind], groups: [u32; 3]) -> Result<()> {
         let max = self.limits.max_compute_workgroups_per_dimension;
         if groups.iter().any(|&g| g > max) {
-            bail!(
-                "kernel {}: dispatch {:?} exceeds the device's {} workgroups per dimension",
-                key.entry,
-                groups,
-                max
-            );
+            bail!("kernel {}: dispatch {:?} exceeds the device's {} workgroups per dimension", key.entry, groups, max);
         }
         if groups.contains(&0) {
             return Ok(());
         }
         for b in binds {
-            if b.size > self.max_binding_bytes() {
-                bail!(
-                    "kernel {}: a {} MiB buffer exceeds this device's {} MiB storage binding limit; \
-                     use a smaller input size",
-                    key.entry,
-                    b.size >> 20,
-                    self.max_binding_bytes() >> 20
-                );
+            if let Resource::Buffer { size, .. } = b.resource {
+                if size > self.max_binding_bytes() {
+                    bail!(
+                        "kernel {}: a {} MiB buffer exceeds this device's {} MiB storage binding limit; \
+                         use a smaller input size",
+                        key.entry,
+                        size >> 20,
+                        self.max_binding_bytes() >> 20
+                    );
+                }
             }
         }
         let access: Vec<(u32, Access)> = binds.iter().map(|b| (b.binding, b.access)).collect();
@@ -419,14 +422,15 @@ impl Gpu {
             }),
         }];
         for b in binds {
-            entries.push(wgpu::BindGroupEntry {
-                binding: b.binding,
-                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                    buffer: b.buffer,
+            let resource = match b.resource {
+                Resource::Buffer { buffer, size } => wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer,
                     offset: 0,
-                    size: wgpu::BufferSize::new(b.size.max(4)),
+                    size: wgpu::BufferSize::new(size.max(4)),
                 }),
-            });
+                Resource::Texture(view) => wgpu::BindingResource::TextureView(view),
+            };
+            entries.push(wgpu::BindGroupEntry { binding: b.binding, resource });
         }
         let bind_group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: None,
@@ -438,10 +442,7 @@ impl Gpu {
         }
         if rec.pass.is_none() {
             let enc = rec.encoder.as_mut().unwrap();
-            let pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: None,
-                timestamp_writes: None,
-            });
+            let pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
             rec.pass = Some(pass.forget_lifetime());
         }
         let pass = rec.pass.as_mut().unwrap();
@@ -473,10 +474,7 @@ impl Gpu {
     pub fn sync(&self) -> Result<()> {
         self.flush();
         self.device
-            .poll(wgpu::PollType::Wait {
-                submission_index: None,
-                timeout: None,
-            })
+            .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
             .map_err(|e| anyhow!("waiting for the GPU: {e}"))?;
         Ok(())
     }
@@ -493,9 +491,7 @@ impl Gpu {
     pub(crate) fn clear(&self, buffer: &wgpu::Buffer, bytes: u64) {
         let mut rec = self.recorder.borrow_mut();
         rec.pass = None;
-        let enc = rec
-            .encoder
-            .get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+        let enc = rec.encoder.get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
         enc.clear_buffer(buffer, 0, Some(bytes.next_multiple_of(4)));
     }
 
@@ -503,9 +499,7 @@ impl Gpu {
     pub(crate) fn copy(&self, src: &wgpu::Buffer, dst: &wgpu::Buffer, bytes: u64) {
         let mut rec = self.recorder.borrow_mut();
         rec.pass = None;
-        let enc = rec
-            .encoder
-            .get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+        let enc = rec.encoder.get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
         enc.copy_buffer_to_buffer(src, 0, dst, 0, Some(bytes));
     }
 
@@ -521,9 +515,7 @@ impl Gpu {
         {
             let mut rec = self.recorder.borrow_mut();
             rec.pass = None;
-            let enc = rec
-                .encoder
-                .get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+            let enc = rec.encoder.get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
             enc.copy_buffer_to_buffer(buffer, 0, &staging, 0, Some(size));
         }
         self.flush();
@@ -535,9 +527,7 @@ impl Gpu {
         rx.recv()
             .map_err(|_| anyhow!("readback callback was dropped"))?
             .map_err(|e| anyhow!("mapping a readback buffer: {e}"))?;
-        let view = staging
-            .get_mapped_range(..)
-            .map_err(|e| anyhow!("reading a mapped buffer: {e:?}"))?;
+        let view = staging.get_mapped_range(..).map_err(|e| anyhow!("reading a mapped buffer: {e:?}"))?;
         let mut out = view.to_vec();
         drop(view);
         staging.unmap();
@@ -572,9 +562,7 @@ impl Gpu {
         {
             let mut rec = self.recorder.borrow_mut();
             rec.pass = None;
-            let enc = rec
-                .encoder
-                .get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+            let enc = rec.encoder.get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
             enc.resolve_query_set(&set, 0..2, &resolve, 0);
         }
         let bytes = self.read(&resolve, 16)?;
@@ -588,9 +576,7 @@ impl Gpu {
     fn timestamp_pass(&self, set: &wgpu::QuerySet, index: u32) {
         let mut rec = self.recorder.borrow_mut();
         rec.pass = None;
-        let enc = rec
-            .encoder
-            .get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+        let enc = rec.encoder.get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
         let pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: None,
             timestamp_writes: Some(wgpu::ComputePassTimestampWrites {

@@ -4,7 +4,9 @@ pub mod context;
 pub mod pool;
 pub mod shaders;
 pub mod tensor;
+pub mod texture;
 
 pub use context::{list_adapters, Access, AdapterReport, Bind, Gpu};
 pub use shaders::KernelKey;
 pub use tensor::Tensor;
+pub use texture::Texture;

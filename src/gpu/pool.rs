@@ -72,24 +72,10 @@ mod tests {
 
     #[test]
     fn classes_cover_the_request_with_bounded_slack() {
-        for bytes in [
-            1u64,
-            16,
-            255,
-            256,
-            257,
-            65536,
-            65537,
-            1 << 20,
-            (1 << 20) + 1,
-            123_456_789,
-        ] {
+        for bytes in [1u64, 16, 255, 256, 257, 65536, 65537, 1 << 20, (1 << 20) + 1, 123_456_789] {
             let c = size_class(bytes);
             assert!(c >= bytes, "{bytes} -> {c}");
-            assert!(
-                c as f64 <= (bytes.max(256) as f64) * 1.126 + 256.0,
-                "{bytes} -> {c}"
-            );
+            assert!(c as f64 <= (bytes.max(256) as f64) * 1.126 + 256.0, "{bytes} -> {c}");
             assert_eq!(c % 4, 0);
         }
         assert_eq!(size_class(1000), size_class(1024));

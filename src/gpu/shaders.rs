@@ -5,21 +5,13 @@
 pub const SHADER_FILES: &[(&str, &str)] = &[
     ("attention", include_str!("../../shaders/attention.wgsl")),
     ("conv2d", include_str!("../../shaders/conv2d.wgsl")),
-    (
-        "conv_transpose2d",
-        include_str!("../../shaders/conv_transpose2d.wgsl"),
-    ),
-    (
-        "elementwise",
-        include_str!("../../shaders/elementwise.wgsl"),
-    ),
+    ("conv_transpose2d", include_str!("../../shaders/conv_transpose2d.wgsl")),
+    ("elementwise", include_str!("../../shaders/elementwise.wgsl")),
     ("layernorm", include_str!("../../shaders/layernorm.wgsl")),
     ("loss", include_str!("../../shaders/loss.wgsl")),
     ("matmul", include_str!("../../shaders/matmul.wgsl")),
-    (
-        "matmul_subgroup",
-        include_str!("../../shaders/matmul_subgroup.wgsl"),
-    ),
+    ("matmul_pack", include_str!("../../shaders/matmul_pack.wgsl")),
+    ("matmul_subgroup", include_str!("../../shaders/matmul_subgroup.wgsl")),
     ("optim", include_str!("../../shaders/optim.wgsl")),
     ("reduce", include_str!("../../shaders/reduce.wgsl")),
     ("resample", include_str!("../../shaders/resample.wgsl")),
@@ -52,12 +44,7 @@ pub struct ShaderSource {
 
 impl KernelKey {
     pub fn new(file: &'static str, entry: &'static str) -> KernelKey {
-        KernelKey {
-            file,
-            entry,
-            consts: String::new(),
-            generated: String::new(),
-        }
+        KernelKey { file, entry, consts: String::new(), generated: String::new() }
     }
 
     pub fn with_consts(mut self, consts: String) -> KernelKey {
@@ -72,13 +59,8 @@ impl KernelKey {
 
     pub fn source(&self) -> ShaderSource {
         let body = shader_text(self.file);
-        let body = if self.generated.is_empty() {
-            body.to_string()
-        } else {
-            body.replace("//@GENERATED", &self.generated)
-        };
-        ShaderSource {
-            text: format!("{}\n{}", self.consts, body),
-        }
+        let body =
+            if self.generated.is_empty() { body.to_string() } else { body.replace("//@GENERATED", &self.generated) };
+        ShaderSource { text: format!("{}\n{}", self.consts, body) }
     }
 }

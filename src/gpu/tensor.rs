@@ -5,7 +5,7 @@ use std::rc::Rc;
 
 use anyhow::{bail, Result};
 
-use super::context::{Access, Bind, Gpu};
+use super::context::{Access, Bind, Gpu, Resource};
 use super::pool::{size_class, BufferPool};
 
 struct Storage {
@@ -46,10 +46,7 @@ impl Tensor {
         self.numel() as u64 * 4
     }
     pub fn buffer(&self) -> &wgpu::Buffer {
-        self.storage
-            .buffer
-            .as_ref()
-            .expect("live tensor has a buffer")
+        self.storage.buffer.as_ref().expect("live tensor has a buffer")
     }
     /// Size of dimension `i`, counting from the end when negative.
     pub fn dim(&self, i: isize) -> usize {
@@ -60,28 +57,16 @@ impl Tensor {
     pub fn reshape(&self, shape: &[usize]) -> Result<Tensor> {
         let n: usize = shape.iter().product();
         if n != self.numel() {
-            bail!(
-                "cannot reshape {:?} ({} elements) to {:?} ({} elements)",
-                self.shape,
-                self.numel(),
-                shape,
-                n
-            );
+            bail!("cannot reshape {:?} ({} elements) to {:?} ({} elements)", self.shape, self.numel(), shape, n);
         }
-        Ok(Tensor {
-            storage: self.storage.clone(),
-            shape: shape.to_vec(),
-        })
+        Ok(Tensor { storage: self.storage.clone(), shape: shape.to_vec() })
     }
     /// A view of the first `n` elements as a vector (binds the start of the same buffer).
     pub fn prefix(&self, n: usize) -> Result<Tensor> {
         if n > self.numel() {
             bail!("prefix of {n} elements of a tensor with {}", self.numel());
         }
-        Ok(Tensor {
-            storage: self.storage.clone(),
-            shape: vec![n],
-        })
+        Ok(Tensor { storage: self.storage.clone(), shape: vec![n] })
     }
     /// True when both tensors use the same buffer.
     pub fn same_storage(&self, other: &Tensor) -> bool {
@@ -89,19 +74,13 @@ impl Tensor {
     }
     /// Binds the tensor read-only at `binding`.
     pub fn ro(&self, binding: u32) -> Bind<'_> {
-        Bind {
-            binding,
-            buffer: self.buffer(),
-            size: self.bytes(),
-            access: Access::Read,
-        }
+        Bind { binding, resource: Resource::Buffer { buffer: self.buffer(), size: self.bytes() }, access: Access::Read }
     }
     /// Binds the tensor read-write at `binding`.
     pub fn rw(&self, binding: u32) -> Bind<'_> {
         Bind {
             binding,
-            buffer: self.buffer(),
-            size: self.bytes(),
+            resource: Resource::Buffer { buffer: self.buffer(), size: self.bytes() },
             access: Access::ReadWrite,
         }
     }
@@ -131,11 +110,7 @@ impl Gpu {
             }
         };
         Ok(Tensor {
-            storage: Rc::new(Storage {
-                buffer: Some(buffer),
-                class,
-                pool: self.pool.clone(),
-            }),
+            storage: Rc::new(Storage { buffer: Some(buffer), class, pool: self.pool.clone() }),
             shape: shape.to_vec(),
         })
     }
@@ -149,12 +124,7 @@ impl Gpu {
     pub fn upload(&self, shape: &[usize], data: &[f32]) -> Result<Tensor> {
         let numel: usize = shape.iter().product();
         if numel != data.len() {
-            bail!(
-                "upload: shape {:?} has {} elements but {} values were given",
-                shape,
-                numel,
-                data.len()
-            );
+            bail!("upload: shape {:?} has {} elements but {} values were given", shape, numel, data.len());
         }
         let t = self.empty(shape)?;
         if numel > 0 {
@@ -166,12 +136,7 @@ impl Gpu {
     /// Overwrites a tensor's contents from the host (same number of elements).
     pub fn overwrite(&self, t: &Tensor, data: &[f32]) -> Result<()> {
         if data.len() != t.numel() {
-            bail!(
-                "overwrite: tensor {:?} has {} elements but {} values were given",
-                t.shape(),
-                t.numel(),
-                data.len()
-            );
+            bail!("overwrite: tensor {:?} has {} elements but {} values were given", t.shape(), t.numel(), data.len());
         }
         if !data.is_empty() {
             self.write(t.buffer(), bytemuck::cast_slice(data));

@@ -32,21 +32,13 @@ impl AttentionShape {
     pub fn of(qkv: &Tensor, heads: usize) -> Result<AttentionShape> {
         let s = qkv.shape();
         if s.len() != 3 || !s[2].is_multiple_of(3 * heads.max(1)) {
-            bail!(
-                "attention: qkv must be [B, N, 3*heads*head_dim] with {heads} heads, got {:?}",
-                s
-            );
+            bail!("attention: qkv must be [B, N, 3*heads*head_dim] with {heads} heads, got {:?}", s);
         }
         let head_dim = s[2] / (3 * heads);
         if !head_dim.is_multiple_of(4) || head_dim == 0 {
             bail!("attention: head dim {head_dim} must be a positive multiple of 4");
         }
-        Ok(AttentionShape {
-            batch: s[0],
-            tokens: s[1],
-            heads,
-            head_dim,
-        })
+        Ok(AttentionShape { batch: s[0], tokens: s[1], heads, head_dim })
     }
     fn dim(&self) -> usize {
         self.heads * self.head_dim
@@ -65,15 +57,10 @@ impl AttentionShape {
         })
     }
     fn key(&self, entry: &'static str) -> KernelKey {
-        KernelKey::new("attention", entry)
-            .with_consts(format!("const HD4: u32 = {}u;", self.head_dim / 4))
+        KernelKey::new("attention", entry).with_consts(format!("const HD4: u32 = {}u;", self.head_dim / 4))
     }
     fn groups(&self) -> [u32; 3] {
-        [
-            self.tokens.div_ceil(64) as u32,
-            (self.batch * self.heads) as u32,
-            1,
-        ]
+        [self.tokens.div_ceil(64) as u32, (self.batch * self.heads) as u32, 1]
     }
     pub fn flops(&self) -> f64 {
         4.0 * (self.batch * self.heads * self.tokens * self.tokens * self.head_dim) as f64
@@ -87,12 +74,7 @@ pub fn attention_forward(gpu: &Gpu, qkv: &Tensor, heads: usize) -> Result<(Tenso
     let out = gpu.empty(&[s.batch, s.tokens, s.dim()])?;
     let lse = gpu.empty(&[s.batch, s.heads, s.tokens])?;
     let p = s.params(false)?;
-    gpu.dispatch(
-        &s.key("attention_forward"),
-        bytemuck::bytes_of(&p),
-        &[qkv.ro(1), out.rw(2), lse.rw(3)],
-        s.groups(),
-    )?;
+    gpu.dispatch(&s.key("attention_forward"), bytemuck::bytes_of(&p), &[qkv.ro(1), out.rw(2), lse.rw(3)], s.groups())?;
     Ok((out, lse))
 }
 
@@ -110,11 +92,7 @@ pub fn attention_backward(
 ) -> Result<()> {
     let s = AttentionShape::of(qkv, heads)?;
     ensure_shape("attention_backward out", out, &[s.batch, s.tokens, s.dim()])?;
-    ensure_shape(
-        "attention_backward dout",
-        dout,
-        &[s.batch, s.tokens, s.dim()],
-    )?;
+    ensure_shape("attention_backward dout", dout, &[s.batch, s.tokens, s.dim()])?;
     ensure_shape("attention_backward lse", lse, &[s.batch, s.heads, s.tokens])?;
     ensure_shape("attention_backward dqkv", dqkv, qkv.shape())?;
     let delta = gpu.empty(&[s.batch, s.heads, s.tokens])?;
@@ -122,14 +100,7 @@ pub fn attention_backward(
     gpu.dispatch(
         &s.key("attention_backward_query"),
         bytemuck::bytes_of(&p),
-        &[
-            qkv.ro(1),
-            out.ro(4),
-            dout.ro(5),
-            lse.ro(6),
-            delta.rw(7),
-            dqkv.rw(8),
-        ],
+        &[qkv.ro(1), out.ro(4), dout.ro(5), lse.ro(6), delta.rw(7), dqkv.rw(8)],
         s.groups(),
     )?;
     gpu.dispatch(

@@ -48,7 +48,13 @@ impl Conv2dShape {
             bail!("conv2d: x must be [B, H, W, Cin] and weight [KH, KW, Cin, Cout]; got {:?} and {:?}", xs, ws);
         }
         if stride == 0 || xs[1] + 2 * pad < ws[0] || xs[2] + 2 * pad < ws[1] {
-            bail!("conv2d: a {}x{} kernel with stride {stride} and padding {pad} does not fit a {}x{} input", ws[0], ws[1], xs[1], xs[2]);
+            bail!(
+                "conv2d: a {}x{} kernel with stride {stride} and padding {pad} does not fit a {}x{} input",
+                ws[0],
+                ws[1],
+                xs[1],
+                xs[2]
+            );
         }
         Ok(Conv2dShape {
             batch: xs[0],
@@ -75,20 +81,10 @@ impl Conv2dShape {
         self.kh * self.kw * self.cin * self.cout
     }
     pub fn flops(&self) -> f64 {
-        2.0 * (self.batch * self.out_h() * self.out_w() * self.cout * self.kh * self.kw * self.cin)
-            as f64
+        2.0 * (self.batch * self.out_h() * self.out_w() * self.cout * self.kh * self.kw * self.cin) as f64
     }
-    fn params(
-        &self,
-        total: usize,
-        has_bias: bool,
-        accumulate: bool,
-        chunk: usize,
-    ) -> Result<Params> {
-        ensure_u32(
-            "conv2d",
-            (self.batch * self.in_h * self.in_w * self.cin).max(total),
-        )?;
+    fn params(&self, total: usize, has_bias: bool, accumulate: bool, chunk: usize) -> Result<Params> {
+        ensure_u32("conv2d", (self.batch * self.in_h * self.in_w * self.cin).max(total))?;
         Ok(Params {
             batch: self.batch as u32,
             in_h: self.in_h as u32,

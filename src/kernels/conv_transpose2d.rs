@@ -40,34 +40,13 @@ impl ConvTransposeShape {
         if xs.len() != 4 || ws.len() != 4 || ws[0] != ws[1] || xs[3] != ws[2] || ws[0] == 0 {
             bail!("conv_transpose2d: x must be [B, H, W, Cin] and weight [K, K, Cin, Cout]; got {:?} and {:?}", xs, ws);
         }
-        Ok(ConvTransposeShape {
-            batch: xs[0],
-            in_h: xs[1],
-            in_w: xs[2],
-            cin: xs[3],
-            cout: ws[3],
-            k: ws[0],
-        })
+        Ok(ConvTransposeShape { batch: xs[0], in_h: xs[1], in_w: xs[2], cin: xs[3], cout: ws[3], k: ws[0] })
     }
     pub fn out_shape(&self) -> [usize; 4] {
-        [
-            self.batch,
-            self.in_h * self.k,
-            self.in_w * self.k,
-            self.cout,
-        ]
+        [self.batch, self.in_h * self.k, self.in_w * self.k, self.cout]
     }
-    fn params(
-        &self,
-        total: usize,
-        has_bias: bool,
-        accumulate: bool,
-        chunk: usize,
-    ) -> Result<Params> {
-        ensure_u32(
-            "conv_transpose2d",
-            self.out_shape().iter().product::<usize>().max(total),
-        )?;
+    fn params(&self, total: usize, has_bias: bool, accumulate: bool, chunk: usize) -> Result<Params> {
+        ensure_u32("conv_transpose2d", self.out_shape().iter().product::<usize>().max(total))?;
         Ok(Params {
             batch: self.batch as u32,
             in_h: self.in_h as u32,
@@ -85,12 +64,7 @@ impl ConvTransposeShape {
     }
 }
 
-pub fn conv_transpose2d_forward(
-    gpu: &Gpu,
-    x: &Tensor,
-    weight: &Tensor,
-    bias: Option<&Tensor>,
-) -> Result<Tensor> {
+pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let s = ConvTransposeShape::of(x, weight)?;
     if let Some(b) = bias {
         ensure_numel("conv_transpose2d bias", b, s.cout)?;

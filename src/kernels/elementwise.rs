@@ -27,12 +27,7 @@ fn run(
 ) -> Result<()> {
     let n = ensure_u32(entry, a.numel())?;
     ensure_numel(entry, out, a.numel())?;
-    let p = Params {
-        n,
-        nb: nb.max(1) as u32,
-        accumulate: flag(accumulate),
-        scale,
-    };
+    let p = Params { n, nb: nb.max(1) as u32, accumulate: flag(accumulate), scale };
     gpu.dispatch(
         &KernelKey::new("elementwise", entry),
         bytemuck::bytes_of(&p),
@@ -50,15 +45,10 @@ fn unary(gpu: &Gpu, entry: &'static str, x: &Tensor, scale: f32) -> Result<Tenso
 fn broadcast_len(entry: &str, a: &Tensor, b: &Tensor) -> Result<usize> {
     let nb = b.numel();
     // b is a scalar, a tensor of a's size, or a vector over a's last dimension (or a trailing block).
-    let ok = nb == 1
-        || nb == a.numel()
-        || (nb > 0 && a.numel().is_multiple_of(nb) && a.shape().last() == b.shape().last());
+    let ok =
+        nb == 1 || nb == a.numel() || (nb > 0 && a.numel().is_multiple_of(nb) && a.shape().last() == b.shape().last());
     if !ok {
-        bail!(
-            "{entry}: cannot broadcast {:?} over {:?}",
-            b.shape(),
-            a.shape()
-        );
+        bail!("{entry}: cannot broadcast {:?} over {:?}", b.shape(), a.shape());
     }
     Ok(nb)
 }
@@ -98,13 +88,7 @@ pub fn gelu_forward(gpu: &Gpu, x: &Tensor) -> Result<Tensor> {
     unary(gpu, "gelu_forward", x, 1.0)
 }
 
-pub fn gelu_backward(
-    gpu: &Gpu,
-    x: &Tensor,
-    dy: &Tensor,
-    dx: &Tensor,
-    accumulate: bool,
-) -> Result<()> {
+pub fn gelu_backward(gpu: &Gpu, x: &Tensor, dy: &Tensor, dx: &Tensor, accumulate: bool) -> Result<()> {
     ensure_numel("gelu_backward", dy, x.numel())?;
     run(gpu, "gelu_backward", x, dy, x.numel(), dx, accumulate, 1.0)
 }
@@ -113,13 +97,7 @@ pub fn relu_forward(gpu: &Gpu, x: &Tensor) -> Result<Tensor> {
     unary(gpu, "relu_forward", x, 1.0)
 }
 
-pub fn relu_backward(
-    gpu: &Gpu,
-    x: &Tensor,
-    dy: &Tensor,
-    dx: &Tensor,
-    accumulate: bool,
-) -> Result<()> {
+pub fn relu_backward(gpu: &Gpu, x: &Tensor, dy: &Tensor, dx: &Tensor, accumulate: bool) -> Result<()> {
     ensure_numel("relu_backward", dy, x.numel())?;
     run(gpu, "relu_backward", x, dy, x.numel(), dx, accumulate, 1.0)
 }
@@ -129,22 +107,7 @@ pub fn sigmoid_forward(gpu: &Gpu, x: &Tensor) -> Result<Tensor> {
 }
 
 /// Takes the forward's output y, not its input.
-pub fn sigmoid_backward(
-    gpu: &Gpu,
-    y: &Tensor,
-    dy: &Tensor,
-    dx: &Tensor,
-    accumulate: bool,
-) -> Result<()> {
+pub fn sigmoid_backward(gpu: &Gpu, y: &Tensor, dy: &Tensor, dx: &Tensor, accumulate: bool) -> Result<()> {
     ensure_numel("sigmoid_backward", dy, y.numel())?;
-    run(
-        gpu,
-        "sigmoid_backward",
-        y,
-        dy,
-        y.numel(),
-        dx,
-        accumulate,
-        1.0,
-    )
+    run(gpu, "sigmoid_backward", y, dy, y.numel(), dx, accumulate, 1.0)
 }

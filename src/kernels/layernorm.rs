@@ -33,26 +33,14 @@ pub fn layernorm_forward(
     let rows = x.numel() / cols.max(1);
     ensure_numel("layernorm_forward weight", weight, cols)?;
     ensure_numel("layernorm_forward bias", bias, cols)?;
-    let p = Params {
-        rows: ensure_u32("layernorm", rows)?,
-        cols: cols as u32,
-        eps,
-        accumulate: 0,
-    };
+    let p = Params { rows: ensure_u32("layernorm", rows)?, cols: cols as u32, eps, accumulate: 0 };
     let y = gpu.empty(x.shape())?;
     let mean = gpu.empty(&[rows])?;
     let rstd = gpu.empty(&[rows])?;
     gpu.dispatch(
         &KernelKey::new("layernorm", "layernorm_forward"),
         bytemuck::bytes_of(&p),
-        &[
-            x.ro(1),
-            weight.ro(2),
-            bias.ro(3),
-            y.rw(4),
-            mean.rw(5),
-            rstd.rw(6),
-        ],
+        &[x.ro(1), weight.ro(2), bias.ro(3), y.rw(4), mean.rw(5), rstd.rw(6)],
         grid_1d(rows, 1),
     )?;
     Ok((y, LayerNormSaved { mean, rstd }))
@@ -75,25 +63,12 @@ pub fn layernorm_backward(
     let rows = x.numel() / cols.max(1);
     ensure_numel("layernorm_backward dy", dy, x.numel())?;
     ensure_numel("layernorm_backward dx", dx, x.numel())?;
-    let p = Params {
-        rows: ensure_u32("layernorm", rows)?,
-        cols: cols as u32,
-        eps: 0.0,
-        accumulate: flag(accumulate),
-    };
+    let p = Params { rows: ensure_u32("layernorm", rows)?, cols: cols as u32, eps: 0.0, accumulate: flag(accumulate) };
     let dy_xhat = gpu.empty(x.shape())?;
     gpu.dispatch(
         &KernelKey::new("layernorm", "layernorm_backward"),
         bytemuck::bytes_of(&p),
-        &[
-            x.ro(1),
-            weight.ro(2),
-            dy.ro(7),
-            saved.mean.ro(8),
-            saved.rstd.ro(9),
-            dx.rw(10),
-            dy_xhat.rw(11),
-        ],
+        &[x.ro(1), weight.ro(2), dy.ro(7), saved.mean.ro(8), saved.rstd.ro(9), dx.rw(10), dy_xhat.rw(11)],
         grid_1d(rows, 1),
     )?;
     if let Some((dweight, dbias, acc)) = dparams {

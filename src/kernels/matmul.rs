@@ -1,11 +1,12 @@
-//! Launchers for shaders/matmul.wgsl (general fallback, transpose) and
-//! shaders/matmul_subgroup.wgsl (the fast path, specialised per subgroup size).
+//! Launchers for shaders/matmul.wgsl (general kernel, transpose), shaders/matmul_pack.wgsl and
+//! shaders/matmul_subgroup.wgsl (the fast path: operands staged into textures, then a subgroup
+//! broadcast GEMM specialised for the adapter's subgroup size).
 
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::{ensure_u32, flag};
-use crate::gpu::{Gpu, KernelKey, Tensor};
+use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -22,6 +23,34 @@ struct Params {
     batch_stride_b: u32,
     batch_stride_c: u32,
     _pad: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable, Default)]
+struct PackParams {
+    base: u32,
+    ld: u32,
+    trans: u32,
+    row0: u32,
+    rows_end: u32,
+    col0: u32,
+    cols_end: u32,
+    tex_w: u32,
+    tex_h: u32,
+    _pad: [u32; 3],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct TileParams {
+    m: u32,
+    n: u32,
+    kpad: u32,
+    has_bias: u32,
+    accumulate: u32,
+    alpha: f32,
+    c_base: u32,
+    c_row0: u32,
 }
 
 /// Shape of one matmul: C[batch] = alpha * op(A) @ op(B) (+ bias) (+ C).
@@ -42,16 +71,7 @@ pub struct MatmulShape {
 
 impl MatmulShape {
     pub fn new(m: usize, n: usize, k: usize) -> MatmulShape {
-        MatmulShape {
-            batch: 1,
-            m,
-            n,
-            k,
-            trans_a: false,
-            trans_b: false,
-            broadcast_a: false,
-            broadcast_b: false,
-        }
+        MatmulShape { batch: 1, m, n, k, trans_a: false, trans_b: false, broadcast_a: false, broadcast_b: false }
     }
     pub fn flops(&self) -> f64 {
         2.0 * (self.batch * self.m * self.n * self.k) as f64
@@ -67,155 +87,56 @@ pub fn uses_subgroup_kernel(gpu: &Gpu) -> bool {
     gpu.subgroup_size.is_some()
 }
 
-/// WGSL declarations and loaders for A and B: vec4 loads where the strides allow them, and
-/// branch-free edges (clamped index, then select) so that lanes never diverge.
-fn subgroup_prelude(sg: u32, trans_b: bool, b_vec: bool) -> String {
+/// The GEMM body, unrolled over the ROWS rows and the SG broadcast lanes.
+fn subgroup_body(sg: u32) -> String {
     let rows = SUBGROUP_ROWS;
-    let mut s = format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\n");
-    let decl = |binding: u32, name: &str, vec: bool| {
-        let ty = if vec { "vec4<f32>" } else { "f32" };
-        format!("@group(0) @binding({binding}) var<storage, read> {name}: array<{ty}>;\n")
-    };
-    s.push_str(&decl(1, "a", false));
-    s.push_str(&decl(2, "b", b_vec));
-    s.push_str(
-        "fn load_a1(base: u32, row: u32, k: u32) -> f32 {\n\
-         \x20   let i = min(base + row * p.k + k, arrayLength(&a) - 1u);\n\
-         \x20   return select(0.0, a[i], row < p.m && k < p.k);\n}\n",
-    );
-    if !b_vec {
-        s.push_str("fn elem_b(i: u32, ok: bool) -> f32 { return select(0.0, b[min(i, arrayLength(&b) - 1u)], ok); }\n");
-    }
-    // load_b4(base, kk, col0): B[kk, col0..col0+3] for [K, N]; B[col0, kk..kk+3] for [N, K].
-    match (trans_b, b_vec) {
-        (false, true) => s.push_str(
-            "fn load_b4(base: u32, kk: u32, col0: u32) -> vec4<f32> {\n\
-             \x20   let i = min((base + kk * p.n + col0) / 4u, arrayLength(&b) - 1u);\n\
-             \x20   return select(vec4<f32>(0.0), b[i], kk < p.k && col0 < p.n);\n}\n",
-        ),
-        (false, false) => s.push_str(
-            "fn load_b4(base: u32, kk: u32, col0: u32) -> vec4<f32> {\n\
-             \x20   let i = base + kk * p.n + col0;\n\
-             \x20   let r = kk < p.k;\n\
-             \x20   return vec4<f32>(elem_b(i, r && col0 < p.n), elem_b(i + 1u, r && col0 + 1u < p.n),\n\
-             \x20                    elem_b(i + 2u, r && col0 + 2u < p.n), elem_b(i + 3u, r && col0 + 3u < p.n));\n}\n",
-        ),
-        (true, true) => s.push_str(
-            "fn load_b4(base: u32, kk: u32, col: u32) -> vec4<f32> {\n\
-             \x20   let i = min((base + col * p.k + kk) / 4u, arrayLength(&b) - 1u);\n\
-             \x20   return select(vec4<f32>(0.0), b[i], kk < p.k && col < p.n);\n}\n",
-        ),
-        (true, false) => s.push_str(
-            "fn load_b4(base: u32, kk: u32, col: u32) -> vec4<f32> {\n\
-             \x20   let i = base + col * p.k + kk;\n\
-             \x20   let c = col < p.n;\n\
-             \x20   return vec4<f32>(elem_b(i, c && kk < p.k), elem_b(i + 1u, c && kk + 1u < p.k),\n\
-             \x20                    elem_b(i + 2u, c && kk + 2u < p.k), elem_b(i + 3u, c && kk + 3u < p.k));\n}\n",
-        ),
-    }
-    s
-}
-
-/// The kernel body, unrolled over the ROWS rows and the SG broadcast lanes. Per K chunk of SG:
-/// lane l loads the scalar A[row, k0 + l] of every row, and for each lane j the B values of
-/// k0 + j for its four columns (vec4 loads of B rows, or of four B columns covering 4 k at once
-/// when B is [N, K]); subgroupBroadcast(a_row, j) then gives every lane A[row, k0 + j].
-fn subgroup_body(sg: u32, trans_b: bool) -> String {
-    let rows = SUBGROUP_ROWS;
-    let mut s = String::from(
-        "    let col0 = wid.x * (4u * SG) + 4u * lane;\n    let row0 = wid.y * ROWS;\n\
-         \x20   let base_a = wid.z * p.batch_stride_a;\n    let base_b = wid.z * p.batch_stride_b;\n",
-    );
+    let mut s = String::from("    let col4 = wid.x * SG + lane;\n    let row0 = wid.y * ROWS;\n");
     for r in 0..rows {
         s.push_str(&format!("    var acc{r} = vec4<f32>(0.0);\n"));
     }
-    s.push_str("    for (var k0 = 0u; k0 < p.k; k0 = k0 + SG) {\n        let ka = k0 + lane;\n");
+    s.push_str("    for (var k0 = 0u; k0 < p.kpad; k0 = k0 + 4u * SG) {\n");
     for r in 0..rows {
-        s.push_str(&format!(
-            "        let a{r} = load_a1(base_a, row0 + {r}u, ka);\n"
-        ));
+        s.push_str(&format!("        let a{r} = textureLoad(ta, vec2<u32>(k0 / 4u + lane, row0 + {r}u), 0);\n"));
     }
     for j in 0..sg {
-        if trans_b {
-            if j % 4 == 0 {
-                for q in 0..4 {
-                    s.push_str(&format!(
-                        "        let q{q}_{j} = load_b4(base_b, k0 + {j}u, col0 + {q}u);\n"
-                    ));
-                }
-            }
-            let (g, t) = (j - j % 4, ["x", "y", "z", "w"][(j % 4) as usize]);
-            s.push_str(&format!(
-                "        let b{j} = vec4<f32>(q0_{g}.{t}, q1_{g}.{t}, q2_{g}.{t}, q3_{g}.{t});\n"
-            ));
-        } else {
-            s.push_str(&format!(
-                "        let b{j} = load_b4(base_b, k0 + {j}u, col0);\n"
-            ));
+        for t in 0..4 {
+            s.push_str(&format!("        let b{j}_{t} = textureLoad(tb, vec2<u32>(col4, k0 + {}u), 0);\n", 4 * j + t));
         }
         for r in 0..rows {
             s.push_str(&format!(
-                "        acc{r} = acc{r} + subgroupBroadcast(a{r}, {j}u) * b{j};\n"
+                "        {{ let s = subgroupBroadcast(a{r}, {j}u); acc{r} = acc{r} + s.x * b{j}_0 + s.y * b{j}_1 + s.z * b{j}_2 + s.w * b{j}_3; }}\n"
             ));
         }
     }
-    s.push_str("    }\n    let base_c = wid.z * p.batch_stride_c;\n");
+    s.push_str("    }\n");
     for r in 0..rows {
-        s.push_str(&format!("    store4(base_c, row0 + {r}u, col0, acc{r});\n"));
+        s.push_str(&format!("    store4(row0 + {r}u, 4u * col4, acc{r});\n"));
     }
     s
 }
 
-/// The subgroup kernel's key for one operand layout (public for the shader validation test).
-pub fn subgroup_key(sg: u32, trans_b: bool, b_vec: bool) -> KernelKey {
+/// The subgroup kernel's key for one subgroup size (public for the shader validation test).
+pub fn subgroup_key(sg: u32) -> KernelKey {
     KernelKey::new("matmul_subgroup", "matmul_subgroup_forward")
-        .with_consts(subgroup_prelude(sg, trans_b, b_vec))
-        .with_generated(subgroup_body(sg, trans_b))
+        .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {SUBGROUP_ROWS}u;\n"))
+        .with_generated(subgroup_body(sg))
 }
 
-fn check_operands(
-    s: &MatmulShape,
-    a: &Tensor,
-    b: &Tensor,
-    bias: Option<&Tensor>,
-    c: &Tensor,
-) -> Result<()> {
+fn check_operands(s: &MatmulShape, a: &Tensor, b: &Tensor, bias: Option<&Tensor>, c: &Tensor) -> Result<()> {
     let ba = if s.broadcast_a { 1 } else { s.batch };
     let bb = if s.broadcast_b { 1 } else { s.batch };
     if a.numel() != ba * s.m * s.k {
-        bail!(
-            "matmul: A has shape {:?}, expected {} x {} x {}",
-            a.shape(),
-            ba,
-            s.m,
-            s.k
-        );
+        bail!("matmul: A has shape {:?}, expected {} x {} x {}", a.shape(), ba, s.m, s.k);
     }
     if b.numel() != bb * s.k * s.n {
-        bail!(
-            "matmul: B has shape {:?}, expected {} x {} x {}",
-            b.shape(),
-            bb,
-            s.k,
-            s.n
-        );
+        bail!("matmul: B has shape {:?}, expected {} x {} x {}", b.shape(), bb, s.k, s.n);
     }
     if c.numel() != s.batch * s.m * s.n {
-        bail!(
-            "matmul: C has shape {:?}, expected {} x {} x {}",
-            c.shape(),
-            s.batch,
-            s.m,
-            s.n
-        );
+        bail!("matmul: C has shape {:?}, expected {} x {} x {}", c.shape(), s.batch, s.m, s.n);
     }
     if let Some(bias) = bias {
         if bias.numel() != s.n {
-            bail!(
-                "matmul: bias has shape {:?}, expected [{}]",
-                bias.shape(),
-                s.n
-            );
+            bail!("matmul: bias has shape {:?}, expected [{}]", bias.shape(), s.n);
         }
     }
     ensure_u32("matmul", a.numel().max(b.numel()).max(c.numel()))?;
@@ -223,9 +144,7 @@ fn check_operands(
 }
 
 /// `C (+)= alpha * op(A) @ op(B) (+ bias)`, batched. Uses the subgroup kernel where the adapter
-/// has a fixed subgroup size (transposed A is transposed into a scratch buffer first), and the
-/// general kernel otherwise.
-#[allow(clippy::too_many_arguments)]
+/// has a fixed subgroup size and the operands fit its textures, the general kernel otherwise.
 pub fn matmul_into(
     gpu: &Gpu,
     s: &MatmulShape,
@@ -237,68 +156,109 @@ pub fn matmul_into(
     accumulate: bool,
 ) -> Result<()> {
     check_operands(s, a, b, bias, c)?;
-    let sa = if s.broadcast_a { 0 } else { s.m * s.k } as u32;
-    let sb = if s.broadcast_b { 0 } else { s.k * s.n } as u32;
-    let p = Params {
-        m: s.m as u32,
-        n: s.n as u32,
-        k: s.k as u32,
-        trans_a: flag(s.trans_a),
-        trans_b: flag(s.trans_b),
-        has_bias: flag(bias.is_some()),
-        accumulate: flag(accumulate),
-        alpha,
-        batch_stride_a: sa,
-        batch_stride_b: sb,
-        batch_stride_c: (s.m * s.n) as u32,
-        _pad: 0,
-    };
-    // Unused bias binding: bind C read-only would alias a writable binding, so bind A.
-    let bias_t = bias.unwrap_or(a);
     match gpu.subgroup_size {
-        Some(sg) => {
-            let a_plain;
-            let a_use = if s.trans_a {
-                let ba = if s.broadcast_a { 1 } else { s.batch };
-                a_plain = transpose_forward(gpu, a, ba, s.k, s.m)?;
-                &a_plain
-            } else {
-                a
-            };
-            let b_vec = if s.trans_b {
-                s.k.is_multiple_of(4)
-            } else {
-                s.n.is_multiple_of(4)
-            };
-            let key = subgroup_key(sg, s.trans_b, b_vec);
-            let p = Params { trans_a: 0, ..p };
-            let bias_t = bias.unwrap_or(a_use);
-            gpu.dispatch(
-                &key,
-                bytemuck::bytes_of(&p),
-                &[a_use.ro(1), b.ro(2), bias_t.ro(3), c.rw(4)],
-                [
-                    s.n.div_ceil(4 * sg as usize) as u32,
-                    s.m.div_ceil(SUBGROUP_ROWS as usize) as u32,
-                    s.batch as u32,
-                ],
-            )
+        Some(sg) if (s.n.div_ceil(4 * sg as usize) * sg as usize) <= gpu.max_texture_side() as usize => {
+            matmul_subgroup_into(gpu, sg, s, a, b, bias, c, alpha, accumulate)
         }
-        None => gpu.dispatch(
-            &KernelKey::new("matmul", "matmul_forward"),
-            bytemuck::bytes_of(&p),
-            &[a.ro(1), b.ro(2), bias_t.ro(3), c.rw(4)],
-            [
-                s.n.div_ceil(32) as u32,
-                s.m.div_ceil(32) as u32,
-                s.batch as u32,
-            ],
-        ),
+        _ => matmul_general_into(gpu, s, a, b, bias, c, alpha, accumulate),
     }
 }
 
-/// Always the general kernel (the benchmark compares the two).
-#[allow(clippy::too_many_arguments)]
+fn pack(gpu: &Gpu, src: &Tensor, p: PackParams) -> Result<Texture> {
+    let tex = gpu.texture(p.tex_w, p.tex_h)?;
+    gpu.dispatch(
+        &KernelKey::new("matmul_pack", "matmul_pack"),
+        bytemuck::bytes_of(&p),
+        &[src.ro(1), tex.storage(2)],
+        [p.tex_w.div_ceil(16), p.tex_h.div_ceil(16), 1],
+    )?;
+    Ok(tex)
+}
+
+fn matmul_subgroup_into(
+    gpu: &Gpu,
+    sg: u32,
+    s: &MatmulShape,
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<&Tensor>,
+    c: &Tensor,
+    alpha: f32,
+    accumulate: bool,
+) -> Result<()> {
+    let (sg_us, rows) = (sg as usize, SUBGROUP_ROWS as usize);
+    let side = gpu.max_texture_side() as usize;
+    // Operands larger than a texture run as tiles: K chunks accumulate, M chunks are separate.
+    let k_chunk = (side / (4 * sg_us)) * 4 * sg_us;
+    let m_chunk = (side / rows) * rows;
+    let n_tex = s.n.div_ceil(4 * sg_us) * sg_us;
+    let key = subgroup_key(sg);
+    for bi in 0..s.batch {
+        let base_a = if s.broadcast_a { 0 } else { bi * s.m * s.k };
+        let base_b = if s.broadcast_b { 0 } else { bi * s.k * s.n };
+        for k0 in (0..s.k.max(1)).step_by(k_chunk) {
+            let k_end = (k0 + k_chunk).min(s.k);
+            let kpad = (k_end - k0).div_ceil(4 * sg_us) * 4 * sg_us;
+            // op(B)[k, n]: B[k*N + n], or B[n*K + k] when trans_b.
+            let tb = pack(
+                gpu,
+                b,
+                PackParams {
+                    base: base_b as u32,
+                    ld: if s.trans_b { s.k } else { s.n } as u32,
+                    trans: flag(s.trans_b),
+                    row0: k0 as u32,
+                    rows_end: k_end as u32,
+                    col0: 0,
+                    cols_end: s.n as u32,
+                    tex_w: n_tex as u32,
+                    tex_h: kpad as u32,
+                    ..Default::default()
+                },
+            )?;
+            for m0 in (0..s.m).step_by(m_chunk) {
+                let m_count = m_chunk.min(s.m - m0);
+                // op(A)[m, k]: A[m*K + k], or A[k*M + m] when trans_a.
+                let ta = pack(
+                    gpu,
+                    a,
+                    PackParams {
+                        base: base_a as u32,
+                        ld: if s.trans_a { s.m } else { s.k } as u32,
+                        trans: flag(s.trans_a),
+                        row0: m0 as u32,
+                        rows_end: s.m as u32,
+                        col0: k0 as u32,
+                        cols_end: k_end as u32,
+                        tex_w: (kpad / 4) as u32,
+                        tex_h: m_count.div_ceil(rows) as u32 * rows as u32,
+                        ..Default::default()
+                    },
+                )?;
+                let first = k0 == 0;
+                let p = TileParams {
+                    m: m_count as u32,
+                    n: s.n as u32,
+                    kpad: kpad as u32,
+                    has_bias: flag(first && bias.is_some()),
+                    accumulate: flag(accumulate || !first),
+                    alpha,
+                    c_base: (bi * s.m * s.n) as u32,
+                    c_row0: m0 as u32,
+                };
+                gpu.dispatch(
+                    &key,
+                    bytemuck::bytes_of(&p),
+                    &[bias.unwrap_or(a).ro(3), c.rw(4), ta.sampled(5), tb.sampled(6)],
+                    [n_tex.div_ceil(sg_us) as u32, m_count.div_ceil(rows) as u32, 1],
+                )?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Always the general kernel (no subgroups, no textures; the benchmark compares the two).
 pub fn matmul_general_into(
     gpu: &Gpu,
     s: &MatmulShape,
@@ -324,52 +284,27 @@ pub fn matmul_general_into(
         batch_stride_c: (s.m * s.n) as u32,
         _pad: 0,
     };
+    // An unused bias binding takes A (binding C read-only would alias its writable binding).
     gpu.dispatch(
         &KernelKey::new("matmul", "matmul_forward"),
         bytemuck::bytes_of(&p),
         &[a.ro(1), b.ro(2), bias.unwrap_or(a).ro(3), c.rw(4)],
-        [
-            s.n.div_ceil(32) as u32,
-            s.m.div_ceil(32) as u32,
-            s.batch as u32,
-        ],
+        [s.n.div_ceil(32) as u32, s.m.div_ceil(32) as u32, s.batch as u32],
     )
 }
 
 /// New C = op(A) @ op(B) (+ bias), shape [batch, m, n] (or [m, n] when batch is 1).
-pub fn matmul_forward(
-    gpu: &Gpu,
-    s: &MatmulShape,
-    a: &Tensor,
-    b: &Tensor,
-    bias: Option<&Tensor>,
-) -> Result<Tensor> {
-    let shape: Vec<usize> = if s.batch == 1 {
-        vec![s.m, s.n]
-    } else {
-        vec![s.batch, s.m, s.n]
-    };
+pub fn matmul_forward(gpu: &Gpu, s: &MatmulShape, a: &Tensor, b: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let shape: Vec<usize> = if s.batch == 1 { vec![s.m, s.n] } else { vec![s.batch, s.m, s.n] };
     let c = gpu.empty(&shape)?;
     matmul_into(gpu, s, a, b, bias, &c, 1.0, false)?;
     Ok(c)
 }
 
 /// out[b] = x[b]^T for x of shape [batch, rows, cols].
-pub fn transpose_forward(
-    gpu: &Gpu,
-    x: &Tensor,
-    batch: usize,
-    rows: usize,
-    cols: usize,
-) -> Result<Tensor> {
+pub fn transpose_forward(gpu: &Gpu, x: &Tensor, batch: usize, rows: usize, cols: usize) -> Result<Tensor> {
     if x.numel() != batch * rows * cols {
-        bail!(
-            "transpose: {:?} is not {} x {} x {}",
-            x.shape(),
-            batch,
-            rows,
-            cols
-        );
+        bail!("transpose: {:?} is not {} x {} x {}", x.shape(), batch, rows, cols);
     }
     let out = gpu.empty(&[batch, cols, rows])?;
     let p = Params {
@@ -390,11 +325,7 @@ pub fn transpose_forward(
         &KernelKey::new("matmul", "transpose_forward"),
         bytemuck::bytes_of(&p),
         &[x.ro(1), out.rw(4)],
-        [
-            cols.div_ceil(16) as u32,
-            rows.div_ceil(16) as u32,
-            batch as u32,
-        ],
+        [cols.div_ceil(16) as u32, rows.div_ceil(16) as u32, batch as u32],
     )?;
     Ok(out)
 }

@@ -41,17 +41,12 @@ pub(crate) fn ensure_shape(what: &str, t: &Tensor, shape: &[usize]) -> Result<()
 
 pub(crate) fn ensure_numel(what: &str, t: &Tensor, numel: usize) -> Result<()> {
     if t.numel() != numel {
-        bail!(
-            "{what}: expected {} elements, got shape {:?}",
-            numel,
-            t.shape()
-        );
+        bail!("{what}: expected {} elements, got shape {:?}", numel, t.shape());
     }
     Ok(())
 }
 
 /// Element counts are bound as u32 in every shader.
 pub(crate) fn ensure_u32(what: &str, n: usize) -> Result<u32> {
-    u32::try_from(n)
-        .map_err(|_| anyhow::anyhow!("{what}: {n} elements do not fit the kernels' 32-bit indices"))
+    u32::try_from(n).map_err(|_| anyhow::anyhow!("{what}: {n} elements do not fit the kernels' 32-bit indices"))
 }

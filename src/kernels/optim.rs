@@ -35,13 +35,7 @@ pub struct AdamW {
 impl Default for AdamW {
     /// The paper's settings: lr 1e-5, betas (0.9, 0.999), weight decay 0.01; eps as PyTorch.
     fn default() -> AdamW {
-        AdamW {
-            lr: 1e-5,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.01,
-        }
+        AdamW { lr: 1e-5, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 }
     }
 }
 
@@ -84,11 +78,7 @@ pub fn adamw_update(
 /// norm (kernels::reduce::sum_squares_into over every gradient).
 pub fn clip_grad(gpu: &Gpu, grad: &Tensor, norm_sq: &Tensor, max_norm: f32) -> Result<()> {
     ensure_numel("clip_grad norm", norm_sq, 1)?;
-    let p = Params {
-        n: ensure_u32("clip_grad", grad.numel())?,
-        max_norm,
-        ..Default::default()
-    };
+    let p = Params { n: ensure_u32("clip_grad", grad.numel())?, max_norm, ..Default::default() };
     gpu.dispatch(
         &KernelKey::new("optim", "clip_grad"),
         bytemuck::bytes_of(&p),

@@ -22,39 +22,18 @@ struct Params {
 /// Partial sums per workgroup: enough workgroups to fill a device, few enough for one final pass.
 const PARTIALS: usize = 256;
 
-fn total(
-    gpu: &Gpu,
-    x: &Tensor,
-    square: bool,
-    scale: f32,
-    out: &Tensor,
-    accumulate: bool,
-) -> Result<()> {
+fn total(gpu: &Gpu, x: &Tensor, square: bool, scale: f32, out: &Tensor, accumulate: bool) -> Result<()> {
     let n = ensure_u32("sum_partials", x.numel())?;
     let groups = x.numel().div_ceil(256).clamp(1, PARTIALS);
     let partials = gpu.empty(&[groups])?;
-    let p = Params {
-        n,
-        cols: 0,
-        chunk: 0,
-        accumulate: 0,
-        square: flag(square),
-        scale: 1.0,
-        _pad0: 0,
-        _pad1: 0,
-    };
+    let p = Params { n, cols: 0, chunk: 0, accumulate: 0, square: flag(square), scale: 1.0, _pad0: 0, _pad1: 0 };
     gpu.dispatch(
         &KernelKey::new("reduce", "sum_partials"),
         bytemuck::bytes_of(&p),
         &[x.ro(1), partials.rw(2)],
         [groups as u32, 1, 1],
     )?;
-    let p = Params {
-        n: groups as u32,
-        accumulate: flag(accumulate),
-        scale,
-        ..p
-    };
+    let p = Params { n: groups as u32, accumulate: flag(accumulate), scale, ..p };
     gpu.dispatch(
         &KernelKey::new("reduce", "sum_final"),
         bytemuck::bytes_of(&p),
@@ -116,13 +95,7 @@ fn sum_rows_pass(
 }
 
 /// `dst[c] (+)= sum_r x[r, c]` for x viewed as [rows, cols] (bias gradients, batch sums).
-pub fn sum_rows_into(
-    gpu: &Gpu,
-    x: &Tensor,
-    cols: usize,
-    dst: &Tensor,
-    accumulate: bool,
-) -> Result<()> {
+pub fn sum_rows_into(gpu: &Gpu, x: &Tensor, cols: usize, dst: &Tensor, accumulate: bool) -> Result<()> {
     let rows = x.numel() / cols.max(1);
     ensure_numel("sum_rows", x, rows * cols)?;
     ensure_numel("sum_rows", dst, cols)?;

@@ -90,15 +90,7 @@ pub fn resize_bilinear_backward(
     let i = nhwc("resize_bilinear_backward dx", dx)?;
     let o = nhwc("resize_bilinear_backward dy", dy)?;
     ensure_shape("resize_bilinear_backward dy", dy, &[i[0], o[1], o[2], i[3]])?;
-    let p = params(
-        i,
-        o[1],
-        o[2],
-        align_corners,
-        accumulate,
-        dy.numel(),
-        (0.0, 0.0),
-    )?;
+    let p = params(i, o[1], o[2], align_corners, accumulate, dy.numel(), (0.0, 0.0))?;
     gpu.dispatch(
         &KernelKey::new("resample", "resize_bilinear_backward"),
         bytemuck::bytes_of(&p),
@@ -122,15 +114,7 @@ pub fn resize_bicubic_forward(
         bail!("resize_bicubic: output size {out_h}x{out_w} is empty");
     }
     let y = gpu.empty(&[i[0], out_h, out_w, i[3]])?;
-    let p = params(
-        i,
-        out_h,
-        out_w,
-        false,
-        false,
-        y.numel(),
-        (inv_scale_h, inv_scale_w),
-    )?;
+    let p = params(i, out_h, out_w, false, false, y.numel(), (inv_scale_h, inv_scale_w))?;
     gpu.dispatch(
         &KernelKey::new("resample", "resize_bicubic_forward"),
         bytemuck::bytes_of(&p),

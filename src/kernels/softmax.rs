@@ -18,15 +18,7 @@ struct Params {
 fn params(x: &Tensor, accumulate: bool) -> Result<(Params, usize)> {
     let cols = x.dim(-1);
     let rows = x.numel() / cols.max(1);
-    Ok((
-        Params {
-            rows: ensure_u32("softmax", rows)?,
-            cols: cols as u32,
-            accumulate: flag(accumulate),
-            _pad: 0,
-        },
-        rows,
-    ))
+    Ok((Params { rows: ensure_u32("softmax", rows)?, cols: cols as u32, accumulate: flag(accumulate), _pad: 0 }, rows))
 }
 
 /// Softmax over the last dimension.
@@ -43,13 +35,7 @@ pub fn softmax_forward(gpu: &Gpu, x: &Tensor) -> Result<Tensor> {
 }
 
 /// Takes the forward's output y.
-pub fn softmax_backward(
-    gpu: &Gpu,
-    y: &Tensor,
-    dy: &Tensor,
-    dx: &Tensor,
-    accumulate: bool,
-) -> Result<()> {
+pub fn softmax_backward(gpu: &Gpu, y: &Tensor, dy: &Tensor, dx: &Tensor, accumulate: bool) -> Result<()> {
     ensure_numel("softmax_backward", dy, y.numel())?;
     ensure_numel("softmax_backward", dx, y.numel())?;
     let (p, rows) = params(y, accumulate)?;

@@ -23,14 +23,7 @@ struct Params {
     _pad: u32,
 }
 
-fn run(
-    gpu: &Gpu,
-    entry: &'static str,
-    p: Params,
-    a: &Tensor,
-    b: &Tensor,
-    out: &Tensor,
-) -> Result<()> {
+fn run(gpu: &Gpu, entry: &'static str, p: Params, a: &Tensor, b: &Tensor, out: &Tensor) -> Result<()> {
     gpu.dispatch(
         &KernelKey::new("tokens", entry),
         bytemuck::bytes_of(&p),
@@ -40,15 +33,9 @@ fn run(
 }
 
 fn image_params(image: &[usize], patch: usize) -> Result<Params> {
-    let [b, c, h, w] = image else {
-        bail!("patchify: expected an image [B, C, H, W], got {:?}", image)
-    };
+    let [b, c, h, w] = image else { bail!("patchify: expected an image [B, C, H, W], got {:?}", image) };
     if patch == 0 || h % patch != 0 || w % patch != 0 || *h == 0 || *w == 0 {
-        bail!(
-            "patchify: image {}x{} is not a positive multiple of the {patch}-pixel patch",
-            h,
-            w
-        );
+        bail!("patchify: image {}x{} is not a positive multiple of the {patch}-pixel patch", h, w);
     }
     Ok(Params {
         batch: *b as u32,
@@ -65,40 +52,16 @@ pub fn patchify_forward(gpu: &Gpu, image: &Tensor, patch: usize) -> Result<Tenso
     let p = image_params(image.shape(), patch)?;
     let s = image.shape();
     let out = gpu.empty(&[s[0], (s[2] / patch) * (s[3] / patch), s[1] * patch * patch])?;
-    run(
-        gpu,
-        "patchify_forward",
-        Params {
-            total: ensure_u32("patchify", out.numel())?,
-            ..p
-        },
-        image,
-        image,
-        &out,
-    )?;
+    run(gpu, "patchify_forward", Params { total: ensure_u32("patchify", out.numel())?, ..p }, image, image, &out)?;
     Ok(out)
 }
 
 /// Writes (or adds) dimage from dpatches.
-pub fn patchify_backward(
-    gpu: &Gpu,
-    dpatches: &Tensor,
-    dimage: &Tensor,
-    patch: usize,
-    accumulate: bool,
-) -> Result<()> {
+pub fn patchify_backward(gpu: &Gpu, dpatches: &Tensor, dimage: &Tensor, patch: usize, accumulate: bool) -> Result<()> {
     let p = image_params(dimage.shape(), patch)?;
     let s = dimage.shape();
-    ensure_shape(
-        "patchify_backward",
-        dpatches,
-        &[s[0], (s[2] / patch) * (s[3] / patch), s[1] * patch * patch],
-    )?;
-    let p = Params {
-        total: ensure_u32("patchify", dimage.numel())?,
-        accumulate: flag(accumulate),
-        ..p
-    };
+    ensure_shape("patchify_backward", dpatches, &[s[0], (s[2] / patch) * (s[3] / patch), s[1] * patch * patch])?;
+    let p = Params { total: ensure_u32("patchify", dimage.numel())?, accumulate: flag(accumulate), ..p };
     run(gpu, "patchify_backward", p, dpatches, dpatches, dimage)
 }
 
@@ -113,10 +76,7 @@ fn rows3(what: &str, t: &Tensor) -> Result<[usize; 3]> {
 pub fn slice_rows_forward(gpu: &Gpu, x: &Tensor, start: usize, len: usize) -> Result<Tensor> {
     let [b, r, c] = rows3("slice_rows", x)?;
     if start + len > r {
-        bail!(
-            "slice_rows: rows {start}..{} of a tensor with {r} rows",
-            start + len
-        );
+        bail!("slice_rows: rows {start}..{} of a tensor with {r} rows", start + len);
     }
     let out = gpu.empty(&[b, len, c])?;
     let p = Params {
@@ -133,21 +93,12 @@ pub fn slice_rows_forward(gpu: &Gpu, x: &Tensor, start: usize, len: usize) -> Re
 }
 
 /// Writes (or adds) dx [B, R, C] from dy [B, len, C], zero outside the slice.
-pub fn slice_rows_backward(
-    gpu: &Gpu,
-    dy: &Tensor,
-    dx: &Tensor,
-    start: usize,
-    accumulate: bool,
-) -> Result<()> {
+pub fn slice_rows_backward(gpu: &Gpu, dy: &Tensor, dx: &Tensor, start: usize, accumulate: bool) -> Result<()> {
     let [b, r, c] = rows3("slice_rows_backward dx", dx)?;
     let [_, len, _] = rows3("slice_rows_backward dy", dy)?;
     ensure_shape("slice_rows_backward dy", dy, &[b, len, c])?;
     if start + len > r {
-        bail!(
-            "slice_rows_backward: rows {start}..{} of a tensor with {r} rows",
-            start + len
-        );
+        bail!("slice_rows_backward: rows {start}..{} of a tensor with {r} rows", start + len);
     }
     let p = Params {
         batch: b as u32,
@@ -167,11 +118,7 @@ pub fn concat_rows_forward(gpu: &Gpu, a: &Tensor, b: &Tensor) -> Result<Tensor> 
     let [ba, ra, ca] = rows3("concat_rows a", a)?;
     let [bb, rb, cb] = rows3("concat_rows b", b)?;
     if ca != cb || (ba != bb && ba != 1) {
-        bail!(
-            "concat_rows: cannot join {:?} and {:?}",
-            a.shape(),
-            b.shape()
-        );
+        bail!("concat_rows: cannot join {:?} and {:?}", a.shape(), b.shape());
     }
     let out = gpu.empty(&[bb, ra + rb, cb])?;
     let p = Params {

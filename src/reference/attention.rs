@@ -47,9 +47,7 @@ pub fn attention_forward(d: &Dims, qkv: &[f64]) -> Vec<f64> {
             let p = d.probs(qkv, b, h);
             for i in 0..d.tokens {
                 for e in 0..d.head_dim {
-                    out[d.out(b, i, h, e)] = (0..d.tokens)
-                        .map(|j| p[i][j] * qkv[d.qkv(b, j, 2, h, e)])
-                        .sum();
+                    out[d.out(b, i, h, e)] = (0..d.tokens).map(|j| p[i][j] * qkv[d.qkv(b, j, 2, h, e)]).sum();
                 }
             }
         }
@@ -67,11 +65,7 @@ pub fn attention_backward(d: &Dims, qkv: &[f64], dout: &[f64]) -> Vec<f64> {
             for i in 0..d.tokens {
                 // dP_ij = dO_i . v_j; dS_ij = P_ij (dP_ij - sum_k P_ik dP_ik)
                 let dp: Vec<f64> = (0..d.tokens)
-                    .map(|j| {
-                        (0..d.head_dim)
-                            .map(|e| dout[d.out(b, i, h, e)] * qkv[d.qkv(b, j, 2, h, e)])
-                            .sum()
-                    })
+                    .map(|j| (0..d.head_dim).map(|e| dout[d.out(b, i, h, e)] * qkv[d.qkv(b, j, 2, h, e)]).sum())
                     .collect();
                 let row: f64 = (0..d.tokens).map(|j| p[i][j] * dp[j]).sum();
                 for j in 0..d.tokens {

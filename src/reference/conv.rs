@@ -38,9 +38,7 @@ impl ConvDims {
                                 continue;
                             }
                             for ci in 0..self.cin {
-                                let xi = ((b * self.in_h + iy as usize) * self.in_w + ix as usize)
-                                    * self.cin
-                                    + ci;
+                                let xi = ((b * self.in_h + iy as usize) * self.in_w + ix as usize) * self.cin + ci;
                                 for co in 0..self.cout {
                                     let wi = ((ky * self.kw + kx) * self.cin + ci) * self.cout + co;
                                     let yi = ((b * oh + oy) * ow + ox) * self.cout + co;
@@ -57,20 +55,13 @@ impl ConvDims {
 
 pub fn conv2d_forward(d: &ConvDims, x: &[f64], w: &[f64], bias: Option<&[f64]>) -> Vec<f64> {
     let n = d.batch * d.out_h() * d.out_w() * d.cout;
-    let mut y: Vec<f64> = (0..n)
-        .map(|i| bias.map_or(0.0, |b| b[i % d.cout]))
-        .collect();
+    let mut y: Vec<f64> = (0..n).map(|i| bias.map_or(0.0, |b| b[i % d.cout])).collect();
     d.each(|xi, wi, yi| y[yi] += x[xi] * w[wi]);
     y
 }
 
 /// Returns (dx, dweight, dbias).
-pub fn conv2d_backward(
-    d: &ConvDims,
-    x: &[f64],
-    w: &[f64],
-    dy: &[f64],
-) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+pub fn conv2d_backward(d: &ConvDims, x: &[f64], w: &[f64], dy: &[f64]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     let mut dx = vec![0.0; x.len()];
     let mut dw = vec![0.0; w.len()];
     d.each(|xi, wi, yi| {
@@ -105,8 +96,7 @@ pub fn conv_transpose2d_forward(
                 for co in 0..cout {
                     let mut acc = bias.map_or(0.0, |bb| bb[co]);
                     for ci in 0..cin {
-                        acc += x[((bi * h + iy) * wd + ix) * cin + ci]
-                            * w[((ky * k + kx) * cin + ci) * cout + co];
+                        acc += x[((bi * h + iy) * wd + ix) * cin + ci] * w[((ky * k + kx) * cin + ci) * cout + co];
                     }
                     y[((bi * oh + oy) * ow + ox) * cout + co] = acc;
                 }

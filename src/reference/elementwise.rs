@@ -1,26 +1,16 @@
 //! CPU twins of shaders/elementwise.wgsl.
 
 pub fn add_forward(a: &[f64], b: &[f64]) -> Vec<f64> {
-    a.iter()
-        .enumerate()
-        .map(|(i, x)| x + b[i % b.len()])
-        .collect()
+    a.iter().enumerate().map(|(i, x)| x + b[i % b.len()]).collect()
 }
 
 pub fn mul_forward(a: &[f64], b: &[f64]) -> Vec<f64> {
-    a.iter()
-        .enumerate()
-        .map(|(i, x)| x * b[i % b.len()])
-        .collect()
+    a.iter().enumerate().map(|(i, x)| x * b[i % b.len()]).collect()
 }
 
 /// Gradients of mul_forward: (da, db) with db summed over the repeats of b.
 pub fn mul_backward(a: &[f64], b: &[f64], dy: &[f64]) -> (Vec<f64>, Vec<f64>) {
-    let da = dy
-        .iter()
-        .enumerate()
-        .map(|(i, g)| g * b[i % b.len()])
-        .collect();
+    let da = dy.iter().enumerate().map(|(i, g)| g * b[i % b.len()]).collect();
     let mut db = vec![0.0; b.len()];
     for (i, g) in dy.iter().enumerate() {
         db[i % b.len()] += g * a[i];
@@ -67,9 +57,7 @@ pub fn erf(x: f64) -> f64 {
 }
 
 pub fn gelu_forward(x: &[f64]) -> Vec<f64> {
-    x.iter()
-        .map(|&v| 0.5 * v * (1.0 + erf(v / std::f64::consts::SQRT_2)))
-        .collect()
+    x.iter().map(|&v| 0.5 * v * (1.0 + erf(v / std::f64::consts::SQRT_2))).collect()
 }
 
 pub fn gelu_backward(x: &[f64], dy: &[f64]) -> Vec<f64> {
@@ -88,10 +76,7 @@ pub fn relu_forward(x: &[f64]) -> Vec<f64> {
 }
 
 pub fn relu_backward(x: &[f64], dy: &[f64]) -> Vec<f64> {
-    x.iter()
-        .zip(dy)
-        .map(|(v, g)| if *v > 0.0 { *g } else { 0.0 })
-        .collect()
+    x.iter().zip(dy).map(|(v, g)| if *v > 0.0 { *g } else { 0.0 }).collect()
 }
 
 pub fn sigmoid_forward(x: &[f64]) -> Vec<f64> {

@@ -7,22 +7,13 @@ pub fn layernorm_forward(x: &[f64], weight: &[f64], bias: &[f64], eps: f64) -> V
         let mu = row.iter().sum::<f64>() / c as f64;
         let var = row.iter().map(|v| (v - mu) * (v - mu)).sum::<f64>() / c as f64;
         let r = 1.0 / (var + eps).sqrt();
-        y.extend(
-            row.iter()
-                .enumerate()
-                .map(|(i, v)| (v - mu) * r * weight[i] + bias[i]),
-        );
+        y.extend(row.iter().enumerate().map(|(i, v)| (v - mu) * r * weight[i] + bias[i]));
     }
     y
 }
 
 /// Returns (dx, dweight, dbias).
-pub fn layernorm_backward(
-    x: &[f64],
-    weight: &[f64],
-    eps: f64,
-    dy: &[f64],
-) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+pub fn layernorm_backward(x: &[f64], weight: &[f64], eps: f64, dy: &[f64]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     let c = weight.len();
     let mut dx = Vec::with_capacity(x.len());
     let mut dw = vec![0.0; c];

@@ -3,11 +3,7 @@
 use crate::kernels::loss::{SilogConfig, SilogVariant};
 
 fn valid(cfg: &SilogConfig, g: f64, p: f64) -> bool {
-    g.is_finite()
-        && g >= cfg.min_depth as f64
-        && g <= cfg.max_depth as f64
-        && p > 0.0
-        && p.is_finite()
+    g.is_finite() && g >= cfg.min_depth as f64 && g <= cfg.max_depth as f64 && p > 0.0 && p.is_finite()
 }
 
 fn sums(cfg: &SilogConfig, pred: &[f64], gt: &[f64]) -> (f64, f64, f64) {

@@ -12,16 +12,8 @@ pub fn matmul_forward(s: &MatmulShape, a: &[f64], b: &[f64], bias: Option<&[f64]
             for j in 0..s.n {
                 let mut acc = bias.map_or(0.0, |b| b[j]);
                 for kk in 0..s.k {
-                    let av = if s.trans_a {
-                        a[ab + kk * s.m + i]
-                    } else {
-                        a[ab + i * s.k + kk]
-                    };
-                    let bv = if s.trans_b {
-                        b[bb + j * s.k + kk]
-                    } else {
-                        b[bb + kk * s.n + j]
-                    };
+                    let av = if s.trans_a { a[ab + kk * s.m + i] } else { a[ab + i * s.k + kk] };
+                    let bv = if s.trans_b { b[bb + j * s.k + kk] } else { b[bb + kk * s.n + j] };
                     acc += av * bv;
                 }
                 c[(bi * s.m + i) * s.n + j] = acc;

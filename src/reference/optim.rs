@@ -3,14 +3,7 @@
 use crate::kernels::optim::AdamW;
 
 /// One step in place; `step` counts from 1.
-pub fn adamw_update(
-    cfg: &AdamW,
-    step: u32,
-    param: &mut [f64],
-    grad: &[f64],
-    m: &mut [f64],
-    v: &mut [f64],
-) {
+pub fn adamw_update(cfg: &AdamW, step: u32, param: &mut [f64], grad: &[f64], m: &mut [f64], v: &mut [f64]) {
     let (b1, b2) = (cfg.beta1 as f64, cfg.beta2 as f64);
     let bc1 = 1.0 - b1.powi(step as i32);
     let bc2 = 1.0 - b2.powi(step as i32);

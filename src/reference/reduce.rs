@@ -9,12 +9,7 @@ pub fn mean_forward(x: &[f64]) -> f64 {
 }
 
 pub fn l2_norm(tensors: &[&[f64]]) -> f64 {
-    tensors
-        .iter()
-        .flat_map(|t| t.iter())
-        .map(|v| v * v)
-        .sum::<f64>()
-        .sqrt()
+    tensors.iter().flat_map(|t| t.iter()).map(|v| v * v).sum::<f64>().sqrt()
 }
 
 /// out[c] = sum_r x[r, c].

@@ -2,12 +2,7 @@
 //! As in PyTorch for f32 tensors, source coordinates and tap weights are computed in f32 (the
 //! scale first, then scale * dst); only the blend is in f64.
 
-fn linear_taps(
-    dst: usize,
-    in_size: usize,
-    out_size: usize,
-    align_corners: bool,
-) -> (usize, usize, f64) {
+fn linear_taps(dst: usize, in_size: usize, out_size: usize, align_corners: bool) -> (usize, usize, f64) {
     let src: f32 = if align_corners {
         if out_size <= 1 {
             0.0
@@ -23,13 +18,7 @@ fn linear_taps(
 }
 
 /// x [B, H, W, C] -> [B, OH, OW, C].
-pub fn resize_bilinear_forward(
-    dims: [usize; 4],
-    x: &[f64],
-    oh: usize,
-    ow: usize,
-    align_corners: bool,
-) -> Vec<f64> {
+pub fn resize_bilinear_forward(dims: [usize; 4], x: &[f64], oh: usize, ow: usize, align_corners: bool) -> Vec<f64> {
     let [b, h, w, c] = dims;
     let mut y = vec![0.0; b * oh * ow * c];
     for bi in 0..b {
@@ -50,13 +39,7 @@ pub fn resize_bilinear_forward(
 }
 
 /// dx [B, H, W, C] from dy [B, OH, OW, C] (the scatter form of the forward).
-pub fn resize_bilinear_backward(
-    dims: [usize; 4],
-    dy: &[f64],
-    oh: usize,
-    ow: usize,
-    align_corners: bool,
-) -> Vec<f64> {
+pub fn resize_bilinear_backward(dims: [usize; 4], dy: &[f64], oh: usize, ow: usize, align_corners: bool) -> Vec<f64> {
     let [b, h, w, c] = dims;
     let mut dx = vec![0.0; b * h * w * c];
     for bi in 0..b {
@@ -66,9 +49,7 @@ pub fn resize_bilinear_backward(
                 let (x0, x1, lx) = linear_taps(ox, w, ow, align_corners);
                 for ch in 0..c {
                     let g = dy[((bi * oh + oy) * ow + ox) * c + ch];
-                    let mut add = |yy: usize, xx: usize, wt: f64| {
-                        dx[((bi * h + yy) * w + xx) * c + ch] += wt * g
-                    };
+                    let mut add = |yy: usize, xx: usize, wt: f64| dx[((bi * h + yy) * w + xx) * c + ch] += wt * g;
                     add(y0, x0, (1.0 - ly) * (1.0 - lx));
                     add(y0, x1, (1.0 - ly) * lx);
                     add(y1, x0, ly * (1.0 - lx));
@@ -84,23 +65,11 @@ fn cubic_weights(t: f32) -> [f64; 4] {
     let a = -0.75f32;
     let near = |x: f32| ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0;
     let far = |x: f32| ((a * x - 5.0 * a) * x + 8.0 * a) * x - 4.0 * a;
-    [
-        far(t + 1.0) as f64,
-        near(t) as f64,
-        near(1.0 - t) as f64,
-        far(2.0 - t) as f64,
-    ]
+    [far(t + 1.0) as f64, near(t) as f64, near(1.0 - t) as f64, far(2.0 - t) as f64]
 }
 
 /// Bicubic, align_corners false, source = inv_scale * (dst + 0.5) - 0.5, taps clamped.
-pub fn resize_bicubic_forward(
-    dims: [usize; 4],
-    x: &[f64],
-    oh: usize,
-    ow: usize,
-    inv_h: f32,
-    inv_w: f32,
-) -> Vec<f64> {
+pub fn resize_bicubic_forward(dims: [usize; 4], x: &[f64], oh: usize, ow: usize, inv_h: f32, inv_w: f32) -> Vec<f64> {
     let [b, h, w, c] = dims;
     let mut y = vec![0.0; b * oh * ow * c];
     for bi in 0..b {
@@ -117,8 +86,7 @@ pub fn resize_bicubic_forward(
                     for (j, wyj) in wy.iter().enumerate() {
                         let yy = (fy as isize - 1 + j as isize).clamp(0, h as isize - 1) as usize;
                         for (i, wxi) in wx.iter().enumerate() {
-                            let xx =
-                                (fx as isize - 1 + i as isize).clamp(0, w as isize - 1) as usize;
+                            let xx = (fx as isize - 1 + i as isize).clamp(0, w as isize - 1) as usize;
                             acc += wyj * wxi * x[((bi * h + yy) * w + xx) * c + ch];
                         }
                     }

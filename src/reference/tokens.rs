@@ -32,14 +32,7 @@ pub fn patchify_backward(dims: [usize; 4], dpatches: &[f64], p: usize) -> Vec<f6
     index.iter().map(|&i| dpatches[i]).collect()
 }
 
-pub fn slice_rows_forward(
-    b: usize,
-    rows: usize,
-    c: usize,
-    x: &[f64],
-    start: usize,
-    len: usize,
-) -> Vec<f64> {
+pub fn slice_rows_forward(b: usize, rows: usize, c: usize, x: &[f64], start: usize, len: usize) -> Vec<f64> {
     let mut out = Vec::with_capacity(b * len * c);
     for bi in 0..b {
         out.extend_from_slice(&x[(bi * rows + start) * c..(bi * rows + start + len) * c]);
@@ -47,14 +40,7 @@ pub fn slice_rows_forward(
     out
 }
 
-pub fn slice_rows_backward(
-    b: usize,
-    rows: usize,
-    c: usize,
-    dy: &[f64],
-    start: usize,
-    len: usize,
-) -> Vec<f64> {
+pub fn slice_rows_backward(b: usize, rows: usize, c: usize, dy: &[f64], start: usize, len: usize) -> Vec<f64> {
     let mut dx = vec![0.0; b * rows * c];
     for bi in 0..b {
         dx[(bi * rows + start) * c..(bi * rows + start + len) * c]
@@ -64,15 +50,7 @@ pub fn slice_rows_backward(
 }
 
 /// a [ba, ra, c] (ba = 1 broadcasts), b [bb, rb, c] -> [bb, ra + rb, c].
-pub fn concat_rows_forward(
-    ba: usize,
-    ra: usize,
-    a: &[f64],
-    bb: usize,
-    rb: usize,
-    b: &[f64],
-    c: usize,
-) -> Vec<f64> {
+pub fn concat_rows_forward(ba: usize, ra: usize, a: &[f64], bb: usize, rb: usize, b: &[f64], c: usize) -> Vec<f64> {
     let mut out = Vec::with_capacity(bb * (ra + rb) * c);
     for bi in 0..bb {
         let ai = if ba == 1 { 0 } else { bi };

@@ -1,0 +1,67 @@
+//! Pooled rgba32float textures. Kernels that read a large operand many times (the matmul) stage
+//! it into a texture first: on llvmpipe a texture load is vectorised, while a storage-buffer load
+//! whose address differs between lanes becomes a per-lane scalar loop (5x slower GEMM here).
+
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::rc::Rc;
+
+use anyhow::{bail, Result};
+
+use super::context::{Access, Bind, Gpu, Resource};
+
+#[derive(Default)]
+pub(crate) struct TexturePool {
+    free: HashMap<(u32, u32), Vec<(wgpu::Texture, wgpu::TextureView)>>,
+}
+
+struct TextureStorage {
+    inner: Option<(wgpu::Texture, wgpu::TextureView)>,
+    size: (u32, u32),
+    pool: Rc<RefCell<TexturePool>>,
+}
+
+impl Drop for TextureStorage {
+    fn drop(&mut self) {
+        if let Some(t) = self.inner.take() {
+            self.pool.borrow_mut().free.entry(self.size).or_default().push(t);
+        }
+    }
+}
+
+/// A width x height texture of vec4<f32> texels.
+pub struct Texture {
+    storage: TextureStorage,
+}
+
+impl Texture {
+    pub fn size(&self) -> (u32, u32) {
+        self.storage.size
+    }
+    fn view(&self) -> &wgpu::TextureView {
+        &self.storage.inner.as_ref().expect("live texture").1
+    }
+    /// Binds the texture for textureLoad at `binding`.
+    pub fn sampled(&self, binding: u32) -> Bind<'_> {
+        Bind { binding, resource: Resource::Texture(self.view()), access: Access::TextureRead }
+    }
+    /// Binds the texture as a write-only storage texture at `binding`.
+    pub fn storage(&self, binding: u32) -> Bind<'_> {
+        Bind { binding, resource: Resource::Texture(self.view()), access: Access::TextureWrite }
+    }
+}
+
+impl Gpu {
+    /// A texture of width x height texels with undefined contents, from the pool.
+    pub fn texture(&self, width: u32, height: u32) -> Result<Texture> {
+        let max = self.max_texture_side();
+        if width == 0 || height == 0 || width > max || height > max {
+            bail!("a {width}x{height} texture is outside this device's 1..{max} texture size");
+        }
+        let reused = self.textures.borrow_mut().free.get_mut(&(width, height)).and_then(|v| v.pop());
+        let inner = reused.unwrap_or_else(|| self.create_texture(width, height));
+        Ok(Texture {
+            storage: TextureStorage { inner: Some(inner), size: (width, height), pool: self.textures.clone() },
+        })
+    }
+}
