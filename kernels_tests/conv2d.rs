@@ -30,7 +30,8 @@ fn cases() -> Vec<ConvDims> {
 
 #[test]
 fn conv2d_forward_and_backward_match_reference() {
-    with_gpu(|gpu| {
+    // Both paths: the im2col GEMM (subgroups) and the direct kernel (fallback).
+    with_each_gpu(|gpu| {
         for (i, d) in cases().into_iter().enumerate() {
             let x = rounded(&rand_vec(d.batch * d.in_h * d.in_w * d.cin, i as u64));
             let w = rounded(&rand_vec(d.kh * d.kw * d.cin * d.cout, 100 + i as u64));

@@ -1,8 +1,12 @@
 // Stages one matmul operand into an rgba32float texture for matmul_subgroup.wgsl:
-// texel (x, y) = src[row0 + y, col0 + 4x .. +3], zero outside [row0, rows_end) x [col0, cols_end).
-// src(i, j) is S[base + i*ld + j], or S[base + j*ld + i] when trans (a transposed operand is
-// packed straight into the layout the GEMM reads). The zero padding lets the GEMM loop run
-// over whole tiles with no bounds checks.
+// texel (x, y) = src(row0 + y, col0 + 4x .. +3), zero outside [row0, rows_end) x [col0, cols_end).
+// The zero padding lets the GEMM loop run over whole tiles with no bounds checks.
+//
+// matmul_pack: src(i, j) is S[base + i*ld + j], or S[base + j*ld + i] when trans (a transposed
+// operand is packed straight into the layout the GEMM reads).
+// matmul_pack_im2col: the A operand of a convolution (implicit im2col): row i = output pixel
+// (b, oy, ox), column j = (ky, kx, ci) of an HWIO weight read as [KH*KW*Cin, Cout]; S is
+// x [B, H, W, Cin], zero where the kernel overhangs the image (padding).
 
 struct Params {
     base: u32,
@@ -14,6 +18,15 @@ struct Params {
     cols_end: u32,
     tex_w: u32,
     tex_h: u32,
+    // im2col geometry
+    in_h: u32,
+    in_w: u32,
+    cin: u32,
+    out_h: u32,
+    out_w: u32,
+    kw: u32,
+    stride: u32,
+    pad: u32,
     _pad0: u32,
     _pad1: u32,
     _pad2: u32,
@@ -35,4 +48,54 @@ fn matmul_pack(@builtin(global_invocation_id) gid: vec3<u32>) {
     let i = p.row0 + gid.y;
     let j = p.col0 + 4u * gid.x;
     textureStore(packed, vec2<u32>(gid.x, gid.y), vec4<f32>(elem(i, j), elem(i, j + 1u), elem(i, j + 2u), elem(i, j + 3u)));
+}
+
+fn conv_elem(i: u32, j: u32) -> f32 {
+    if (i >= p.rows_end || j >= p.cols_end) { return 0.0; }
+    let ci = j % p.cin;
+    let kx = (j / p.cin) % p.kw;
+    let ky = j / (p.cin * p.kw);
+    let ox = i % p.out_w;
+    let oy = (i / p.out_w) % p.out_h;
+    let b = i / (p.out_w * p.out_h);
+    let iy = i32(oy * p.stride + ky) - i32(p.pad);
+    let ix = i32(ox * p.stride + kx) - i32(p.pad);
+    if (iy < 0 || ix < 0 || iy >= i32(p.in_h) || ix >= i32(p.in_w)) { return 0.0; }
+    return src[((b * p.in_h + u32(iy)) * p.in_w + u32(ix)) * p.cin + ci];
+}
+
+@compute @workgroup_size(16, 16)
+fn matmul_pack_im2col(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x >= p.tex_w || gid.y >= p.tex_h) { return; }
+    let i = p.row0 + gid.y;
+    let j = p.col0 + 4u * gid.x;
+    textureStore(packed, vec2<u32>(gid.x, gid.y), vec4<f32>(conv_elem(i, j), conv_elem(i, j + 1u), conv_elem(i, j + 2u), conv_elem(i, j + 3u)));
+}
+
+// matmul_pack_im2col with one vec4 load per texel instead of four scalar loads and four index
+// computations; needs cin a multiple of 4 (a texel's four columns are then four channels of one
+// input pixel). Same params; src4 is src. (For plain matrices the vec4 load measured slower than
+// four scalar ones on lavapipe, so matmul_pack has no such variant.)
+@group(0) @binding(4) var<storage, read> src4: array<vec4<f32>>;
+
+@compute @workgroup_size(16, 16)
+fn matmul_pack_im2col_vec4(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x >= p.tex_w || gid.y >= p.tex_h) { return; }
+    let i = p.row0 + gid.y;
+    let j = p.col0 + 4u * gid.x;
+    var v = vec4<f32>(0.0);
+    if (i < p.rows_end && j < p.cols_end) {
+        let ci = j % p.cin;
+        let kx = (j / p.cin) % p.kw;
+        let ky = j / (p.cin * p.kw);
+        let ox = i % p.out_w;
+        let oy = (i / p.out_w) % p.out_h;
+        let b = i / (p.out_w * p.out_h);
+        let iy = i32(oy * p.stride + ky) - i32(p.pad);
+        let ix = i32(ox * p.stride + kx) - i32(p.pad);
+        if (iy >= 0 && ix >= 0 && iy < i32(p.in_h) && ix < i32(p.in_w)) {
+            v = src4[(((b * p.in_h + u32(iy)) * p.in_w + u32(ix)) * p.cin + ci) / 4u];
+        }
+    }
+    textureStore(packed, vec2<u32>(gid.x, gid.y), v);
 }

@@ -3,6 +3,7 @@
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
+use super::matmul::{self, PackParams};
 use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
 use crate::gpu::{Gpu, KernelKey, Tensor};
 
@@ -106,6 +107,9 @@ impl Conv2dShape {
     }
 }
 
+/// y = conv2d(x, weight) + bias. Where the adapter takes the subgroup GEMM, this is that GEMM
+/// with an implicit-im2col A operand (pixels x (ky, kx, ci)) and the HWIO weight as B
+/// ([KH*KW*Cin, Cout]); elsewhere a direct kernel.
 pub fn conv2d_forward(
     gpu: &Gpu,
     x: &Tensor,
@@ -120,13 +124,46 @@ pub fn conv2d_forward(
     }
     let y = gpu.empty(&s.out_shape())?;
     let p = s.params(y.numel(), bias.is_some(), false, 0)?;
+    if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
+        let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
+        let pack_a = |r: PackParams| {
+            let geometry = PackParams {
+                in_h: p.in_h,
+                in_w: p.in_w,
+                cin: p.cin,
+                out_h: p.out_h,
+                out_w: p.out_w,
+                kw: p.kw,
+                stride: p.stride,
+                pad: p.pad,
+                ..r
+            };
+            let entry = if s.cin % 4 == 0 { "matmul_pack_im2col_vec4" } else { "matmul_pack_im2col" };
+            matmul::pack(gpu, entry, x, geometry)
+        };
+        let pack_b = |r: PackParams| matmul::pack_matrix(gpu, weight, PackParams { ld: n as u32, ..r });
+        matmul::gemm_tiles(gpu, sg, (m, n, k), 0, bias, &y, 1.0, false, &pack_a, &pack_b)?;
+        return Ok(y);
+    }
+    conv2d_direct_into(gpu, &p, x, weight, bias, &y)?;
+    Ok(y)
+}
+
+/// The direct kernel, one output element per invocation (adapters without subgroups).
+fn conv2d_direct_into(
+    gpu: &Gpu,
+    p: &Params,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    y: &Tensor,
+) -> Result<()> {
     gpu.dispatch(
         &KernelKey::new("conv2d", "conv2d_forward"),
-        bytemuck::bytes_of(&p),
+        bytemuck::bytes_of(p),
         &[x.ro(1), weight.ro(2), bias.unwrap_or(weight).ro(3), y.rw(4)],
         grid_1d(y.numel(), 64),
-    )?;
-    Ok(y)
+    )
 }
 
 /// Output pixels per partial sum in the weight gradient: the partials stay small and there are

@@ -27,17 +27,25 @@ struct Params {
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable, Default)]
-struct PackParams {
-    base: u32,
-    ld: u32,
-    trans: u32,
-    row0: u32,
-    rows_end: u32,
-    col0: u32,
-    cols_end: u32,
-    tex_w: u32,
-    tex_h: u32,
-    _pad: [u32; 3],
+pub(crate) struct PackParams {
+    pub base: u32,
+    pub ld: u32,
+    pub trans: u32,
+    pub row0: u32,
+    pub rows_end: u32,
+    pub col0: u32,
+    pub cols_end: u32,
+    pub tex_w: u32,
+    pub tex_h: u32,
+    pub in_h: u32,
+    pub in_w: u32,
+    pub cin: u32,
+    pub out_h: u32,
+    pub out_w: u32,
+    pub kw: u32,
+    pub stride: u32,
+    pub pad: u32,
+    pub _pad: [u32; 3],
 }
 
 #[repr(C)]
@@ -156,23 +164,115 @@ pub fn matmul_into(
     accumulate: bool,
 ) -> Result<()> {
     check_operands(s, a, b, bias, c)?;
-    match gpu.subgroup_size {
-        Some(sg) if (s.n.div_ceil(4 * sg as usize) * sg as usize) <= gpu.max_texture_side() as usize => {
-            matmul_subgroup_into(gpu, sg, s, a, b, bias, c, alpha, accumulate)
-        }
-        _ => matmul_general_into(gpu, s, a, b, bias, c, alpha, accumulate),
+    match subgroup_gemm_fits(gpu, s.n) {
+        Some(sg) => matmul_subgroup_into(gpu, sg, s, a, b, bias, c, alpha, accumulate),
+        None => matmul_general_into(gpu, s, a, b, bias, c, alpha, accumulate),
     }
 }
 
-fn pack(gpu: &Gpu, src: &Tensor, p: PackParams) -> Result<Texture> {
+/// Packs `src` into a new texture with `entry` of matmul_pack.wgsl (entries ending in `_vec4`
+/// read `src` as vec4s).
+pub(crate) fn pack(gpu: &Gpu, entry: &'static str, src: &Tensor, p: PackParams) -> Result<Texture> {
     let tex = gpu.texture(p.tex_w, p.tex_h)?;
+    let src_bind = if entry.ends_with("_vec4") { src.ro(4) } else { src.ro(1) };
     gpu.dispatch(
-        &KernelKey::new("matmul_pack", "matmul_pack"),
+        &KernelKey::new("matmul_pack", entry),
         bytemuck::bytes_of(&p),
-        &[src.ro(1), tex.storage(2)],
+        &[src_bind, tex.storage(2)],
         [p.tex_w.div_ceil(16), p.tex_h.div_ceil(16), 1],
     )?;
     Ok(tex)
+}
+
+/// Packs a plain matrix region.
+pub(crate) fn pack_matrix(gpu: &Gpu, src: &Tensor, p: PackParams) -> Result<Texture> {
+    pack(gpu, "matmul_pack", src, p)
+}
+
+/// Whether an [M, K] @ [K, N] GEMM can take the subgroup path on this device.
+pub(crate) fn subgroup_gemm_fits(gpu: &Gpu, n: usize) -> Option<u32> {
+    let sg = gpu.subgroup_size?;
+    (n.div_ceil(4 * sg as usize) * sg as usize <= gpu.max_texture_side() as usize).then_some(sg)
+}
+
+/// One GEMM C[c_base + row * n + col] (+)= alpha * A @ B (+ bias) on the subgroup path.
+/// `pack_a` and `pack_b` stage a region of their operand (the region fields of PackParams are
+/// set: A rows are C rows and its columns are k; B rows are k and its columns are C columns).
+/// Operands larger than the texture side run as tiles: K chunks accumulate, M chunks are apart.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_tiles(
+    gpu: &Gpu,
+    sg: u32,
+    (m, n, k): (usize, usize, usize),
+    c_base: usize,
+    bias: Option<&Tensor>,
+    c: &Tensor,
+    alpha: f32,
+    accumulate: bool,
+    pack_a: &dyn Fn(PackParams) -> Result<Texture>,
+    pack_b: &dyn Fn(PackParams) -> Result<Texture>,
+) -> Result<()> {
+    let (sg_us, rows) = (sg as usize, SUBGROUP_ROWS as usize);
+    let side = gpu.max_texture_side() as usize;
+    let k_chunk = (side / (4 * sg_us)) * 4 * sg_us;
+    let m_chunk = (side / rows) * rows;
+    let n_tex = n.div_ceil(4 * sg_us) * sg_us;
+    let key = subgroup_key(sg);
+    // Without a bias the binding still needs a buffer, and not C (read-only and read-write
+    // bindings of one buffer conflict).
+    let no_bias;
+    let bias_t = match bias {
+        Some(b) => b,
+        None => {
+            no_bias = gpu.empty(&[4])?;
+            &no_bias
+        }
+    };
+    for k0 in (0..k.max(1)).step_by(k_chunk) {
+        let k_end = (k0 + k_chunk).min(k);
+        let kpad = (k_end - k0).div_ceil(4 * sg_us).max(1) * 4 * sg_us;
+        let region = PackParams {
+            row0: k0 as u32,
+            rows_end: k_end as u32,
+            col0: 0,
+            cols_end: n as u32,
+            tex_w: n_tex as u32,
+            tex_h: kpad as u32,
+            ..Default::default()
+        };
+        let tb = pack_b(region)?;
+        for m0 in (0..m).step_by(m_chunk) {
+            let m_count = m_chunk.min(m - m0);
+            let region = PackParams {
+                row0: m0 as u32,
+                rows_end: m as u32,
+                col0: k0 as u32,
+                cols_end: k_end as u32,
+                tex_w: (kpad / 4) as u32,
+                tex_h: (m_count.div_ceil(rows) * rows) as u32,
+                ..Default::default()
+            };
+            let ta = pack_a(region)?;
+            let first = k0 == 0;
+            let p = TileParams {
+                m: m_count as u32,
+                n: n as u32,
+                kpad: kpad as u32,
+                has_bias: flag(first && bias.is_some()),
+                accumulate: flag(accumulate || !first),
+                alpha,
+                c_base: c_base as u32,
+                c_row0: m0 as u32,
+            };
+            gpu.dispatch(
+                &key,
+                bytemuck::bytes_of(&p),
+                &[bias_t.ro(3), c.rw(4), ta.sampled(5), tb.sampled(6)],
+                [n_tex.div_ceil(sg_us) as u32, m_count.div_ceil(rows) as u32, 1],
+            )?;
+        }
+    }
+    Ok(())
 }
 
 fn matmul_subgroup_into(
@@ -186,74 +286,20 @@ fn matmul_subgroup_into(
     alpha: f32,
     accumulate: bool,
 ) -> Result<()> {
-    let (sg_us, rows) = (sg as usize, SUBGROUP_ROWS as usize);
-    let side = gpu.max_texture_side() as usize;
-    // Operands larger than a texture run as tiles: K chunks accumulate, M chunks are separate.
-    let k_chunk = (side / (4 * sg_us)) * 4 * sg_us;
-    let m_chunk = (side / rows) * rows;
-    let n_tex = s.n.div_ceil(4 * sg_us) * sg_us;
-    let key = subgroup_key(sg);
     for bi in 0..s.batch {
-        let base_a = if s.broadcast_a { 0 } else { bi * s.m * s.k };
-        let base_b = if s.broadcast_b { 0 } else { bi * s.k * s.n };
-        for k0 in (0..s.k.max(1)).step_by(k_chunk) {
-            let k_end = (k0 + k_chunk).min(s.k);
-            let kpad = (k_end - k0).div_ceil(4 * sg_us) * 4 * sg_us;
-            // op(B)[k, n]: B[k*N + n], or B[n*K + k] when trans_b.
-            let tb = pack(
-                gpu,
-                b,
-                PackParams {
-                    base: base_b as u32,
-                    ld: if s.trans_b { s.k } else { s.n } as u32,
-                    trans: flag(s.trans_b),
-                    row0: k0 as u32,
-                    rows_end: k_end as u32,
-                    col0: 0,
-                    cols_end: s.n as u32,
-                    tex_w: n_tex as u32,
-                    tex_h: kpad as u32,
-                    ..Default::default()
-                },
-            )?;
-            for m0 in (0..s.m).step_by(m_chunk) {
-                let m_count = m_chunk.min(s.m - m0);
-                // op(A)[m, k]: A[m*K + k], or A[k*M + m] when trans_a.
-                let ta = pack(
-                    gpu,
-                    a,
-                    PackParams {
-                        base: base_a as u32,
-                        ld: if s.trans_a { s.m } else { s.k } as u32,
-                        trans: flag(s.trans_a),
-                        row0: m0 as u32,
-                        rows_end: s.m as u32,
-                        col0: k0 as u32,
-                        cols_end: k_end as u32,
-                        tex_w: (kpad / 4) as u32,
-                        tex_h: m_count.div_ceil(rows) as u32 * rows as u32,
-                        ..Default::default()
-                    },
-                )?;
-                let first = k0 == 0;
-                let p = TileParams {
-                    m: m_count as u32,
-                    n: s.n as u32,
-                    kpad: kpad as u32,
-                    has_bias: flag(first && bias.is_some()),
-                    accumulate: flag(accumulate || !first),
-                    alpha,
-                    c_base: (bi * s.m * s.n) as u32,
-                    c_row0: m0 as u32,
-                };
-                gpu.dispatch(
-                    &key,
-                    bytemuck::bytes_of(&p),
-                    &[bias.unwrap_or(a).ro(3), c.rw(4), ta.sampled(5), tb.sampled(6)],
-                    [n_tex.div_ceil(sg_us) as u32, m_count.div_ceil(rows) as u32, 1],
-                )?;
-            }
-        }
+        let base_a = if s.broadcast_a { 0 } else { bi * s.m * s.k } as u32;
+        let base_b = if s.broadcast_b { 0 } else { bi * s.k * s.n } as u32;
+        // op(A)[m, k] is A[m*K + k], or A[k*M + m] when trans_a.
+        let pack_a = |r: PackParams| {
+            let ld = if s.trans_a { s.m } else { s.k } as u32;
+            pack_matrix(gpu, a, PackParams { base: base_a, ld, trans: flag(s.trans_a), ..r })
+        };
+        // op(B)[k, n] is B[k*N + n], or B[n*K + k] when trans_b.
+        let pack_b = |r: PackParams| {
+            let ld = if s.trans_b { s.k } else { s.n } as u32;
+            pack_matrix(gpu, b, PackParams { base: base_b, ld, trans: flag(s.trans_b), ..r })
+        };
+        gemm_tiles(gpu, sg, (s.m, s.n, s.k), bi * s.m * s.n, bias, c, alpha, accumulate, &pack_a, &pack_b)?;
     }
     Ok(())
 }
