@@ -302,3 +302,42 @@ fn backward_of_a_constant_is_an_error() {
         assert!(gr.backward(&c).is_err());
     });
 }
+
+#[test]
+fn a_training_step_allocates_nothing_after_the_first() {
+    // Forward, backward, clipping and AdamW on a ViT block: from the second step on, every
+    // buffer comes back from the pool.
+    use odgpu::kernels::{optim, reduce};
+    with_gpu(|gpu| {
+        let p = vit_params();
+        let ps = p.upload(gpu);
+        let moments: Vec<_> =
+            ps.iter().map(|q| (gpu.zeros(q.value.shape()).unwrap(), gpu.zeros(q.value.shape()).unwrap())).collect();
+        let x = upload(gpu, &[BATCH, TOKENS, D], &rand_vec(BATCH * TOKENS * D, 6));
+        let norm_sq = gpu.empty(&[1]).unwrap();
+        let cfg = optim::AdamW::default();
+        let step = |t: u32| {
+            let gr = Graph::new(gpu);
+            let y = vit_block_gpu(&gr, &ps, &gr.constant(x.clone()));
+            let loss = gr.sum(&y).unwrap();
+            gr.backward(&loss).unwrap();
+            for (i, q) in ps.iter().enumerate() {
+                reduce::sum_squares_into(gpu, q.grad.borrow().as_ref().unwrap(), &norm_sq, i > 0).unwrap();
+            }
+            for (q, (m, v)) in ps.iter().zip(&moments) {
+                let g = q.grad.borrow();
+                optim::clip_grad(gpu, g.as_ref().unwrap(), &norm_sq, 1.0).unwrap();
+                optim::adamw_update(gpu, &cfg, t, &q.value, g.as_ref().unwrap(), m, v).unwrap();
+            }
+            for q in &ps {
+                q.zero_grad();
+            }
+            gpu.sync().unwrap();
+        };
+        step(1);
+        let after_first = gpu.buffers_created();
+        step(2);
+        step(3);
+        assert_eq!(gpu.buffers_created(), after_first, "steps 2 and 3 created buffers");
+    });
+}

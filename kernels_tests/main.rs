@@ -10,6 +10,7 @@ mod common;
 
 mod attention;
 mod autograd;
+mod context;
 mod conv2d;
 mod conv_transpose2d;
 mod elementwise;

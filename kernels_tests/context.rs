@@ -1,0 +1,31 @@
+//! The device layer: adapter choice, tensors, buffer reuse.
+
+use crate::common::*;
+
+#[test]
+fn an_unknown_adapter_is_a_clear_error_listing_what_exists() {
+    let err = match odgpu::gpu::Gpu::with_adapter(Some("no-such-adapter-xyz")) {
+        Ok(_) => panic!("an adapter named no-such-adapter-xyz was opened"),
+        Err(e) => e.to_string(),
+    };
+    assert!(err.contains("no-such-adapter-xyz"), "{err}");
+    assert!(err.contains("Adapters found") || err.contains("mesa-vulkan-drivers"), "{err}");
+}
+
+#[test]
+fn tensors_round_trip_and_buffers_are_reused() {
+    with_gpu(|gpu| {
+        let data: Vec<f32> = (0..1000).map(|i| i as f32 * 0.5).collect();
+        let t = gpu.upload(&[10, 100], &data).unwrap();
+        assert_eq!(gpu.to_vec(&t).unwrap(), data);
+        assert_eq!(gpu.to_vec(&gpu.duplicate(&t).unwrap()).unwrap(), data);
+        assert!(gpu.upload(&[3, 3], &data).is_err(), "shape and data length disagree");
+        assert!(t.reshape(&[7, 7]).is_err());
+        assert_eq!(gpu.to_vec(&gpu.zeros(&[0]).unwrap()).unwrap(), Vec::<f32>::new());
+        drop(t);
+        let before = gpu.buffers_created();
+        let again = gpu.empty(&[10, 100]).unwrap();
+        assert_eq!(gpu.buffers_created(), before, "a dropped buffer of the same class is reused");
+        drop(again);
+    });
+}
