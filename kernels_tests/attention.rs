@@ -38,11 +38,17 @@ fn attention_memory_is_linear_in_tokens() {
         gpu.sync().unwrap();
         gpu.reset_peak_memory();
         let before = gpu.memory().1;
+        let tex_before = gpu.texture_bytes();
         let (out, lse) = k::attention_forward(gpu, &qkv, heads).unwrap();
-        let grown = gpu.memory().1 - before;
-        let linear = out.bytes() + lse.bytes();
-        assert!(grown <= linear * 9 / 8 + 4096, "attention allocated {grown} bytes; its outputs need {linear}");
-        assert!((grown as usize) < tokens * tokens * 4, "an N x N buffer would be {} bytes", tokens * tokens * 4);
+        let grown = gpu.memory().1 - before + gpu.texture_bytes() - tex_before;
+        // out, lse, and the k and v rows staged as textures: all linear in the token count.
+        let linear = out.bytes() + lse.bytes() + 2 * out.bytes();
+        assert!(grown <= linear * 9 / 8 + 4096, "attention allocated {grown} bytes; linear needs {linear}");
+        assert!(
+            (grown as usize) < tokens * tokens * 4 * heads,
+            "an N x N buffer per head would be {} bytes",
+            tokens * tokens * 4 * heads
+        );
     });
 }
 

@@ -7,6 +7,11 @@
 // backward. The backward recomputes the probabilities from it: one kernel per query row (dq and
 // D_i = dO_i . O_i), one per key row (dk, dv).
 //
+// The rows every invocation streams over (k and v in the forward and the query kernel, q and dO
+// in the key kernel) are read from rgba32float textures that matmul_pack.wgsl fills per batch
+// entry (texel (h*HD4 + d, token)): on llvmpipe a texture load is vectorised, a storage-buffer
+// load in a loop is a per-lane scalar loop. One launch per batch entry (p.b).
+//
 // Prepended by src/kernels/attention.rs: const HD4 (head dim / 4).
 
 struct Params {
@@ -15,7 +20,7 @@ struct Params {
     heads: u32,
     accumulate: u32,
     scale: f32,
-    _pad0: u32,
+    b: u32,        // the batch entry of this launch
     _pad1: u32,
     _pad2: u32,
 }
@@ -31,6 +36,16 @@ struct Params {
 @group(0) @binding(7) var<storage, read_write> delta: array<f32>;
 @group(0) @binding(8) var<storage, read_write> dqkv: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read> delta_in: array<f32>;
+@group(0) @binding(10) var rows_a: texture_2d<f32>;  // k (forward, query kernel) or q (key kernel)
+@group(0) @binding(11) var rows_b: texture_2d<f32>;  // v (forward, query kernel) or dO (key kernel)
+
+fn row_a(h: u32, t: u32, d: u32) -> vec4<f32> {
+    return textureLoad(rows_a, vec2<u32>(h * HD4 + d, t), 0);
+}
+
+fn row_b(h: u32, t: u32, d: u32) -> vec4<f32> {
+    return textureLoad(rows_b, vec2<u32>(h * HD4 + d, t), 0);
+}
 
 // vec4 index of row `t` of batch `b`, section `sec` (0 q, 1 k, 2 v), head `h`.
 fn qkv_at(b: u32, t: u32, sec: u32, h: u32) -> u32 {
@@ -45,9 +60,9 @@ fn out_at(b: u32, t: u32, h: u32) -> u32 {
 @compute @workgroup_size(64)
 fn attention_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let i = gid.x;
-    let bh = wid.y;
-    let b = bh / p.heads;
-    let h = bh % p.heads;
+    let h = wid.y;
+    let b = p.b;
+    let bh = b * p.heads + h;
     if (i >= p.tokens) { return; }
     var q: array<vec4<f32>, HD4>;
     var o: array<vec4<f32>, HD4>;
@@ -59,18 +74,16 @@ fn attention_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(wor
     var m = -3.0e38;
     var l = 0.0;
     for (var j = 0u; j < p.tokens; j = j + 1u) {
-        let ka = qkv_at(b, j, 1u, h);
         var s = 0.0;
         for (var d = 0u; d < HD4; d = d + 1u) {
-            s = s + dot(q[d], qkv[ka + d]);
+            s = s + dot(q[d], row_a(h, j, d));
         }
         let m_new = max(m, s);
         let corr = exp(m - m_new);
         let pj = exp(s - m_new);
         l = l * corr + pj;
-        let va = ka + p.heads * HD4;
         for (var d = 0u; d < HD4; d = d + 1u) {
-            o[d] = o[d] * corr + pj * qkv[va + d];
+            o[d] = o[d] * corr + pj * row_b(h, j, d);
         }
         m = m_new;
     }
@@ -94,9 +107,9 @@ fn store_grad(at: u32, v: vec4<f32>) {
 @compute @workgroup_size(64)
 fn attention_backward_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let i = gid.x;
-    let bh = wid.y;
-    let b = bh / p.heads;
-    let h = bh % p.heads;
+    let h = wid.y;
+    let b = p.b;
+    let bh = b * p.heads + h;
     if (i >= p.tokens) { return; }
     var q: array<vec4<f32>, HD4>;
     var g: array<vec4<f32>, HD4>;
@@ -112,17 +125,15 @@ fn attention_backward_query(@builtin(global_invocation_id) gid: vec3<u32>, @buil
     }
     let lse_i = lse_in[bh * p.tokens + i];
     for (var j = 0u; j < p.tokens; j = j + 1u) {
-        let ka = qkv_at(b, j, 1u, h);
-        let va = ka + p.heads * HD4;
         var s = 0.0;
         var dp = 0.0;
         for (var d = 0u; d < HD4; d = d + 1u) {
-            s = s + dot(q[d], qkv[ka + d]);
-            dp = dp + dot(g[d], qkv[va + d]);
+            s = s + dot(q[d], row_a(h, j, d));
+            dp = dp + dot(g[d], row_b(h, j, d));
         }
         let ds = exp(s - lse_i) * (dp - di);
         for (var d = 0u; d < HD4; d = d + 1u) {
-            dq[d] = dq[d] + ds * qkv[ka + d];
+            dq[d] = dq[d] + ds * row_a(h, j, d);
         }
     }
     for (var d = 0u; d < HD4; d = d + 1u) {
@@ -135,9 +146,9 @@ fn attention_backward_query(@builtin(global_invocation_id) gid: vec3<u32>, @buil
 @compute @workgroup_size(64)
 fn attention_backward_key(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let j = gid.x;
-    let bh = wid.y;
-    let b = bh / p.heads;
-    let h = bh % p.heads;
+    let h = wid.y;
+    let b = p.b;
+    let bh = b * p.heads + h;
     if (j >= p.tokens) { return; }
     var k: array<vec4<f32>, HD4>;
     var v: array<vec4<f32>, HD4>;
@@ -152,19 +163,17 @@ fn attention_backward_key(@builtin(global_invocation_id) gid: vec3<u32>, @builti
         dv[d] = vec4<f32>(0.0);
     }
     for (var i = 0u; i < p.tokens; i = i + 1u) {
-        let qa = qkv_at(b, i, 0u, h);
-        let oa = out_at(b, i, h);
         var s = 0.0;
         var dp = 0.0;
         for (var d = 0u; d < HD4; d = d + 1u) {
-            s = s + dot(k[d], qkv[qa + d]);
-            dp = dp + dot(v[d], dout[oa + d]);
+            s = s + dot(k[d], row_a(h, i, d));
+            dp = dp + dot(v[d], row_b(h, i, d));
         }
         let pij = exp(s - lse_in[bh * p.tokens + i]);
         let ds = pij * (dp - delta_in[bh * p.tokens + i]);
         for (var d = 0u; d < HD4; d = d + 1u) {
-            dv[d] = dv[d] + pij * dout[oa + d];
-            dk[d] = dk[d] + ds * qkv[qa + d];
+            dv[d] = dv[d] + pij * row_b(h, i, d);
+            dk[d] = dk[d] + ds * row_a(h, i, d);
         }
     }
     for (var d = 0u; d < HD4; d = d + 1u) {

@@ -13,6 +13,8 @@ use super::context::{Access, Bind, Gpu, Resource};
 #[derive(Default)]
 pub(crate) struct TexturePool {
     free: HashMap<(u32, u32), Vec<(wgpu::Texture, wgpu::TextureView)>>,
+    /// Bytes of every texture created (textures are kept for reuse, never released).
+    pub held_bytes: u64,
 }
 
 struct TextureStorage {
@@ -52,6 +54,11 @@ impl Texture {
 }
 
 impl Gpu {
+    /// Bytes held in pooled textures (matmul and attention staging).
+    pub fn texture_bytes(&self) -> u64 {
+        self.textures.borrow().held_bytes
+    }
+
     /// A texture of width x height texels with undefined contents, from the pool.
     pub fn texture(&self, width: u32, height: u32) -> Result<Texture> {
         let max = self.max_texture_side();
@@ -59,7 +66,13 @@ impl Gpu {
             bail!("a {width}x{height} texture is outside this device's 1..{max} texture size");
         }
         let reused = self.textures.borrow_mut().free.get_mut(&(width, height)).and_then(|v| v.pop());
-        let inner = reused.unwrap_or_else(|| self.create_texture(width, height));
+        let inner = match reused {
+            Some(t) => t,
+            None => {
+                self.textures.borrow_mut().held_bytes += width as u64 * height as u64 * 16;
+                self.create_texture(width, height)
+            }
+        };
         Ok(Texture {
             storage: TextureStorage { inner: Some(inner), size: (width, height), pool: self.textures.clone() },
         })
