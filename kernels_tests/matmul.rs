@@ -94,3 +94,33 @@ fn matmul_splits_operands_larger_than_a_texture() {
         check(gpu, MatmulShape { trans_a: true, ..MatmulShape::new(5, 8, side + 100) }, true, true, 22);
     });
 }
+
+#[test]
+fn a_staged_weight_is_restaged_after_it_changes() {
+    // The B operand's texture is reused while B is unchanged; a kernel writing B (as AdamW
+    // does) or a host overwrite must make the next matmul see the new values.
+    with_gpu(|gpu| {
+        let s = MatmulShape { trans_b: true, ..MatmulShape::new(9, 16, 12) };
+        let x = rounded(&rand_vec(9 * 12, 1));
+        let w1 = rounded(&rand_vec(16 * 12, 2));
+        let (tx, tw) = (upload(gpu, &[9, 12], &x), upload(gpu, &[16, 12], &w1));
+        let run = |w: &[f64]| {
+            let y = matmul::matmul_forward(gpu, &s, &tx, &tw, None).unwrap();
+            assert_close(
+                "matmul with the current weight",
+                &read(gpu, &y),
+                &cpu::matmul_forward(&s, &x, w, None),
+                1e-5,
+                1e-5,
+            );
+        };
+        run(&w1);
+        run(&w1);
+        let doubled = odgpu::kernels::elementwise::scale_forward(gpu, &tw, 2.0).unwrap();
+        odgpu::kernels::elementwise::scale_into(gpu, &doubled, 1.0, &tw, false).unwrap();
+        run(&w1.iter().map(|v| 2.0 * v).collect::<Vec<_>>());
+        let w3 = rounded(&rand_vec(16 * 12, 3));
+        gpu.overwrite(&tw, &to_f32(&w3)).unwrap();
+        run(&w3);
+    });
+}

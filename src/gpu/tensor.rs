@@ -1,17 +1,23 @@
 //! GPU tensors: an f32 storage buffer from the pool plus a row-major shape.
 
-use std::cell::RefCell;
+use std::cell::{Cell, RefCell};
 use std::rc::Rc;
 
 use anyhow::{bail, Result};
 
 use super::context::{Access, Bind, Gpu, Resource};
 use super::pool::{size_class, BufferPool};
+use super::texture::Texture;
 
 struct Storage {
     buffer: Option<wgpu::Buffer>,
     class: u64,
     pool: Rc<RefCell<BufferPool>>,
+    /// Bumped whenever the contents may change (a read-write binding, a host write).
+    version: Cell<u64>,
+    /// The last texture this tensor was staged into, with the staging parameters and the
+    /// version it was made from: a weight is packed for the matmul once, not every call.
+    staged: RefCell<Option<(Vec<u8>, u64, Rc<Texture>)>>,
 }
 
 impl Drop for Storage {
@@ -68,6 +74,20 @@ impl Tensor {
         }
         Ok(Tensor { storage: self.storage.clone(), shape: vec![n] })
     }
+    fn touch(&self) {
+        self.storage.version.set(self.storage.version.get() + 1);
+        self.storage.staged.replace(None);
+    }
+    /// The texture this tensor was last staged into with `key`, if its contents have not changed.
+    pub(crate) fn staged(&self, key: &[u8]) -> Option<Rc<Texture>> {
+        match &*self.storage.staged.borrow() {
+            Some((k, v, t)) if k == key && *v == self.storage.version.get() => Some(t.clone()),
+            _ => None,
+        }
+    }
+    pub(crate) fn set_staged(&self, key: Vec<u8>, texture: Rc<Texture>) {
+        self.storage.staged.replace(Some((key, self.storage.version.get(), texture)));
+    }
     /// True when both tensors use the same buffer.
     pub fn same_storage(&self, other: &Tensor) -> bool {
         Rc::ptr_eq(&self.storage, &other.storage)
@@ -76,8 +96,9 @@ impl Tensor {
     pub fn ro(&self, binding: u32) -> Bind<'_> {
         Bind { binding, resource: Resource::Buffer { buffer: self.buffer(), size: self.bytes() }, access: Access::Read }
     }
-    /// Binds the tensor read-write at `binding`.
+    /// Binds the tensor read-write at `binding` (which may change it: staged copies go stale).
     pub fn rw(&self, binding: u32) -> Bind<'_> {
+        self.touch();
         Bind {
             binding,
             resource: Resource::Buffer { buffer: self.buffer(), size: self.bytes() },
@@ -110,7 +131,13 @@ impl Gpu {
             }
         };
         Ok(Tensor {
-            storage: Rc::new(Storage { buffer: Some(buffer), class, pool: self.pool.clone() }),
+            storage: Rc::new(Storage {
+                buffer: Some(buffer),
+                class,
+                pool: self.pool.clone(),
+                version: Cell::new(0),
+                staged: RefCell::new(None),
+            }),
             shape: shape.to_vec(),
         })
     }
@@ -139,6 +166,7 @@ impl Gpu {
             bail!("overwrite: tensor {:?} has {} elements but {} values were given", t.shape(), t.numel(), data.len());
         }
         if !data.is_empty() {
+            t.touch();
             self.write(t.buffer(), bytemuck::cast_slice(data));
         }
         Ok(())

@@ -1,5 +1,7 @@
 //! Launchers for shaders/attention.wgsl.
 
+use std::rc::Rc;
+
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
@@ -65,7 +67,7 @@ impl AttentionShape {
     }
     /// Rows [0, tokens) x columns [col, col + D) of `src` (row length `ld`) for batch entry `b`,
     /// as a texture of D/4 x tokens texels.
-    fn rows_texture(&self, gpu: &Gpu, src: &Tensor, b: usize, ld: usize, col: usize) -> Result<Texture> {
+    fn rows_texture(&self, gpu: &Gpu, src: &Tensor, b: usize, ld: usize, col: usize) -> Result<Rc<Texture>> {
         let side = gpu.max_texture_side() as usize;
         if self.tokens > side || self.dim() / 4 > side {
             bail!("attention: {} tokens exceed this device's {side}-texel texture side", self.tokens);

@@ -141,7 +141,7 @@ pub fn conv2d_forward(
             let entry = if s.cin % 4 == 0 { "matmul_pack_im2col_vec4" } else { "matmul_pack_im2col" };
             matmul::pack(gpu, entry, x, geometry)
         };
-        let pack_b = |r: PackParams| matmul::pack_matrix(gpu, weight, PackParams { ld: n as u32, ..r });
+        let pack_b = |r: PackParams| matmul::pack_matrix_cached(gpu, weight, PackParams { ld: n as u32, ..r });
         matmul::gemm_tiles(gpu, sg, (m, n, k), 0, bias, &y, 1.0, false, &pack_a, &pack_b)?;
         return Ok(y);
     }

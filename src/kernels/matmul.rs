@@ -2,6 +2,8 @@
 //! shaders/matmul_subgroup.wgsl (the fast path: operands staged into textures, then a subgroup
 //! broadcast GEMM specialised for the adapter's subgroup size).
 
+use std::rc::Rc;
+
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
@@ -86,9 +88,18 @@ impl MatmulShape {
     }
 }
 
-/// Rows per workgroup of the subgroup kernel: 12 rows x one vec4 of accumulators per lane is
-/// the most lavapipe keeps in registers (lavapipe.md).
-const SUBGROUP_ROWS: u32 = 12;
+/// Rows per workgroup of the subgroup kernel. On a CPU device (lavapipe) every row amortises
+/// the lane's B texel loads, and more rows kept paying past the register file (measured on fc1:
+/// 8 rows 11.6, 12 rows 14.2, 16 rows 15.3, 24 rows 16.6, 32 rows 17.5, 48 rows 18.2 GFLOP/s,
+/// with 1024^3 best at 32). A real GPU has far fewer registers per lane than that would spill
+/// into, so it gets 8 (not yet measured on one).
+pub fn gemm_rows(gpu: &Gpu) -> u32 {
+    if gpu.report.device_type == "Cpu" {
+        32
+    } else {
+        8
+    }
+}
 
 /// Which kernel `matmul_into` uses on this device (the fallback is forced by ODGPU_NO_SUBGROUPS=1).
 pub fn uses_subgroup_kernel(gpu: &Gpu) -> bool {
@@ -96,8 +107,7 @@ pub fn uses_subgroup_kernel(gpu: &Gpu) -> bool {
 }
 
 /// The GEMM body, unrolled over the ROWS rows and the SG broadcast lanes.
-fn subgroup_body(sg: u32) -> String {
-    let rows = SUBGROUP_ROWS;
+fn subgroup_body(sg: u32, rows: u32) -> String {
     let mut s = String::from("    let col4 = wid.x * SG + lane;\n    let row0 = wid.y * ROWS;\n");
     for r in 0..rows {
         s.push_str(&format!("    var acc{r} = vec4<f32>(0.0);\n"));
@@ -123,11 +133,12 @@ fn subgroup_body(sg: u32) -> String {
     s
 }
 
-/// The subgroup kernel's key for one subgroup size (public for the shader validation test).
-pub fn subgroup_key(sg: u32) -> KernelKey {
+/// The subgroup kernel's key for one subgroup size and tile height (public for the shader
+/// validation test).
+pub fn subgroup_key(sg: u32, rows: u32) -> KernelKey {
     KernelKey::new("matmul_subgroup", "matmul_subgroup_forward")
-        .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {SUBGROUP_ROWS}u;\n"))
-        .with_generated(subgroup_body(sg))
+        .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\n"))
+        .with_generated(subgroup_body(sg, rows))
 }
 
 fn check_operands(s: &MatmulShape, a: &Tensor, b: &Tensor, bias: Option<&Tensor>, c: &Tensor) -> Result<()> {
@@ -172,7 +183,7 @@ pub fn matmul_into(
 
 /// Packs `src` into a new texture with `entry` of matmul_pack.wgsl (entries ending in `_vec4`
 /// read `src` as vec4s).
-pub(crate) fn pack(gpu: &Gpu, entry: &'static str, src: &Tensor, p: PackParams) -> Result<Texture> {
+pub(crate) fn pack(gpu: &Gpu, entry: &'static str, src: &Tensor, p: PackParams) -> Result<Rc<Texture>> {
     let tex = gpu.texture(p.tex_w, p.tex_h)?;
     let src_bind = if entry.ends_with("_vec4") { src.ro(4) } else { src.ro(1) };
     gpu.dispatch(
@@ -181,12 +192,24 @@ pub(crate) fn pack(gpu: &Gpu, entry: &'static str, src: &Tensor, p: PackParams) 
         &[src_bind, tex.storage(2)],
         [p.tex_w.div_ceil(16), p.tex_h.div_ceil(16), 1],
     )?;
-    Ok(tex)
+    Ok(Rc::new(tex))
 }
 
 /// Packs a plain matrix region.
-pub(crate) fn pack_matrix(gpu: &Gpu, src: &Tensor, p: PackParams) -> Result<Texture> {
+pub(crate) fn pack_matrix(gpu: &Gpu, src: &Tensor, p: PackParams) -> Result<Rc<Texture>> {
     pack(gpu, "matmul_pack", src, p)
+}
+
+/// Packs a matrix region, reusing the texture from the last call with the same parameters if
+/// the tensor has not been written since: the B operand is usually a weight, packed once.
+pub(crate) fn pack_matrix_cached(gpu: &Gpu, src: &Tensor, p: PackParams) -> Result<Rc<Texture>> {
+    let key = bytemuck::bytes_of(&p).to_vec();
+    if let Some(t) = src.staged(&key) {
+        return Ok(t);
+    }
+    let t = pack_matrix(gpu, src, p)?;
+    src.set_staged(key, t.clone());
+    Ok(t)
 }
 
 /// Whether an [M, K] @ [K, N] GEMM can take the subgroup path on this device.
@@ -209,15 +232,15 @@ pub(crate) fn gemm_tiles(
     c: &Tensor,
     alpha: f32,
     accumulate: bool,
-    pack_a: &dyn Fn(PackParams) -> Result<Texture>,
-    pack_b: &dyn Fn(PackParams) -> Result<Texture>,
+    pack_a: &dyn Fn(PackParams) -> Result<Rc<Texture>>,
+    pack_b: &dyn Fn(PackParams) -> Result<Rc<Texture>>,
 ) -> Result<()> {
-    let (sg_us, rows) = (sg as usize, SUBGROUP_ROWS as usize);
+    let (sg_us, rows) = (sg as usize, gemm_rows(gpu) as usize);
     let side = gpu.max_texture_side() as usize;
     let k_chunk = (side / (4 * sg_us)) * 4 * sg_us;
     let m_chunk = (side / rows) * rows;
     let n_tex = n.div_ceil(4 * sg_us) * sg_us;
-    let key = subgroup_key(sg);
+    let key = subgroup_key(sg, rows as u32);
     // Without a bias the binding still needs a buffer, and not C (read-only and read-write
     // bindings of one buffer conflict).
     let no_bias;
@@ -297,7 +320,7 @@ fn matmul_subgroup_into(
         // op(B)[k, n] is B[k*N + n], or B[n*K + k] when trans_b.
         let pack_b = |r: PackParams| {
             let ld = if s.trans_b { s.k } else { s.n } as u32;
-            pack_matrix(gpu, b, PackParams { base: base_b, ld, trans: flag(s.trans_b), ..r })
+            pack_matrix_cached(gpu, b, PackParams { base: base_b, ld, trans: flag(s.trans_b), ..r })
         };
         gemm_tiles(gpu, sg, (s.m, s.n, s.k), bi * s.m * s.n, bias, c, alpha, accumulate, &pack_a, &pack_b)?;
     }
