@@ -123,3 +123,16 @@ fn conv2d_backward_weight(@builtin(global_invocation_id) gid: vec3<u32>, @builti
     }
     partials[idx] = acc;
 }
+
+// weight [KH, KW, Cin, Cout] -> flipped [KH, KW, Cout, Cin] (y index = output element):
+// the input gradient of a stride-1 convolution is the convolution of dy with this weight.
+@compute @workgroup_size(64)
+fn conv2d_flip_weight(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total) { return; }
+    let ci = idx % p.cin;
+    let co = (idx / p.cin) % p.cout;
+    let kx = (idx / (p.cin * p.cout)) % p.kw;
+    let ky = idx / (p.cin * p.cout * p.kw);
+    y[idx] = weight[(((p.kh - 1u - ky) * p.kw + (p.kw - 1u - kx)) * p.cin + ci) * p.cout + co];
+}

@@ -99,3 +99,27 @@ fn matmul_pack_im2col_vec4(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     textureStore(packed, vec2<u32>(gid.x, gid.y), v);
 }
+
+// The transposed im2col: row i = (ky, kx, ci), column j = output pixel, i.e. the A operand of
+// a convolution's weight gradient dW[(ky, kx, ci), co] = sum over pixels of x * dy.
+fn conv_elem_t(i: u32, j: u32) -> f32 {
+    if (i >= p.rows_end || j >= p.cols_end) { return 0.0; }
+    let ci = i % p.cin;
+    let kx = (i / p.cin) % p.kw;
+    let ky = i / (p.cin * p.kw);
+    let ox = j % p.out_w;
+    let oy = (j / p.out_w) % p.out_h;
+    let b = j / (p.out_w * p.out_h);
+    let iy = i32(oy * p.stride + ky) - i32(p.pad);
+    let ix = i32(ox * p.stride + kx) - i32(p.pad);
+    if (iy < 0 || ix < 0 || iy >= i32(p.in_h) || ix >= i32(p.in_w)) { return 0.0; }
+    return src[((b * p.in_h + u32(iy)) * p.in_w + u32(ix)) * p.cin + ci];
+}
+
+@compute @workgroup_size(16, 16)
+fn matmul_pack_im2col_t(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x >= p.tex_w || gid.y >= p.tex_h) { return; }
+    let i = p.row0 + gid.y;
+    let j = p.col0 + 4u * gid.x;
+    textureStore(packed, vec2<u32>(gid.x, gid.y), vec4<f32>(conv_elem_t(i, j), conv_elem_t(i, j + 1u), conv_elem_t(i, j + 2u), conv_elem_t(i, j + 3u)));
+}

@@ -123,30 +123,47 @@ pub fn conv2d_forward(
         ensure_numel("conv2d bias", b, s.cout)?;
     }
     let y = gpu.empty(&s.out_shape())?;
-    let p = s.params(y.numel(), bias.is_some(), false, 0)?;
-    if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
-        let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
-        let pack_a = |r: PackParams| {
-            let geometry = PackParams {
-                in_h: p.in_h,
-                in_w: p.in_w,
-                cin: p.cin,
-                out_h: p.out_h,
-                out_w: p.out_w,
-                kw: p.kw,
-                stride: p.stride,
-                pad: p.pad,
-                ..r
-            };
-            let entry = if s.cin % 4 == 0 { "matmul_pack_im2col_vec4" } else { "matmul_pack_im2col" };
-            matmul::pack(gpu, entry, x, geometry)
-        };
-        let pack_b = |r: PackParams| matmul::pack_matrix_cached(gpu, weight, PackParams { ld: n as u32, ..r });
-        matmul::gemm_tiles(gpu, sg, (m, n, k), 0, bias, &y, 1.0, false, &pack_a, &pack_b)?;
-        return Ok(y);
+    if !conv2d_gemm_into(gpu, &s, x, weight, bias, &y, false)? {
+        let p = s.params(y.numel(), bias.is_some(), false, 0)?;
+        conv2d_direct_into(gpu, &p, x, weight, bias, &y)?;
     }
-    conv2d_direct_into(gpu, &p, x, weight, bias, &y)?;
     Ok(y)
+}
+
+/// The geometry fields of the im2col packs.
+fn im2col_geometry(s: &Conv2dShape, r: PackParams) -> PackParams {
+    PackParams {
+        in_h: s.in_h as u32,
+        in_w: s.in_w as u32,
+        cin: s.cin as u32,
+        out_h: s.out_h() as u32,
+        out_w: s.out_w() as u32,
+        kw: s.kw as u32,
+        stride: s.stride as u32,
+        pad: s.pad as u32,
+        ..r
+    }
+}
+
+/// y (+)= conv2d(x, weight) + bias as the subgroup GEMM; false where the adapter cannot.
+fn conv2d_gemm_into(
+    gpu: &Gpu,
+    s: &Conv2dShape,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    y: &Tensor,
+    accumulate: bool,
+) -> Result<bool> {
+    let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) else { return Ok(false) };
+    let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
+    let pack_a = |r: PackParams| {
+        let entry = if s.cin % 4 == 0 { "matmul_pack_im2col_vec4" } else { "matmul_pack_im2col" };
+        matmul::pack(gpu, entry, x, im2col_geometry(s, r))
+    };
+    let pack_b = |r: PackParams| matmul::pack_matrix_cached(gpu, weight, PackParams { ld: n as u32, ..r });
+    matmul::gemm_tiles(gpu, sg, (m, n, k), 0, bias, y, 1.0, accumulate, &pack_a, &pack_b)?;
+    Ok(true)
 }
 
 /// The direct kernel, one output element per invocation (adapters without subgroups).
@@ -187,27 +204,57 @@ pub fn conv2d_backward(
     ensure_shape("conv2d_backward dy", dy, &s.out_shape())?;
     if let Some((dx, acc)) = dx {
         ensure_shape("conv2d_backward dx", dx, x.shape())?;
-        let p = s.params(x.numel(), false, acc, 0)?;
-        gpu.dispatch(
-            &KernelKey::new("conv2d", "conv2d_backward_input"),
-            bytemuck::bytes_of(&p),
-            &[weight.ro(2), dy.ro(5), dx.rw(6)],
-            grid_1d(x.numel(), 64),
-        )?;
+        // Stride 1: dx is the convolution of dy with the flipped, transposed weight.
+        let mut done = false;
+        if stride == 1
+            && s.pad < s.kh
+            && s.pad < s.kw
+            && s.kh == s.kw
+            && matmul::subgroup_gemm_fits(gpu, s.cin).is_some()
+        {
+            let p = s.params(weight.numel(), false, false, 0)?;
+            let flipped = gpu.empty(&[s.kh, s.kw, s.cout, s.cin])?;
+            gpu.dispatch(
+                &KernelKey::new("conv2d", "conv2d_flip_weight"),
+                bytemuck::bytes_of(&p),
+                &[weight.ro(2), flipped.rw(4)],
+                grid_1d(weight.numel(), 64),
+            )?;
+            let sf = Conv2dShape::of(dy, &flipped, 1, s.kh - 1 - s.pad)?;
+            ensure_shape("conv2d_backward dx (flipped conv)", dx, &sf.out_shape())?;
+            done = conv2d_gemm_into(gpu, &sf, dy, &flipped, None, dx, acc)?;
+        }
+        if !done {
+            let p = s.params(x.numel(), false, acc, 0)?;
+            gpu.dispatch(
+                &KernelKey::new("conv2d", "conv2d_backward_input"),
+                bytemuck::bytes_of(&p),
+                &[weight.ro(2), dy.ro(5), dx.rw(6)],
+                grid_1d(x.numel(), 64),
+            )?;
+        }
     }
     if let Some((dw, acc)) = dweight {
         ensure_shape("conv2d_backward dweight", dw, weight.shape())?;
         let npix = s.batch * s.out_h() * s.out_w();
-        let chunks = npix.div_ceil(WEIGHT_CHUNK).max(1);
-        let partials = gpu.empty(&[chunks, s.weight_len()])?;
-        let p = s.params(partials.numel(), false, false, WEIGHT_CHUNK)?;
-        gpu.dispatch(
-            &KernelKey::new("conv2d", "conv2d_backward_weight"),
-            bytemuck::bytes_of(&p),
-            &[x.ro(1), dy.ro(5), partials.rw(7)],
-            grid_1d(partials.numel(), 64),
-        )?;
-        reduce::sum_rows_into(gpu, &partials, s.weight_len(), dw, acc)?;
+        if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
+            // dW [(ky, kx, ci), co] = im2col(x)^T [(ky, kx, ci), pixels] @ dy [pixels, co].
+            let pack_a = |r: PackParams| matmul::pack(gpu, "matmul_pack_im2col_t", x, im2col_geometry(&s, r));
+            let pack_b = |r: PackParams| matmul::pack_matrix(gpu, dy, PackParams { ld: s.cout as u32, ..r });
+            let mnk = (s.kh * s.kw * s.cin, s.cout, npix);
+            matmul::gemm_tiles(gpu, sg, mnk, 0, None, dw, 1.0, acc, &pack_a, &pack_b)?;
+        } else {
+            let chunks = npix.div_ceil(WEIGHT_CHUNK).max(1);
+            let partials = gpu.empty(&[chunks, s.weight_len()])?;
+            let p = s.params(partials.numel(), false, false, WEIGHT_CHUNK)?;
+            gpu.dispatch(
+                &KernelKey::new("conv2d", "conv2d_backward_weight"),
+                bytemuck::bytes_of(&p),
+                &[x.ro(1), dy.ro(5), partials.rw(7)],
+                grid_1d(partials.numel(), 64),
+            )?;
+            reduce::sum_rows_into(gpu, &partials, s.weight_len(), dw, acc)?;
+        }
     }
     if let Some((db, acc)) = dbias {
         reduce::sum_rows_into(gpu, dy, s.cout, db, acc)?;
