@@ -158,7 +158,7 @@ fn conv2d_gemm_into(
     let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) else { return Ok(false) };
     let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
     let pack_a = |r: PackParams| {
-        let entry = if s.cin % 4 == 0 { "matmul_pack_im2col_vec4" } else { "matmul_pack_im2col" };
+        let entry = if s.cin.is_multiple_of(4) { "matmul_pack_im2col_vec4" } else { "matmul_pack_im2col" };
         matmul::pack(gpu, entry, x, im2col_geometry(s, r))
     };
     let pack_b = |r: PackParams| matmul::pack_matrix_cached(gpu, weight, PackParams { ld: n as u32, ..r });
