@@ -7,7 +7,8 @@ use crate::common::*;
 
 #[test]
 fn conv_transpose2d_forward_and_backward_match_reference() {
-    with_gpu(|gpu| {
+    // Both paths: per-tap GEMMs (subgroups) and the direct kernels (fallback).
+    with_each_gpu(|gpu| {
         // (batch, h, w, cin, cout, k): the DPT k4 s4 and k2 s2 upsamplers, and a 1x1 edge.
         for (i, &(b, h, w, cin, cout, kk)) in
             [(1, 1, 1, 1, 1, 1), (2, 3, 5, 4, 3, 4), (1, 5, 4, 6, 5, 2), (1, 7, 7, 3, 8, 4)].iter().enumerate()

@@ -3,6 +3,7 @@
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
+use super::matmul::{self, PackParams};
 use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
 use crate::gpu::{Gpu, KernelKey, Tensor};
 
@@ -64,12 +65,32 @@ impl ConvTransposeShape {
     }
 }
 
+/// y = conv_transpose2d(x, weight) + bias. Where the adapter takes the subgroup GEMM: one GEMM
+/// per kernel tap, x [pixels, Cin] @ weight[ky, kx] [Cin, Cout], scattered into the interleaved
+/// output; elsewhere a direct kernel.
 pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let s = ConvTransposeShape::of(x, weight)?;
     if let Some(b) = bias {
         ensure_numel("conv_transpose2d bias", b, s.cout)?;
     }
     let y = gpu.empty(&s.out_shape())?;
+    if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
+        let pixels = s.batch * s.in_h * s.in_w;
+        let tap = gpu.empty(&[pixels, s.cout])?;
+        for t in 0..s.k * s.k {
+            let pack_a = |r: PackParams| matmul::pack_matrix_cached(gpu, x, PackParams { ld: s.cin as u32, ..r });
+            let pack_b = |r: PackParams| matmul::pack_matrix(gpu, weight, s.tap_block(t, false, r));
+            matmul::gemm_tiles(gpu, sg, (pixels, s.cout, s.cin), 0, None, &tap, 1.0, false, &pack_a, &pack_b)?;
+            let p = Params { chunk: t as u32, ..s.params(tap.numel(), bias.is_some(), false, 0)? };
+            gpu.dispatch(
+                &KernelKey::new("conv_transpose2d", "conv_transpose2d_scatter_tap"),
+                bytemuck::bytes_of(&p),
+                &[bias.unwrap_or(weight).ro(3), y.rw(4), tap.rw(7)],
+                grid_1d(tap.numel(), 64),
+            )?;
+        }
+        return Ok(y);
+    }
     let p = s.params(y.numel(), bias.is_some(), false, 0)?;
     gpu.dispatch(
         &KernelKey::new("conv_transpose2d", "conv_transpose2d_forward"),
@@ -78,6 +99,52 @@ pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Op
         grid_1d(y.numel(), 64),
     )?;
     Ok(y)
+}
+
+impl ConvTransposeShape {
+    /// Pack parameters for tap t's weight block [Cin, Cout]: as B [Cin, Cout] (forward, dW), or
+    /// transposed as B [Cout, Cin] (dx).
+    fn tap_block(&self, t: usize, transposed: bool, r: PackParams) -> PackParams {
+        PackParams { base: (t * self.cin * self.cout) as u32, ld: self.cout as u32, trans: transposed as u32, ..r }
+    }
+}
+
+/// Backward on the GEMM path: per tap, gather dy's block [pixels, Cout]; dx (+)= block @ w^T,
+/// dw[tap] (+)= x^T @ block.
+fn conv_transpose2d_backward_gemm(
+    gpu: &Gpu,
+    sg: u32,
+    s: &ConvTransposeShape,
+    x: &Tensor,
+    weight: &Tensor,
+    dy: &Tensor,
+    dx: Option<(&Tensor, bool)>,
+    dweight: Option<(&Tensor, bool)>,
+) -> Result<()> {
+    let pixels = s.batch * s.in_h * s.in_w;
+    let tap = gpu.empty(&[pixels, s.cout])?;
+    for t in 0..s.k * s.k {
+        let p = Params { chunk: t as u32, ..s.params(tap.numel(), false, false, 0)? };
+        gpu.dispatch(
+            &KernelKey::new("conv_transpose2d", "conv_transpose2d_gather_tap"),
+            bytemuck::bytes_of(&p),
+            &[dy.ro(5), tap.rw(7)],
+            grid_1d(tap.numel(), 64),
+        )?;
+        let pack_tap = |r: PackParams| matmul::pack_matrix(gpu, &tap, PackParams { ld: s.cout as u32, ..r });
+        if let Some((dx, acc)) = dx {
+            let pack_w = |r: PackParams| matmul::pack_matrix(gpu, weight, s.tap_block(t, true, r));
+            let accumulate = acc || t > 0;
+            matmul::gemm_tiles(gpu, sg, (pixels, s.cin, s.cout), 0, None, dx, 1.0, accumulate, &pack_tap, &pack_w)?;
+        }
+        if let Some((dw, acc)) = dweight {
+            // op(A)[ci, pixel] = x[pixel, ci]: x transposed.
+            let pack_x = |r: PackParams| matmul::pack_matrix(gpu, x, PackParams { ld: s.cin as u32, trans: 1, ..r });
+            let c_base = t * s.cin * s.cout;
+            matmul::gemm_tiles(gpu, sg, (s.cin, s.cout, pixels), c_base, None, dw, 1.0, acc, &pack_x, &pack_tap)?;
+        }
+    }
+    Ok(())
 }
 
 const WEIGHT_CHUNK: usize = 1024;
@@ -94,8 +161,17 @@ pub fn conv_transpose2d_backward(
 ) -> Result<()> {
     let s = ConvTransposeShape::of(x, weight)?;
     ensure_shape("conv_transpose2d_backward dy", dy, &s.out_shape())?;
-    if let Some((dx, acc)) = dx {
+    if let Some((dx, _)) = dx {
         ensure_shape("conv_transpose2d_backward dx", dx, x.shape())?;
+    }
+    if let Some((dw, _)) = dweight {
+        ensure_shape("conv_transpose2d_backward dweight", dw, weight.shape())?;
+    }
+    let gemm = matmul::subgroup_gemm_fits(gpu, s.cin.max(s.cout));
+    if let Some(sg) = gemm {
+        conv_transpose2d_backward_gemm(gpu, sg, &s, x, weight, dy, dx, dweight)?;
+    }
+    if let Some((dx, acc)) = dx.filter(|_| gemm.is_none()) {
         let p = s.params(x.numel(), false, acc, 0)?;
         gpu.dispatch(
             &KernelKey::new("conv_transpose2d", "conv_transpose2d_backward_input"),
@@ -104,8 +180,7 @@ pub fn conv_transpose2d_backward(
             grid_1d(x.numel(), 64),
         )?;
     }
-    if let Some((dw, acc)) = dweight {
-        ensure_shape("conv_transpose2d_backward dweight", dw, weight.shape())?;
+    if let Some((dw, acc)) = dweight.filter(|_| gemm.is_none()) {
         let wn = s.k * s.k * s.cin * s.cout;
         let chunks = (s.batch * s.in_h * s.in_w).div_ceil(WEIGHT_CHUNK).max(1);
         let partials = gpu.empty(&[chunks, wn])?;
