@@ -38,9 +38,9 @@ fn every_shader_validates_with_naga() {
 #[test]
 fn subgroup_matmul_validates_for_every_subgroup_size() {
     for sg in [4, 8, 16, 32, 64, 128] {
-        for rows in [8, 32] {
-            let m =
-                validate(&format!("matmul_subgroup sg={sg} rows={rows}"), &subgroup_key(sg, rows).source().text, true);
+        for (rows, cols) in [(8, 1), (32, 2)] {
+            let text = subgroup_key(sg, rows, cols).source().text;
+            let m = validate(&format!("matmul_subgroup sg={sg} tile={rows}x{cols}"), &text, true);
             assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
         }
     }
@@ -49,7 +49,7 @@ fn subgroup_matmul_validates_for_every_subgroup_size() {
 #[test]
 fn subgroup_matmul_needs_the_subgroup_capability() {
     // The fallback exists because this kernel cannot run without subgroups.
-    let text = subgroup_key(8, 8).source().text;
+    let text = subgroup_key(8, 8, 1).source().text;
     let module = naga::front::wgsl::parse_str(&text).unwrap();
     let r = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
         .validate(&module);

@@ -36,7 +36,20 @@ enum BenchWhat {
         /// Only kernels whose name contains this.
         #[arg(long)]
         filter: Option<String>,
+        /// Subgroup GEMM tile as ROWSxCOLS (rows per workgroup x vec4 column groups per lane),
+        /// instead of the adapter's default; for tuning on a new adapter.
+        #[arg(long, value_parser = parse_tile)]
+        gemm_tile: Option<(u32, u32)>,
     },
+}
+
+fn parse_tile(s: &str) -> std::result::Result<(u32, u32), String> {
+    let bad = || format!("'{s}' is not ROWSxCOLS with both positive, e.g. 32x2");
+    let (r, c) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    match (r.trim().parse::<u32>(), c.trim().parse::<u32>()) {
+        (Ok(r), Ok(c)) if r > 0 && c > 0 && r <= 128 && c <= 8 => Ok((r, c)),
+        _ => Err(bad()),
+    }
 }
 
 fn open_gpu(adapter: &Option<String>) -> Result<Gpu> {
@@ -50,8 +63,9 @@ pub fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Info => info(&cli.adapter),
-        Command::Bench { what: BenchWhat::Kernels { reps, filter } } => {
+        Command::Bench { what: BenchWhat::Kernels { reps, filter, gemm_tile } } => {
             let gpu = open_gpu(&cli.adapter)?;
+            gpu.set_gemm_tile(gemm_tile);
             print_adapter_line(&gpu);
             let rows = odgpu::bench::bench_kernels(&gpu, reps.max(1), filter.as_deref())?;
             println!("{:<20} {:<44} {:>10} {:>10} {:>15}", "kernel", "shape", "wall ms", "gpu ms", "rate (wall)");

@@ -95,6 +95,7 @@ pub struct Gpu {
     uniform_align: u64,
     recorder: RefCell<Recorder>,
     submissions: Cell<u64>,
+    gemm_tile: Cell<Option<(u32, u32)>>,
 }
 
 struct Pipeline {
@@ -250,9 +251,20 @@ impl Gpu {
             uniform_align,
             recorder: RefCell::new(Recorder { encoder: None, pass: None, uniform_cursor: 0, dispatches: 0 }),
             submissions: Cell::new(0),
+            gemm_tile: Cell::new(None),
             device,
             queue,
         })
+    }
+
+    /// Overrides the subgroup GEMM's tile (rows per workgroup, vec4 column groups per lane);
+    /// `None` restores the default for the adapter (kernels::matmul::gemm_tile).
+    pub fn set_gemm_tile(&self, tile: Option<(u32, u32)>) {
+        self.gemm_tile.set(tile.filter(|&(r, c)| r > 0 && c > 0));
+    }
+
+    pub fn gemm_tile_override(&self) -> Option<(u32, u32)> {
+        self.gemm_tile.get()
     }
 
     /// Largest number of bytes one storage binding may cover on this device.

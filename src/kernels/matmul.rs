@@ -88,17 +88,16 @@ impl MatmulShape {
     }
 }
 
-/// Rows per workgroup of the subgroup kernel. On a CPU device (lavapipe) every row amortises
-/// the lane's B texel loads, and more rows kept paying past the register file (measured on fc1:
-/// 8 rows 11.6, 12 rows 14.2, 16 rows 15.3, 24 rows 16.6, 32 rows 17.5, 48 rows 18.2 GFLOP/s,
-/// with 1024^3 best at 32). A real GPU has far fewer registers per lane than that would spill
-/// into, so it gets 8 (not yet measured on one).
-pub fn gemm_rows(gpu: &Gpu) -> u32 {
-    if gpu.report.device_type == "Cpu" {
-        32
-    } else {
-        8
-    }
+/// Tile of the subgroup kernel: rows per workgroup, and vec4 column groups per lane.
+/// On a CPU device (lavapipe) each row amortises the lane's B texel loads and each column group
+/// the A broadcasts, and larger tiles kept paying past the register file. Measured on fc1
+/// (GFLOP/s, rows x column groups): 8x1 11.6, 12x1 14.2, 16x1 15.3, 24x1 16.6, 32x1 18.1,
+/// 16x2 18.8, 24x2 20.6, 32x2 22.0, 48x2 22.1, 64x2 22.6, 12x3 17.6, 8x4 14.8; 32x2 is kept
+/// (larger tiles waste work on small M and compile longer). A real GPU has far fewer registers
+/// per lane, so it gets 8x1 (not yet measured on one). `Gpu::set_gemm_tile` overrides it
+/// (`odgpu bench kernels --gemm-tile 24x2` for tuning on a new adapter).
+pub fn gemm_tile(gpu: &Gpu) -> (u32, u32) {
+    gpu.gemm_tile_override().unwrap_or(if gpu.report.device_type == "Cpu" { (32, 2) } else { (8, 1) })
 }
 
 /// Which kernel `matmul_into` uses on this device (the fallback is forced by ODGPU_NO_SUBGROUPS=1).
@@ -106,39 +105,55 @@ pub fn uses_subgroup_kernel(gpu: &Gpu) -> bool {
     gpu.subgroup_size.is_some()
 }
 
-/// The GEMM body, unrolled over the ROWS rows and the SG broadcast lanes.
-fn subgroup_body(sg: u32, rows: u32) -> String {
-    let mut s = String::from("    let col4 = wid.x * SG + lane;\n    let row0 = wid.y * ROWS;\n");
+/// The GEMM body, unrolled over the rows, the lane's column groups and the SG broadcast lanes.
+fn subgroup_body(sg: u32, rows: u32, cols: u32) -> String {
+    let mut s = String::from("    let row0 = wid.y * ROWS;\n");
+    for c in 0..cols {
+        s.push_str(&format!("    let col4_{c} = (wid.x * {cols}u + {c}u) * SG + lane;\n"));
+    }
     for r in 0..rows {
-        s.push_str(&format!("    var acc{r} = vec4<f32>(0.0);\n"));
+        for c in 0..cols {
+            s.push_str(&format!("    var acc{r}_{c} = vec4<f32>(0.0);\n"));
+        }
     }
     s.push_str("    for (var k0 = 0u; k0 < p.kpad; k0 = k0 + 4u * SG) {\n");
     for r in 0..rows {
         s.push_str(&format!("        let a{r} = textureLoad(ta, vec2<u32>(k0 / 4u + lane, row0 + {r}u), 0);\n"));
     }
     for j in 0..sg {
-        for t in 0..4 {
-            s.push_str(&format!("        let b{j}_{t} = textureLoad(tb, vec2<u32>(col4, k0 + {}u), 0);\n", 4 * j + t));
+        for c in 0..cols {
+            for t in 0..4 {
+                s.push_str(&format!(
+                    "        let b{j}_{t}_{c} = textureLoad(tb, vec2<u32>(col4_{c}, k0 + {}u), 0);\n",
+                    4 * j + t
+                ));
+            }
         }
         for r in 0..rows {
-            s.push_str(&format!(
-                "        {{ let s = subgroupBroadcast(a{r}, {j}u); acc{r} = acc{r} + s.x * b{j}_0 + s.y * b{j}_1 + s.z * b{j}_2 + s.w * b{j}_3; }}\n"
-            ));
+            s.push_str(&format!("        {{ let s = subgroupBroadcast(a{r}, {j}u);"));
+            for c in 0..cols {
+                s.push_str(&format!(
+                    " acc{r}_{c} = acc{r}_{c} + s.x * b{j}_0_{c} + s.y * b{j}_1_{c} + s.z * b{j}_2_{c} + s.w * b{j}_3_{c};"
+                ));
+            }
+            s.push_str(" }\n");
         }
     }
     s.push_str("    }\n");
     for r in 0..rows {
-        s.push_str(&format!("    store4(row0 + {r}u, 4u * col4, acc{r});\n"));
+        for c in 0..cols {
+            s.push_str(&format!("    store4(row0 + {r}u, 4u * col4_{c}, acc{r}_{c});\n"));
+        }
     }
     s
 }
 
 /// The subgroup kernel's key for one subgroup size and tile height (public for the shader
 /// validation test).
-pub fn subgroup_key(sg: u32, rows: u32) -> KernelKey {
+pub fn subgroup_key(sg: u32, rows: u32, cols: u32) -> KernelKey {
     KernelKey::new("matmul_subgroup", "matmul_subgroup_forward")
         .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\n"))
-        .with_generated(subgroup_body(sg, rows))
+        .with_generated(subgroup_body(sg, rows, cols))
 }
 
 fn check_operands(s: &MatmulShape, a: &Tensor, b: &Tensor, bias: Option<&Tensor>, c: &Tensor) -> Result<()> {
@@ -235,12 +250,13 @@ pub(crate) fn gemm_tiles(
     pack_a: &dyn Fn(PackParams) -> Result<Rc<Texture>>,
     pack_b: &dyn Fn(PackParams) -> Result<Rc<Texture>>,
 ) -> Result<()> {
-    let (sg_us, rows) = (sg as usize, gemm_rows(gpu) as usize);
+    let (rows, cols) = gemm_tile(gpu);
+    let (sg_us, rows, cols) = (sg as usize, rows as usize, cols as usize);
     let side = gpu.max_texture_side() as usize;
     let k_chunk = (side / (4 * sg_us)) * 4 * sg_us;
     let m_chunk = (side / rows) * rows;
-    let n_tex = n.div_ceil(4 * sg_us) * sg_us;
-    let key = subgroup_key(sg, rows as u32);
+    let n_tex = n.div_ceil(4 * sg_us * cols) * sg_us * cols;
+    let key = subgroup_key(sg, rows as u32, cols as u32);
     // Without a bias the binding still needs a buffer, and not C (read-only and read-write
     // bindings of one buffer conflict).
     let no_bias;
@@ -291,7 +307,7 @@ pub(crate) fn gemm_tiles(
                 &key,
                 bytemuck::bytes_of(&p),
                 &[bias_t.ro(3), c.rw(4), ta.sampled(5), tb.sampled(6)],
-                [n_tex.div_ceil(sg_us) as u32, m_count.div_ceil(rows) as u32, 1],
+                [n_tex.div_ceil(sg_us * cols) as u32, m_count.div_ceil(rows) as u32, 1],
             )?;
         }
     }
