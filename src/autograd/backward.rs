@@ -80,48 +80,12 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
         Op::Attention { qkv, out, lse, heads } => sink.add_with(0, qkv.shape(), |dst, acc| {
             attention::attention_backward(gpu, qkv, out, lse, g, *heads, dst, acc)
         })?,
-        Op::Conv2d { x, weight, stride, pad } => {
-            let cout = weight.dim(3);
-            let dx = if sink.wants(0) { Some(gpu.empty(x.shape())?) } else { None };
-            let dw = if sink.wants(1) { Some(gpu.empty(weight.shape())?) } else { None };
-            let db = if sink.wants(2) { Some(gpu.empty(&[cout])?) } else { None };
-            conv2d::conv2d_backward(
-                gpu,
-                x,
-                weight,
-                g,
-                *stride,
-                *pad,
-                dx.as_ref().map(|t| (t, false)),
-                dw.as_ref().map(|t| (t, false)),
-                db.as_ref().map(|t| (t, false)),
-            )?;
-            for (i, t) in [dx, dw, db].into_iter().enumerate() {
-                if let Some(t) = t {
-                    sink.add_tensor(i, t)?;
-                }
-            }
-        }
-        Op::ConvTranspose2d { x, weight } => {
-            let cout = weight.dim(3);
-            let dx = if sink.wants(0) { Some(gpu.empty(x.shape())?) } else { None };
-            let dw = if sink.wants(1) { Some(gpu.empty(weight.shape())?) } else { None };
-            let db = if sink.wants(2) { Some(gpu.empty(&[cout])?) } else { None };
-            conv_transpose2d::conv_transpose2d_backward(
-                gpu,
-                x,
-                weight,
-                g,
-                dx.as_ref().map(|t| (t, false)),
-                dw.as_ref().map(|t| (t, false)),
-                db.as_ref().map(|t| (t, false)),
-            )?;
-            for (i, t) in [dx, dw, db].into_iter().enumerate() {
-                if let Some(t) = t {
-                    sink.add_tensor(i, t)?;
-                }
-            }
-        }
+        Op::Conv2d { x, weight, stride, pad } => conv_like(gpu, x, weight, sink, |dx, dw, db| {
+            conv2d::conv2d_backward(gpu, x, weight, g, *stride, *pad, dx, dw, db)
+        })?,
+        Op::ConvTranspose2d { x, weight } => conv_like(gpu, x, weight, sink, |dx, dw, db| {
+            conv_transpose2d::conv_transpose2d_backward(gpu, x, weight, g, dx, dw, db)
+        })?,
         Op::ResizeBilinear { in_shape, align_corners } => {
             sink.add_with(0, in_shape, |dst, acc| resample::resize_bilinear_backward(gpu, g, dst, *align_corners, acc))?
         }
@@ -156,6 +120,32 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
             let n: usize = shape.iter().product();
             let ones = gpu.upload(shape, &vec![1.0; n])?;
             sink.add_with(0, shape, |dst, acc| elementwise::mul_into(gpu, &ones, g, dst, acc))?;
+        }
+    }
+    Ok(())
+}
+
+type GradOut<'t> = Option<(&'t Tensor, bool)>;
+
+/// A convolution's backward (inputs x, weight [.., .., .., Cout], bias): fresh tensors for the
+/// wanted gradients, written by `run`, then handed to the sink.
+fn conv_like(
+    gpu: &Gpu,
+    x: &Tensor,
+    weight: &Tensor,
+    sink: &mut Sink,
+    run: impl FnOnce(GradOut, GradOut, GradOut) -> Result<()>,
+) -> Result<()> {
+    let shapes = [x.shape().to_vec(), weight.shape().to_vec(), vec![weight.dim(3)]];
+    let mut grads = Vec::new();
+    for (i, shape) in shapes.iter().enumerate() {
+        grads.push(if sink.wants(i) { Some(gpu.empty(shape)?) } else { None });
+    }
+    let out = |i: usize| grads[i].as_ref().map(|t| (t, false));
+    run(out(0), out(1), out(2))?;
+    for (i, t) in grads.into_iter().enumerate() {
+        if let Some(t) = t {
+            sink.add_tensor(i, t)?;
         }
     }
     Ok(())

@@ -94,7 +94,6 @@ pub struct Gpu {
     uniform_ring: wgpu::Buffer,
     uniform_align: u64,
     recorder: RefCell<Recorder>,
-    submissions: Cell<u64>,
     gemm_tile: Cell<Option<(u32, u32)>>,
 }
 
@@ -250,7 +249,6 @@ impl Gpu {
             uniform_ring,
             uniform_align,
             recorder: RefCell::new(Recorder { encoder: None, pass: None, uniform_cursor: 0, dispatches: 0 }),
-            submissions: Cell::new(0),
             gemm_tile: Cell::new(None),
             device,
             queue,
@@ -384,11 +382,6 @@ impl Gpu {
         p
     }
 
-    /// Number of distinct pipelines created so far (each costs an LLVM compile on lavapipe).
-    pub fn pipeline_count(&self) -> usize {
-        self.pipelines.borrow().len()
-    }
-
     /// Records one dispatch of `key` with uniform `params` (binding 0) and `binds` (bindings 1..).
     pub fn dispatch(&self, key: &KernelKey, params: &[u8], binds: &[Bind], groups: [u32; 3]) -> Result<()> {
         let max = self.limits.max_compute_workgroups_per_dimension;
@@ -476,7 +469,6 @@ impl Gpu {
         rec.pass = None;
         if let Some(enc) = rec.encoder.take() {
             self.queue.submit([enc.finish()]);
-            self.submissions.set(self.submissions.get() + 1);
         }
         rec.uniform_cursor = 0;
         rec.dispatches = 0;

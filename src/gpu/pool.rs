@@ -54,13 +54,6 @@ impl BufferPool {
         self.peak_live_bytes = self.peak_live_bytes.max(self.live_bytes);
     }
 
-    /// Releases every free buffer to the driver.
-    pub fn trim(&mut self) {
-        for (class, bufs) in self.free.drain() {
-            self.held_bytes -= class * bufs.len() as u64;
-        }
-    }
-
     pub fn reset_peak(&mut self) {
         self.peak_live_bytes = self.live_bytes;
     }

@@ -88,10 +88,6 @@ impl Tensor {
     pub(crate) fn set_staged(&self, key: Vec<u8>, texture: Rc<Texture>) {
         self.storage.staged.replace(Some((key, self.storage.version.get(), texture)));
     }
-    /// True when both tensors use the same buffer.
-    pub fn same_storage(&self, other: &Tensor) -> bool {
-        Rc::ptr_eq(&self.storage, &other.storage)
-    }
     /// Binds the tensor read-only at `binding`.
     pub fn ro(&self, binding: u32) -> Bind<'_> {
         Bind { binding, resource: Resource::Buffer { buffer: self.buffer(), size: self.bytes() }, access: Access::Read }

@@ -100,11 +100,6 @@ pub fn gemm_tile(gpu: &Gpu) -> (u32, u32) {
     gpu.gemm_tile_override().unwrap_or(if gpu.report.device_type == "Cpu" { (32, 2) } else { (8, 1) })
 }
 
-/// Which kernel `matmul_into` uses on this device (the fallback is forced by ODGPU_NO_SUBGROUPS=1).
-pub fn uses_subgroup_kernel(gpu: &Gpu) -> bool {
-    gpu.subgroup_size.is_some()
-}
-
 /// The GEMM body, unrolled over the rows, the lane's column groups and the SG broadcast lanes.
 fn subgroup_body(sg: u32, rows: u32, cols: u32) -> String {
     let mut s = String::from("    let row0 = wid.y * ROWS;\n");
