@@ -50,18 +50,30 @@ fn matmul_pack(@builtin(global_invocation_id) gid: vec3<u32>) {
     textureStore(packed, vec2<u32>(gid.x, gid.y), vec4<f32>(elem(i, j), elem(i, j + 1u), elem(i, j + 2u), elem(i, j + 3u)));
 }
 
-fn conv_elem(i: u32, j: u32) -> f32 {
-    if (i >= p.rows_end || j >= p.cols_end) { return 0.0; }
-    let ci = j % p.cin;
-    let kx = (j / p.cin) % p.kw;
-    let ky = j / (p.cin * p.kw);
-    let ox = i % p.out_w;
-    let oy = (i / p.out_w) % p.out_h;
-    let b = i / (p.out_w * p.out_h);
+// Index into x of im2col element (output pixel, (ky, kx, ci)), or -1 where the kernel
+// overhangs the image (zero padding).
+fn im2col_index(pixel: u32, col: u32) -> i32 {
+    let ci = col % p.cin;
+    let kx = (col / p.cin) % p.kw;
+    let ky = col / (p.cin * p.kw);
+    let ox = pixel % p.out_w;
+    let oy = (pixel / p.out_w) % p.out_h;
+    let b = pixel / (p.out_w * p.out_h);
     let iy = i32(oy * p.stride + ky) - i32(p.pad);
     let ix = i32(ox * p.stride + kx) - i32(p.pad);
-    if (iy < 0 || ix < 0 || iy >= i32(p.in_h) || ix >= i32(p.in_w)) { return 0.0; }
-    return src[((b * p.in_h + u32(iy)) * p.in_w + u32(ix)) * p.cin + ci];
+    if (iy < 0 || ix < 0 || iy >= i32(p.in_h) || ix >= i32(p.in_w)) { return -1; }
+    return i32(((b * p.in_h + u32(iy)) * p.in_w + u32(ix)) * p.cin + ci);
+}
+
+fn im2col(pixel: u32, col: u32) -> f32 {
+    let at = im2col_index(pixel, col);
+    if (at < 0) { return 0.0; }
+    return src[u32(at)];
+}
+
+fn conv_elem(i: u32, j: u32) -> f32 {
+    if (i >= p.rows_end || j >= p.cols_end) { return 0.0; }
+    return im2col(i, j);
 }
 
 @compute @workgroup_size(16, 16)
@@ -85,17 +97,8 @@ fn matmul_pack_im2col_vec4(@builtin(global_invocation_id) gid: vec3<u32>) {
     let j = p.col0 + 4u * gid.x;
     var v = vec4<f32>(0.0);
     if (i < p.rows_end && j < p.cols_end) {
-        let ci = j % p.cin;
-        let kx = (j / p.cin) % p.kw;
-        let ky = j / (p.cin * p.kw);
-        let ox = i % p.out_w;
-        let oy = (i / p.out_w) % p.out_h;
-        let b = i / (p.out_w * p.out_h);
-        let iy = i32(oy * p.stride + ky) - i32(p.pad);
-        let ix = i32(ox * p.stride + kx) - i32(p.pad);
-        if (iy >= 0 && ix >= 0 && iy < i32(p.in_h) && ix < i32(p.in_w)) {
-            v = src4[(((b * p.in_h + u32(iy)) * p.in_w + u32(ix)) * p.cin + ci) / 4u];
-        }
+        let at = im2col_index(i, j);
+        if (at >= 0) { v = src4[u32(at) / 4u]; }
     }
     textureStore(packed, vec2<u32>(gid.x, gid.y), v);
 }
@@ -104,16 +107,7 @@ fn matmul_pack_im2col_vec4(@builtin(global_invocation_id) gid: vec3<u32>) {
 // a convolution's weight gradient dW[(ky, kx, ci), co] = sum over pixels of x * dy.
 fn conv_elem_t(i: u32, j: u32) -> f32 {
     if (i >= p.rows_end || j >= p.cols_end) { return 0.0; }
-    let ci = i % p.cin;
-    let kx = (i / p.cin) % p.kw;
-    let ky = i / (p.cin * p.kw);
-    let ox = j % p.out_w;
-    let oy = (j / p.out_w) % p.out_h;
-    let b = j / (p.out_w * p.out_h);
-    let iy = i32(oy * p.stride + ky) - i32(p.pad);
-    let ix = i32(ox * p.stride + kx) - i32(p.pad);
-    if (iy < 0 || ix < 0 || iy >= i32(p.in_h) || ix >= i32(p.in_w)) { return 0.0; }
-    return src[((b * p.in_h + u32(iy)) * p.in_w + u32(ix)) * p.cin + ci];
+    return im2col(j, i);
 }
 
 @compute @workgroup_size(16, 16)
