@@ -29,3 +29,17 @@ fn tensors_round_trip_and_buffers_are_reused() {
         drop(again);
     });
 }
+
+#[test]
+fn odgpu_info_reports_the_adapter_and_refuses_an_unknown_one() {
+    let bin = env!("CARGO_BIN_EXE_odgpu");
+    let out = std::process::Command::new(bin).arg("info").output().expect("run odgpu info");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "odgpu info failed: {}", String::from_utf8_lossy(&out.stderr));
+    for needle in ["chosen:", "max_storage_buffer_binding_size", "subgroups", "timestamp queries"] {
+        assert!(text.contains(needle), "no '{needle}' in:\n{text}");
+    }
+    let out = std::process::Command::new(bin).args(["--adapter", "no-such-adapter-xyz", "info"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no-such-adapter-xyz"));
+}
