@@ -114,6 +114,43 @@ pub fn bench_kernels(gpu: &Gpu, reps: usize, filter: Option<&str>) -> Result<Vec
         let t = time_it(gpu, reps, || attention::attention_backward(gpu, &qkv, &out, &lse, &dout, 6, &dqkv, false))?;
         push("attention_backward", "1369 tokens, 6 heads x 64".into(), t, Some(2.0 * s.flops()), None);
     }
+    if want("vit_block") {
+        // One ViT-S block at 518 px (1369 tokens, batch 1) through the no-grad graph: a first look
+        // at how the kernels add up (12 such blocks are 87 % of a vits forward's FLOPs).
+        let (n, d, h) = (1369, 384, 6);
+        let p = |shape: &[usize], seed: u64| -> Result<Tensor> {
+            let t = random(gpu, shape, seed)?;
+            elementwise::scale_forward(gpu, &t, 0.1)
+        };
+        let (n1w, n1b, n2w, n2b) = (p(&[d], 30)?, p(&[d], 31)?, p(&[d], 32)?, p(&[d], 33)?);
+        let (qkv_w, qkv_b, proj_w, proj_b) = (p(&[3 * d, d], 34)?, p(&[3 * d], 35)?, p(&[d, d], 36)?, p(&[d], 37)?);
+        let (fc1_w, fc1_b, fc2_w, fc2_b) = (p(&[4 * d, d], 38)?, p(&[4 * d], 39)?, p(&[d, 4 * d], 40)?, p(&[d], 41)?);
+        let (ls1, ls2) = (p(&[d], 42)?, p(&[d], 43)?);
+        let x = random(gpu, &[1, n, d], 44)?;
+        let block = || -> Result<()> {
+            let g = crate::autograd::Graph::no_grad(gpu);
+            let c = |t: &Tensor| g.constant(t.clone());
+            let xv = c(&x);
+            let hn = g.layernorm(&xv, &c(&n1w), &c(&n1b), 1e-6)?;
+            let qkv = g.linear(&hn, &c(&qkv_w), Some(&c(&qkv_b)))?;
+            let a = g.attention(&qkv, h)?;
+            let a = g.linear(&a, &c(&proj_w), Some(&c(&proj_b)))?;
+            let xv = g.add(&xv, &g.mul(&a, &c(&ls1))?)?;
+            let hn = g.layernorm(&xv, &c(&n2w), &c(&n2b), 1e-6)?;
+            let m = g.gelu(&g.linear(&hn, &c(&fc1_w), Some(&c(&fc1_b)))?)?;
+            let m = g.linear(&m, &c(&fc2_w), Some(&c(&fc2_b)))?;
+            g.add(&xv, &g.mul(&m, &c(&ls2))?)?;
+            Ok(())
+        };
+        let flops = 2.0 * (n * d * (3 * d + d + 8 * d)) as f64 + 4.0 * (n * n * d) as f64;
+        push(
+            "vit_block_forward",
+            "ViT-S block, 1369 tokens (no grad)".into(),
+            time_it(gpu, reps, block)?,
+            Some(flops),
+            None,
+        );
+    }
     if want("layernorm") {
         let x = random(gpu, &[1369, 384], 8)?;
         let w = random(gpu, &[384], 9)?;
