@@ -7,9 +7,12 @@ use crate::common::*;
 
 #[test]
 fn attention_forward_and_backward_match_reference() {
-    with_gpu(|gpu| {
+    // Both forward paths: the subgroup-broadcast kernel (head dims that split over the lanes)
+    // and the per-query kernel (the rest, and adapters without subgroups).
+    with_each_gpu(|gpu| {
         // Token counts around the 64-wide workgroup, one token, batch > 1, head dims 4..64.
-        for &(batch, tokens, heads, hd) in &[(1, 1, 1, 4), (2, 5, 3, 8), (1, 63, 2, 16), (1, 65, 1, 64), (2, 17, 6, 64)]
+        for &(batch, tokens, heads, hd) in
+            &[(1, 1, 1, 4), (2, 5, 3, 8), (1, 63, 2, 16), (1, 65, 1, 64), (2, 17, 6, 64), (1, 64, 2, 32), (1, 1, 1, 64)]
         {
             let d = Dims { batch, tokens, heads, head_dim: hd };
             let width = 3 * heads * hd;
@@ -41,8 +44,9 @@ fn attention_memory_is_linear_in_tokens() {
         let tex_before = gpu.texture_bytes();
         let (out, lse) = k::attention_forward(gpu, &qkv, heads).unwrap();
         let grown = gpu.memory().1 - before + gpu.texture_bytes() - tex_before;
-        // out, lse, and the k and v rows staged as textures: all linear in the token count.
-        let linear = out.bytes() + lse.bytes() + 2 * out.bytes();
+        // out, lse, and q, k and v staged as textures (padded to whole tiles): all linear in the
+        // token count.
+        let linear = out.bytes() + lse.bytes() + 3 * out.bytes();
         assert!(grown <= linear * 9 / 8 + 4096, "attention allocated {grown} bytes; linear needs {linear}");
         assert!(
             (grown as usize) < tokens * tokens * 4 * heads,

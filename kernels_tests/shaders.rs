@@ -18,7 +18,7 @@ fn every_shader_validates_with_naga() {
     let mut entry_points = 0;
     for (name, text) in SHADER_FILES {
         let m = match *name {
-            "matmul_subgroup" => continue, // below, per specialisation
+            "matmul_subgroup" | "attention_subgroup" => continue, // below, per specialisation
             "attention" => validate(
                 name,
                 &KernelKey::new("attention", "attention_forward")
@@ -43,6 +43,16 @@ fn subgroup_matmul_validates_for_every_subgroup_size() {
             let m = validate(&format!("matmul_subgroup sg={sg} tile={rows}x{cols}"), &text, true);
             assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
         }
+    }
+}
+
+#[test]
+fn subgroup_attention_validates_for_the_sizes_it_runs_at() {
+    use odgpu::kernels::attention::subgroup_key as attention_key;
+    for (sg, hd4) in [(4, 16), (8, 16), (16, 16), (8, 8), (4, 4)] {
+        let text = attention_key(sg, 16, hd4).source().text;
+        let m = validate(&format!("attention_subgroup sg={sg} hd4={hd4}"), &text, true);
+        assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
     }
 }
 

@@ -4,6 +4,7 @@
 /// Every shader file, by the name kernels use for it.
 pub const SHADER_FILES: &[(&str, &str)] = &[
     ("attention", include_str!("../../shaders/attention.wgsl")),
+    ("attention_subgroup", include_str!("../../shaders/attention_subgroup.wgsl")),
     ("conv2d", include_str!("../../shaders/conv2d.wgsl")),
     ("conv_transpose2d", include_str!("../../shaders/conv_transpose2d.wgsl")),
     ("elementwise", include_str!("../../shaders/elementwise.wgsl")),

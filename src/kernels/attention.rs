@@ -88,12 +88,182 @@ impl AttentionShape {
     }
 }
 
+/// Query rows per workgroup of the subgroup forward: more rows amortise each lane's key and
+/// value texel loads. On lavapipe (1369 tokens, 6 heads x 64): 8 rows 13.4, 16 rows 19.9,
+/// 32 rows 24.5 GFLOP/s. GPUs get 8, like the GEMM's tile (not yet measured on one).
+fn subgroup_rows(gpu: &Gpu) -> u32 {
+    if gpu.report.device_type == "Cpu" {
+        32
+    } else {
+        8
+    }
+}
+
+/// The subgroup forward's body, unrolled over rows, broadcast lanes and column groups.
+fn subgroup_body(sg: u32, rows: u32, hd4: u32) -> String {
+    let groups = hd4 / sg; // vec4 texels of a head per lane, for Q and for O
+    let mut s = String::from("    let row0 = wid.x * ROWS;\n    let h = wid.y;\n");
+    for r in 0..rows {
+        for c in 0..groups {
+            s.push_str(&format!(
+                "    let q{r}_{c} = textureLoad(tq, vec2<u32>(h * HD4 + {c}u * SG + lane, row0 + {r}u), 0) * p.scale;\n"
+            ));
+            s.push_str(&format!("    var o{r}_{c} = vec4<f32>(0.0);\n"));
+        }
+        s.push_str(&format!("    var m{r} = -3.0e38;\n    var l{r} = 0.0;\n"));
+    }
+    s.push_str("    for (var kb = 0u; kb < p.kblocks; kb = kb + 1u) {\n");
+    s.push_str("        let key0 = kb * 4u * SG + 4u * lane;\n        let kx = kb * SG + lane;\n");
+    for r in 0..rows {
+        s.push_str(&format!("        var s{r} = vec4<f32>(0.0);\n"));
+    }
+    // S = Q K^T: the dims of chunk c, lane j are 4*(c*SG + j) .. +3.
+    for c in 0..groups {
+        for j in 0..sg {
+            for t in 0..4 {
+                s.push_str(&format!(
+                    "        let k{c}_{j}_{t} = textureLoad(tkt, vec2<u32>(kx, h * HD4 * 4u + {}u), 0);\n",
+                    4 * (c * sg + j) + t
+                ));
+            }
+            for r in 0..rows {
+                s.push_str(&format!(
+                    "        {{ let a = subgroupBroadcast(q{r}_{c}, {j}u); s{r} = s{r} + a.x * k{c}_{j}_0 + a.y * k{c}_{j}_1 + a.z * k{c}_{j}_2 + a.w * k{c}_{j}_3; }}\n"
+                ));
+            }
+        }
+    }
+    // Online softmax over the block.
+    for r in 0..rows {
+        s.push_str(&format!(
+            "        s{r} = mask_keys(s{r}, key0);\n\
+             \x20       let mn{r} = max(m{r}, subgroupMax(max(max(s{r}.x, s{r}.y), max(s{r}.z, s{r}.w))));\n\
+             \x20       let corr{r} = exp(m{r} - mn{r});\n\
+             \x20       let e{r} = exp(s{r} - vec4<f32>(mn{r}));\n\
+             \x20       l{r} = l{r} * corr{r} + subgroupAdd(e{r}.x + e{r}.y + e{r}.z + e{r}.w);\n\
+             \x20       m{r} = mn{r};\n"
+        ));
+        for c in 0..groups {
+            s.push_str(&format!("        o{r}_{c} = o{r}_{c} * corr{r};\n"));
+        }
+    }
+    // O += P V: keys 4j .. 4j+3 of the block come from lane j.
+    for j in 0..sg {
+        for c in 0..groups {
+            for t in 0..4 {
+                s.push_str(&format!(
+                    "        let v{j}_{c}_{t} = textureLoad(tv, vec2<u32>(h * HD4 + {c}u * SG + lane, kb * 4u * SG + {}u), 0);\n",
+                    4 * j + t
+                ));
+            }
+        }
+        for r in 0..rows {
+            s.push_str(&format!("        {{ let pb = subgroupBroadcast(e{r}, {j}u);"));
+            for c in 0..groups {
+                s.push_str(&format!(
+                    " o{r}_{c} = o{r}_{c} + pb.x * v{j}_{c}_0 + pb.y * v{j}_{c}_1 + pb.z * v{j}_{c}_2 + pb.w * v{j}_{c}_3;"
+                ));
+            }
+            s.push_str(" }\n");
+        }
+    }
+    s.push_str("    }\n");
+    for r in 0..rows {
+        s.push_str(&format!("    let inv{r} = 1.0 / l{r};\n"));
+        for c in 0..groups {
+            s.push_str(&format!("    store_row(row0 + {r}u, h, {c}u * SG + lane, o{r}_{c} * inv{r});\n"));
+        }
+        s.push_str(&format!("    store_lse(row0 + {r}u, h, m{r}, l{r}, lane);\n"));
+    }
+    s
+}
+
+/// The subgroup forward's key (public for the shader validation test).
+pub fn subgroup_key(sg: u32, rows: u32, hd4: u32) -> KernelKey {
+    KernelKey::new("attention_subgroup", "attention_subgroup_forward")
+        .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst HD4: u32 = {hd4}u;\n"))
+        .with_generated(subgroup_body(sg, rows, hd4))
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct SubgroupParams {
+    batch: u32,
+    tokens: u32,
+    heads: u32,
+    kblocks: u32,
+    scale: f32,
+    b: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+/// The forward on the subgroup path, where the head dim splits evenly over the lanes.
+fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: &Tensor, lse: &Tensor) -> Result<bool> {
+    let Some(sg) = gpu.subgroup_size else { return Ok(false) };
+    let hd4 = (s.head_dim / 4) as u32;
+    let side = gpu.max_texture_side() as usize;
+    let (sg_us, rows) = (sg as usize, subgroup_rows(gpu) as usize);
+    let keys_pad = s.tokens.div_ceil(4 * sg_us) * 4 * sg_us;
+    if !hd4.is_multiple_of(sg) || keys_pad.max(s.dim()) > side || s.tokens.div_ceil(rows) * rows > side {
+        return Ok(false);
+    }
+    let (d, ld) = (s.dim(), 3 * s.dim());
+    let key = subgroup_key(sg, rows as u32, hd4);
+    for b in 0..s.batch {
+        let base = b * s.tokens * ld;
+        let rows_of = |col: usize, height: usize| PackParams {
+            base: (base + col) as u32,
+            ld: ld as u32,
+            rows_end: s.tokens as u32,
+            cols_end: d as u32,
+            tex_w: (d / 4) as u32,
+            tex_h: height as u32,
+            ..Default::default()
+        };
+        let tq = matmul::pack_matrix(gpu, qkv, rows_of(0, s.tokens.div_ceil(rows) * rows))?;
+        let tv = matmul::pack_matrix(gpu, qkv, rows_of(2 * d, keys_pad))?;
+        // K transposed: texel (key/4, dim) = K[key .. key+3, dim].
+        let kt = PackParams {
+            base: (base + d) as u32,
+            ld: ld as u32,
+            trans: 1,
+            rows_end: d as u32,
+            cols_end: s.tokens as u32,
+            tex_w: (keys_pad / 4) as u32,
+            tex_h: d as u32,
+            ..Default::default()
+        };
+        let tkt = matmul::pack_matrix(gpu, qkv, kt)?;
+        let p = SubgroupParams {
+            batch: s.batch as u32,
+            tokens: s.tokens as u32,
+            heads: s.heads as u32,
+            kblocks: (keys_pad / (4 * sg_us)) as u32,
+            scale: 1.0 / (s.head_dim as f32).sqrt(),
+            b: b as u32,
+            _pad0: 0,
+            _pad1: 0,
+        };
+        gpu.dispatch(
+            &key,
+            bytemuck::bytes_of(&p),
+            &[out.rw(2), lse.rw(3), tq.sampled(5), tkt.sampled(6), tv.sampled(7)],
+            [s.tokens.div_ceil(rows) as u32, s.heads as u32, 1],
+        )?;
+    }
+    Ok(true)
+}
+
 /// Returns out [B, N, H*hd] and the log-sum-exp of each score row [B, H, N] (the backward's only
 /// saved statistic: memory stays linear in N).
 pub fn attention_forward(gpu: &Gpu, qkv: &Tensor, heads: usize) -> Result<(Tensor, Tensor)> {
     let s = AttentionShape::of(qkv, heads)?;
     let out = gpu.empty(&[s.batch, s.tokens, s.dim()])?;
     let lse = gpu.empty(&[s.batch, s.heads, s.tokens])?;
+    if attention_subgroup_forward(gpu, &s, qkv, &out, &lse)? {
+        return Ok((out, lse));
+    }
     let (d, ld) = (s.dim(), 3 * s.dim());
     for b in 0..s.batch {
         let k = s.rows_texture(gpu, qkv, b, ld, d)?;
