@@ -1,4 +1,4 @@
-//! matmul_forward / matmul_subgroup_forward / transpose_forward against reference::matmul.
+//! matmul_forward / matmul_pack / matmul_subgroup_forward against reference::matmul.
 
 use odgpu::kernels::matmul::{self, MatmulShape};
 use odgpu::reference::matmul as cpu;
@@ -73,18 +73,6 @@ fn matmul_forward_matches_reference_at_vit_width() {
     with_gpu(|gpu| {
         check(gpu, MatmulShape { trans_b: true, ..MatmulShape::new(50, 384, 96) }, true, false, 3);
         check(gpu, MatmulShape::new(29, 64, 384), false, true, 4);
-    });
-}
-
-#[test]
-fn transpose_forward_matches_reference() {
-    with_gpu(|gpu| {
-        for &(b, r, c) in &[(1, 1, 1), (2, 17, 33), (1, 16, 16), (3, 5, 40)] {
-            let x = rand_vec(b * r * c, 7);
-            let t = matmul::transpose_forward(gpu, &upload(gpu, &[b, r, c], &x), b, r, c).unwrap();
-            assert_eq!(t.shape(), &[b, c, r]);
-            assert_close("transpose", &read(gpu, &t), &rounded(&cpu::transpose_forward(&x, b, r, c)), 0.0, 0.0);
-        }
     });
 }
 

@@ -1,5 +1,5 @@
-// General batched matmul, the fallback for adapters without subgroups and the path for
-// transposed A: C[b] = alpha * op(A[b]) @ op(B[b]) (+ bias[n]) (+ C[b] when accumulating).
+// General batched matmul, the fallback for adapters without subgroups (or shapes past the
+// texture limits): C[b] = alpha * op(A[b]) @ op(B[b]) (+ bias[n]) (+ C[b] when accumulating).
 // op(A) is [M, K] (A stored [M, K], or [K, M] when trans_a); op(B) is [K, N] (B stored [K, N],
 // or [N, K] when trans_b). Each invocation computes a 4x4 block of C; a workgroup 32x32.
 
@@ -67,23 +67,3 @@ fn matmul_forward(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
     }
 }
-
-// out[b] = transpose(x[b]) for x of shape [batch, m, k]; 16x16 tiles through workgroup memory.
-var<workgroup> tile: array<array<f32, 17>, 16>;
-
-@compute @workgroup_size(16, 16)
-fn transpose_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let base = wid.z * p.m * p.k;
-    let r = wid.y * 16u + lid.y;
-    let col = wid.x * 16u + lid.x;
-    if (r < p.m && col < p.k) {
-        tile[lid.y][lid.x] = a[base + r * p.k + col];
-    }
-    workgroupBarrier();
-    let orow = wid.x * 16u + lid.y; // a column of x
-    let ocol = wid.y * 16u + lid.x; // a row of x
-    if (orow < p.k && ocol < p.m) {
-        c[base + orow * p.m + ocol] = tile[lid.x][lid.y];
-    }
-}
-

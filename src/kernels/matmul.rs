@@ -380,32 +380,3 @@ pub fn matmul_forward(gpu: &Gpu, s: &MatmulShape, a: &Tensor, b: &Tensor, bias: 
     matmul_into(gpu, s, a, b, bias, &c, 1.0, false)?;
     Ok(c)
 }
-
-/// out[b] = x[b]^T for x of shape [batch, rows, cols].
-pub fn transpose_forward(gpu: &Gpu, x: &Tensor, batch: usize, rows: usize, cols: usize) -> Result<Tensor> {
-    if x.numel() != batch * rows * cols {
-        bail!("transpose: {:?} is not {} x {} x {}", x.shape(), batch, rows, cols);
-    }
-    let out = gpu.empty(&[batch, cols, rows])?;
-    let p = Params {
-        m: rows as u32,
-        n: 0,
-        k: cols as u32,
-        trans_a: 0,
-        trans_b: 0,
-        has_bias: 0,
-        accumulate: 0,
-        alpha: 1.0,
-        batch_stride_a: 0,
-        batch_stride_b: 0,
-        batch_stride_c: 0,
-        _pad: 0,
-    };
-    gpu.dispatch(
-        &KernelKey::new("matmul", "transpose_forward"),
-        bytemuck::bytes_of(&p),
-        &[x.ro(1), out.rw(4)],
-        [cols.div_ceil(16) as u32, rows.div_ceil(16) as u32, batch as u32],
-    )?;
-    Ok(out)
-}

@@ -22,16 +22,3 @@ pub fn matmul_forward(s: &MatmulShape, a: &[f64], b: &[f64], bias: Option<&[f64]
     }
     c
 }
-
-/// x[b]^T for x [batch, rows, cols].
-pub fn transpose_forward(x: &[f64], batch: usize, rows: usize, cols: usize) -> Vec<f64> {
-    let mut out = vec![0.0; x.len()];
-    for b in 0..batch {
-        for r in 0..rows {
-            for c in 0..cols {
-                out[b * rows * cols + c * rows + r] = x[b * rows * cols + r * cols + c];
-            }
-        }
-    }
-    out
-}
