@@ -21,8 +21,8 @@ struct Params {
     accumulate: u32,
     scale: f32,
     b: u32,        // the batch entry of this launch
-    _pad1: u32,
-    _pad2: u32,
+    kblocks: u32,  // attention_subgroup.wgsl only
+    _pad: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;

@@ -14,15 +14,16 @@
 // Prepended by src/kernels/attention.rs: const SG, ROWS, HD4. The body marked GENERATED is
 // written out there, unrolled over rows, lanes and column groups.
 
+// The same Params as attention.wgsl.
 struct Params {
     batch: u32,
     tokens: u32,
     heads: u32,
-    kblocks: u32,   // key blocks of 4*SG
+    accumulate: u32,
     scale: f32,
-    b: u32,
-    _pad0: u32,
-    _pad1: u32,
+    b: u32,        // the batch entry of this launch
+    kblocks: u32,  // key blocks of 4*SG
+    _pad: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;

@@ -9,6 +9,7 @@ use super::matmul::{self, PackParams};
 use super::{ensure_shape, ensure_u32, flag};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
+/// The Params of attention.wgsl and attention_subgroup.wgsl.
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct Params {
@@ -18,8 +19,8 @@ struct Params {
     accumulate: u32,
     scale: f32,
     b: u32,
-    _pad1: u32,
-    _pad2: u32,
+    kblocks: u32,
+    _pad: u32,
 }
 
 /// Attention over a fused qkv tensor [B, N, 3*H*hd].
@@ -55,8 +56,8 @@ impl AttentionShape {
             accumulate: flag(accumulate),
             scale: 1.0 / (self.head_dim as f32).sqrt(),
             b: 0,
-            _pad1: 0,
-            _pad2: 0,
+            kblocks: 0,
+            _pad: 0,
         })
     }
     fn key(&self, entry: &'static str) -> KernelKey {
@@ -185,19 +186,6 @@ pub fn subgroup_key(sg: u32, rows: u32, hd4: u32) -> KernelKey {
         .with_generated(subgroup_body(sg, rows, hd4))
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct SubgroupParams {
-    batch: u32,
-    tokens: u32,
-    heads: u32,
-    kblocks: u32,
-    scale: f32,
-    b: u32,
-    _pad0: u32,
-    _pad1: u32,
-}
-
 /// The forward on the subgroup path, where the head dim splits evenly over the lanes.
 fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: &Tensor, lse: &Tensor) -> Result<bool> {
     let Some(sg) = gpu.subgroup_size else { return Ok(false) };
@@ -235,16 +223,7 @@ fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: 
             ..Default::default()
         };
         let tkt = matmul::pack_matrix(gpu, qkv, kt)?;
-        let p = SubgroupParams {
-            batch: s.batch as u32,
-            tokens: s.tokens as u32,
-            heads: s.heads as u32,
-            kblocks: (keys_pad / (4 * sg_us)) as u32,
-            scale: 1.0 / (s.head_dim as f32).sqrt(),
-            b: b as u32,
-            _pad0: 0,
-            _pad1: 0,
-        };
+        let p = Params { b: b as u32, kblocks: (keys_pad / (4 * sg_us)) as u32, ..s.params(false)? };
         gpu.dispatch(
             &key,
             bytemuck::bytes_of(&p),
