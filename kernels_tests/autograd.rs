@@ -306,7 +306,7 @@ fn backward_of_a_constant_is_an_error() {
 #[test]
 fn a_training_step_allocates_nothing_after_the_first() {
     // Forward, backward, clipping and AdamW on a ViT block: from the second step on, every
-    // buffer comes back from the pool.
+    // buffer comes back from the pool and nothing crosses between host and device.
     use odgpu::kernels::{optim, reduce};
     with_gpu(|gpu| {
         let p = vit_params();
@@ -336,8 +336,10 @@ fn a_training_step_allocates_nothing_after_the_first() {
         };
         step(1);
         let after_first = gpu.buffers_created();
+        let transfers = gpu.host_transfers();
         step(2);
         step(3);
         assert_eq!(gpu.buffers_created(), after_first, "steps 2 and 3 created buffers");
+        assert_eq!(gpu.host_transfers(), transfers, "steps 2 and 3 uploaded or read back");
     });
 }

@@ -135,3 +135,18 @@ fn cpu_backward_matches_finite_differences() {
     assert_close64("mul da", &da, &finite_diff(&x, 1e-6, |x| dot(&r, &cpu::mul_forward(x, &b))), 1e-7, 1e-6);
     assert_close64("mul db", &db, &finite_diff(&b, 1e-6, |b| dot(&r, &cpu::mul_forward(&x, b))), 1e-7, 1e-6);
 }
+
+#[test]
+fn fill_and_broadcast_match_reference() {
+    with_gpu(|gpu| {
+        for &(n, nb) in &[(1usize, 1usize), (257, 1), (300, 3), (1024, 1024)] {
+            let t = k::fill_forward(gpu, &[n], -2.5).unwrap();
+            assert_close("fill_forward", &read(gpu, &t), &vec![-2.5; n], 0.0, 0.0);
+            let b = rounded(&rand_vec(nb, 7));
+            k::broadcast_into(gpu, &upload(gpu, &[nb], &b), 0.5, &t, true).unwrap();
+            let want: Vec<f64> = cpu::broadcast_forward(&b, n, 0.5).iter().map(|v| v - 2.5).collect();
+            assert_close("broadcast_forward accumulate", &read(gpu, &t), &want, 1e-7, 1e-7);
+        }
+        assert!(k::broadcast_into(gpu, &gpu.zeros(&[3]).unwrap(), 1.0, &gpu.zeros(&[4]).unwrap(), false).is_err());
+    });
+}

@@ -111,3 +111,19 @@ fn sigmoid_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_
     let y = a[i];
     store(i, b[i] * y * (1.0 - y));
 }
+
+// out = scale (a constant fill; no inputs read).
+@compute @workgroup_size(256)
+fn fill_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = index(gid, nwg);
+    if (i >= p.n) { return; }
+    store(i, p.scale);
+}
+
+// out = b[i % nb] * scale: a small tensor repeated over the output (the gradient of a sum).
+@compute @workgroup_size(256)
+fn broadcast_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = index(gid, nwg);
+    if (i >= p.n) { return; }
+    store(i, b[i % p.nb] * p.scale);
+}

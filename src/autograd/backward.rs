@@ -41,13 +41,26 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
                     &scratch
                 }
             };
-            let (dw, db) = (gpu.empty(&[c])?, gpu.empty(&[c])?);
-            layernorm::layernorm_backward(gpu, x, weight, saved, g, dxt, false, Some((&dw, &db, false)))?;
+            // Weight and bias gradients only where wanted (a frozen norm costs one pass, not three).
+            let dparams =
+                if sink.wants(1) || sink.wants(2) { Some((gpu.empty(&[c])?, gpu.empty(&[c])?)) } else { None };
+            layernorm::layernorm_backward(
+                gpu,
+                x,
+                weight,
+                saved,
+                g,
+                dxt,
+                false,
+                dparams.as_ref().map(|(w, b)| (w, b, false)),
+            )?;
             if let Some(dx) = dx {
                 sink.add_tensor(0, dx)?;
             }
-            sink.add_tensor(1, dw)?;
-            sink.add_tensor(2, db)?;
+            if let Some((dw, db)) = dparams {
+                sink.add_tensor(1, dw)?;
+                sink.add_tensor(2, db)?;
+            }
         }
         Op::Gelu { x } => sink.add_with(0, x.shape(), |dst, acc| elementwise::gelu_backward(gpu, x, g, dst, acc))?,
         Op::Relu { x } => sink.add_with(0, x.shape(), |dst, acc| elementwise::relu_backward(gpu, x, g, dst, acc))?,
@@ -116,10 +129,8 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
             sink.add_with(0, pred.shape(), |dst, acc| loss::silog_backward(gpu, pred, gt, stats, g, cfg, dst, acc))?
         }
         Op::Sum { shape } => {
-            // d(sum)/dx = 1 everywhere: broadcast the one-element gradient.
-            let n: usize = shape.iter().product();
-            let ones = gpu.upload(shape, &vec![1.0; n])?;
-            sink.add_with(0, shape, |dst, acc| elementwise::mul_into(gpu, &ones, g, dst, acc))?;
+            // d(sum)/dx = 1 everywhere: the one-element gradient repeated.
+            sink.add_with(0, shape, |dst, acc| elementwise::broadcast_into(gpu, g, 1.0, dst, acc))?;
         }
     }
     Ok(())

@@ -136,7 +136,7 @@ impl<'g> Graph<'g> {
             bail!("backward: the loss must have one element, got shape {:?}", loss.shape());
         }
         let mut grads: Vec<Option<Tensor>> = (0..self.slots.borrow().len()).map(|_| None).collect();
-        grads[root] = Some(self.gpu.upload(&[1], &[1.0])?);
+        grads[root] = Some(crate::kernels::elementwise::fill_forward(self.gpu, &[1], 1.0)?);
         let records = std::mem::take(&mut *self.records.borrow_mut());
         for rec in records.into_iter().rev() {
             let Some(g) = grads[rec.output].take() else {

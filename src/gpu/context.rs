@@ -95,6 +95,8 @@ pub struct Gpu {
     uniform_align: u64,
     recorder: RefCell<Recorder>,
     gemm_tile: Cell<Option<(u32, u32)>>,
+    /// Host writes and readbacks so far (a steady training step makes none).
+    transfers: Cell<u64>,
 }
 
 struct Pipeline {
@@ -250,6 +252,7 @@ impl Gpu {
             uniform_align,
             recorder: RefCell::new(Recorder { encoder: None, pass: None, uniform_cursor: 0, dispatches: 0 }),
             gemm_tile: Cell::new(None),
+            transfers: Cell::new(0),
             device,
             queue,
         })
@@ -259,6 +262,11 @@ impl Gpu {
     /// `None` restores the default for the adapter (kernels::matmul::gemm_tile).
     pub fn set_gemm_tile(&self, tile: Option<(u32, u32)>) {
         self.gemm_tile.set(tile.filter(|&(r, c)| r > 0 && c > 0));
+    }
+
+    /// Host-to-device writes plus device-to-host readbacks so far.
+    pub fn host_transfers(&self) -> u64 {
+        self.transfers.get()
     }
 
     pub fn gemm_tile_override(&self) -> Option<(u32, u32)> {
@@ -488,6 +496,7 @@ impl Gpu {
         // queue.write_buffer lands before the commands of the next submission: flush what is
         // recorded so that earlier readers of a recycled buffer see its old contents.
         self.flush();
+        self.transfers.set(self.transfers.get() + 1);
         self.queue.write_buffer(buffer, 0, data);
     }
 
@@ -509,6 +518,7 @@ impl Gpu {
 
     /// Reads `bytes` bytes from the start of `buffer` (waits for all recorded work).
     pub(crate) fn read(&self, buffer: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+        self.transfers.set(self.transfers.get() + 1);
         let size = bytes.next_multiple_of(4).max(4);
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),

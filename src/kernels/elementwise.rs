@@ -111,3 +111,35 @@ pub fn sigmoid_backward(gpu: &Gpu, y: &Tensor, dy: &Tensor, dx: &Tensor, accumul
     ensure_numel("sigmoid_backward", dy, y.numel())?;
     run(gpu, "sigmoid_backward", y, dy, y.numel(), dx, accumulate, 1.0)
 }
+
+/// A tensor of `shape` filled with `value`, written on the device (no upload).
+pub fn fill_forward(gpu: &Gpu, shape: &[usize], value: f32) -> Result<Tensor> {
+    let out = gpu.empty(shape)?;
+    let p = Params { n: ensure_u32("fill_forward", out.numel())?, nb: 1, accumulate: 0, scale: value };
+    gpu.dispatch(
+        &KernelKey::new("elementwise", "fill_forward"),
+        bytemuck::bytes_of(&p),
+        &[out.rw(3)],
+        grid_1d(out.numel(), 256),
+    )?;
+    Ok(out)
+}
+
+/// `dst (+)= s * b` with b repeated over dst (b's size divides dst's).
+pub fn broadcast_into(gpu: &Gpu, b: &Tensor, s: f32, dst: &Tensor, accumulate: bool) -> Result<()> {
+    if b.numel() == 0 || !dst.numel().is_multiple_of(b.numel()) {
+        bail!("broadcast_forward: cannot repeat {:?} over {:?}", b.shape(), dst.shape());
+    }
+    let p = Params {
+        n: ensure_u32("broadcast_forward", dst.numel())?,
+        nb: b.numel() as u32,
+        accumulate: flag(accumulate),
+        scale: s,
+    };
+    gpu.dispatch(
+        &KernelKey::new("elementwise", "broadcast_forward"),
+        bytemuck::bytes_of(&p),
+        &[b.ro(2), dst.rw(3)],
+        grid_1d(dst.numel(), 256),
+    )
+}

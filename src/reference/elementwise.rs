@@ -18,6 +18,11 @@ pub fn mul_backward(a: &[f64], b: &[f64], dy: &[f64]) -> (Vec<f64>, Vec<f64>) {
     (da, db)
 }
 
+/// b repeated to n elements, times s.
+pub fn broadcast_forward(b: &[f64], n: usize, s: f64) -> Vec<f64> {
+    (0..n).map(|i| b[i % b.len()] * s).collect()
+}
+
 pub fn erf(x: f64) -> f64 {
     // Abramowitz & Stegun 7.1.28 would do; use the series / continued fraction pair for ~1e-15.
     if x.abs() < 2.5 {
