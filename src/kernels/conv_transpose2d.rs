@@ -1,11 +1,14 @@
 //! Launchers for shaders/conv_transpose2d.wgsl (kernel == stride; channels last).
 
+use std::cell::RefCell;
+use std::rc::Rc;
+
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::matmul::{self, PackParams};
 use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
-use crate::gpu::{Gpu, KernelKey, Tensor};
+use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -77,8 +80,21 @@ pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Op
     if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
         let pixels = s.batch * s.in_h * s.in_w;
         let tap = gpu.empty(&[pixels, s.cout])?;
+        // x is the A operand of every tap: staged once here (not in the tensor's staging slot,
+        // which would keep an activation's texture alive as long as the activation).
+        let staged_x: RefCell<Option<(PackParams, Rc<Texture>)>> = RefCell::new(None);
+        let pack_a = |r: PackParams| -> Result<Rc<Texture>> {
+            let p = PackParams { ld: s.cin as u32, ..r };
+            if let Some((q, t)) = &*staged_x.borrow() {
+                if bytemuck::bytes_of(q) == bytemuck::bytes_of(&p) {
+                    return Ok(t.clone());
+                }
+            }
+            let t = matmul::pack_matrix(gpu, x, p)?;
+            staged_x.replace(Some((p, t.clone())));
+            Ok(t)
+        };
         for t in 0..s.k * s.k {
-            let pack_a = |r: PackParams| matmul::pack_matrix_cached(gpu, x, PackParams { ld: s.cin as u32, ..r });
             let pack_b = |r: PackParams| matmul::pack_matrix(gpu, weight, s.tap_block(t, false, r));
             matmul::gemm_tiles(gpu, sg, (pixels, s.cout, s.cin), 0, None, &tap, 1.0, false, &pack_a, &pack_b)?;
             let p = Params { chunk: t as u32, ..s.params(tap.numel(), bias.is_some(), false, 0)? };
