@@ -111,11 +111,9 @@ fn conv_transpose2d_backward_weight(@builtin(global_invocation_id) gid: vec3<u32
 // [pixels, Cout] product x @ w[ky, kx]; these two move one tap's block between that layout and
 // the interleaved output. p.chunk holds the tap index ky * K + kx here.
 
-// y[b, K*iy+ky, K*ix+kx, o] = partials[pixel, o] + bias[o]  (partials: the tap's GEMM output)
-@compute @workgroup_size(64)
-fn conv_transpose2d_scatter_tap(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let idx = index(gid, nwg);
-    if (idx >= p.total) { return; }
+// Element idx = (pixel, o) of a tap's [pixels, Cout] block -> its index in the interleaved
+// [B, H*K, W*K, Cout] tensor, for the tap p.chunk = ky * K + kx.
+fn tap_index(idx: u32) -> u32 {
     let co = idx % p.cout;
     let pix = idx / p.cout;
     let ix = pix % p.in_w;
@@ -123,9 +121,17 @@ fn conv_transpose2d_scatter_tap(@builtin(global_invocation_id) gid: vec3<u32>, @
     let b = pix / (p.in_w * p.in_h);
     let ky = p.chunk / p.k;
     let kx = p.chunk % p.k;
+    return ((b * p.in_h * p.k + iy * p.k + ky) * p.in_w * p.k + ix * p.k + kx) * p.cout + co;
+}
+
+// y[b, K*iy+ky, K*ix+kx, o] = partials[pixel, o] + bias[o]  (partials: the tap's GEMM output)
+@compute @workgroup_size(64)
+fn conv_transpose2d_scatter_tap(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total) { return; }
     var v = partials[idx];
-    if (p.has_bias == 1u) { v = v + bias[co]; }
-    y[((b * p.in_h * p.k + iy * p.k + ky) * p.in_w * p.k + ix * p.k + kx) * p.cout + co] = v;
+    if (p.has_bias == 1u) { v = v + bias[idx % p.cout]; }
+    y[tap_index(idx)] = v;
 }
 
 // partials[pixel, o] = dy[b, K*iy+ky, K*ix+kx, o]  (one tap's block of the output gradient)
@@ -133,12 +139,5 @@ fn conv_transpose2d_scatter_tap(@builtin(global_invocation_id) gid: vec3<u32>, @
 fn conv_transpose2d_gather_tap(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let idx = index(gid, nwg);
     if (idx >= p.total) { return; }
-    let co = idx % p.cout;
-    let pix = idx / p.cout;
-    let ix = pix % p.in_w;
-    let iy = (pix / p.in_w) % p.in_h;
-    let b = pix / (p.in_w * p.in_h);
-    let ky = p.chunk / p.k;
-    let kx = p.chunk % p.k;
-    partials[idx] = dy[((b * p.in_h * p.k + iy * p.k + ky) * p.in_w * p.k + ix * p.k + kx) * p.cout + co];
+    partials[idx] = dy[tap_index(idx)];
 }

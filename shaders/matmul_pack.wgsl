@@ -1,6 +1,8 @@
 // Stages one matmul operand into an rgba32float texture for matmul_subgroup.wgsl:
 // texel (x, y) = src(row0 + y, col0 + 4x .. +3), zero outside [row0, rows_end) x [col0, cols_end).
 // The zero padding lets the GEMM loop run over whole tiles with no bounds checks.
+// One entry point per source on purpose: a single entry switching on a uniform parameter ran
+// the GEMMs 10-40 % slower on lavapipe, which executes every arm of a switch under a mask.
 //
 // matmul_pack: src(i, j) is S[base + i*ld + j], or S[base + j*ld + i] when trans (a transposed
 // operand is packed straight into the layout the GEMM reads).
