@@ -28,15 +28,38 @@ pub fn shader_text(name: &str) -> &'static str {
         .unwrap_or_else(|| panic!("no shader file named {name}"))
 }
 
+/// Code generated for a `//@GENERATED` line: a builder and its arguments. Keys compare and hash
+/// by the arguments (the file and entry point fix the builder), so finding a cached pipeline
+/// never builds the (large, unrolled) code again.
+#[derive(Clone, Copy, Debug)]
+pub struct Generated {
+    pub build: fn([u32; 4]) -> String,
+    pub args: [u32; 4],
+}
+
+impl PartialEq for Generated {
+    fn eq(&self, other: &Generated) -> bool {
+        self.args == other.args
+    }
+}
+
+impl Eq for Generated {}
+
+impl std::hash::Hash for Generated {
+    fn hash<H: std::hash::Hasher>(&self, h: &mut H) {
+        self.args.hash(h)
+    }
+}
+
 /// Names one pipeline. `consts` is WGSL placed before the file (e.g. `const SG: u32 = 8u;`);
-/// `generated` replaces the line `//@GENERATED` in the file (unrolled code that WGSL cannot
-/// express as a loop, such as subgroup broadcasts from constant lanes).
+/// `generated` builds the code that replaces the line `//@GENERATED` in the file (unrolled code
+/// that WGSL cannot express as a loop, such as subgroup broadcasts from constant lanes).
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 pub struct KernelKey {
     pub file: &'static str,
     pub entry: &'static str,
     pub consts: String,
-    pub generated: String,
+    pub generated: Option<Generated>,
 }
 
 pub struct ShaderSource {
@@ -45,7 +68,7 @@ pub struct ShaderSource {
 
 impl KernelKey {
     pub fn new(file: &'static str, entry: &'static str) -> KernelKey {
-        KernelKey { file, entry, consts: String::new(), generated: String::new() }
+        KernelKey { file, entry, consts: String::new(), generated: None }
     }
 
     pub fn with_consts(mut self, consts: String) -> KernelKey {
@@ -53,15 +76,17 @@ impl KernelKey {
         self
     }
 
-    pub fn with_generated(mut self, generated: String) -> KernelKey {
-        self.generated = generated;
+    pub fn with_generated(mut self, build: fn([u32; 4]) -> String, args: [u32; 4]) -> KernelKey {
+        self.generated = Some(Generated { build, args });
         self
     }
 
     pub fn source(&self) -> ShaderSource {
         let body = shader_text(self.file);
-        let body =
-            if self.generated.is_empty() { body.to_string() } else { body.replace("//@GENERATED", &self.generated) };
+        let body = match &self.generated {
+            Some(g) => body.replace("//@GENERATED", &(g.build)(g.args)),
+            None => body.to_string(),
+        };
         ShaderSource { text: format!("{}\n{}", self.consts, body) }
     }
 }

@@ -183,7 +183,7 @@ fn subgroup_body(sg: u32, rows: u32, hd4: u32) -> String {
 pub fn subgroup_key(sg: u32, rows: u32, hd4: u32) -> KernelKey {
     KernelKey::new("attention_subgroup", "attention_subgroup_forward")
         .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst HD4: u32 = {hd4}u;\n"))
-        .with_generated(subgroup_body(sg, rows, hd4))
+        .with_generated(|a| subgroup_body(a[0], a[1], a[2]), [sg, rows, hd4, 0])
 }
 
 /// The forward on the subgroup path, where the head dim splits evenly over the lanes.

@@ -148,7 +148,7 @@ fn subgroup_body(sg: u32, rows: u32, cols: u32) -> String {
 pub fn subgroup_key(sg: u32, rows: u32, cols: u32) -> KernelKey {
     KernelKey::new("matmul_subgroup", "matmul_subgroup_forward")
         .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\n"))
-        .with_generated(subgroup_body(sg, rows, cols))
+        .with_generated(|a| subgroup_body(a[0], a[1], a[2]), [sg, rows, cols, 0])
 }
 
 fn check_operands(s: &MatmulShape, a: &Tensor, b: &Tensor, bias: Option<&Tensor>, c: &Tensor) -> Result<()> {
