@@ -69,8 +69,20 @@ impl AttentionShape {
     /// Rows [0, tokens) x columns [col, col + D) of `src` (row length `ld`) for batch entry `b`,
     /// as a texture of D/4 x tokens texels.
     fn rows_texture(&self, gpu: &Gpu, src: &Tensor, b: usize, ld: usize, col: usize) -> Result<Rc<Texture>> {
+        self.rows_texture_padded(gpu, src, b, ld, col, self.tokens)
+    }
+    /// The same, zero-padded to `height` rows.
+    fn rows_texture_padded(
+        &self,
+        gpu: &Gpu,
+        src: &Tensor,
+        b: usize,
+        ld: usize,
+        col: usize,
+        height: usize,
+    ) -> Result<Rc<Texture>> {
         let side = gpu.max_texture_side() as usize;
-        if self.tokens > side || self.dim() / 4 > side {
+        if height > side || self.dim() / 4 > side {
             bail!("attention: {} tokens exceed this device's {side}-texel texture side", self.tokens);
         }
         let p = PackParams {
@@ -79,7 +91,7 @@ impl AttentionShape {
             rows_end: self.tokens as u32,
             cols_end: self.dim() as u32,
             tex_w: (self.dim() / 4) as u32,
-            tex_h: self.tokens as u32,
+            tex_h: height as u32,
             ..Default::default()
         };
         matmul::pack_matrix(gpu, src, p)
@@ -200,17 +212,8 @@ fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: 
     let key = subgroup_key(sg, rows as u32, hd4);
     for b in 0..s.batch {
         let base = b * s.tokens * ld;
-        let rows_of = |col: usize, height: usize| PackParams {
-            base: (base + col) as u32,
-            ld: ld as u32,
-            rows_end: s.tokens as u32,
-            cols_end: d as u32,
-            tex_w: (d / 4) as u32,
-            tex_h: height as u32,
-            ..Default::default()
-        };
-        let tq = matmul::pack_matrix(gpu, qkv, rows_of(0, s.tokens.div_ceil(rows) * rows))?;
-        let tv = matmul::pack_matrix(gpu, qkv, rows_of(2 * d, keys_pad))?;
+        let tq = s.rows_texture_padded(gpu, qkv, b, ld, 0, s.tokens.div_ceil(rows) * rows)?;
+        let tv = s.rows_texture_padded(gpu, qkv, b, ld, 2 * d, keys_pad)?;
         // K transposed: texel (key/4, dim) = K[key .. key+3, dim].
         let kt = PackParams {
             base: (base + d) as u32,
