@@ -17,6 +17,7 @@ mod elementwise;
 mod layernorm;
 mod loss;
 mod matmul;
+mod model_parity;
 mod optim;
 mod reduce;
 mod resample;

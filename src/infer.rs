@@ -1,0 +1,93 @@
+//! Single-image depth: preprocessing, the network, resizing back, the mean canonical camera.
+
+use anyhow::{bail, Result};
+
+use crate::autograd::Graph;
+use crate::gpu::Gpu;
+use crate::io::depth_files::DepthMap;
+use crate::kernels::resample;
+use crate::model::preprocess::{image_to_tensor, RgbImage};
+use crate::model::{DepthAnything, OutputKind};
+
+/// How the camera focal length was used.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum FocalScaling {
+    /// depth x F / f_mean (the paper's D_rc = f_gt / f_mean x D_mc).
+    Rescaled { focal: f64, f_mean: f64 },
+    /// The model carries no f_mean: the output is as the network gave it.
+    ModelHasNoFMean,
+    /// No --focal given: the output is in the model's canonical camera.
+    NoFocalGiven,
+}
+
+impl FocalScaling {
+    pub fn describe(&self) -> String {
+        match self {
+            FocalScaling::Rescaled { focal, f_mean } => {
+                format!("depth rescaled by focal {focal} / f_mean {f_mean} = {:.4}", focal / f_mean)
+            }
+            FocalScaling::ModelHasNoFMean => "no focal rescaling: the model carries no mean focal length".into(),
+            FocalScaling::NoFocalGiven => {
+                "no focal rescaling: no --focal given, depth is in the model's canonical camera".into()
+            }
+        }
+    }
+}
+
+pub struct Prediction {
+    /// At the input image's resolution.
+    pub depth: DepthMap,
+    /// The network's input size (H, W).
+    pub net_size: (usize, usize),
+    pub scaling: FocalScaling,
+}
+
+pub struct Predictor<'g> {
+    pub gpu: &'g Gpu,
+    pub model: DepthAnything,
+    /// The lower bound of the network input's sides (518 in DAv2).
+    pub input_size: usize,
+}
+
+impl<'g> Predictor<'g> {
+    pub fn new(gpu: &'g Gpu, model: DepthAnything, input_size: usize) -> Result<Predictor<'g>> {
+        let p = model.cfg.encoder.patch;
+        if input_size < p || !input_size.is_multiple_of(p) {
+            bail!("--input-size {input_size} must be a positive multiple of the patch size {p}");
+        }
+        Ok(Predictor { gpu, model, input_size })
+    }
+
+    pub fn is_metric(&self) -> bool {
+        matches!(self.model.cfg.output, OutputKind::Metric { .. })
+    }
+
+    /// Depth for one image. `focal` is the camera's focal length in pixels at the image's resolution.
+    pub fn predict(&self, img: &RgbImage, focal: Option<f64>) -> Result<Prediction> {
+        if let Some(f) = focal {
+            if !(f > 0.0 && f.is_finite()) {
+                bail!("--focal {f} must be a positive focal length in pixels");
+            }
+        }
+        let p = self.model.cfg.encoder.patch;
+        let (input, h, w) = image_to_tensor(img, self.input_size, p);
+        let x = self.gpu.upload(&[1, 3, h, w], &input)?;
+        let g = Graph::no_grad(self.gpu);
+        let out = self.model.forward(&g, &g.constant(x))?;
+        let net = out.depth.value;
+        drop(out.taps);
+        drop(out.paths);
+        let back = resample::resize_bilinear_forward(self.gpu, &net, img.height, img.width, true)?;
+        let mut data = self.gpu.to_vec(&back)?;
+        let scaling = match (focal, self.model.cfg.f_mean) {
+            (Some(focal), Some(f_mean)) => {
+                let s = (focal / f_mean) as f32;
+                data.iter_mut().for_each(|v| *v *= s);
+                FocalScaling::Rescaled { focal, f_mean }
+            }
+            (Some(_), None) => FocalScaling::ModelHasNoFMean,
+            (None, _) => FocalScaling::NoFocalGiven,
+        };
+        Ok(Prediction { depth: DepthMap { width: img.width, height: img.height, data }, net_size: (h, w), scaling })
+    }
+}

@@ -1,0 +1,155 @@
+//! The DPT decoder of Depth Anything V2 (`dpt.py`, `util/blocks.py`), built from `depth_head.*`.
+//! Feature maps are channels-last [B, H, W, C].
+
+use anyhow::Result;
+
+use super::config::{HeadConfig, OutputKind};
+use super::params::{Conv2d, ConvTranspose2d, Vb};
+use crate::autograd::{Graph, Var};
+
+/// `resConfUnit{1,2}`: conv2(relu(conv1(relu(x)))) + x, no BatchNorm.
+pub struct ResidualConvUnit {
+    pub conv1: Conv2d,
+    pub conv2: Conv2d,
+}
+
+impl ResidualConvUnit {
+    pub fn new(vb: &Vb) -> Result<ResidualConvUnit> {
+        Ok(ResidualConvUnit {
+            conv1: Conv2d::new(&vb.pp("conv1"), 1, 1, true)?,
+            conv2: Conv2d::new(&vb.pp("conv2"), 1, 1, true)?,
+        })
+    }
+    pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
+        let h = self.conv1.forward(g, &g.relu(x)?)?;
+        let h = self.conv2.forward(g, &g.relu(&h)?)?;
+        g.add(&h, x)
+    }
+}
+
+/// `refinenet{k}`: FeatureFusionBlock with bilinear (align_corners=True) upsampling.
+pub struct FeatureFusionBlock {
+    pub res_conf_unit1: ResidualConvUnit,
+    pub res_conf_unit2: ResidualConvUnit,
+    pub out_conv: Conv2d,
+}
+
+impl FeatureFusionBlock {
+    pub fn new(vb: &Vb) -> Result<FeatureFusionBlock> {
+        Ok(FeatureFusionBlock {
+            res_conf_unit1: ResidualConvUnit::new(&vb.pp("resConfUnit1"))?,
+            res_conf_unit2: ResidualConvUnit::new(&vb.pp("resConfUnit2"))?,
+            out_conv: Conv2d::new(&vb.pp("out_conv"), 1, 0, true)?,
+        })
+    }
+    /// out = out_conv(resize(rcu2(x0 + rcu1(x1)))) to `size`, or twice x0's size.
+    pub fn forward(&self, g: &Graph, x0: &Var, x1: Option<&Var>, size: Option<(usize, usize)>) -> Result<Var> {
+        let mut out = x0.clone();
+        if let Some(x1) = x1 {
+            out = g.add(&out, &self.res_conf_unit1.forward(g, x1)?)?;
+        }
+        out = self.res_conf_unit2.forward(g, &out)?;
+        let (h, w) = size.unwrap_or((2 * out.shape()[1], 2 * out.shape()[2]));
+        out = g.resize_bilinear(&out, h, w, true)?;
+        self.out_conv.forward(g, &out)
+    }
+}
+
+/// `resize_layers.{i}`: ConvTranspose k4 s4, k2 s2, identity, Conv2d k3 s2 p1.
+pub enum Resize {
+    Up(ConvTranspose2d),
+    Identity,
+    Down(Conv2d),
+}
+
+impl Resize {
+    pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
+        match self {
+            Resize::Up(c) => c.forward(g, x),
+            Resize::Identity => Ok(x.clone()),
+            Resize::Down(c) => c.forward(g, x),
+        }
+    }
+}
+
+/// Everything the head computed, for parity checks: the reassembled maps after `layerN_rn`
+/// and the fusion outputs path_4 .. path_1.
+pub struct HeadOutput {
+    /// [B, 14 ph, 14 pw, 1]: metres for metric models, relative values otherwise.
+    pub depth: Var,
+    /// path_4, path_3, path_2, path_1.
+    pub paths: Vec<Var>,
+}
+
+/// `depth_head`: DPTHead.
+pub struct DptHead {
+    pub cfg: HeadConfig,
+    pub output: OutputKind,
+    pub projects: Vec<Conv2d>,
+    pub resize_layers: Vec<Resize>,
+    /// `scratch.layer{1-4}_rn`.
+    pub layer_rn: Vec<Conv2d>,
+    /// `scratch.refinenet{1-4}`, index 0 = refinenet1.
+    pub refinenet: Vec<FeatureFusionBlock>,
+    pub output_conv1: Conv2d,
+    /// `scratch.output_conv2.0`, `.2`.
+    pub output_conv2_0: Conv2d,
+    pub output_conv2_2: Conv2d,
+}
+
+impl DptHead {
+    pub fn new(vb: &Vb, cfg: &HeadConfig, output: OutputKind) -> Result<DptHead> {
+        let projects = (0..4).map(|i| Conv2d::new(&vb.pp("projects").pp(i), 1, 0, true)).collect::<Result<Vec<_>>>()?;
+        let rl = vb.pp("resize_layers");
+        let resize_layers = vec![
+            Resize::Up(ConvTranspose2d::new(&rl.pp(0))?),
+            Resize::Up(ConvTranspose2d::new(&rl.pp(1))?),
+            Resize::Identity,
+            Resize::Down(Conv2d::new(&rl.pp(3), 2, 1, true)?),
+        ];
+        let s = vb.pp("scratch");
+        let layer_rn =
+            (1..=4).map(|i| Conv2d::new(&s.pp(format!("layer{i}_rn")), 1, 1, false)).collect::<Result<Vec<_>>>()?;
+        let refinenet =
+            (1..=4).map(|k| FeatureFusionBlock::new(&s.pp(format!("refinenet{k}")))).collect::<Result<Vec<_>>>()?;
+        Ok(DptHead {
+            cfg: cfg.clone(),
+            output,
+            projects,
+            resize_layers,
+            layer_rn,
+            refinenet,
+            output_conv1: Conv2d::new(&s.pp("output_conv1"), 1, 1, true)?,
+            output_conv2_0: Conv2d::new(&s.pp("output_conv2").pp(0), 1, 1, true)?,
+            output_conv2_2: Conv2d::new(&s.pp("output_conv2").pp(2), 1, 0, true)?,
+        })
+    }
+
+    /// taps: four [B, ph*pw, D] token maps; returns depth at (patch ph, patch pw).
+    pub fn forward(&self, g: &Graph, taps: &[Var], ph: usize, pw: usize, patch: usize) -> Result<HeadOutput> {
+        let mut rn = Vec::with_capacity(4);
+        for (i, t) in taps.iter().enumerate() {
+            let b = t.shape()[0];
+            let d = t.shape()[2];
+            let x = g.reshape(t, &[b, ph, pw, d])?;
+            let x = self.projects[i].forward(g, &x)?;
+            let x = self.resize_layers[i].forward(g, &x)?;
+            rn.push(self.layer_rn[i].forward(g, &x)?);
+        }
+        let size = |v: &Var| Some((v.shape()[1], v.shape()[2]));
+        let r = &self.refinenet;
+        let path4 = r[3].forward(g, &rn[3], None, size(&rn[2]))?;
+        let path3 = r[2].forward(g, &path4, Some(&rn[2]), size(&rn[1]))?;
+        let path2 = r[1].forward(g, &path3, Some(&rn[1]), size(&rn[0]))?;
+        let path1 = r[0].forward(g, &path2, Some(&rn[0]), None)?;
+        let out = self.output_conv1.forward(g, &path1)?;
+        let out = g.resize_bilinear(&out, patch * ph, patch * pw, true)?;
+        let out = g.relu(&self.output_conv2_0.forward(g, &out)?)?;
+        let out = self.output_conv2_2.forward(g, &out)?;
+        let depth = match self.output {
+            OutputKind::Metric { max_depth } => g.scale(&g.sigmoid(&out)?, max_depth)?,
+            OutputKind::Relative => g.relu(&out)?,
+        };
+        Ok(HeadOutput { depth, paths: vec![path4, path3, path2, path1] })
+    }
+}

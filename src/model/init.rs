@@ -1,0 +1,80 @@
+//! Fresh weights: PyTorch's default initialisation for the DPT head (a DINOv2 backbone comes with
+//! no head), and a DINOv2-like one for the encoder of random benchmark and test models.
+
+use std::collections::BTreeMap;
+
+use super::config::ModelConfig;
+use super::weights::{expected_tensors, HostTensor};
+
+/// SplitMix64: small, seedable, and the same on every platform.
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Rng {
+        Rng(seed ^ 0x9e37_79b9_7f4a_7c15)
+    }
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    /// Standard normal (Box-Muller).
+    pub fn normal(&mut self) -> f64 {
+        let u1 = self.uniform().max(1e-300);
+        let u2 = self.uniform();
+        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub enum InitScope {
+    /// Every tensor.
+    All,
+    /// Only `depth_head.*`.
+    Head,
+}
+
+/// PyTorch's fan-in of a conv weight: [O, I, kh, kw] -> I*kh*kw; for ConvTranspose2d, stored
+/// [I, O, k, k], PyTorch also takes dim 1 (O*k*k), and so do we.
+fn fan_in(shape: &[usize]) -> usize {
+    shape[1..].iter().product::<usize>().max(1)
+}
+
+/// Fresh tensors for `scope`, by canonical name: head convolutions as `nn.Conv2d.reset_parameters`
+/// (weight and bias uniform in +-1/sqrt(fan_in)), encoder linears N(0, 0.02), norms 1/0,
+/// LayerScale 1, embeddings N(0, 0.02).
+pub fn random_tensors(cfg: &ModelConfig, seed: u64, scope: InitScope) -> BTreeMap<String, HostTensor> {
+    let mut rng = Rng::new(seed);
+    let mut out = BTreeMap::new();
+    let all = expected_tensors(cfg);
+    let shapes: BTreeMap<String, Vec<usize>> = all.iter().cloned().collect();
+    for (name, shape) in all {
+        let n: usize = shape.iter().product();
+        let head = name.starts_with("depth_head.");
+        if scope == InitScope::Head && !head {
+            continue;
+        }
+        let data: Vec<f32> = if head {
+            let wname = name.replace(".bias", ".weight");
+            let ws = shapes.get(&wname).unwrap_or(&shape);
+            let bound = 1.0 / (fan_in(ws) as f64).sqrt();
+            (0..n).map(|_| ((rng.uniform() * 2.0 - 1.0) * bound) as f32).collect()
+        } else if name.ends_with("mask_token") {
+            vec![0.0; n]
+        } else if name.contains("norm") && name.ends_with(".weight") || name.ends_with(".gamma") {
+            vec![1.0; n]
+        } else if name.ends_with(".bias") {
+            vec![0.0; n]
+        } else {
+            (0..n).map(|_| (rng.normal() * 0.02).clamp(-0.04, 0.04) as f32).collect()
+        };
+        out.insert(name, HostTensor { shape, data });
+    }
+    out
+}

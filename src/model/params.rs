@@ -1,0 +1,224 @@
+//! Building modules from canonical tensors by name (a prefix builder, as candle's VarBuilder),
+//! and writing them back in PyTorch layout.
+
+use std::cell::RefCell;
+use std::collections::BTreeMap;
+use std::fmt::Display;
+use std::rc::Rc;
+
+use anyhow::{bail, Context, Result};
+
+use super::weights::HostTensor;
+use crate::autograd::Param;
+use crate::gpu::Gpu;
+
+/// How a PyTorch tensor is laid out on the GPU.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GpuLayout {
+    /// Unchanged (Linear [out, in], vectors, tokens).
+    Same,
+    /// Conv2d [O, I, KH, KW] -> [KH, KW, I, O] (HWIO, channels-last convolution).
+    Conv,
+    /// ConvTranspose2d [I, O, K, K] -> [K, K, I, O].
+    ConvTranspose,
+    /// Conv2d [O, I, P, P] as a Linear [O, I*P*P] over (c, ky, kx) patch columns.
+    PatchLinear,
+}
+
+/// Permutes a 4-D tensor: out[..] = in[perm applied]; `perm[j]` is the input dim of output dim j.
+fn permute4(t: &HostTensor, perm: [usize; 4]) -> HostTensor {
+    let s = &t.shape;
+    let out_shape: Vec<usize> = perm.iter().map(|&p| s[p]).collect();
+    let in_strides = [s[1] * s[2] * s[3], s[2] * s[3], s[3], 1];
+    let mut data = Vec::with_capacity(t.data.len());
+    for a in 0..out_shape[0] {
+        for b in 0..out_shape[1] {
+            for c in 0..out_shape[2] {
+                for d in 0..out_shape[3] {
+                    let idx = [a, b, c, d];
+                    let mut off = 0;
+                    for j in 0..4 {
+                        off += idx[j] * in_strides[perm[j]];
+                    }
+                    data.push(t.data[off]);
+                }
+            }
+        }
+    }
+    HostTensor { shape: out_shape, data }
+}
+
+/// The inverse permutation.
+fn inverse(perm: [usize; 4]) -> [usize; 4] {
+    let mut inv = [0; 4];
+    for (j, &p) in perm.iter().enumerate() {
+        inv[p] = j;
+    }
+    inv
+}
+
+impl GpuLayout {
+    fn perm(self) -> Option<[usize; 4]> {
+        match self {
+            GpuLayout::Conv => Some([2, 3, 1, 0]),
+            GpuLayout::ConvTranspose => Some([2, 3, 0, 1]),
+            _ => None,
+        }
+    }
+    /// PyTorch layout -> GPU layout.
+    pub fn to_gpu(self, t: &HostTensor) -> Result<HostTensor> {
+        match self {
+            GpuLayout::Same => Ok(t.clone()),
+            GpuLayout::PatchLinear => {
+                let o = t.shape[0];
+                Ok(HostTensor { shape: vec![o, t.data.len() / o], data: t.data.clone() })
+            }
+            _ => {
+                if t.shape.len() != 4 {
+                    bail!("a convolution weight must be 4-D, got {:?}", t.shape);
+                }
+                Ok(permute4(t, self.perm().unwrap()))
+            }
+        }
+    }
+    /// GPU layout -> PyTorch layout of `torch_shape`.
+    pub fn to_torch(self, data: Vec<f32>, gpu_shape: &[usize], torch_shape: &[usize]) -> HostTensor {
+        match self.perm() {
+            Some(p) => permute4(&HostTensor { shape: gpu_shape.to_vec(), data }, inverse(p)),
+            None => HostTensor { shape: torch_shape.to_vec(), data },
+        }
+    }
+}
+
+/// Every parameter of a model with its PyTorch shape and GPU layout, in build order.
+#[derive(Default)]
+pub struct ParamStore {
+    entries: RefCell<Vec<(Rc<Param>, Vec<usize>, GpuLayout)>>,
+}
+
+impl ParamStore {
+    pub fn params(&self) -> Vec<Rc<Param>> {
+        self.entries.borrow().iter().map(|(p, _, _)| p.clone()).collect()
+    }
+    pub fn len(&self) -> usize {
+        self.entries.borrow().len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.entries.borrow().is_empty()
+    }
+    /// Reads every parameter back in PyTorch layout under its canonical name.
+    pub fn state_dict(&self, gpu: &Gpu) -> Result<BTreeMap<String, HostTensor>> {
+        let mut out = BTreeMap::new();
+        for (p, torch_shape, layout) in self.entries.borrow().iter() {
+            let data = gpu.to_vec(&p.value)?;
+            out.insert(p.name.clone(), layout.to_torch(data, p.value.shape(), torch_shape));
+        }
+        Ok(out)
+    }
+}
+
+/// A view of the canonical tensors under a name prefix.
+#[derive(Clone)]
+pub struct Vb<'a> {
+    pub gpu: &'a Gpu,
+    tensors: &'a BTreeMap<String, HostTensor>,
+    store: &'a ParamStore,
+    prefix: String,
+}
+
+impl<'a> Vb<'a> {
+    pub fn new(gpu: &'a Gpu, tensors: &'a BTreeMap<String, HostTensor>, store: &'a ParamStore) -> Vb<'a> {
+        Vb { gpu, tensors, store, prefix: String::new() }
+    }
+    /// The builder one level down: `vb.pp("blocks").pp(3)`.
+    pub fn pp(&self, s: impl Display) -> Vb<'a> {
+        let prefix = if self.prefix.is_empty() { s.to_string() } else { format!("{}.{s}", self.prefix) };
+        Vb { prefix, ..self.clone() }
+    }
+    fn full(&self, name: &str) -> String {
+        if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        }
+    }
+    /// Uploads tensor `name` under this prefix in `layout`.
+    pub fn get(&self, name: &str, layout: GpuLayout) -> Result<Rc<Param>> {
+        let full = self.full(name);
+        let t = self.tensors.get(&full).with_context(|| format!("the checkpoint has no tensor {full}"))?;
+        let g = layout.to_gpu(t).with_context(|| format!("tensor {full}"))?;
+        let value = self.gpu.upload(&g.shape, &g.data)?;
+        let p = Param::new(full, value);
+        self.store.entries.borrow_mut().push((p.clone(), t.shape.clone(), layout));
+        Ok(p)
+    }
+}
+
+/// A Linear layer (`weight` [out, in], `bias` [out]).
+pub struct Linear {
+    pub weight: Rc<Param>,
+    pub bias: Rc<Param>,
+}
+
+impl Linear {
+    pub fn new(vb: &Vb) -> Result<Linear> {
+        Ok(Linear { weight: vb.get("weight", GpuLayout::Same)?, bias: vb.get("bias", GpuLayout::Same)? })
+    }
+    pub fn forward(&self, g: &crate::autograd::Graph, x: &crate::autograd::Var) -> Result<crate::autograd::Var> {
+        g.linear(x, &g.param(&self.weight), Some(&g.param(&self.bias)))
+    }
+}
+
+/// A LayerNorm (`weight`, `bias`).
+pub struct LayerNorm {
+    pub weight: Rc<Param>,
+    pub bias: Rc<Param>,
+    pub eps: f32,
+}
+
+impl LayerNorm {
+    pub fn new(vb: &Vb, eps: f32) -> Result<LayerNorm> {
+        Ok(LayerNorm { weight: vb.get("weight", GpuLayout::Same)?, bias: vb.get("bias", GpuLayout::Same)?, eps })
+    }
+    pub fn forward(&self, g: &crate::autograd::Graph, x: &crate::autograd::Var) -> Result<crate::autograd::Var> {
+        g.layernorm(x, &g.param(&self.weight), &g.param(&self.bias), self.eps)
+    }
+}
+
+/// A Conv2d with its stride and padding; `bias` absent for the `layerN_rn` convolutions.
+pub struct Conv2d {
+    pub weight: Rc<Param>,
+    pub bias: Option<Rc<Param>>,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl Conv2d {
+    pub fn new(vb: &Vb, stride: usize, pad: usize, bias: bool) -> Result<Conv2d> {
+        let weight = vb.get("weight", GpuLayout::Conv)?;
+        let bias = if bias { Some(vb.get("bias", GpuLayout::Same)?) } else { None };
+        Ok(Conv2d { weight, bias, stride, pad })
+    }
+    pub fn forward(&self, g: &crate::autograd::Graph, x: &crate::autograd::Var) -> Result<crate::autograd::Var> {
+        let b = self.bias.as_ref().map(|b| g.param(b));
+        g.conv2d(x, &g.param(&self.weight), b.as_ref(), self.stride, self.pad)
+    }
+}
+
+/// A ConvTranspose2d with kernel == stride.
+pub struct ConvTranspose2d {
+    pub weight: Rc<Param>,
+    pub bias: Rc<Param>,
+}
+
+impl ConvTranspose2d {
+    pub fn new(vb: &Vb) -> Result<ConvTranspose2d> {
+        Ok(ConvTranspose2d {
+            weight: vb.get("weight", GpuLayout::ConvTranspose)?,
+            bias: vb.get("bias", GpuLayout::Same)?,
+        })
+    }
+    pub fn forward(&self, g: &crate::autograd::Graph, x: &crate::autograd::Var) -> Result<crate::autograd::Var> {
+        g.conv_transpose2d(x, &g.param(&self.weight), Some(&g.param(&self.bias)))
+    }
+}

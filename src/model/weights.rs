@@ -1,0 +1,382 @@
+//! Checkpoint files and tensor names. odgpu's canonical names are the original Depth Anything V2
+//! ones (`pretrained.blocks.3.attn.qkv.weight`, `depth_head.scratch.refinenet1.out_conv.bias`) with
+//! PyTorch shapes; HuggingFace and DINOv2-only checkpoints are renamed to them on load.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use safetensors::{Dtype, SafeTensors};
+
+use super::config::ModelConfig;
+
+/// A host tensor in PyTorch layout.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HostTensor {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+/// The tensors of one checkpoint file and its string metadata.
+pub struct StateDict {
+    pub tensors: BTreeMap<String, HostTensor>,
+    pub metadata: HashMap<String, String>,
+}
+
+/// How a checkpoint names its tensors.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layout {
+    /// The original DAv2 state dict: `pretrained.*`, `depth_head.*`.
+    Original,
+    /// HuggingFace DepthAnythingForDepthEstimation: `backbone.*`, `neck.*`, `head.*`.
+    HuggingFace,
+    /// A HuggingFace DINOv2 backbone alone (facebook/dinov2-*): `embeddings.*`, `encoder.layer.*`.
+    HfBackbone,
+    /// The original DINOv2 state dict alone: `cls_token`, `blocks.*`.
+    OriginalBackbone,
+}
+
+impl Layout {
+    pub fn describe(self) -> &'static str {
+        match self {
+            Layout::Original => "Depth Anything V2 (original names)",
+            Layout::HuggingFace => "Depth Anything V2 (HuggingFace names)",
+            Layout::HfBackbone => "DINOv2 backbone only (HuggingFace names)",
+            Layout::OriginalBackbone => "DINOv2 backbone only (original names)",
+        }
+    }
+    pub fn has_head(self) -> bool {
+        matches!(self, Layout::Original | Layout::HuggingFace)
+    }
+
+    /// Decides from the names, or says what it found instead.
+    pub fn detect(names: &BTreeSet<&str>, file: &Path) -> Result<Layout> {
+        let any = |p: &str| names.iter().any(|n| n.starts_with(p));
+        Ok(if any("pretrained.") || any("depth_head.") {
+            Layout::Original
+        } else if any("backbone.") || any("neck.") {
+            Layout::HuggingFace
+        } else if any("embeddings.") && any("encoder.layer.") {
+            Layout::HfBackbone
+        } else if any("blocks.") && names.contains("cls_token") {
+            Layout::OriginalBackbone
+        } else {
+            let sample: Vec<&str> = names.iter().take(5).copied().collect();
+            bail!(
+                "{}: not a Depth Anything V2 or DINOv2 checkpoint (no pretrained.*, backbone.*, embeddings.* or \
+                 blocks.* tensors; the first names are {:?})",
+                file.display(),
+                sample
+            )
+        })
+    }
+}
+
+fn f16_to_f32(h: u16) -> f32 {
+    let sign = ((h >> 15) as u32) << 31;
+    let exp = ((h >> 10) & 0x1f) as u32;
+    let man = (h & 0x3ff) as u32;
+    let bits = match (exp, man) {
+        (0, 0) => sign,
+        (0, m) => {
+            // Subnormal: renormalise.
+            let shift = m.leading_zeros() - 21;
+            sign | ((113 - shift) << 23) | (((m << shift) & 0x3ff) << 13)
+        }
+        (31, m) => sign | 0x7f80_0000 | (m << 13),
+        (e, m) => sign | ((e + 112) << 23) | (m << 13),
+    };
+    f32::from_bits(bits)
+}
+
+/// Reads a `.safetensors` file, converting F32, F16, BF16 and F64 tensors to f32.
+pub fn read_safetensors(path: &Path) -> Result<StateDict> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let st = SafeTensors::deserialize(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file ({e})", path.display()))?;
+    let (_, meta) = SafeTensors::read_metadata(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: bad safetensors header ({e})", path.display()))?;
+    let mut tensors = BTreeMap::new();
+    for (name, view) in st.iter() {
+        let raw = view.data();
+        let data: Vec<f32> = match view.dtype() {
+            Dtype::F32 => raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+            Dtype::F16 => raw.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
+            Dtype::BF16 => {
+                raw.chunks_exact(2).map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16)).collect()
+            }
+            Dtype::F64 => raw.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
+            other => {
+                bail!("{}: tensor {name} has dtype {other:?}; only float tensors can be model weights", path.display())
+            }
+        };
+        tensors.insert(name.to_string(), HostTensor { shape: view.shape().to_vec(), data });
+    }
+    Ok(StateDict { tensors, metadata: meta.metadata().clone().unwrap_or_default() })
+}
+
+/// Writes f32 tensors and metadata to `path` through a temporary file and a rename, so an
+/// interrupted write never leaves a half checkpoint under the final name.
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &BTreeMap<String, HostTensor>,
+    metadata: HashMap<String, String>,
+) -> Result<()> {
+    let bytes: Vec<(String, Vec<u8>, Vec<usize>)> =
+        tensors.iter().map(|(k, t)| (k.clone(), bytemuck::cast_slice(&t.data).to_vec(), t.shape.clone())).collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = bytes
+        .iter()
+        .map(|(k, b, s)| Ok((k.clone(), safetensors::tensor::TensorView::new(Dtype::F32, s.clone(), b)?)))
+        .collect::<std::result::Result<_, safetensors::SafeTensorError>>()
+        .map_err(|e| anyhow::anyhow!("cannot serialise tensors: {e}"))?;
+    let data = safetensors::serialize(views, Some(metadata)).map_err(|e| anyhow::anyhow!("cannot serialise: {e}"))?;
+    crate::io::write_atomic(path, &data)
+}
+
+/// Every tensor of a model in canonical names with PyTorch shapes, in checkpoint order.
+pub fn expected_tensors(cfg: &ModelConfig) -> Vec<(String, Vec<usize>)> {
+    let e = &cfg.encoder;
+    let h = &cfg.head;
+    let (d, p, f) = (e.embed_dim, e.patch, h.features);
+    let mut v: Vec<(String, Vec<usize>)> = Vec::new();
+    let mut add = |name: String, shape: &[usize]| v.push((name, shape.to_vec()));
+    add("pretrained.cls_token".into(), &[1, 1, d]);
+    add("pretrained.pos_embed".into(), &[1, e.pos_grid * e.pos_grid + 1, d]);
+    add("pretrained.mask_token".into(), &[1, d]);
+    add("pretrained.patch_embed.proj.weight".into(), &[d, 3, p, p]);
+    add("pretrained.patch_embed.proj.bias".into(), &[d]);
+    for i in 0..e.depth {
+        let b = format!("pretrained.blocks.{i}");
+        for (n, s) in [
+            ("norm1.weight", vec![d]),
+            ("norm1.bias", vec![d]),
+            ("attn.qkv.weight", vec![3 * d, d]),
+            ("attn.qkv.bias", vec![3 * d]),
+            ("attn.proj.weight", vec![d, d]),
+            ("attn.proj.bias", vec![d]),
+            ("ls1.gamma", vec![d]),
+            ("norm2.weight", vec![d]),
+            ("norm2.bias", vec![d]),
+            ("mlp.fc1.weight", vec![e.mlp_hidden, d]),
+            ("mlp.fc1.bias", vec![e.mlp_hidden]),
+            ("mlp.fc2.weight", vec![d, e.mlp_hidden]),
+            ("mlp.fc2.bias", vec![d]),
+            ("ls2.gamma", vec![d]),
+        ] {
+            add(format!("{b}.{n}"), &s);
+        }
+    }
+    add("pretrained.norm.weight".into(), &[d]);
+    add("pretrained.norm.bias".into(), &[d]);
+    let oc = h.out_channels;
+    for (i, &c) in oc.iter().enumerate() {
+        add(format!("depth_head.projects.{i}.weight"), &[c, d, 1, 1]);
+        add(format!("depth_head.projects.{i}.bias"), &[c]);
+    }
+    add("depth_head.resize_layers.0.weight".into(), &[oc[0], oc[0], 4, 4]);
+    add("depth_head.resize_layers.0.bias".into(), &[oc[0]]);
+    add("depth_head.resize_layers.1.weight".into(), &[oc[1], oc[1], 2, 2]);
+    add("depth_head.resize_layers.1.bias".into(), &[oc[1]]);
+    add("depth_head.resize_layers.3.weight".into(), &[oc[3], oc[3], 3, 3]);
+    add("depth_head.resize_layers.3.bias".into(), &[oc[3]]);
+    for (i, &c) in oc.iter().enumerate() {
+        add(format!("depth_head.scratch.layer{}_rn.weight", i + 1), &[f, c, 3, 3]);
+    }
+    for k in 1..=4 {
+        let r = format!("depth_head.scratch.refinenet{k}");
+        add(format!("{r}.out_conv.weight"), &[f, f, 1, 1]);
+        add(format!("{r}.out_conv.bias"), &[f]);
+        for u in 1..=2 {
+            for c in 1..=2 {
+                add(format!("{r}.resConfUnit{u}.conv{c}.weight"), &[f, f, 3, 3]);
+                add(format!("{r}.resConfUnit{u}.conv{c}.bias"), &[f]);
+            }
+        }
+    }
+    add("depth_head.scratch.output_conv1.weight".into(), &[f / 2, f, 3, 3]);
+    add("depth_head.scratch.output_conv1.bias".into(), &[f / 2]);
+    add("depth_head.scratch.output_conv2.0.weight".into(), &[h.head_hidden, f / 2, 3, 3]);
+    add("depth_head.scratch.output_conv2.0.bias".into(), &[h.head_hidden]);
+    add("depth_head.scratch.output_conv2.2.weight".into(), &[1, h.head_hidden, 1, 1]);
+    add("depth_head.scratch.output_conv2.2.bias".into(), &[1]);
+    v
+}
+
+/// Number of parameters of a model of this config (mask_token included, as PyTorch counts it).
+pub fn parameter_count(cfg: &ModelConfig) -> usize {
+    expected_tensors(cfg).iter().map(|(_, s)| s.iter().product::<usize>()).sum()
+}
+
+/// The names a canonical tensor has in `layout`: one, or three for the fused qkv (query, key, value
+/// stacked by rows); None when the layout has no such tensor (a backbone file has no head).
+pub fn layout_names(canonical: &str, layout: Layout) -> Option<Vec<String>> {
+    let one = |s: String| Some(vec![s]);
+    match layout {
+        Layout::Original => one(canonical.to_string()),
+        Layout::OriginalBackbone => canonical.strip_prefix("pretrained.").map(|s| vec![s.to_string()]),
+        Layout::HuggingFace => hf_names(canonical, "backbone."),
+        Layout::HfBackbone => {
+            if canonical.starts_with("pretrained.") {
+                hf_names(canonical, "")
+            } else {
+                None
+            }
+        }
+    }
+}
+
+fn hf_names(canonical: &str, backbone: &str) -> Option<Vec<String>> {
+    let one = |s: String| Some(vec![s]);
+    if let Some(rest) = canonical.strip_prefix("pretrained.") {
+        let emb = format!("{backbone}embeddings");
+        return match rest {
+            "cls_token" => one(format!("{emb}.cls_token")),
+            "mask_token" => one(format!("{emb}.mask_token")),
+            "pos_embed" => one(format!("{emb}.position_embeddings")),
+            _ if rest.starts_with("patch_embed.proj.") => {
+                one(format!("{emb}.patch_embeddings.projection.{}", &rest["patch_embed.proj.".len()..]))
+            }
+            _ if rest.starts_with("norm.") => one(format!("{backbone}layernorm.{}", &rest["norm.".len()..])),
+            _ => {
+                let rest = rest.strip_prefix("blocks.")?;
+                let (i, sub) = rest.split_once('.')?;
+                let l = format!("{backbone}encoder.layer.{i}");
+                match sub {
+                    "ls1.gamma" => one(format!("{l}.layer_scale1.lambda1")),
+                    "ls2.gamma" => one(format!("{l}.layer_scale2.lambda1")),
+                    "attn.qkv.weight" | "attn.qkv.bias" => {
+                        let wb = &sub["attn.qkv.".len()..];
+                        Some(
+                            ["query", "key", "value"]
+                                .iter()
+                                .map(|q| format!("{l}.attention.attention.{q}.{wb}"))
+                                .collect(),
+                        )
+                    }
+                    _ if sub.starts_with("attn.proj.") => {
+                        one(format!("{l}.attention.output.dense.{}", &sub["attn.proj.".len()..]))
+                    }
+                    _ => one(format!("{l}.{sub}")),
+                }
+            }
+        };
+    }
+    let rest = canonical.strip_prefix("depth_head.")?;
+    if let Some(r) = rest.strip_prefix("projects.") {
+        let (i, wb) = r.split_once('.')?;
+        return one(format!("neck.reassemble_stage.layers.{i}.projection.{wb}"));
+    }
+    if let Some(r) = rest.strip_prefix("resize_layers.") {
+        let (i, wb) = r.split_once('.')?;
+        return one(format!("neck.reassemble_stage.layers.{i}.resize.{wb}"));
+    }
+    let s = rest.strip_prefix("scratch.")?;
+    if let Some(r) = s.strip_prefix("layer") {
+        let (n, wb) = r.split_once("_rn.")?;
+        let i: usize = n.parse().ok()?;
+        return one(format!("neck.convs.{}.{wb}", i - 1));
+    }
+    if let Some(r) = s.strip_prefix("refinenet") {
+        let (k, sub) = r.split_once('.')?;
+        let k: usize = k.parse().ok()?;
+        let l = format!("neck.fusion_stage.layers.{}", 4 - k);
+        if let Some(wb) = sub.strip_prefix("out_conv.") {
+            return one(format!("{l}.projection.{wb}"));
+        }
+        let u = sub.strip_prefix("resConfUnit")?;
+        let (u, c) = u.split_once(".conv")?;
+        let (c, wb) = c.split_once('.')?;
+        return one(format!("{l}.residual_layer{u}.convolution{c}.{wb}"));
+    }
+    if let Some(wb) = s.strip_prefix("output_conv1.") {
+        return one(format!("head.conv1.{wb}"));
+    }
+    if let Some(wb) = s.strip_prefix("output_conv2.0.") {
+        return one(format!("head.conv2.{wb}"));
+    }
+    if let Some(wb) = s.strip_prefix("output_conv2.2.") {
+        return one(format!("head.conv3.{wb}"));
+    }
+    None
+}
+
+/// What was wrong with a checkpoint, all at once.
+#[derive(Default)]
+struct Mismatches {
+    missing: Vec<String>,
+    unexpected: Vec<String>,
+    misshaped: Vec<String>,
+}
+
+fn list(title: &str, items: &[String], out: &mut String) {
+    if items.is_empty() {
+        return;
+    }
+    out.push_str(&format!("\n  {} {title}:", items.len()));
+    for it in items.iter().take(12) {
+        out.push_str(&format!("\n    {it}"));
+    }
+    if items.len() > 12 {
+        out.push_str(&format!("\n    ... and {} more", items.len() - 12));
+    }
+}
+
+/// Renames `sd` (in `layout`) to canonical names, checking every tensor `cfg` expects is there with
+/// its shape and nothing else is. Head tensors a backbone-only layout lacks are left out (the caller
+/// initialises them). Tensors the model never reads (`mask_token`) may be absent.
+pub fn canonicalise(
+    sd: StateDict,
+    layout: Layout,
+    cfg: &ModelConfig,
+    file: &Path,
+) -> Result<BTreeMap<String, HostTensor>> {
+    let mut src = sd.tensors;
+    let mut out = BTreeMap::new();
+    let mut bad = Mismatches::default();
+    for (name, shape) in expected_tensors(cfg) {
+        let Some(names) = layout_names(&name, layout) else { continue };
+        let parts: Vec<Option<HostTensor>> = names.iter().map(|n| src.remove(n)).collect();
+        if parts.iter().any(|p| p.is_none()) {
+            if !name.ends_with("mask_token") {
+                let absent: Vec<&str> =
+                    names.iter().zip(&parts).filter(|(_, p)| p.is_none()).map(|(n, _)| n.as_str()).collect();
+                bad.missing.push(format!("{} {:?}", absent.join(", "), shape));
+            }
+            continue;
+        }
+        let parts: Vec<HostTensor> = parts.into_iter().map(|p| p.unwrap()).collect();
+        // Stack q, k, v by rows (dim 0); a single tensor is itself.
+        let rows: usize = parts.iter().map(|p| p.shape.first().copied().unwrap_or(1)).sum();
+        let mut shape_got = parts[0].shape.clone();
+        if parts.len() > 1 && !shape_got.is_empty() {
+            shape_got[0] = rows;
+        }
+        let consistent = parts.iter().all(|p| p.shape[1..] == parts[0].shape[1..]);
+        // Conv-as-linear checkpoints sometimes store a 1x1 conv as [O, I]: accept equal numel only
+        // for trailing singleton dims.
+        let squeeze = |s: &[usize]| s.iter().copied().filter(|&x| x != 1).collect::<Vec<_>>();
+        if !consistent || (shape_got != shape && squeeze(&shape_got) != squeeze(&shape)) {
+            let got: Vec<Vec<usize>> = parts.iter().map(|p| p.shape.clone()).collect();
+            bad.misshaped.push(format!("{}: expected {:?}, found {:?}", names.join(" + "), shape, got));
+            continue;
+        }
+        let data: Vec<f32> = parts.into_iter().flat_map(|p| p.data).collect();
+        out.insert(name, HostTensor { shape, data });
+    }
+    bad.unexpected = src.into_iter().map(|(k, t)| format!("{k} {:?}", t.shape)).collect();
+    if bad.missing.is_empty() && bad.unexpected.is_empty() && bad.misshaped.is_empty() {
+        return Ok(out);
+    }
+    let mut msg = format!(
+        "{}: does not match the model ({}, {} blocks of width {}, taps {:?})",
+        file.display(),
+        layout.describe(),
+        cfg.encoder.depth,
+        cfg.encoder.embed_dim,
+        cfg.encoder.taps
+    );
+    list("missing", &bad.missing, &mut msg);
+    list("unexpected", &bad.unexpected, &mut msg);
+    list("with the wrong shape", &bad.misshaped, &mut msg);
+    bail!(msg)
+}
