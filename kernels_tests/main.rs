@@ -10,6 +10,7 @@ mod common;
 
 mod attention;
 mod autograd;
+mod cli_infer;
 mod context;
 mod conv2d;
 mod conv_transpose2d;
@@ -17,6 +18,7 @@ mod elementwise;
 mod layernorm;
 mod loss;
 mod matmul;
+mod model_load;
 mod model_parity;
 mod optim;
 mod reduce;

@@ -16,13 +16,13 @@ pub fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("kernels_tests/fixtures/dav2_tiny")
 }
 
-struct Case {
+pub struct Case {
     name: &'static str,
-    tensors: std::collections::BTreeMap<String, HostTensor>,
+    pub tensors: std::collections::BTreeMap<String, HostTensor>,
     index: std::collections::BTreeMap<String, Vec<usize>>,
 }
 
-fn case(name: &'static str) -> Case {
+pub fn case(name: &'static str) -> Case {
     // The loader reads float tensors; the sample indices are int32, read here directly.
     let path = fixtures().join(format!("{name}.safetensors"));
     let bytes = std::fs::read(&path).unwrap();

@@ -9,6 +9,7 @@
 
 pub mod autograd;
 pub mod bench;
+pub mod bench_infer;
 pub mod gpu;
 pub mod infer;
 pub mod io;

@@ -1,5 +1,7 @@
 //! The `odgpu` command line.
 
+mod infer;
+
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
@@ -19,6 +21,8 @@ struct Cli {
 enum Command {
     /// List the GPU adapters, the chosen one, its limits and the optional features in use.
     Info,
+    /// Metric depth for an image or a folder of images.
+    Infer(infer::InferArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -28,6 +32,20 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchWhat {
+    /// Time per image and peak GPU memory of a random model, encoder and head separately.
+    Infer {
+        #[arg(long, default_value = "vits")]
+        preset: String,
+        /// Network input height (a multiple of 14).
+        #[arg(long, default_value_t = 518)]
+        size: usize,
+        /// Network input width (default: the height).
+        #[arg(long)]
+        width: Option<usize>,
+        /// Timed runs after one warm-up (the median is printed).
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
+    },
     /// Time per kernel at ViT-S and DPT sizes.
     Kernels {
         /// Timed repetitions per kernel (the median is printed).
@@ -63,6 +81,31 @@ pub fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Info => info(&cli.adapter),
+        Command::Infer(args) => infer::run(&open_gpu(&cli.adapter)?, &args),
+        Command::Bench { what: BenchWhat::Infer { preset, size, width, reps } } => {
+            let gpu = open_gpu(&cli.adapter)?;
+            print_adapter_line(&gpu);
+            let b = odgpu::bench_infer::bench_infer(&gpu, &preset, size, width.unwrap_or(size), reps.max(1))?;
+            let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
+            println!(
+                "{} ({} parameters) at {}x{} (HxW), median of {}:",
+                b.preset,
+                b.params,
+                b.height,
+                b.width,
+                reps.max(1)
+            );
+            println!("  encoder  {:>8.3} s   peak {:>8.1} MiB of activations", b.encoder_s, mib(b.encoder_peak));
+            println!("  head     {:>8.3} s   peak {:>8.1} MiB of activations", b.head_s, mib(b.head_peak));
+            println!("  total    {:>8.3} s per image", b.encoder_s + b.head_s);
+            println!(
+                "  weights {:.1} MiB, staging textures held {:.1} MiB; first run (compiling pipelines) {:.2} s",
+                mib(b.weights_bytes),
+                mib(b.texture_bytes),
+                b.first_s
+            );
+            Ok(())
+        }
         Command::Bench { what: BenchWhat::Kernels { reps, filter, gemm_tile } } => {
             let gpu = open_gpu(&cli.adapter)?;
             gpu.set_gemm_tile(gemm_tile);

@@ -216,12 +216,12 @@ impl ModelConfig {
             }
             (f, [oc[0], oc[1], oc[2], oc[3]], int(&v, "head_hidden_size")?.unwrap_or(32))
         } else {
-            match &preset {
-                Some(p) => (p.head.features, p.head.out_channels, p.head.head_hidden),
-                None => bail!(
-                    "config.json: a backbone of width {d} has no preset head; describe the head in an odgpu config"
-                ),
-            }
+            // A backbone alone: the head of its preset, or the smallest preset's for other widths.
+            let p = match &preset {
+                Some(p) => p.clone(),
+                None => ModelConfig::preset("vits", OutputKind::Relative)?,
+            };
+            (p.head.features, p.head.out_channels, p.head.head_hidden)
         };
         let output = match v.get("depth_estimation_type").and_then(|x| x.as_str()) {
             Some("metric") => {

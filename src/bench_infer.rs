@@ -1,0 +1,91 @@
+//! `odgpu bench infer`: time per image and peak GPU memory of a randomly initialised preset,
+//! the encoder and the head measured separately.
+
+use std::time::Instant;
+
+use anyhow::Result;
+
+use crate::autograd::Graph;
+use crate::gpu::Gpu;
+use crate::model::{DepthAnything, ModelConfig, OutputKind};
+
+pub struct InferBench {
+    pub preset: String,
+    pub height: usize,
+    pub width: usize,
+    pub params: usize,
+    /// Median seconds over the timed runs.
+    pub encoder_s: f64,
+    pub head_s: f64,
+    /// Peak bytes of live buffers (tensors) and the staging textures held, per part.
+    pub encoder_peak: u64,
+    pub head_peak: u64,
+    pub weights_bytes: u64,
+    pub texture_bytes: u64,
+    /// The first (compiling) run's total.
+    pub first_s: f64,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+pub fn bench_infer(gpu: &Gpu, preset: &str, height: usize, width: usize, reps: usize) -> Result<InferBench> {
+    let cfg = ModelConfig::preset(preset, OutputKind::Metric { max_depth: 80.0 })?;
+    let p = cfg.encoder.patch;
+    if height % p != 0 || width % p != 0 || height == 0 || width == 0 {
+        anyhow::bail!("--size/--width must be positive multiples of {p}, got {height}x{width}");
+    }
+    let model = DepthAnything::random(gpu, &cfg, 1)?;
+    gpu.sync()?;
+    let weights_bytes = gpu.memory().1;
+    let image: Vec<f32> = (0..3 * height * width).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
+    let x = gpu.upload(&[1, 3, height, width], &image)?;
+    let (ph, pw) = (height / p, width / p);
+    let mut enc = Vec::new();
+    let mut head = Vec::new();
+    let (mut encoder_peak, mut head_peak) = (0, 0);
+    let mut first_s = 0.0;
+    for rep in 0..reps + 1 {
+        let g = Graph::no_grad(gpu);
+        let xv = g.constant(x.clone());
+        gpu.sync()?;
+        gpu.reset_peak_memory();
+        let base = gpu.memory().1;
+        let t0 = Instant::now();
+        let taps = model.pretrained.forward_taps(&g, &xv)?;
+        gpu.sync()?;
+        let t1 = Instant::now();
+        encoder_peak = encoder_peak.max(gpu.memory().1 - base);
+        gpu.reset_peak_memory();
+        let base = gpu.memory().1;
+        let out = model.depth_head.forward(&g, &taps, ph, pw, p)?;
+        drop(taps);
+        let depth = gpu.to_vec(&out.depth.value)?;
+        let t2 = Instant::now();
+        head_peak = head_peak.max(gpu.memory().1 - base);
+        if depth.iter().any(|v| !v.is_finite()) {
+            anyhow::bail!("bench infer: the random model produced a non-finite depth");
+        }
+        if rep == 0 {
+            first_s = (t2 - t0).as_secs_f64();
+        } else {
+            enc.push((t1 - t0).as_secs_f64());
+            head.push((t2 - t1).as_secs_f64());
+        }
+    }
+    Ok(InferBench {
+        preset: preset.to_string(),
+        height,
+        width,
+        params: model.parameter_count(),
+        encoder_s: median(enc),
+        head_s: median(head),
+        encoder_peak,
+        head_peak,
+        weights_bytes,
+        texture_bytes: gpu.texture_bytes(),
+        first_s,
+    })
+}

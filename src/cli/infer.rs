@@ -1,0 +1,246 @@
+//! `odgpu infer`: depth for one image or a folder of images.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+
+use odgpu::gpu::Gpu;
+use odgpu::infer::{Prediction, Predictor};
+use odgpu::io::colormap::{write_color_png, Colormap};
+use odgpu::io::depth_files::{ply_bytes, write_npy, write_pfm, write_png16, DepthFormat, Intrinsics};
+use odgpu::io::write_atomic;
+use odgpu::model::load::{open, LoadOptions};
+use odgpu::model::preprocess::{load_rgb, RgbImage};
+
+#[derive(Args)]
+pub struct InferArgs {
+    /// Model: a folder with config.json + model.safetensors (HuggingFace), or a .safetensors file
+    /// (original DAv2 names, an odgpu checkpoint, or a DINOv2 backbone alone).
+    #[arg(long)]
+    model: PathBuf,
+    /// An image (PNG or JPEG; grey, RGB, RGBA, 8 or 16 bit) or a folder of them.
+    #[arg(long)]
+    input: PathBuf,
+    /// Output file (.npy, .png, .pfm or .ply by extension) or, for a folder input, a folder.
+    #[arg(long)]
+    output: PathBuf,
+    /// The camera's focal length in pixels at the input image's resolution: depth is rescaled
+    /// from the model's mean canonical camera by focal / f_mean. Needed for .ply.
+    #[arg(long)]
+    focal: Option<f64>,
+    /// Principal point for .ply, pixels (default: the image centre).
+    #[arg(long)]
+    cx: Option<f64>,
+    #[arg(long)]
+    cy: Option<f64>,
+    /// Also write a colour-mapped preview PNG here (a folder for a folder input).
+    #[arg(long)]
+    color: Option<PathBuf>,
+    #[arg(long, default_value = "turbo")]
+    colormap: Colormap,
+    /// Output format for a folder input: npy, png, pfm or ply.
+    #[arg(long, default_value = "png")]
+    format: String,
+    /// Lower bound of the network input's sides (multiple of 14).
+    #[arg(long, default_value_t = 518)]
+    input_size: usize,
+    /// Model size when the file cannot say (vits, vitb, vitl).
+    #[arg(long)]
+    preset: Option<String>,
+    /// Metric output with this maximum depth in metres (overrides the model's).
+    #[arg(long)]
+    max_depth: Option<f32>,
+    /// The model is a relative (ReLU) one: the output is not in metres.
+    #[arg(long)]
+    relative: bool,
+    /// Mean focal length of the model's canonical camera (overrides the model's).
+    #[arg(long)]
+    f_mean: Option<f64>,
+}
+
+fn is_image(p: &Path) -> bool {
+    matches!(
+        p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(),
+        Some("png" | "jpg" | "jpeg")
+    )
+}
+
+struct Writer<'a> {
+    args: &'a InferArgs,
+}
+
+impl Writer<'_> {
+    fn write(&self, pred: &Prediction, img: &RgbImage, out: &Path, format: DepthFormat) -> Result<Option<String>> {
+        let d = &pred.depth;
+        let note = match format {
+            DepthFormat::Npy => {
+                write_npy(out, d)?;
+                None
+            }
+            DepthFormat::Pfm => {
+                write_pfm(out, d)?;
+                None
+            }
+            DepthFormat::Png16 => {
+                let clamped = write_png16(out, d)?;
+                (clamped > 0).then(|| format!("{clamped} pixels beyond 255.99 m were clamped in the 16-bit PNG"))
+            }
+            DepthFormat::Ply => {
+                let f = self.args.focal.context("a .ply point cloud needs --focal")?;
+                let k = Intrinsics {
+                    fx: f,
+                    fy: f,
+                    cx: self.args.cx.unwrap_or(d.width as f64 / 2.0),
+                    cy: self.args.cy.unwrap_or(d.height as f64 / 2.0),
+                };
+                write_atomic(out, &ply_bytes(d, &k, &img.data))?;
+                None
+            }
+        };
+        Ok(note)
+    }
+}
+
+pub fn run(gpu: &Gpu, args: &InferArgs) -> Result<()> {
+    let folder = args.input.is_dir();
+    if !folder && !args.input.is_file() {
+        bail!("--input {}: no such image or folder", args.input.display());
+    }
+    let format = if folder {
+        DepthFormat::from_name(&args.format).with_context(|| format!("--format {}", args.format))?
+    } else {
+        if args.output.is_dir() {
+            bail!(
+                "--output {} is a folder; for one image give a file (.npy, .png, .pfm or .ply)",
+                args.output.display()
+            );
+        }
+        DepthFormat::from_path(&args.output)?
+    };
+    if format == DepthFormat::Ply && args.focal.is_none() {
+        bail!("a .ply point cloud needs the camera's --focal (pixels)");
+    }
+    if let Some(c) = &args.color {
+        if !folder && !c.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")) {
+            bail!("--color {}: the preview is a PNG; give a .png file", c.display());
+        }
+    }
+    let opts = LoadOptions {
+        preset: args.preset.clone(),
+        max_depth: args.max_depth,
+        relative: args.relative,
+        f_mean: args.f_mean,
+        head_seed: 0,
+    };
+    let t0 = Instant::now();
+    let ck = open(&args.model, &opts)?;
+    eprintln!("model {}", ck.describe());
+    if ck.fresh_head {
+        eprintln!("warning: the head is freshly initialised (a backbone-only checkpoint): the depth is meaningless until trained");
+    }
+    let predictor = Predictor::new(gpu, ck.build(gpu)?, args.input_size)?;
+    eprintln!("loaded in {:.2} s", t0.elapsed().as_secs_f64());
+    let unit = if predictor.is_metric() { "m" } else { "(relative, not metres)" };
+    let writer = Writer { args };
+    if !folder {
+        let img = load_rgb(&args.input)?;
+        let t = Instant::now();
+        let pred = predictor.predict(&img, args.focal)?;
+        let secs = t.elapsed().as_secs_f64();
+        let note = writer.write(&pred, &img, &args.output, format)?;
+        if let Some(c) = &args.color {
+            write_color_png(c, &pred.depth.data, img.width, img.height, args.colormap)?;
+        }
+        let (lo, hi) = range(&pred.depth.data);
+        println!(
+            "{} ({}x{}, network {}x{}): depth {lo:.3} .. {hi:.3} {unit}, {secs:.2} s",
+            args.output.display(),
+            img.width,
+            img.height,
+            pred.net_size.1,
+            pred.net_size.0
+        );
+        println!("{}", pred.scaling.describe());
+        if let Some(n) = note {
+            println!("note: {n}");
+        }
+        return Ok(());
+    }
+    run_folder(&predictor, args, &writer, format)
+}
+
+fn run_folder(predictor: &Predictor, args: &InferArgs, writer: &Writer, format: DepthFormat) -> Result<()> {
+    let mut images: Vec<PathBuf> = std::fs::read_dir(&args.input)
+        .with_context(|| format!("cannot list {}", args.input.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file() && is_image(p))
+        .collect();
+    images.sort();
+    if images.is_empty() {
+        bail!("{}: no .png, .jpg or .jpeg images in the folder", args.input.display());
+    }
+    for dir in std::iter::once(&args.output).chain(args.color.as_ref()) {
+        if dir.exists() && !dir.is_dir() {
+            bail!("{} exists and is not a folder (a folder input writes into a folder)", dir.display());
+        }
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    let bar = indicatif::ProgressBar::new(images.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}")
+            .expect("template"),
+    );
+    let t0 = Instant::now();
+    let mut failed = Vec::new();
+    let mut last_scaling = None;
+    for path in &images {
+        let stem = path.file_stem().unwrap_or_default().to_string_lossy().to_string();
+        let out = args.output.join(format!("{stem}.{}", format.extension()));
+        let result = (|| -> Result<()> {
+            let img = load_rgb(path)?;
+            let pred = predictor.predict(&img, args.focal)?;
+            writer.write(&pred, &img, &out, format)?;
+            if let Some(c) = &args.color {
+                write_color_png(
+                    &c.join(format!("{stem}.png")),
+                    &pred.depth.data,
+                    img.width,
+                    img.height,
+                    args.colormap,
+                )?;
+            }
+            last_scaling = Some(pred.scaling);
+            Ok(())
+        })();
+        if let Err(e) = result {
+            bar.suspend(|| eprintln!("skipped {}: {e:#}", path.display()));
+            failed.push(path.clone());
+        }
+        bar.inc(1);
+        let done = bar.position() as f64;
+        bar.set_message(format!("{:.2} s/image", t0.elapsed().as_secs_f64() / done));
+    }
+    bar.finish_and_clear();
+    let secs = t0.elapsed().as_secs_f64();
+    let ok = images.len() - failed.len();
+    println!(
+        "{ok} of {} images -> {} in {secs:.1} s ({:.2} s/image, {:.2} images/s)",
+        images.len(),
+        args.output.display(),
+        secs / images.len() as f64,
+        images.len() as f64 / secs
+    );
+    if let Some(s) = last_scaling {
+        println!("{}", s.describe());
+    }
+    if !failed.is_empty() {
+        bail!("{} of {} images failed (listed above)", failed.len(), images.len());
+    }
+    Ok(())
+}
+
+fn range(d: &[f32]) -> (f32, f32) {
+    d.iter().filter(|v| v.is_finite()).fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)))
+}
