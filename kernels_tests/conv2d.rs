@@ -25,6 +25,12 @@ fn cases() -> Vec<ConvDims> {
         c(1, 7, 8, 3, 4, 3, 2, 1), // 3x3 stride 2 (odd and even sizes)
         c(1, 6, 6, 2, 2, 3, 2, 1),
         c(1, 14, 28, 3, 4, 14, 14, 0), // the patch embedding as a conv
+        // Cin a multiple of 4: the implicit-im2col kernel. Batches, Cout past one column tile,
+        // more pixels than one row tile, K past one 4*SG chunk, stride 2 on odd and even sizes.
+        c(2, 9, 11, 8, 70, 3, 1, 1),
+        c(1, 13, 10, 12, 5, 3, 2, 1),
+        c(3, 8, 8, 4, 4, 3, 2, 1),
+        c(1, 5, 6, 16, 9, 1, 1, 0),
     ]
 }
 

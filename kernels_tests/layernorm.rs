@@ -7,8 +7,10 @@ use crate::common::*;
 
 #[test]
 fn layernorm_forward_and_backward_match_reference() {
-    with_gpu(|gpu| {
-        for &(rows, cols) in &[(1, 1), (1, 3), (5, 64), (9, 65), (300, 384), (2, 1025)] {
+    // Both forwards: the subgroup kernel (cols % 4 == 0) and the workgroup one (the rest, and
+    // adapters without subgroups).
+    with_each_gpu(|gpu| {
+        for &(rows, cols) in &[(1, 1), (1, 3), (5, 64), (9, 65), (300, 384), (2, 1025), (3, 4), (7, 36), (2, 1028)] {
             // A large row mean checks that the variance is computed without cancellation.
             let x: Vec<f64> = rounded(&rand_vec(rows * cols, 1).iter().map(|v| v * 3.0 + 50.0).collect::<Vec<_>>());
             let w = rounded(&rand_vec(cols, 2));

@@ -18,7 +18,7 @@ fn every_shader_validates_with_naga() {
     let mut entry_points = 0;
     for (name, text) in SHADER_FILES {
         let m = match *name {
-            "matmul_subgroup" | "attention_subgroup" => continue, // below, per specialisation
+            "matmul_subgroup" | "attention_subgroup" | "conv2d_subgroup" | "layernorm_subgroup" => continue, // below
             "attention" => validate(
                 name,
                 &KernelKey::new("attention", "attention_forward")
@@ -43,6 +43,21 @@ fn subgroup_matmul_validates_for_every_subgroup_size() {
             let m = validate(&format!("matmul_subgroup sg={sg} tile={rows}x{cols}"), &text, true);
             assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
         }
+    }
+}
+
+#[test]
+fn subgroup_conv_and_layernorm_validate_for_every_subgroup_size() {
+    for sg in [4, 8, 16, 32, 64, 128] {
+        for (rows, cols) in [(8, 1), (32, 2)] {
+            for relu in [false, true] {
+                let text = odgpu::kernels::conv2d::implicit_key(sg, rows, cols, relu).source().text;
+                let m = validate(&format!("conv2d_subgroup sg={sg} tile={rows}x{cols} relu={relu}"), &text, true);
+                assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
+            }
+        }
+        let text = odgpu::kernels::layernorm::subgroup_key(sg).source().text;
+        validate(&format!("layernorm_subgroup sg={sg}"), &text, true);
     }
 }
 

@@ -24,6 +24,8 @@ pub struct InferBench {
     pub texture_bytes: u64,
     /// The first (compiling) run's total.
     pub first_s: f64,
+    /// With `profile`: (kernel, dispatches, seconds) of one more run, each dispatch waited for.
+    pub kernels: Vec<(&'static str, u32, f64)>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -31,10 +33,10 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-pub fn bench_infer(gpu: &Gpu, preset: &str, height: usize, width: usize, reps: usize) -> Result<InferBench> {
+pub fn bench_infer(gpu: &Gpu, preset: &str, height: usize, width: usize, reps: usize, profile: bool) -> Result<InferBench> {
     let cfg = ModelConfig::preset(preset, OutputKind::Metric { max_depth: 80.0 })?;
     let p = cfg.encoder.patch;
-    if height % p != 0 || width % p != 0 || height == 0 || width == 0 {
+    if !height.is_multiple_of(p) || !width.is_multiple_of(p) || height == 0 || width == 0 {
         anyhow::bail!("--size/--width must be positive multiples of {p}, got {height}x{width}");
     }
     let model = DepthAnything::random(gpu, &cfg, 1)?;
@@ -75,6 +77,15 @@ pub fn bench_infer(gpu: &Gpu, preset: &str, height: usize, width: usize, reps: u
             head.push((t2 - t1).as_secs_f64());
         }
     }
+    let mut kernels = Vec::new();
+    if profile {
+        gpu.set_profiling(true);
+        let g = Graph::no_grad(gpu);
+        let out = model.forward(&g, &g.constant(x.clone()))?;
+        gpu.to_vec(&out.depth.value)?;
+        kernels = gpu.profile();
+        gpu.set_profiling(false);
+    }
     Ok(InferBench {
         preset: preset.to_string(),
         height,
@@ -87,5 +98,6 @@ pub fn bench_infer(gpu: &Gpu, preset: &str, height: usize, width: usize, reps: u
         weights_bytes,
         texture_bytes: gpu.texture_bytes(),
         first_s,
+        kernels,
     })
 }

@@ -45,6 +45,9 @@ enum BenchWhat {
         /// Timed runs after one warm-up (the median is printed).
         #[arg(long, default_value_t = 3)]
         reps: usize,
+        /// Also time every kernel of one more run (each dispatch waited for alone).
+        #[arg(long)]
+        profile: bool,
     },
     /// Time per kernel at ViT-S and DPT sizes.
     Kernels {
@@ -82,10 +85,10 @@ pub fn run() -> Result<()> {
     match cli.command {
         Command::Info => info(&cli.adapter),
         Command::Infer(args) => infer::run(&open_gpu(&cli.adapter)?, &args),
-        Command::Bench { what: BenchWhat::Infer { preset, size, width, reps } } => {
+        Command::Bench { what: BenchWhat::Infer { preset, size, width, reps, profile } } => {
             let gpu = open_gpu(&cli.adapter)?;
             print_adapter_line(&gpu);
-            let b = odgpu::bench_infer::bench_infer(&gpu, &preset, size, width.unwrap_or(size), reps.max(1))?;
+            let b = odgpu::bench_infer::bench_infer(&gpu, &preset, size, width.unwrap_or(size), reps.max(1), profile)?;
             let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
             println!(
                 "{} ({} parameters) at {}x{} (HxW), median of {}:",
@@ -104,6 +107,13 @@ pub fn run() -> Result<()> {
                 mib(b.texture_bytes),
                 b.first_s
             );
+            if !b.kernels.is_empty() {
+                let total: f64 = b.kernels.iter().map(|k| k.2).sum();
+                println!("per kernel (one profiled run, {total:.3} s in all):");
+                for (name, n, secs) in &b.kernels {
+                    println!("  {name:<36} {n:>5} x  {:>8.3} s  {:>5.1} %", secs, 100.0 * secs / total);
+                }
+            }
             Ok(())
         }
         Command::Bench { what: BenchWhat::Kernels { reps, filter, gemm_tile } } => {

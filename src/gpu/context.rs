@@ -97,6 +97,8 @@ pub struct Gpu {
     gemm_tile: Cell<Option<(u32, u32)>>,
     /// Host writes and readbacks so far (a steady training step makes none).
     transfers: Cell<u64>,
+    /// Per-entry-point (count, seconds) while profiling: every dispatch waited for on its own.
+    profile: RefCell<Option<HashMap<&'static str, (u32, f64)>>>,
 }
 
 struct Pipeline {
@@ -253,6 +255,7 @@ impl Gpu {
             recorder: RefCell::new(Recorder { encoder: None, pass: None, uniform_cursor: 0, dispatches: 0 }),
             gemm_tile: Cell::new(None),
             transfers: Cell::new(0),
+            profile: RefCell::new(None),
             device,
             queue,
         })
@@ -414,6 +417,11 @@ impl Gpu {
         }
         let access: Vec<(u32, Access)> = binds.iter().map(|b| (b.binding, b.access)).collect();
         let pipeline = self.pipeline(key, &access);
+        let profiling = self.profile.borrow().is_some();
+        if profiling {
+            self.sync()?;
+        }
+        let started = std::time::Instant::now();
         let param_bytes = (params.len() as u64).max(16).next_multiple_of(16);
         let slot = param_bytes.next_multiple_of(self.uniform_align);
         if self.recorder.borrow().uniform_cursor + slot > UNIFORM_RING_BYTES {
@@ -468,7 +476,30 @@ impl Gpu {
         if full {
             self.flush();
         }
+        if profiling {
+            self.sync()?;
+            let secs = started.elapsed().as_secs_f64();
+            if let Some(p) = self.profile.borrow_mut().as_mut() {
+                let e = p.entry(key.entry).or_insert((0, 0.0));
+                e.0 += 1;
+                e.1 += secs;
+            }
+        }
         Ok(())
+    }
+
+    /// Starts (or stops and clears) per-kernel profiling: each dispatch is then submitted and
+    /// waited for alone, so the totals are exact per kernel but the whole runs slower.
+    pub fn set_profiling(&self, on: bool) {
+        self.profile.replace(on.then(HashMap::new));
+    }
+
+    /// (entry point, dispatches, seconds) since profiling started, slowest first.
+    pub fn profile(&self) -> Vec<(&'static str, u32, f64)> {
+        let mut v: Vec<_> =
+            self.profile.borrow().iter().flat_map(|p| p.iter().map(|(k, (n, s))| (*k, *n, *s))).collect();
+        v.sort_by(|a, b| b.2.total_cmp(&a.2));
+        v
     }
 
     /// Submits everything recorded so far.

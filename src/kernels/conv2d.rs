@@ -156,6 +156,9 @@ fn conv2d_gemm_into(
     accumulate: bool,
 ) -> Result<bool> {
     let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) else { return Ok(false) };
+    if conv2d_implicit_into(gpu, sg, s, x, weight, bias, y, accumulate, false)? {
+        return Ok(true);
+    }
     let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
     let pack_a = |r: PackParams| {
         let entry = if s.cin.is_multiple_of(4) { "matmul_pack_im2col_vec4" } else { "matmul_pack_im2col" };
@@ -163,6 +166,122 @@ fn conv2d_gemm_into(
     };
     let pack_b = |r: PackParams| matmul::pack_matrix_cached(gpu, weight, PackParams { ld: n as u32, ..r });
     matmul::gemm_tiles(gpu, sg, (m, n, k), 0, bias, y, 1.0, accumulate, &pack_a, &pack_b)?;
+    Ok(true)
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct ImplicitParams {
+    m: u32,
+    n: u32,
+    kpad: u32,
+    has_bias: u32,
+    accumulate: u32,
+    alpha: f32,
+    c_base: u32,
+    c_row0: u32,
+    k4: u32,
+    cin4: u32,
+    kw: u32,
+    in_h: u32,
+    in_w: u32,
+    out_h: u32,
+    out_w: u32,
+    stride: u32,
+    pad: u32,
+    _pad: [u32; 3],
+}
+
+/// The implicit-im2col kernel's key (public for the shader validation test).
+pub fn implicit_key(sg: u32, rows: u32, cols: u32, relu_input: bool) -> KernelKey {
+    KernelKey::new("conv2d_subgroup", "conv2d_subgroup_forward")
+        .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst RELU_INPUT: bool = {relu_input};\n"))
+        .with_generated(|a| matmul::subgroup_body(a[0], a[1], a[2], true), [sg, rows, cols, relu_input as u32])
+}
+
+/// y (+)= conv2d(relu?(x), weight) + bias with conv2d_subgroup.wgsl, which reads x staged once as
+/// a texture instead of a 9x im2col; false where it cannot (Cin not a multiple of 4, sizes past
+/// the texture side).
+fn conv2d_implicit_into(
+    gpu: &Gpu,
+    sg: u32,
+    s: &Conv2dShape,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    y: &Tensor,
+    accumulate: bool,
+    relu_input: bool,
+) -> Result<bool> {
+    let side = gpu.max_texture_side() as usize;
+    let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
+    let (rows, cols) = matmul::gemm_tile(gpu);
+    let (sg_us, rows_us, cols_us) = (sg as usize, rows as usize, cols as usize);
+    let kpad = k.div_ceil(4 * sg_us).max(1) * 4 * sg_us;
+    let x_w = s.in_w * s.cin / 4;
+    let x_h = s.batch * s.in_h;
+    if !s.cin.is_multiple_of(4) || x_w > side || x_h > side || kpad > side {
+        return Ok(false);
+    }
+    let n_tex = n.div_ceil(4 * sg_us * cols_us) * sg_us * cols_us;
+    let row = PackParams {
+        ld: (s.in_w * s.cin) as u32,
+        rows_end: x_h as u32,
+        cols_end: (s.in_w * s.cin) as u32,
+        tex_w: x_w as u32,
+        tex_h: x_h as u32,
+        ..Default::default()
+    };
+    let tx = matmul::pack_matrix(gpu, x, row)?;
+    let wp = PackParams {
+        ld: n as u32,
+        rows_end: k as u32,
+        cols_end: n as u32,
+        tex_w: n_tex as u32,
+        tex_h: kpad as u32,
+        ..Default::default()
+    };
+    let tb = matmul::pack_matrix_cached(gpu, weight, wp)?;
+    let no_bias;
+    let bias_t = match bias {
+        Some(b) => b,
+        None => {
+            no_bias = gpu.empty(&[4])?;
+            &no_bias
+        }
+    };
+    let key = implicit_key(sg, rows, cols, relu_input);
+    let max_groups = gpu.limits.max_compute_workgroups_per_dimension as usize;
+    let m_chunk = max_groups * rows_us;
+    for m0 in (0..m).step_by(m_chunk) {
+        let m_count = m_chunk.min(m - m0);
+        let p = ImplicitParams {
+            m: m_count as u32,
+            n: n as u32,
+            kpad: kpad as u32,
+            has_bias: flag(bias.is_some()),
+            accumulate: flag(accumulate),
+            alpha: 1.0,
+            c_base: 0,
+            c_row0: ensure_u32("conv2d", m0)?,
+            k4: (k / 4) as u32,
+            cin4: (s.cin / 4) as u32,
+            kw: s.kw as u32,
+            in_h: s.in_h as u32,
+            in_w: s.in_w as u32,
+            out_h: s.out_h() as u32,
+            out_w: s.out_w() as u32,
+            stride: s.stride as u32,
+            pad: s.pad as u32,
+            _pad: [0; 3],
+        };
+        gpu.dispatch(
+            &key,
+            bytemuck::bytes_of(&p),
+            &[bias_t.ro(3), y.rw(4), tx.sampled(5), tb.sampled(6)],
+            [n_tex.div_ceil(sg_us * cols_us) as u32, m_count.div_ceil(rows_us) as u32, 1],
+        )?;
+    }
     Ok(true)
 }
 

@@ -37,13 +37,22 @@ pub fn layernorm_forward(
     let y = gpu.empty(x.shape())?;
     let mean = gpu.empty(&[rows])?;
     let rstd = gpu.empty(&[rows])?;
+    let key = match gpu.subgroup_size {
+        Some(sg) if cols.is_multiple_of(4) => subgroup_key(sg),
+        _ => KernelKey::new("layernorm", "layernorm_forward"),
+    };
     gpu.dispatch(
-        &KernelKey::new("layernorm", "layernorm_forward"),
+        &key,
         bytemuck::bytes_of(&p),
         &[x.ro(1), weight.ro(2), bias.ro(3), y.rw(4), mean.rw(5), rstd.rw(6)],
         grid_1d(rows, 1),
     )?;
     Ok((y, LayerNormSaved { mean, rstd }))
+}
+
+/// The subgroup forward's key (public for the shader validation test).
+pub fn subgroup_key(sg: u32) -> KernelKey {
+    KernelKey::new("layernorm_subgroup", "layernorm_subgroup_forward").with_consts(format!("const SG: u32 = {sg}u;"))
 }
 
 /// Writes (or adds) dx; adds the weight and bias gradients to `dweight`, `dbias` when given

@@ -101,10 +101,22 @@ pub fn gemm_tile(gpu: &Gpu) -> (u32, u32) {
 }
 
 /// The GEMM body, unrolled over the rows, the lane's column groups and the SG broadcast lanes.
-fn subgroup_body(sg: u32, rows: u32, cols: u32) -> String {
+/// With `conv`, the A texels come from conv2d_subgroup.wgsl's `load_a` (an implicit im2col) in
+/// place of a packed A texture.
+pub(crate) fn subgroup_body(sg: u32, rows: u32, cols: u32, conv: bool) -> String {
     let mut s = String::from("    let row0 = wid.y * ROWS;\n");
     for c in 0..cols {
         s.push_str(&format!("    let col4_{c} = (wid.x * {cols}u + {c}u) * SG + lane;\n"));
+    }
+    if conv {
+        // Each row's output pixel, clamped into the tile (rows past it are computed, not stored).
+        for r in 0..rows {
+            s.push_str(&format!(
+                "    let pix{r} = p.c_row0 + min(row0 + {r}u, p.m - 1u); let ox{r} = pix{r} % p.out_w; \
+                 let t{r} = pix{r} / p.out_w; let by{r} = i32((t{r} % p.out_h) * p.stride) - i32(p.pad); \
+                 let bx{r} = i32(ox{r} * p.stride) - i32(p.pad); let brow{r} = i32((t{r} / p.out_h) * p.in_h);\n"
+            ));
+        }
     }
     for r in 0..rows {
         for c in 0..cols {
@@ -112,8 +124,18 @@ fn subgroup_body(sg: u32, rows: u32, cols: u32) -> String {
         }
     }
     s.push_str("    for (var k0 = 0u; k0 < p.kpad; k0 = k0 + 4u * SG) {\n");
-    for r in 0..rows {
-        s.push_str(&format!("        let a{r} = textureLoad(ta, vec2<u32>(k0 / 4u + lane, row0 + {r}u), 0);\n"));
+    if conv {
+        s.push_str(
+            "        let k4 = k0 / 4u + lane; let k_ok = k4 < p.k4; let c4 = i32(k4 % p.cin4); \
+             let tk = k4 / p.cin4; let kx = i32(tk % p.kw); let ky = i32(tk / p.kw);\n",
+        );
+        for r in 0..rows {
+            s.push_str(&format!("        let a{r} = load_a(k_ok, brow{r}, by{r}, bx{r}, ky, kx, c4);\n"));
+        }
+    } else {
+        for r in 0..rows {
+            s.push_str(&format!("        let a{r} = textureLoad(ta, vec2<u32>(k0 / 4u + lane, row0 + {r}u), 0);\n"));
+        }
     }
     for j in 0..sg {
         for c in 0..cols {
@@ -148,7 +170,7 @@ fn subgroup_body(sg: u32, rows: u32, cols: u32) -> String {
 pub fn subgroup_key(sg: u32, rows: u32, cols: u32) -> KernelKey {
     KernelKey::new("matmul_subgroup", "matmul_subgroup_forward")
         .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\n"))
-        .with_generated(|a| subgroup_body(a[0], a[1], a[2]), [sg, rows, cols, 0])
+        .with_generated(|a| subgroup_body(a[0], a[1], a[2], false), [sg, rows, cols, 0])
 }
 
 fn check_operands(s: &MatmulShape, a: &Tensor, b: &Tensor, bias: Option<&Tensor>, c: &Tensor) -> Result<()> {

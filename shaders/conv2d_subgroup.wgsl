@@ -1,0 +1,70 @@
+// Convolution as the subgroup-broadcast GEMM of matmul_subgroup.wgsl with an implicit im2col:
+// y[pixel, co] (+)= alpha * sum_k A[pixel, k] * W[k, co] (+ bias[co]), k = (ky, kx, ci) of an
+// HWIO weight packed as B [KH*KW*Cin, Cout]. A is never materialised: lane l of a K chunk reads
+// its texel A[pixel, 4(k0/4 + l) ..] straight from x staged as a texture (texel (x*cin4 + c4,
+// b*H + y) = channels 4c4..4c4+3 of input pixel (b, y, x)), zero where the kernel overhangs
+// the image. That replaces a pack of 9x the input (the 3x3 im2col) by a pack of the input
+// itself. Needs Cin a multiple of 4 (a texel is four channels of one pixel).
+//
+// Prepended by src/kernels/conv2d.rs: const SG, ROWS; the GENERATED body (matmul.rs's generator
+// with its conv loads) is unrolled over rows and lanes as in matmul_subgroup.wgsl. RELU_INPUT
+// (a specialisation) applies max(x, 0) to x as it is read: conv(relu(x)) in one pass.
+
+struct Params {
+    m: u32,        // rows (output pixels) of this tile that exist
+    n: u32,        // Cout
+    kpad: u32,     // K padded to a multiple of 4*SG
+    has_bias: u32,
+    accumulate: u32,
+    alpha: f32,
+    c_base: u32,
+    c_row0: u32,   // first output pixel of this tile
+    k4: u32,       // K / 4: texels of A that exist
+    cin4: u32,
+    kw: u32,
+    in_h: u32,
+    in_w: u32,
+    out_h: u32,
+    out_w: u32,
+    stride: u32,
+    pad: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read_write> c: array<f32>;
+@group(0) @binding(5) var tx: texture_2d<f32>;
+@group(0) @binding(6) var tb: texture_2d<f32>;
+
+fn store4(row: u32, col0: u32, v: vec4<f32>) {
+    if (row >= p.m) { return; }
+    for (var j = 0u; j < 4u; j = j + 1u) {
+        let col = col0 + j;
+        if (col >= p.n) { return; }
+        var x = p.alpha * v[j];
+        if (p.has_bias == 1u) { x = x + bias[col]; }
+        let o = p.c_base + (p.c_row0 + row) * p.n + col;
+        if (p.accumulate == 1u) { x = x + c[o]; }
+        c[o] = x;
+    }
+}
+
+// A[pixel, texel k4] for a pixel whose top-left tap is (by, bx) in image rows from brow.
+fn load_a(k_ok: bool, brow: i32, by: i32, bx: i32, ky: i32, kx: i32, c4: i32) -> vec4<f32> {
+    let iy = by + ky;
+    let ix = bx + kx;
+    let ok = k_ok && iy >= 0 && ix >= 0 && iy < i32(p.in_h) && ix < i32(p.in_w);
+    let at = vec2<i32>(clamp(ix, 0, i32(p.in_w) - 1) * i32(p.cin4) + c4, brow + clamp(iy, 0, i32(p.in_h) - 1));
+    let v = select(vec4<f32>(0.0), textureLoad(tx, at, 0), ok);
+    if (RELU_INPUT) { return max(v, vec4<f32>(0.0)); }
+    return v;
+}
+
+@compute @workgroup_size(SG)
+fn conv2d_subgroup_forward(@builtin(workgroup_id) wid: vec3<u32>,
+                           @builtin(subgroup_invocation_id) lane: u32) {
+    //@GENERATED
+}
