@@ -112,3 +112,29 @@ fn conv2d_cpu_backward_matches_finite_differences() {
         1e-6,
     );
 }
+
+#[test]
+fn conv2d_fused_relu_input_and_residual_match_reference() {
+    // The DPT residual unit's fused convolutions against relu -> conv -> + residual, on both
+    // paths (implicit-im2col kernel, and separate kernels on the fallback and for Cin % 4 != 0).
+    with_each_gpu(|gpu| {
+        for (i, d) in cases().into_iter().enumerate().filter(|(_, d)| d.stride == 1) {
+            let x = rounded(&rand_vec(d.batch * d.in_h * d.in_w * d.cin, 400 + i as u64));
+            let w = rounded(&rand_vec(d.kh * d.kw * d.cin * d.cout, 500 + i as u64));
+            let b = rounded(&rand_vec(d.cout, 600 + i as u64));
+            let relu_x: Vec<f64> = x.iter().map(|v| v.max(0.0)).collect();
+            let plain = cpu::conv2d_forward(&d, &relu_x, &w, Some(&b));
+            let res = rounded(&rand_vec(plain.len(), 700 + i as u64));
+            let want: Vec<f64> = plain.iter().zip(&res).map(|(a, r)| a + r).collect();
+            let tx = upload(gpu, &[d.batch, d.in_h, d.in_w, d.cin], &x);
+            let tw = upload(gpu, &[d.kh, d.kw, d.cin, d.cout], &w);
+            let tb = upload(gpu, &[d.cout], &b);
+            let tr = upload(gpu, &[d.batch, d.out_h(), d.out_w(), d.cout], &res);
+            let tol = 1e-6 * ((d.kh * d.kw * d.cin) as f64).sqrt();
+            let y = k::conv2d_fused_forward(gpu, &tx, &tw, Some(&tb), d.stride, d.pad, true, Some(&tr)).unwrap();
+            assert_close(&format!("conv2d_fused relu+residual {d:?}"), &read(gpu, &y), &want, tol, 1e-5);
+            let y = k::conv2d_fused_forward(gpu, &tx, &tw, Some(&tb), d.stride, d.pad, true, None).unwrap();
+            assert_close(&format!("conv2d_fused relu {d:?}"), &read(gpu, &y), &plain, tol, 1e-5);
+        }
+    });
+}

@@ -126,3 +126,39 @@ fn a_staged_weight_is_restaged_after_it_changes() {
         run(&w3);
     });
 }
+
+#[test]
+fn linear_scaled_residual_matches_reference() {
+    // residual + gamma * (act(x) @ w^T + b) against the composite of reference ops, on the
+    // fused GEMM and on the fallback's separate kernels.
+    use odgpu::reference::elementwise as ew;
+    with_each_gpu(|gpu| {
+        for (i, &(m, k, n)) in [(1, 4, 4), (37, 20, 70), (130, 96, 64)].iter().enumerate() {
+            for gelu in [false, true] {
+                let seed = 900 + 10 * i as u64;
+                let x = rounded(&rand_vec(m * k, seed));
+                let w = rounded(&rand_vec(n * k, seed + 1));
+                let b = rounded(&rand_vec(n, seed + 2));
+                let gamma = rounded(&rand_vec(n, seed + 3));
+                let res = rounded(&rand_vec(m * n, seed + 4));
+                let h = if gelu { ew::gelu_forward(&x) } else { x.clone() };
+                let s = MatmulShape { trans_b: true, ..MatmulShape::new(m, n, k) };
+                let y = cpu::matmul_forward(&s, &h, &w, Some(&b));
+                let want: Vec<f64> = y.iter().enumerate().map(|(j, v)| res[j] + gamma[j % n] * v).collect();
+                let got = matmul::linear_scaled_residual_forward(
+                    gpu,
+                    &upload(gpu, &[m, k], &x),
+                    &upload(gpu, &[n, k], &w),
+                    &upload(gpu, &[n], &b),
+                    &upload(gpu, &[n], &gamma),
+                    &upload(gpu, &[m, n], &res),
+                    gelu,
+                )
+                .unwrap();
+                assert_eq!(got.shape(), &[m, n]);
+                let what = format!("linear_scaled_residual {m}x{k} @ {n} gelu={gelu}");
+                assert_close(&what, &read(gpu, &got), &want, 1e-5 * (k as f64).sqrt(), 1e-5);
+            }
+        }
+    });
+}

@@ -16,6 +16,10 @@ fn bilinear_forward_and_backward_match_reference() {
             ([1, 1, 1, 2], 3, 4),
             ([1, 5, 3, 2], 1, 1),
             ([1, 8, 8, 1], 3, 5),
+            // Channels a multiple of 4: the vec4 forward.
+            ([2, 5, 7, 4], 10, 14),
+            ([1, 9, 6, 8], 7, 13),
+            ([1, 1, 1, 4], 3, 2),
         ];
         for (i, &(dims, oh, ow)) in cases.iter().enumerate() {
             for align in [true, false] {

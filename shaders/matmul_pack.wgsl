@@ -52,6 +52,31 @@ fn matmul_pack(@builtin(global_invocation_id) gid: vec3<u32>) {
     textureStore(packed, vec2<u32>(gid.x, gid.y), vec4<f32>(elem(i, j), elem(i, j + 1u), elem(i, j + 2u), elem(i, j + 3u)));
 }
 
+// matmul_pack with GELU applied to every element: the fc2 operand of an MLP straight from fc1's
+// output, with no GELU pass between them (inference; training keeps the pre-activation).
+fn erf_approx(x: f32) -> f32 {
+    // |error| < 1.5e-7 (Abramowitz & Stegun 7.1.26), as in elementwise.wgsl.
+    let s = sign(x);
+    let z = abs(x);
+    let t = 1.0 / (1.0 + 0.3275911 * z);
+    let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
+    return s * (1.0 - poly * exp(-z * z));
+}
+
+fn gelu(x: f32) -> f32 {
+    return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752));
+}
+
+@compute @workgroup_size(16, 16)
+fn matmul_pack_gelu(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x >= p.tex_w || gid.y >= p.tex_h) { return; }
+    let i = p.row0 + gid.y;
+    let j = p.col0 + 4u * gid.x;
+    // gelu(0) = 0 keeps the zero padding.
+    let v = vec4<f32>(elem(i, j), elem(i, j + 1u), elem(i, j + 2u), elem(i, j + 3u));
+    textureStore(packed, vec2<u32>(gid.x, gid.y), vec4<f32>(gelu(v.x), gelu(v.y), gelu(v.z), gelu(v.w)));
+}
+
 // Index into x of im2col element (output pixel, (ky, kx, ci)), or -1 where the kernel
 // overhangs the image (zero padding).
 fn im2col_index(pixel: u32, col: u32) -> i32 {

@@ -10,7 +10,7 @@
 // buffers: on llvmpipe a texture load is vectorised, while a storage-buffer load whose address
 // differs between lanes is a per-lane scalar loop (measured 5x slower for this kernel).
 //
-// Prepended by src/kernels/matmul.rs: const SG, ROWS. The body marked GENERATED is written out
+// Prepended by src/kernels/matmul.rs: const SG, ROWS, SCALE_COLS. The body marked GENERATED is written out
 // there, unrolled over rows and lanes: subgroupBroadcast needs a constant lane, and llvmpipe
 // keeps private arrays indexed in loops in memory.
 
@@ -30,6 +30,9 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
 @group(0) @binding(5) var ta: texture_2d<f32>;
 @group(0) @binding(6) var tb: texture_2d<f32>;
+// SCALE_COLS (a specialisation): the sum is scaled per column before accumulating, so that
+// c = residual + gamma * (A @ B + bias) (LayerScale and the residual add) happens in the store.
+@group(0) @binding(7) var<storage, read> col_scale: array<f32>;
 
 fn store4(row: u32, col0: u32, v: vec4<f32>) {
     if (row >= p.m) { return; }
@@ -38,6 +41,7 @@ fn store4(row: u32, col0: u32, v: vec4<f32>) {
         if (col >= p.n) { return; }
         var x = p.alpha * v[j];
         if (p.has_bias == 1u) { x = x + bias[col]; }
+        if (SCALE_COLS) { x = x * col_scale[col]; }
         let o = p.c_base + (p.c_row0 + row) * p.n + col;
         if (p.accumulate == 1u) { x = x + c[o]; }
         c[o] = x;

@@ -72,6 +72,34 @@ fn resize_bilinear_forward(@builtin(global_invocation_id) gid: vec3<u32>, @built
     y[idx] = (1.0 - ty.w1) * top + ty.w1 * bot;
 }
 
+// The same four channels at a time (channels % 4 == 0): a quarter of the invocations and
+// vec4 loads and stores, which lavapipe runs far faster than four scalar ones.
+@group(0) @binding(3) var<storage, read> x4: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> y4: array<vec4<f32>>;
+
+@compute @workgroup_size(64)
+fn resize_bilinear_forward_vec4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    let c4s = p.channels / 4u;
+    if (idx >= p.total / 4u) { return; }
+    let c = idx % c4s;
+    let pix = idx / c4s;
+    let ox = pix % p.out_w;
+    let oy = (pix / p.out_w) % p.out_h;
+    let b = pix / (p.out_w * p.out_h);
+    let ty = linear_taps(oy, p.in_h, linear_scale(p.in_h, p.out_h));
+    let tx = linear_taps(ox, p.in_w, linear_scale(p.in_w, p.out_w));
+    let row0 = (b * p.in_h + ty.i0) * p.in_w;
+    let row1 = (b * p.in_h + ty.i1) * p.in_w;
+    let v00 = x4[(row0 + tx.i0) * c4s + c];
+    let v01 = x4[(row0 + tx.i1) * c4s + c];
+    let v10 = x4[(row1 + tx.i0) * c4s + c];
+    let v11 = x4[(row1 + tx.i1) * c4s + c];
+    let top = (1.0 - tx.w1) * v00 + tx.w1 * v01;
+    let bot = (1.0 - tx.w1) * v10 + tx.w1 * v11;
+    y4[idx] = (1.0 - ty.w1) * top + ty.w1 * bot;
+}
+
 // Weight with which output coordinate dst reads input coordinate i.
 fn tap_weight(t: Taps, i: u32) -> f32 {
     return select(0.0, 1.0 - t.w1, t.i0 == i) + select(0.0, t.w1, t.i1 == i);

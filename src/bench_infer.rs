@@ -33,7 +33,14 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-pub fn bench_infer(gpu: &Gpu, preset: &str, height: usize, width: usize, reps: usize, profile: bool) -> Result<InferBench> {
+pub fn bench_infer(
+    gpu: &Gpu,
+    preset: &str,
+    height: usize,
+    width: usize,
+    reps: usize,
+    profile: bool,
+) -> Result<InferBench> {
     let cfg = ModelConfig::preset(preset, OutputKind::Metric { max_depth: 80.0 })?;
     let p = cfg.encoder.patch;
     if !height.is_multiple_of(p) || !width.is_multiple_of(p) || height == 0 || width == 0 {

@@ -8,6 +8,7 @@
 //! activation gradients are written by the first contribution and added to by the rest.
 
 mod backward;
+mod fused;
 mod ops;
 
 use std::cell::{Cell, RefCell};
@@ -122,6 +123,12 @@ impl<'g> Graph<'g> {
         let output = self.new_slot(Slot::Activation);
         self.records.borrow_mut().push(Record { op: op(), inputs: inputs.iter().map(|v| v.id).collect(), output });
         Var { value, id: Some(output) }
+    }
+
+    /// Whether an op on these inputs would be recorded (then fused inference kernels, which keep
+    /// no intermediates, must not be used).
+    pub fn records(&self, inputs: &[&Var]) -> bool {
+        self.recording && inputs.iter().any(|v| v.id.is_some())
     }
 
     /// Number of recorded ops (a frozen encoder adds none).

@@ -165,8 +165,46 @@ fn conv2d_gemm_into(
         matmul::pack(gpu, entry, x, im2col_geometry(s, r))
     };
     let pack_b = |r: PackParams| matmul::pack_matrix_cached(gpu, weight, PackParams { ld: n as u32, ..r });
-    matmul::gemm_tiles(gpu, sg, (m, n, k), 0, bias, y, 1.0, accumulate, &pack_a, &pack_b)?;
+    matmul::gemm_tiles(gpu, sg, (m, n, k), 0, bias, y, 1.0, accumulate, &pack_a, &pack_b, None)?;
     Ok(true)
+}
+
+/// `conv2d(relu?(x), weight) + bias (+ residual)` in one pass where the implicit-im2col kernel
+/// runs (ReLU applied as x is read; the residual copied into y and accumulated onto): a DPT
+/// residual conv unit's convolutions with no ReLU or add pass. Inference only (the ReLU output
+/// a backward would need is never stored). Elsewhere, separate kernels.
+pub fn conv2d_fused_forward(
+    gpu: &Gpu,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+    relu_input: bool,
+    residual: Option<&Tensor>,
+) -> Result<Tensor> {
+    let s = Conv2dShape::of(x, weight, stride, pad)?;
+    if let Some(b) = bias {
+        ensure_numel("conv2d bias", b, s.cout)?;
+    }
+    if let Some(r) = residual {
+        ensure_shape("conv2d residual", r, &s.out_shape())?;
+    }
+    if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
+        let y = gpu.empty(&s.out_shape())?;
+        if let Some(r) = residual {
+            gpu.copy(r.buffer(), y.buffer(), r.bytes());
+        }
+        if conv2d_implicit_into(gpu, sg, &s, x, weight, bias, &y, residual.is_some(), relu_input)? {
+            return Ok(y);
+        }
+    }
+    let input = if relu_input { super::elementwise::relu_forward(gpu, x)? } else { x.clone() };
+    let y = conv2d_forward(gpu, &input, weight, bias, stride, pad)?;
+    match residual {
+        Some(r) => super::elementwise::add_forward(gpu, &y, r),
+        None => Ok(y),
+    }
 }
 
 #[repr(C)]
@@ -195,7 +233,9 @@ struct ImplicitParams {
 /// The implicit-im2col kernel's key (public for the shader validation test).
 pub fn implicit_key(sg: u32, rows: u32, cols: u32, relu_input: bool) -> KernelKey {
     KernelKey::new("conv2d_subgroup", "conv2d_subgroup_forward")
-        .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst RELU_INPUT: bool = {relu_input};\n"))
+        .with_consts(format!(
+            "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst RELU_INPUT: bool = {relu_input};\n"
+        ))
         .with_generated(|a| matmul::subgroup_body(a[0], a[1], a[2], true), [sg, rows, cols, relu_input as u32])
 }
 
@@ -361,7 +401,7 @@ pub fn conv2d_backward(
             let pack_a = |r: PackParams| matmul::pack(gpu, "matmul_pack_im2col_t", x, im2col_geometry(&s, r));
             let pack_b = |r: PackParams| matmul::pack_matrix(gpu, dy, PackParams { ld: s.cout as u32, ..r });
             let mnk = (s.kh * s.kw * s.cin, s.cout, npix);
-            matmul::gemm_tiles(gpu, sg, mnk, 0, None, dw, 1.0, acc, &pack_a, &pack_b)?;
+            matmul::gemm_tiles(gpu, sg, mnk, 0, None, dw, 1.0, acc, &pack_a, &pack_b, None)?;
         } else {
             let chunks = npix.div_ceil(WEIGHT_CHUNK).max(1);
             let partials = gpu.empty(&[chunks, s.weight_len()])?;

@@ -96,7 +96,7 @@ pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Op
         };
         for t in 0..s.k * s.k {
             let pack_b = |r: PackParams| matmul::pack_matrix(gpu, weight, s.tap_block(t, false, r));
-            matmul::gemm_tiles(gpu, sg, (pixels, s.cout, s.cin), 0, None, &tap, 1.0, false, &pack_a, &pack_b)?;
+            matmul::gemm_tiles(gpu, sg, (pixels, s.cout, s.cin), 0, None, &tap, 1.0, false, &pack_a, &pack_b, None)?;
             let p = Params { chunk: t as u32, ..s.params(tap.numel(), bias.is_some(), false, 0)? };
             gpu.dispatch(
                 &KernelKey::new("conv_transpose2d", "conv_transpose2d_scatter_tap"),
@@ -151,13 +151,25 @@ fn conv_transpose2d_backward_gemm(
         if let Some((dx, acc)) = dx {
             let pack_w = |r: PackParams| matmul::pack_matrix(gpu, weight, s.tap_block(t, true, r));
             let accumulate = acc || t > 0;
-            matmul::gemm_tiles(gpu, sg, (pixels, s.cin, s.cout), 0, None, dx, 1.0, accumulate, &pack_tap, &pack_w)?;
+            matmul::gemm_tiles(
+                gpu,
+                sg,
+                (pixels, s.cin, s.cout),
+                0,
+                None,
+                dx,
+                1.0,
+                accumulate,
+                &pack_tap,
+                &pack_w,
+                None,
+            )?;
         }
         if let Some((dw, acc)) = dweight {
             // op(A)[ci, pixel] = x[pixel, ci]: x transposed.
             let pack_x = |r: PackParams| matmul::pack_matrix(gpu, x, PackParams { ld: s.cin as u32, trans: 1, ..r });
             let c_base = t * s.cin * s.cout;
-            matmul::gemm_tiles(gpu, sg, (s.cin, s.cout, pixels), c_base, None, dw, 1.0, acc, &pack_x, &pack_tap)?;
+            matmul::gemm_tiles(gpu, sg, (s.cin, s.cout, pixels), c_base, None, dw, 1.0, acc, &pack_x, &pack_tap, None)?;
         }
     }
     Ok(())

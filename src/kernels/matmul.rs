@@ -168,8 +168,15 @@ pub(crate) fn subgroup_body(sg: u32, rows: u32, cols: u32, conv: bool) -> String
 /// The subgroup kernel's key for one subgroup size and tile height (public for the shader
 /// validation test).
 pub fn subgroup_key(sg: u32, rows: u32, cols: u32) -> KernelKey {
+    scaled_subgroup_key(sg, rows, cols, false)
+}
+
+/// The same with the per-column scale in the store (`SCALE_COLS`).
+pub fn scaled_subgroup_key(sg: u32, rows: u32, cols: u32, scale_cols: bool) -> KernelKey {
     KernelKey::new("matmul_subgroup", "matmul_subgroup_forward")
-        .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\n"))
+        .with_consts(format!(
+            "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst SCALE_COLS: bool = {scale_cols};\n"
+        ))
         .with_generated(|a| subgroup_body(a[0], a[1], a[2], false), [sg, rows, cols, 0])
 }
 
@@ -250,6 +257,12 @@ pub(crate) fn subgroup_gemm_fits(gpu: &Gpu, n: usize) -> Option<u32> {
     (n.div_ceil(4 * sg as usize) * sg as usize <= gpu.max_texture_side() as usize).then_some(sg)
 }
 
+/// Largest K one subgroup GEMM dispatch takes (the B texture's height).
+fn k_chunk_of(gpu: &Gpu, sg: u32) -> usize {
+    let side = gpu.max_texture_side() as usize;
+    (side / (4 * sg as usize)) * 4 * sg as usize
+}
+
 /// One GEMM C[c_base + row * n + col] (+)= alpha * A @ B (+ bias) on the subgroup path.
 /// `pack_a` and `pack_b` stage a region of their operand (the region fields of PackParams are
 /// set: A rows are C rows and its columns are k; B rows are k and its columns are C columns).
@@ -266,6 +279,7 @@ pub(crate) fn gemm_tiles(
     accumulate: bool,
     pack_a: &dyn Fn(PackParams) -> Result<Rc<Texture>>,
     pack_b: &dyn Fn(PackParams) -> Result<Rc<Texture>>,
+    col_scale: Option<&Tensor>,
 ) -> Result<()> {
     let (rows, cols) = gemm_tile(gpu);
     let (sg_us, rows, cols) = (sg as usize, rows as usize, cols as usize);
@@ -273,7 +287,10 @@ pub(crate) fn gemm_tiles(
     let k_chunk = (side / (4 * sg_us)) * 4 * sg_us;
     let m_chunk = (side / rows) * rows;
     let n_tex = n.div_ceil(4 * sg_us * cols) * sg_us * cols;
-    let key = subgroup_key(sg, rows as u32, cols as u32);
+    let key = scaled_subgroup_key(sg, rows as u32, cols as u32, col_scale.is_some());
+    if col_scale.is_some() && k > k_chunk_of(gpu, sg) {
+        bail!("matmul: a column-scaled GEMM must fit one K chunk ({k} > {})", k_chunk_of(gpu, sg));
+    }
     // Without a bias the binding still needs a buffer, and not C (read-only and read-write
     // bindings of one buffer conflict).
     let no_bias;
@@ -323,7 +340,7 @@ pub(crate) fn gemm_tiles(
             gpu.dispatch(
                 &key,
                 bytemuck::bytes_of(&p),
-                &[bias_t.ro(3), c.rw(4), ta.sampled(5), tb.sampled(6)],
+                &[bias_t.ro(3), c.rw(4), ta.sampled(5), tb.sampled(6), col_scale.unwrap_or(bias_t).ro(7)],
                 [n_tex.div_ceil(sg_us * cols) as u32, m_count.div_ceil(rows) as u32, 1],
             )?;
         }
@@ -355,7 +372,7 @@ fn matmul_subgroup_into(
             let ld = if s.trans_b { s.k } else { s.n } as u32;
             pack_matrix_cached(gpu, b, PackParams { base: base_b, ld, trans: flag(s.trans_b), ..r })
         };
-        gemm_tiles(gpu, sg, (s.m, s.n, s.k), bi * s.m * s.n, bias, c, alpha, accumulate, &pack_a, &pack_b)?;
+        gemm_tiles(gpu, sg, (s.m, s.n, s.k), bi * s.m * s.n, bias, c, alpha, accumulate, &pack_a, &pack_b, None)?;
     }
     Ok(())
 }
@@ -401,4 +418,53 @@ pub fn matmul_forward(gpu: &Gpu, s: &MatmulShape, a: &Tensor, b: &Tensor, bias: 
     let c = gpu.empty(&shape)?;
     matmul_into(gpu, s, a, b, bias, &c, 1.0, false)?;
     Ok(c)
+}
+
+/// `residual + gamma * (act(x) @ w^T + b)` over the last dimension of x (w [N, K] as a PyTorch
+/// Linear, gamma [N]): a ViT block's projection, LayerScale and residual add in one GEMM (the
+/// residual is copied into the output and the GEMM accumulates onto it, scaled per column), with
+/// GELU applied as x is staged when `gelu_input` (fc2 reading fc1's pre-activation). Inference
+/// only: nothing in between is kept for a backward. Without the subgroup path, separate kernels.
+pub fn linear_scaled_residual_forward(
+    gpu: &Gpu,
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    gamma: &Tensor,
+    residual: &Tensor,
+    gelu_input: bool,
+) -> Result<Tensor> {
+    let k = x.dim(-1);
+    let m = x.numel() / k.max(1);
+    let n = w.shape()[0];
+    let s = MatmulShape { trans_b: true, ..MatmulShape::new(m, n, k) };
+    if w.numel() != n * k || residual.numel() != m * n || gamma.numel() != n || b.numel() != n {
+        bail!(
+            "linear_scaled_residual: x {:?}, w {:?}, b {:?}, gamma {:?}, residual {:?} do not fit",
+            x.shape(),
+            w.shape(),
+            b.shape(),
+            gamma.shape(),
+            residual.shape()
+        );
+    }
+    let out = gpu.empty(residual.shape())?;
+    match subgroup_gemm_fits(gpu, n).filter(|&sg| k <= k_chunk_of(gpu, sg)) {
+        Some(sg) => {
+            gpu.copy(residual.buffer(), out.buffer(), residual.bytes());
+            let entry = if gelu_input { "matmul_pack_gelu" } else { "matmul_pack" };
+            let pack_a = |r: PackParams| pack(gpu, entry, x, PackParams { ld: k as u32, ..r });
+            let pack_b = |r: PackParams| pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r });
+            gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), &out, 1.0, true, &pack_a, &pack_b, Some(gamma))?;
+        }
+        None => {
+            use super::elementwise;
+            let h = if gelu_input { elementwise::gelu_forward(gpu, x)? } else { x.clone() };
+            let y = matmul_forward(gpu, &s, &h, w, Some(b))?;
+            let y = elementwise::mul_forward(gpu, &y.reshape(residual.shape())?, gamma)?;
+            let sum = elementwise::add_forward(gpu, residual, &y)?;
+            gpu.copy(sum.buffer(), out.buffer(), sum.bytes());
+        }
+    }
+    Ok(out)
 }

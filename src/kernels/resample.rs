@@ -70,6 +70,15 @@ pub fn resize_bilinear_forward(
     }
     let y = gpu.empty(&[i[0], out_h, out_w, i[3]])?;
     let p = params(i, out_h, out_w, align_corners, false, y.numel(), (0.0, 0.0))?;
+    if i[3].is_multiple_of(4) {
+        gpu.dispatch(
+            &KernelKey::new("resample", "resize_bilinear_forward_vec4"),
+            bytemuck::bytes_of(&p),
+            &[x.ro(3), y.rw(4)],
+            grid_1d(y.numel() / 4, 64),
+        )?;
+        return Ok(y);
+    }
     gpu.dispatch(
         &KernelKey::new("resample", "resize_bilinear_forward"),
         bytemuck::bytes_of(&p),

@@ -21,9 +21,12 @@ impl ResidualConvUnit {
         })
     }
     pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
-        let h = self.conv1.forward(g, &g.relu(x)?)?;
-        let h = self.conv2.forward(g, &g.relu(&h)?)?;
-        g.add(&h, x)
+        let conv = |c: &Conv2d, x: &Var, residual: Option<&Var>| {
+            let b = c.bias.as_ref().map(|b| g.param(b));
+            g.conv2d_fused(x, &g.param(&c.weight), b.as_ref(), c.stride, c.pad, true, residual)
+        };
+        let h = conv(&self.conv1, x, None)?;
+        conv(&self.conv2, &h, Some(x))
     }
 }
 
@@ -144,8 +147,11 @@ impl DptHead {
         let path1 = r[0].forward(g, &path2, Some(&rn[0]), None)?;
         let out = self.output_conv1.forward(g, &path1)?;
         let out = g.resize_bilinear(&out, patch * ph, patch * pw, true)?;
-        let out = g.relu(&self.output_conv2_0.forward(g, &out)?)?;
-        let out = self.output_conv2_2.forward(g, &out)?;
+        let out = self.output_conv2_0.forward(g, &out)?;
+        // ReLU then the 1x1 conv: one pass where nothing records.
+        let c = &self.output_conv2_2;
+        let b = c.bias.as_ref().map(|b| g.param(b));
+        let out = g.conv2d_fused(&out, &g.param(&c.weight), b.as_ref(), c.stride, c.pad, true, None)?;
         let depth = match self.output {
             OutputKind::Metric { max_depth } => g.scale(&g.sigmoid(&out)?, max_depth)?,
             OutputKind::Relative => g.relu(&out)?,

@@ -85,11 +85,18 @@ impl Block {
             ls2: vb.pp("ls2").get("gamma", GpuLayout::Same)?,
         })
     }
+    /// x + ls1 * attn(norm1(x)), then + ls2 * mlp(norm2(x)); the projections, LayerScale and
+    /// residual adds run as one fused GEMM each where nothing records.
     pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
-        let a = self.attn.forward(g, &self.norm1.forward(g, x)?)?;
-        let x = g.add(x, &g.mul(&a, &g.param(&self.ls1))?)?;
-        let m = self.mlp.forward(g, &self.norm2.forward(g, &x)?)?;
-        g.add(&x, &g.mul(&m, &g.param(&self.ls2))?)
+        let h = self.norm1.forward(g, x)?;
+        let qkv = self.attn.qkv.forward(g, &h)?;
+        let a = g.attention(&qkv, self.attn.heads)?;
+        let p = &self.attn.proj;
+        let x = g.linear_scaled_residual(&a, &g.param(&p.weight), &g.param(&p.bias), &g.param(&self.ls1), x, false)?;
+        let h = self.norm2.forward(g, &x)?;
+        let pre = self.mlp.fc1.forward(g, &h)?;
+        let f = &self.mlp.fc2;
+        g.linear_scaled_residual(&pre, &g.param(&f.weight), &g.param(&f.bias), &g.param(&self.ls2), &x, true)
     }
     pub fn params(&self) -> Vec<&Rc<Param>> {
         vec![

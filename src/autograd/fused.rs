@@ -1,0 +1,72 @@
+//! Fused ops for inference: one kernel where nothing records (a no-grad graph, a frozen
+//! encoder), the plain recorded ops otherwise, with the same result either way.
+
+use anyhow::Result;
+
+use super::{Graph, Var};
+use crate::kernels::{conv2d, matmul};
+
+impl Graph<'_> {
+    /// residual + gamma * (act(x) @ w^T + b), act = GELU when `gelu_input` else identity:
+    /// a ViT block's attention projection (or MLP fc2), LayerScale and residual add.
+    pub fn linear_scaled_residual(
+        &self,
+        x: &Var,
+        w: &Var,
+        b: &Var,
+        gamma: &Var,
+        residual: &Var,
+        gelu_input: bool,
+    ) -> Result<Var> {
+        if self.records(&[x, w, b, gamma, residual]) {
+            let h = if gelu_input { self.gelu(x)? } else { x.clone() };
+            let y = self.linear(&h, w, Some(b))?;
+            return self.add(residual, &self.mul(&y, gamma)?);
+        }
+        let y = matmul::linear_scaled_residual_forward(
+            self.gpu,
+            &x.value,
+            &w.value,
+            &b.value,
+            &gamma.value,
+            &residual.value,
+            gelu_input,
+        )?;
+        Ok(self.constant(y))
+    }
+
+    /// conv2d(relu?(x), w) + b (+ residual): a DPT residual conv unit's convolutions.
+    pub fn conv2d_fused(
+        &self,
+        x: &Var,
+        w: &Var,
+        b: Option<&Var>,
+        stride: usize,
+        pad: usize,
+        relu_input: bool,
+        residual: Option<&Var>,
+    ) -> Result<Var> {
+        let mut inputs = vec![x, w];
+        inputs.extend(b);
+        inputs.extend(residual);
+        if self.records(&inputs) {
+            let h = if relu_input { self.relu(x)? } else { x.clone() };
+            let y = self.conv2d(&h, w, b, stride, pad)?;
+            return match residual {
+                Some(r) => self.add(&y, r),
+                None => Ok(y),
+            };
+        }
+        let y = conv2d::conv2d_fused_forward(
+            self.gpu,
+            &x.value,
+            &w.value,
+            b.map(|b| &b.value),
+            stride,
+            pad,
+            relu_input,
+            residual.map(|r| &r.value),
+        )?;
+        Ok(self.constant(y))
+    }
+}
