@@ -105,3 +105,27 @@ fn depth_within_a_millimetre_in_both_layouts() {
         }
     });
 }
+
+#[test]
+fn banded_output_head_matches_the_whole_one() {
+    // Where the full-resolution head maps exceed one buffer binding (vits at 1036x1036 on
+    // lavapipe), the last stage runs in bands of rows with a one-row halo; with the limit lowered
+    // to 8 MiB the tiny model's 518x518 output takes five bands and must not change.
+    with_gpu(|gpu| {
+        let ck = open(&fixtures().join("original.safetensors"), &LoadOptions::default()).unwrap();
+        let model = ck.build(gpu).unwrap();
+        let img = load_rgb(&fixtures().join("square.png")).unwrap();
+        let (x, h, w) = image_to_tensor(&img, 518, 14);
+        let run = || {
+            let g = Graph::no_grad(gpu);
+            let out = model.forward(&g, &g.constant(gpu.upload(&[1, 3, h, w], &x).unwrap())).unwrap();
+            gpu.to_vec(&out.depth.value).unwrap()
+        };
+        let whole = run();
+        gpu.set_binding_limit(Some(8 << 20));
+        let banded = run();
+        gpu.set_binding_limit(None);
+        let want: Vec<f64> = whole.iter().map(|&v| v as f64).collect();
+        assert_close("banded head", &banded, &want, 1e-4, 1e-6);
+    });
+}

@@ -16,7 +16,12 @@ struct Params {
     total: u32,
     inv_scale_h: f32,   // bicubic: source step per output pixel
     inv_scale_w: f32,
-    _pad: u32,
+    // The forward kernels write output rows row0 .. row0 + out_rows of an out_h-row resize
+    // (a band of a resize too large for one buffer); row0 = 0, out_rows = out_h otherwise.
+    row0: u32,
+    out_rows: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -57,8 +62,8 @@ fn resize_bilinear_forward(@builtin(global_invocation_id) gid: vec3<u32>, @built
     let c = idx % p.channels;
     let pix = idx / p.channels;
     let ox = pix % p.out_w;
-    let oy = (pix / p.out_w) % p.out_h;
-    let b = pix / (p.out_w * p.out_h);
+    let oy = p.row0 + (pix / p.out_w) % p.out_rows;
+    let b = pix / (p.out_w * p.out_rows);
     let ty = linear_taps(oy, p.in_h, linear_scale(p.in_h, p.out_h));
     let tx = linear_taps(ox, p.in_w, linear_scale(p.in_w, p.out_w));
     let row0 = (b * p.in_h + ty.i0) * p.in_w;
@@ -85,8 +90,8 @@ fn resize_bilinear_forward_vec4(@builtin(global_invocation_id) gid: vec3<u32>, @
     let c = idx % c4s;
     let pix = idx / c4s;
     let ox = pix % p.out_w;
-    let oy = (pix / p.out_w) % p.out_h;
-    let b = pix / (p.out_w * p.out_h);
+    let oy = p.row0 + (pix / p.out_w) % p.out_rows;
+    let b = pix / (p.out_w * p.out_rows);
     let ty = linear_taps(oy, p.in_h, linear_scale(p.in_h, p.out_h));
     let tx = linear_taps(ox, p.in_w, linear_scale(p.in_w, p.out_w));
     let row0 = (b * p.in_h + ty.i0) * p.in_w;
@@ -174,8 +179,8 @@ fn resize_bicubic_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builti
     let c = idx % p.channels;
     let pix = idx / p.channels;
     let ox = pix % p.out_w;
-    let oy = (pix / p.out_w) % p.out_h;
-    let b = pix / (p.out_w * p.out_h);
+    let oy = p.row0 + (pix / p.out_w) % p.out_rows;
+    let b = pix / (p.out_w * p.out_rows);
     let sy = p.inv_scale_h * (f32(oy) + 0.5) - 0.5;
     let sx = p.inv_scale_w * (f32(ox) + 0.5) - 0.5;
     let fy = floor(sy);

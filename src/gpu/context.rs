@@ -95,6 +95,7 @@ pub struct Gpu {
     uniform_align: u64,
     recorder: RefCell<Recorder>,
     gemm_tile: Cell<Option<(u32, u32)>>,
+    binding_limit: Cell<Option<u64>>,
     /// Host writes and readbacks so far (a steady training step makes none).
     transfers: Cell<u64>,
     /// Per-entry-point (count, seconds) while profiling: every dispatch waited for on its own.
@@ -256,6 +257,7 @@ impl Gpu {
             gemm_tile: Cell::new(None),
             transfers: Cell::new(0),
             profile: RefCell::new(None),
+            binding_limit: Cell::new(None),
             device,
             queue,
         })
@@ -278,7 +280,14 @@ impl Gpu {
 
     /// Largest number of bytes one storage binding may cover on this device.
     pub fn max_binding_bytes(&self) -> u64 {
-        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
+        let device = self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size);
+        self.binding_limit.get().map_or(device, |l| l.min(device))
+    }
+
+    /// Lowers the binding limit odgpu plans with (None: the device's). Tests use it to run the
+    /// code paths of a small device, such as banded inference, at small sizes.
+    pub fn set_binding_limit(&self, bytes: Option<u64>) {
+        self.binding_limit.set(bytes);
     }
 
     /// A new rgba32float texture that kernels read with textureLoad and write as a storage
@@ -541,10 +550,23 @@ impl Gpu {
 
     /// Records a copy of `bytes` bytes between two storage buffers.
     pub(crate) fn copy(&self, src: &wgpu::Buffer, dst: &wgpu::Buffer, bytes: u64) {
+        self.copy_region(src, 0, dst, 0, bytes);
+    }
+
+    /// Records a copy of `bytes` bytes from `src` at `src_offset` to `dst` at `dst_offset`
+    /// (offsets and size multiples of 4).
+    pub(crate) fn copy_region(
+        &self,
+        src: &wgpu::Buffer,
+        src_offset: u64,
+        dst: &wgpu::Buffer,
+        dst_offset: u64,
+        bytes: u64,
+    ) {
         let mut rec = self.recorder.borrow_mut();
         rec.pass = None;
         let enc = rec.encoder.get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
-        enc.copy_buffer_to_buffer(src, 0, dst, 0, Some(bytes));
+        enc.copy_buffer_to_buffer(src, src_offset, dst, dst_offset, Some(bytes));
     }
 
     /// Reads `bytes` bytes from the start of `buffer` (waits for all recorded work).

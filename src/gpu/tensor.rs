@@ -187,6 +187,27 @@ impl Gpu {
     }
 
     /// Bytes the pool holds now and the peak of live tensor bytes since the last reset.
+    /// Copies `n` elements of `src` from `src_start` into `dst` at `dst_start` (on the device).
+    pub fn copy_elements(
+        &self,
+        src: &Tensor,
+        src_start: usize,
+        dst: &Tensor,
+        dst_start: usize,
+        n: usize,
+    ) -> Result<()> {
+        if src_start + n > src.numel() || dst_start + n > dst.numel() {
+            bail!(
+                "copy of {n} elements from {src_start} of {:?} to {dst_start} of {:?} is out of bounds",
+                src.shape(),
+                dst.shape()
+            );
+        }
+        dst.touch();
+        self.copy_region(src.buffer(), src_start as u64 * 4, dst.buffer(), dst_start as u64 * 4, n as u64 * 4);
+        Ok(())
+    }
+
     pub fn memory(&self) -> (u64, u64) {
         let p = self.pool.borrow();
         (p.held_bytes, p.peak_live_bytes)

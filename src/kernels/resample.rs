@@ -20,7 +20,9 @@ struct Params {
     total: u32,
     inv_scale_h: f32,
     inv_scale_w: f32,
-    _pad: u32,
+    row0: u32,
+    out_rows: u32,
+    _pad: [u32; 2],
 }
 
 fn nhwc(what: &str, x: &Tensor) -> Result<[usize; 4]> {
@@ -52,7 +54,9 @@ fn params(
         total: ensure_u32("resize", total.max(i.iter().product()))?,
         inv_scale_h: inv.0,
         inv_scale_w: inv.1,
-        _pad: 0,
+        row0: 0,
+        out_rows: oh as u32,
+        _pad: [0; 2],
     })
 }
 
@@ -64,12 +68,30 @@ pub fn resize_bilinear_forward(
     out_w: usize,
     align_corners: bool,
 ) -> Result<Tensor> {
+    resize_bilinear_rows_forward(gpu, x, out_h, out_w, 0, out_h, align_corners)
+}
+
+/// Rows row0 .. row0 + rows of the (out_h, out_w) bilinear resize, [B, rows, out_w, C]: one band
+/// of a resize whose whole output would not fit one buffer binding.
+pub fn resize_bilinear_rows_forward(
+    gpu: &Gpu,
+    x: &Tensor,
+    out_h: usize,
+    out_w: usize,
+    row0: usize,
+    rows: usize,
+    align_corners: bool,
+) -> Result<Tensor> {
     let i = nhwc("resize_bilinear", x)?;
-    if out_h == 0 || out_w == 0 {
-        bail!("resize_bilinear: output size {out_h}x{out_w} is empty");
+    if out_h == 0 || out_w == 0 || rows == 0 || row0 + rows > out_h {
+        bail!("resize_bilinear: rows {row0}..{} of an output of size {out_h}x{out_w}", row0 + rows);
     }
-    let y = gpu.empty(&[i[0], out_h, out_w, i[3]])?;
-    let p = params(i, out_h, out_w, align_corners, false, y.numel(), (0.0, 0.0))?;
+    let y = gpu.empty(&[i[0], rows, out_w, i[3]])?;
+    let p = Params {
+        row0: row0 as u32,
+        out_rows: rows as u32,
+        ..params(i, out_h, out_w, align_corners, false, y.numel(), (0.0, 0.0))?
+    };
     if i[3].is_multiple_of(4) {
         gpu.dispatch(
             &KernelKey::new("resample", "resize_bilinear_forward_vec4"),

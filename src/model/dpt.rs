@@ -1,11 +1,12 @@
 //! The DPT decoder of Depth Anything V2 (`dpt.py`, `util/blocks.py`), built from `depth_head.*`.
 //! Feature maps are channels-last [B, H, W, C].
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 
 use super::config::{HeadConfig, OutputKind};
 use super::params::{Conv2d, ConvTranspose2d, Vb};
 use crate::autograd::{Graph, Var};
+use crate::kernels::resample;
 
 /// `resConfUnit{1,2}`: conv2(relu(conv1(relu(x)))) + x, no BatchNorm.
 pub struct ResidualConvUnit {
@@ -146,16 +147,58 @@ impl DptHead {
         let path2 = r[1].forward(g, &path3, Some(&rn[1]), size(&rn[0]))?;
         let path1 = r[0].forward(g, &path2, Some(&rn[0]), None)?;
         let out = self.output_conv1.forward(g, &path1)?;
-        let out = g.resize_bilinear(&out, patch * ph, patch * pw, true)?;
-        let out = self.output_conv2_0.forward(g, &out)?;
-        // ReLU then the 1x1 conv: one pass where nothing records.
-        let c = &self.output_conv2_2;
-        let b = c.bias.as_ref().map(|b| g.param(b));
-        let out = g.conv2d_fused(&out, &g.param(&c.weight), b.as_ref(), c.stride, c.pad, true, None)?;
-        let depth = match self.output {
-            OutputKind::Metric { max_depth } => g.scale(&g.sigmoid(&out)?, max_depth)?,
-            OutputKind::Relative => g.relu(&out)?,
-        };
+        let depth = self.output_tail(g, &out, patch * ph, patch * pw)?;
         Ok(HeadOutput { depth, paths: vec![path4, path3, path2, path1] })
+    }
+
+    /// bilinear to (h, w) -> output_conv2 -> sigmoid x max_depth (or ReLU), on `out`
+    /// [B, 8ph, 8pw, F/2]. Where the full-resolution maps would exceed one buffer binding (vits at
+    /// 1036x1036 on lavapipe's 128 MiB) and nothing records, it runs in bands of output rows,
+    /// each with one row of halo on either side for the 3x3 convolution.
+    fn output_tail(&self, g: &Graph, out: &Var, h: usize, w: usize) -> Result<Var> {
+        let (b, c) = (out.shape()[0], out.shape()[3]);
+        let widest = c.max(self.cfg.head_hidden);
+        let row_bytes = (w * widest * 4) as u64;
+        let limit = g.gpu.max_binding_bytes();
+        let c0 = &self.output_conv2_0;
+        let c2 = &self.output_conv2_2;
+        let params = [&c0.weight, c0.bias.as_ref().unwrap(), &c2.weight, c2.bias.as_ref().unwrap()];
+        let recording = g.records(&[out]) || params.iter().any(|p| g.records(&[&g.param(p)]));
+        if (b * h) as u64 * row_bytes <= limit || recording {
+            let x = g.resize_bilinear(out, h, w, true)?;
+            let x = c0.forward(g, &x)?;
+            // ReLU then the 1x1 conv: one pass where nothing records.
+            let bias = c2.bias.as_ref().map(|b| g.param(b));
+            let x = g.conv2d_fused(&x, &g.param(&c2.weight), bias.as_ref(), c2.stride, c2.pad, true, None)?;
+            return self.activate(g, &x);
+        }
+        if b != 1 {
+            bail!("a {h}x{w} output needs banded inference, which takes one image at a time (batch {b})");
+        }
+        let band = (limit / row_bytes) as usize;
+        if band < 3 {
+            bail!("a {w}-pixel-wide output row does not fit this device's {} MiB buffer binding", limit >> 20);
+        }
+        let band = band - 2;
+        let depth = g.gpu.empty(&[1, h, w, 1])?;
+        for r0 in (0..h).step_by(band) {
+            let r1 = (r0 + band).min(h);
+            let (a, z) = (r0.saturating_sub(1), (r1 + 1).min(h));
+            let x = g.constant(resample::resize_bilinear_rows_forward(g.gpu, &out.value, h, w, a, z - a, true)?);
+            let x = c0.forward(g, &x)?;
+            let bias = c2.bias.as_ref().map(|b| g.param(b));
+            let x = g.conv2d_fused(&x, &g.param(&c2.weight), bias.as_ref(), c2.stride, c2.pad, true, None)?;
+            let x = self.activate(g, &x)?;
+            // Rows of the band that are its own (the halo rows only fed the 3x3 convolution).
+            g.gpu.copy_elements(&x.value, (r0 - a) * w, &depth, r0 * w, (r1 - r0) * w)?;
+        }
+        Ok(g.constant(depth))
+    }
+
+    fn activate(&self, g: &Graph, x: &Var) -> Result<Var> {
+        match self.output {
+            OutputKind::Metric { max_depth } => g.scale(&g.sigmoid(x)?, max_depth),
+            OutputKind::Relative => g.relu(x),
+        }
     }
 }
