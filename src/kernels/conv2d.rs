@@ -255,7 +255,7 @@ fn conv2d_implicit_into(
 ) -> Result<bool> {
     let side = gpu.max_texture_side() as usize;
     let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
-    let (rows, cols) = matmul::gemm_tile(gpu);
+    let (rows, cols) = matmul::gemm_tile_for(gpu, n);
     let (sg_us, rows_us, cols_us) = (sg as usize, rows as usize, cols as usize);
     let kpad = k.div_ceil(4 * sg_us).max(1) * 4 * sg_us;
     let x_w = s.in_w * s.cin / 4;

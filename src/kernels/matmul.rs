@@ -100,6 +100,24 @@ pub fn gemm_tile(gpu: &Gpu) -> (u32, u32) {
     gpu.gemm_tile_override().unwrap_or(if gpu.report.device_type == "Cpu" { (32, 2) } else { (8, 1) })
 }
 
+/// The tile for an output `n` columns wide: the adapter's default, narrowed to one column group
+/// per lane where two would leave more than a quarter of the columns empty (Cout 32 or 48 in
+/// the DPT head ran half idle at 32x2).
+pub fn gemm_tile_for(gpu: &Gpu, n: usize) -> (u32, u32) {
+    let (rows, cols) = gemm_tile(gpu);
+    let Some(sg) = gpu.subgroup_size else { return (rows, cols) };
+    if gpu.gemm_tile_override().is_some() || cols == 1 {
+        return (rows, cols);
+    }
+    let width = 4 * sg as usize * cols as usize;
+    let padded = n.div_ceil(width) * width;
+    if (padded - n) * 4 > padded {
+        (rows, 1)
+    } else {
+        (rows, cols)
+    }
+}
+
 /// The GEMM body, unrolled over the rows, the lane's column groups and the SG broadcast lanes.
 /// With `conv`, the A texels come from conv2d_subgroup.wgsl's `load_a` (an implicit im2col) in
 /// place of a packed A texture.
@@ -281,7 +299,7 @@ pub(crate) fn gemm_tiles(
     pack_b: &dyn Fn(PackParams) -> Result<Rc<Texture>>,
     col_scale: Option<&Tensor>,
 ) -> Result<()> {
-    let (rows, cols) = gemm_tile(gpu);
+    let (rows, cols) = gemm_tile_for(gpu, n);
     let (sg_us, rows, cols) = (sg as usize, rows as usize, cols as usize);
     let side = gpu.max_texture_side() as usize;
     let k_chunk = (side / (4 * sg_us)) * 4 * sg_us;
