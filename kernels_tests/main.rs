@@ -21,6 +21,7 @@ mod matmul;
 mod model_load;
 mod model_parity;
 mod optim;
+mod project;
 mod reduce;
 mod resample;
 mod shaders;

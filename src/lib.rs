@@ -10,9 +10,11 @@
 pub mod autograd;
 pub mod bench;
 pub mod bench_infer;
+pub mod data;
 pub mod gpu;
 pub mod infer;
 pub mod io;
 pub mod kernels;
+pub mod lidar;
 pub mod model;
 pub mod reference;

@@ -1,6 +1,7 @@
 //! The `odgpu` command line.
 
 mod infer;
+mod project;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -23,6 +24,8 @@ enum Command {
     Info,
     /// Metric depth for an image or a folder of images.
     Infer(infer::InferArgs),
+    /// LiDAR scans to sparse depth maps (KITTI raw, or several LiDARs with a rig file).
+    Project(project::ProjectArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -85,6 +88,7 @@ pub fn run() -> Result<()> {
     match cli.command {
         Command::Info => info(&cli.adapter),
         Command::Infer(args) => infer::run(&open_gpu(&cli.adapter)?, &args),
+        Command::Project(args) => project::run(&args),
         Command::Bench { what: BenchWhat::Infer { preset, size, width, reps, profile } } => {
             let gpu = open_gpu(&cli.adapter)?;
             print_adapter_line(&gpu);
