@@ -26,4 +26,5 @@ mod reduce;
 mod resample;
 mod shaders;
 mod softmax;
+mod stereo;
 mod tokens;

@@ -19,6 +19,11 @@ fn every_shader_validates_with_naga() {
     for (name, text) in SHADER_FILES {
         let m = match *name {
             "matmul_subgroup" | "attention_subgroup" | "conv2d_subgroup" | "layernorm_subgroup" => continue, // below
+            "stereo" => validate(
+                name,
+                &KernelKey::new("stereo", "sgm_path").with_consts("const MAXD: u32 = 64u;".into()).source().text,
+                false,
+            ),
             "attention" => validate(
                 name,
                 &KernelKey::new("attention", "attention_forward")

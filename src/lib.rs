@@ -18,3 +18,4 @@ pub mod kernels;
 pub mod lidar;
 pub mod model;
 pub mod reference;
+pub mod stereo;

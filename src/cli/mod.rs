@@ -2,6 +2,7 @@
 
 mod infer;
 mod project;
+mod stereo;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -26,6 +27,8 @@ enum Command {
     Infer(infer::InferArgs),
     /// LiDAR scans to sparse depth maps (KITTI raw, or several LiDARs with a rig file).
     Project(project::ProjectArgs),
+    /// Dense disparity or depth from a rectified stereo pair (semi-global matching on the GPU).
+    Stereo(stereo::StereoArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -89,6 +92,7 @@ pub fn run() -> Result<()> {
         Command::Info => info(&cli.adapter),
         Command::Infer(args) => infer::run(&open_gpu(&cli.adapter)?, &args),
         Command::Project(args) => project::run(&args),
+        Command::Stereo(args) => stereo::run(&open_gpu(&cli.adapter)?, &args),
         Command::Bench { what: BenchWhat::Infer { preset, size, width, reps, profile } } => {
             let gpu = open_gpu(&cli.adapter)?;
             print_adapter_line(&gpu);

@@ -19,6 +19,7 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("reduce", include_str!("../../shaders/reduce.wgsl")),
     ("resample", include_str!("../../shaders/resample.wgsl")),
     ("softmax", include_str!("../../shaders/softmax.wgsl")),
+    ("stereo", include_str!("../../shaders/stereo.wgsl")),
     ("tokens", include_str!("../../shaders/tokens.wgsl")),
 ];
 
