@@ -27,4 +27,5 @@ mod resample;
 mod shaders;
 mod softmax;
 mod stereo;
+mod synth;
 mod tokens;

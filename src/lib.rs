@@ -10,6 +10,7 @@
 pub mod autograd;
 pub mod bench;
 pub mod bench_infer;
+pub mod bench_prep;
 pub mod data;
 pub mod gpu;
 pub mod infer;
@@ -19,3 +20,4 @@ pub mod lidar;
 pub mod model;
 pub mod reference;
 pub mod stereo;
+pub mod synth;

@@ -29,6 +29,27 @@ enum Command {
     Project(project::ProjectArgs),
     /// Dense disparity or depth from a rectified stereo pair (semi-global matching on the GPU).
     Stereo(stereo::StereoArgs),
+    /// Generate the synthetic orchard and street data (KITTI layout, stereo, depth, LiDAR).
+    Synth {
+        /// Output folder.
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// Street-like sequences (dense depth kept: the KITTI role).
+        #[arg(long, default_value_t = 2)]
+        street: usize,
+        /// Orchard sequences (sparse LiDAR depth only in training).
+        #[arg(long, default_value_t = 2)]
+        orchard: usize,
+        /// Frames per sequence.
+        #[arg(long, default_value_t = 16)]
+        frames: usize,
+        #[arg(long, default_value_t = 384)]
+        width: usize,
+        #[arg(long, default_value_t = 288)]
+        height: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -38,6 +59,17 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchWhat {
+    /// Stereo and LiDAR projection scored against the exact depth of `odgpu synth` data.
+    Prep {
+        /// A folder written by `odgpu synth`.
+        #[arg(long)]
+        data: std::path::PathBuf,
+        #[arg(long, default_value_t = 64)]
+        max_disp: usize,
+        /// At most this many frames per sequence.
+        #[arg(long, default_value_t = usize::MAX)]
+        frames: usize,
+    },
     /// Time per image and peak GPU memory of a random model, encoder and head separately.
     Infer {
         #[arg(long, default_value = "vits")]
@@ -93,6 +125,57 @@ pub fn run() -> Result<()> {
         Command::Infer(args) => infer::run(&open_gpu(&cli.adapter)?, &args),
         Command::Project(args) => project::run(&args),
         Command::Stereo(args) => stereo::run(&open_gpu(&cli.adapter)?, &args),
+        Command::Synth { out, street, orchard, frames, width, height, seed } => {
+            let cfg = odgpu::synth::SynthConfig {
+                out,
+                street_sequences: street,
+                orchard_sequences: orchard,
+                frames,
+                width,
+                height,
+                seed,
+            };
+            let bar = indicatif::ProgressBar::new(((street + orchard) * frames) as u64);
+            let t = std::time::Instant::now();
+            let info = odgpu::synth::generate(&cfg, &|done, _| bar.set_position(done as u64))?;
+            bar.finish_and_clear();
+            println!(
+                "{} sequences x {} frames at {}x{} -> {} in {:.1} s",
+                info.sequences.len(),
+                frames,
+                width,
+                height,
+                cfg.out.display(),
+                t.elapsed().as_secs_f64()
+            );
+            for s in &info.sequences {
+                println!(
+                    "  {:<12} {:?}, focal {} px, baseline {:.3} m, {}",
+                    s.name, s.domain, s.focal, s.baseline, s.lighting
+                );
+            }
+            Ok(())
+        }
+        Command::Bench { what: BenchWhat::Prep { data, max_disp, frames } } => {
+            let gpu = open_gpu(&cli.adapter)?;
+            print_adapter_line(&gpu);
+            let t = std::time::Instant::now();
+            let s = odgpu::bench_prep::bench_prep(&gpu, &data, max_disp, frames)?;
+            println!("{} frames of {} in {:.1} s", s.frames, data.display(), t.elapsed().as_secs_f64());
+            println!(
+                "stereo (SGM, {max_disp} disparities): bad-2 {:.2} % (missing counted), density {:.1} %, depth AbsRel {:.4}",
+                s.stereo_bad2, s.stereo_density, s.stereo_abs_rel
+            );
+            println!(
+                "LiDAR (3 units via the rig): {:.0} pixels per frame, AbsRel {:.4}, {:.2} % off the truth by > 5 %",
+                s.lidar_pixels, s.lidar_abs_rel, s.lidar_wrong
+            );
+            println!(
+                "occlusion filter: {:.2} % wrong after it; removed {:.0} pixels per frame, {:.0} of them right",
+                s.lidar_wrong_filtered, s.filter_removed, s.filter_removed_right
+            );
+            Ok(())
+        }
         Command::Bench { what: BenchWhat::Infer { preset, size, width, reps, profile } } => {
             let gpu = open_gpu(&cli.adapter)?;
             print_adapter_line(&gpu);

@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
-use odgpu::data::calib::{KeyValues, KittiCalib};
+use odgpu::data::calib::KeyValues;
 use odgpu::gpu::Gpu;
 use odgpu::io::depth_files::{
     read_npy, read_pfm, read_png16, write_npy, write_pfm, write_png16, DepthFormat, DepthMap,
@@ -170,8 +170,8 @@ pub fn run(gpu: &Gpu, a: &StereoArgs) -> Result<()> {
 
 fn run_drive(gpu: &Gpu, a: &StereoArgs, drive: &Path, p: &SgmParams) -> Result<()> {
     let calib_dir = a.calib_dir.as_ref().context("--drive needs --calib-dir")?;
-    let c = KittiCalib::read(calib_dir, 2)?;
-    let baseline = c.baseline.context("calib_cam_to_cam.txt lacks P_rect_03 for the baseline")?;
+    // Only calib_cam_to_cam.txt is needed (focal length and baseline).
+    let (focal, baseline) = kitti_focal_baseline(&calib_dir.join("calib_cam_to_cam.txt"))?;
     let (d2, d3) = (drive.join("image_02/data"), drive.join("image_03/data"));
     for d in [&d2, &d3] {
         if !d.is_dir() {
@@ -202,7 +202,7 @@ fn run_drive(gpu: &Gpu, a: &StereoArgs, drive: &Path, p: &SgmParams) -> Result<(
             bail!("{} is {w}x{h} but {} is {wr}x{hr}", f.display(), right.display());
         }
         let disp = sgm(gpu, &gl, &gr, w, h, p)?;
-        let depth = disparity_to_depth(&disp, c.cam.focal(), baseline, 0.0);
+        let depth = disparity_to_depth(&disp, focal, baseline, 0.0);
         write_png16(&a.output.join(name), &depth)?;
         bar.inc(1);
     }

@@ -95,6 +95,7 @@ impl RectCamera {
 }
 
 /// KITTI raw calibration of one drive date.
+#[derive(Debug)]
 pub struct KittiCalib {
     pub cam: RectCamera,
     /// Velodyne -> rectified camera frame of camera 0 (R_rect_00 * [R|T]).

@@ -74,7 +74,7 @@ pub fn sgm(gpu: &Gpu, left: &[f32], right: &[f32], width: usize, height: usize, 
     if left.len() != width * height || right.len() != width * height {
         bail!("stereo: images of {} and {} pixels for {width}x{height}", left.len(), right.len());
     }
-    if s.max_disp < 2 || s.max_disp % 2 != 0 || s.max_disp > 512 {
+    if s.max_disp < 2 || !s.max_disp.is_multiple_of(2) || s.max_disp > 512 {
         bail!("stereo: --max-disp {} must be even, between 2 and 512", s.max_disp);
     }
     if s.max_disp >= width {

@@ -1,0 +1,101 @@
+//! `odgpu synth` and the data it writes: determinism, the KITTI layout and calibration, and the
+//! round trip through stereo and LiDAR projection against the exact depth.
+
+use std::path::PathBuf;
+
+use odgpu::bench_prep::bench_prep;
+use odgpu::data::calib::{KittiCalib, Rig};
+use odgpu::io::depth_files::read_png16;
+use odgpu::lidar::velodyne::read_bin;
+use odgpu::synth::{generate, read_info, Domain, SynthConfig};
+
+use crate::common::with_gpu;
+
+fn cfg(name: &str, seed: u64) -> SynthConfig {
+    let out = std::env::temp_dir().join(format!("odgpu-synth-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    SynthConfig { out, street_sequences: 1, orchard_sequences: 1, frames: 2, width: 128, height: 96, seed }
+}
+
+fn files(dir: &PathBuf) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.clone()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn synth_is_deterministic_and_writes_the_kitti_layout() {
+    let a = cfg("a", 7);
+    let info = generate(&a, &|_, _| {}).unwrap();
+    let b = cfg("b", 7);
+    generate(&b, &|_, _| {}).unwrap();
+    assert_eq!(files(&a.out), files(&b.out), "the same seed writes the same bytes");
+    let c = cfg("c", 8);
+    generate(&c, &|_, _| {}).unwrap();
+    assert_ne!(files(&a.out), files(&c.out), "another seed writes another scene");
+    assert_eq!(read_info(&a.out).unwrap().sequences.len(), 2);
+    assert_eq!(info.sequences[0].domain, Domain::Street);
+    assert_eq!(info.sequences[1].domain, Domain::Orchard);
+    for s in &info.sequences {
+        let d = a.out.join(&s.name);
+        let k = KittiCalib::read(&d, 2).unwrap_err();
+        // No calib_velo_to_cam.txt: the rig file describes the three LiDARs instead.
+        assert!(format!("{k:#}").contains("calib_velo_to_cam.txt"));
+        let kv = odgpu::data::calib::KeyValues::read(&d.join("calib_cam_to_cam.txt")).unwrap();
+        let p2 = kv.mat3x4("P_rect_02").unwrap();
+        let p3 = kv.mat3x4("P_rect_03").unwrap();
+        assert!((p2.x_axis.x - s.focal).abs() < 1e-9);
+        assert!(((p3.w_axis.x / -s.focal) - s.baseline).abs() < 1e-9);
+        let rig = Rig::read(&d.join("rig.txt")).unwrap();
+        assert_eq!(rig.lidars.len(), 3);
+        for frame in ["0000000000", "0000000001"] {
+            for (name, _) in &rig.lidars {
+                let pts = read_bin(&d.join(format!("velodyne/{name}/{frame}.bin"))).unwrap();
+                assert!(pts.len() > 5000, "{name}: {} points", pts.len());
+            }
+            let depth = read_png16(&d.join(format!("proj_depth/groundtruth/image_02/{frame}.png"))).unwrap();
+            assert_eq!((depth.width, depth.height), (128, 96));
+            assert!(depth.data.iter().filter(|v| **v > 0.0).count() > 128 * 96 / 2);
+            assert!(image::open(d.join(format!("image_03/data/{frame}.png"))).is_ok());
+        }
+    }
+    assert_ne!(info.sequences[0].focal, info.sequences[1].focal, "focal lengths differ between sequences");
+}
+
+#[test]
+fn synth_round_trips_through_stereo_and_projection() {
+    with_gpu(|gpu| {
+        let c = SynthConfig { frames: 2, width: 192, height: 144, ..cfg("prep", 3) };
+        generate(&c, &|_, _| {}).unwrap();
+        let s = bench_prep(gpu, &c.out, 48, 2).unwrap();
+        eprintln!("synth round trip: {s:?}");
+        assert!(s.lidar_abs_rel < 0.03, "projected LiDAR depth vs the exact depth: {s:?}");
+        assert!(
+            s.lidar_wrong_filtered < s.lidar_wrong * 0.6,
+            "the occlusion filter must remove most wrong points: {s:?}"
+        );
+        assert!(s.stereo_density > 70.0 && s.stereo_bad2 < 25.0 && s.stereo_abs_rel < 0.15, "stereo: {s:?}");
+    });
+}
+
+#[test]
+fn synth_rejects_bad_sizes_and_outputs() {
+    let mut c = cfg("bad", 1);
+    c.width = 10;
+    assert!(generate(&c, &|_, _| {}).unwrap_err().to_string().contains("between 32 and 4096"));
+    let c = cfg("file", 1);
+    std::fs::write(&c.out, b"x").unwrap();
+    assert!(generate(&c, &|_, _| {}).unwrap_err().to_string().contains("not a folder"));
+    let _ = std::fs::remove_file(&c.out);
+}

@@ -1,0 +1,133 @@
+//! `odgpu bench prep`: data preparation against the exact depth of `odgpu synth` data. Stereo
+//! (SGM) and LiDAR projection (three units through the rig, with and without the occlusion
+//! filter) on every frame, scored against the rendered ground truth.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+use crate::data::calib::Rig;
+use crate::gpu::Gpu;
+use crate::io::depth_files::read_png16;
+use crate::lidar::occlusion::OcclusionFilter;
+use crate::lidar::project::{project, Cloud, ProjectOptions};
+use crate::lidar::velodyne::read_bin;
+use crate::model::preprocess::load_rgb;
+use crate::stereo::{grey, score, sgm, SgmParams};
+use crate::synth::read_info;
+
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PrepScore {
+    pub frames: usize,
+    /// Stereo: disparity bad-2 (% of truth pixels, missing counted), density (%), depth AbsRel.
+    pub stereo_bad2: f64,
+    pub stereo_density: f64,
+    pub stereo_abs_rel: f64,
+    /// LiDAR: projected pixels per frame, % of them off the truth by more than 5 %, before and
+    /// after the occlusion filter, and how many the filter removed that were right.
+    pub lidar_pixels: f64,
+    pub lidar_wrong: f64,
+    pub lidar_wrong_filtered: f64,
+    pub filter_removed: f64,
+    pub filter_removed_right: f64,
+    pub lidar_abs_rel: f64,
+}
+
+fn abs_rel(est: &[f32], truth: &[f32]) -> (f64, usize) {
+    let (mut s, mut n) = (0.0, 0);
+    for (e, t) in est.iter().zip(truth) {
+        if *e > 0.0 && *t > 0.0 {
+            s += ((e - t).abs() / t) as f64;
+            n += 1;
+        }
+    }
+    (s, n)
+}
+
+/// Scores every frame of every sequence in `dir` (or the first `max_frames` of each).
+pub fn bench_prep(gpu: &Gpu, dir: &Path, max_disp: usize, max_frames: usize) -> Result<PrepScore> {
+    let info = read_info(dir)?;
+    let mut t = PrepScore::default();
+    let (mut st_ar, mut st_n, mut li_ar, mut li_n) = (0.0, 0usize, 0.0, 0usize);
+    let filter = OcclusionFilter::default();
+    for seq in &info.sequences {
+        let sd = dir.join(&seq.name);
+        let rig = Rig::read(&sd.join("rig.txt"))?;
+        for frame in 0..seq.frames.min(max_frames) {
+            let f = format!("{frame:010}");
+            let truth = read_png16(&sd.join(format!("proj_depth/groundtruth/image_02/{f}.png")))?;
+            let l = load_rgb(&sd.join(format!("image_02/data/{f}.png")))?;
+            let r = load_rgb(&sd.join(format!("image_03/data/{f}.png")))?;
+            let disp = sgm(gpu, &grey(&l), &grey(&r), l.width, l.height, &SgmParams { max_disp, ..Default::default() })
+                .with_context(|| format!("{}: stereo on frame {f}", seq.name))?;
+            let fb = seq.focal * seq.baseline;
+            let true_disp: Vec<f32> = truth
+                .data
+                .iter()
+                .map(|&z| if z > 0.0 && (fb / z as f64) < max_disp as f64 { (fb / z as f64) as f32 } else { f32::NAN })
+                .collect();
+            let s = score(&disp, &true_disp);
+            t.stereo_bad2 += s.bad2;
+            t.stereo_density += s.density;
+            // Depth clipped to the scenes' 80 m range, as depth evaluations clip predictions.
+            let depth: Vec<f32> =
+                disp.data.iter().map(|&d| if d > 0.0 { (fb / d as f64).min(80.0) as f32 } else { 0.0 }).collect();
+            let masked: Vec<f32> =
+                truth.data.iter().zip(&true_disp).map(|(z, d)| if d.is_finite() { *z } else { 0.0 }).collect();
+            let (a, n) = abs_rel(&depth, &masked);
+            st_ar += a;
+            st_n += n;
+            // LiDAR: the three scans through the rig.
+            let scans: Vec<Vec<[f32; 4]>> = rig
+                .lidars
+                .iter()
+                .map(|(name, _)| read_bin(&sd.join(format!("velodyne/{name}/{f}.bin"))))
+                .collect::<Result<_>>()?;
+            let clouds: Vec<Cloud> = rig
+                .lidars
+                .iter()
+                .zip(&scans)
+                .map(|((_, m), pts)| Cloud { points: pts, proj: rig.cam.p_rect * *m, front_only: false })
+                .collect();
+            let (mut sparse, _) = project(&clouds, rig.cam.width, rig.cam.height, &ProjectOptions::default());
+            let wrong = |d: &[f32]| {
+                let (mut px, mut bad) = (0usize, 0usize);
+                for (e, g) in d.iter().zip(&truth.data) {
+                    if *e > 0.0 && *g > 0.0 {
+                        px += 1;
+                        bad += ((e - g).abs() > 0.05 * g) as usize;
+                    }
+                }
+                (px, bad)
+            };
+            let (px0, bad0) = wrong(&sparse.data);
+            let before = sparse.data.clone();
+            let removed = filter.apply(&mut sparse);
+            let (px1, bad1) = wrong(&sparse.data);
+            let removed_right = (0..before.len())
+                .filter(|&i| before[i] > 0.0 && sparse.data[i] == 0.0 && truth.data[i] > 0.0)
+                .filter(|&i| (before[i] - truth.data[i]).abs() <= 0.05 * truth.data[i])
+                .count();
+            t.lidar_pixels += px0 as f64;
+            t.lidar_wrong += 100.0 * bad0 as f64 / px0.max(1) as f64;
+            t.lidar_wrong_filtered += 100.0 * bad1 as f64 / px1.max(1) as f64;
+            t.filter_removed += removed as f64;
+            t.filter_removed_right += removed_right as f64;
+            let (a, n) = abs_rel(&sparse.data, &truth.data);
+            li_ar += a;
+            li_n += n;
+            t.frames += 1;
+        }
+    }
+    let n = t.frames.max(1) as f64;
+    t.stereo_bad2 /= n;
+    t.stereo_density /= n;
+    t.lidar_pixels /= n;
+    t.lidar_wrong /= n;
+    t.lidar_wrong_filtered /= n;
+    t.filter_removed /= n;
+    t.filter_removed_right /= n;
+    t.stereo_abs_rel = st_ar / st_n.max(1) as f64;
+    t.lidar_abs_rel = li_ar / li_n.max(1) as f64;
+    Ok(t)
+}
