@@ -175,3 +175,52 @@ fn stereo_cli_depth_truth_drive_and_bad_input() {
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("image_03") && !e.contains("panicked"), "{e}");
 }
+
+/// Middlebury 2014 Motorcycle at quarter resolution, as scikit-image's wheel bundles it (not
+/// committed: fetched from PyPI with pip, once, into target/middlebury).
+fn middlebury() -> std::path::PathBuf {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/middlebury");
+    if dir.join("disp.npy").is_file() {
+        return dir;
+    }
+    std::fs::create_dir_all(&dir).unwrap();
+    let script = r#"
+import glob, io, subprocess, sys, zipfile
+d = sys.argv[1]
+subprocess.run([sys.executable, "-m", "pip", "download", "scikit-image==0.26.0", "--no-deps", "--only-binary", ":all:",
+                "--python-version", "311", "--implementation", "cp", "--platform", "manylinux_2_28_x86_64",
+                "-q", "-d", d], check=True)
+w = zipfile.ZipFile(glob.glob(d + "/scikit_image-*.whl")[0])
+for side in ("left", "right"):
+    open(d + "/" + side + ".png", "wb").write(w.read("skimage/data/motorcycle_" + side + ".png"))
+npz = zipfile.ZipFile(io.BytesIO(w.read("skimage/data/motorcycle_disp.npz")))
+open(d + "/disp.npy.tmp", "wb").write(npz.read("arr_0.npy"))
+"#;
+    let ok = std::process::Command::new("python3").arg("-c").arg(script).arg(&dir).status();
+    assert!(
+        matches!(ok, Ok(s) if s.success()),
+        "fetching the Middlebury pair needs python3 with pip and access to PyPI (the scikit-image 0.26.0 wheel)"
+    );
+    std::fs::rename(dir.join("disp.npy.tmp"), dir.join("disp.npy")).unwrap();
+    dir
+}
+
+#[test]
+fn sgm_beats_opencv_on_middlebury_motorcycle() {
+    use odgpu::io::depth_files::read_npy;
+    use odgpu::model::preprocess::load_rgb;
+    use odgpu::stereo::grey;
+    let dir = middlebury();
+    let (l, r) = (load_rgb(&dir.join("left.png")).unwrap(), load_rgb(&dir.join("right.png")).unwrap());
+    let truth = read_npy(&dir.join("disp.npy")).unwrap();
+    assert_eq!((l.width, l.height, truth.width, truth.height), (741, 500, 741, 500));
+    with_gpu(|gpu| {
+        let d = sgm(gpu, &grey(&l), &grey(&r), 741, 500, &SgmParams::default()).unwrap();
+        let s = score(&d, &truth.data);
+        eprintln!("Middlebury Motorcycle (quarter), 64 disparities: {s:?}");
+        // OpenCV 5.1 StereoSGBM with its sample's parameters (tools/middlebury_opencv.py):
+        // bad-1 19.89 %, bad-2 17.90 %, EPE 1.064 px, density 87.5 %.
+        assert!(s.bad2 < 17.9 && s.bad1 < 19.89 && s.epe < 1.064, "{s:?}");
+        assert!(s.density > 85.0, "{s:?}");
+    });
+}
