@@ -12,6 +12,7 @@ pub mod bench;
 pub mod bench_infer;
 pub mod bench_prep;
 pub mod data;
+pub mod eval;
 pub mod gpu;
 pub mod infer;
 pub mod io;

@@ -1,5 +1,6 @@
 //! The `odgpu` command line.
 
+mod eval;
 mod infer;
 mod project;
 mod stereo;
@@ -50,6 +51,8 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Depth metrics of predictions against KITTI-format ground truth.
+    Eval(eval::EvalArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -124,6 +127,7 @@ pub fn run() -> Result<()> {
         Command::Info => info(&cli.adapter),
         Command::Infer(args) => infer::run(&open_gpu(&cli.adapter)?, &args),
         Command::Project(args) => project::run(&args),
+        Command::Eval(args) => eval::run(&args),
         Command::Stereo(args) => stereo::run(&open_gpu(&cli.adapter)?, &args),
         Command::Synth { out, street, orchard, frames, width, height, seed } => {
             let cfg = odgpu::synth::SynthConfig {

@@ -1,3 +1,5 @@
-//! Data on disk: calibration files (more to come: datasets, samplers).
+//! Data on disk: calibration files, training datasets and their augmentation.
 
+pub mod augment;
 pub mod calib;
+pub mod dataset;

@@ -1,0 +1,94 @@
+//! `odgpu eval` and the metrics under it.
+
+use odgpu::eval::{evaluate, Crop, Metrics};
+use odgpu::io::depth_files::{write_npy, write_png16, DepthMap};
+
+#[test]
+fn metrics_match_their_definitions() {
+    // Valid pixels: (pred 2.5, gt 2) and (pred 4, gt 4); gt 0 and gt 100 (> max 80) are out; a
+    // prediction above max_depth is clipped to it.
+    let gt = DepthMap { width: 5, height: 1, data: vec![2.0, 4.0, 0.0, 100.0, 10.0] };
+    let pred = DepthMap { width: 5, height: 1, data: vec![2.5, 4.0, 1.0, 1.0, 200.0] };
+    let m = evaluate(&pred, &gt, 1e-3, 80.0, Crop::None).unwrap();
+    let pairs = [(2.5f64, 2.0f64), (4.0, 4.0), (80.0, 10.0)];
+    let n = 3.0;
+    let want = Metrics {
+        d1: 1.0 / n,
+        d2: 2.0 / n,
+        d3: 2.0 / n,
+        abs_rel: pairs.iter().map(|(p, g)| (p - g).abs() / g).sum::<f64>() / n,
+        sq_rel: pairs.iter().map(|(p, g)| (p - g).powi(2) / g).sum::<f64>() / n,
+        rmse: (pairs.iter().map(|(p, g)| (p - g).powi(2)).sum::<f64>() / n).sqrt(),
+        rmse_log: (pairs.iter().map(|(p, g)| (p.ln() - g.ln()).powi(2)).sum::<f64>() / n).sqrt(),
+        log10: pairs.iter().map(|(p, g)| (p.log10() - g.log10()).abs()).sum::<f64>() / n,
+        silog: {
+            let e: Vec<f64> = pairs.iter().map(|(p, g)| p.ln() - g.ln()).collect();
+            let m1 = e.iter().sum::<f64>() / n;
+            (e.iter().map(|x| x * x).sum::<f64>() / n - m1 * m1).sqrt()
+        },
+    };
+    for (k, (a, b)) in Metrics::NAMES.iter().zip(m.values().iter().zip(want.values())) {
+        assert!((a - b).abs() < 1e-12, "{k}: {a} vs {b}");
+    }
+    // 1.25 exactly is not within d1 (strict), as the reference.
+    assert!(evaluate(
+        &DepthMap { width: 1, height: 1, data: vec![0.0] },
+        &DepthMap { width: 1, height: 1, data: vec![0.0] },
+        1e-3,
+        80.0,
+        Crop::None
+    )
+    .is_none());
+    // The crops of data-formats.md at KITTI's 375x1242.
+    assert_eq!(Crop::Garg.window(375, 1242), (153, 371, 44, 1197));
+    assert_eq!(Crop::Eigen.window(375, 1242).0, 124);
+    // The mean over images averages per-image values.
+    let a = Metrics { d1: 1.0, rmse: 2.0, ..Default::default() };
+    let b = Metrics { d1: 0.0, rmse: 4.0, ..Default::default() };
+    assert_eq!(Metrics::mean(&[a, b]).rmse, 3.0);
+}
+
+#[test]
+fn eval_cli_matches_files_reports_problems_and_writes_json() {
+    let dir = std::env::temp_dir().join(format!("odgpu-eval-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (gt, pred) = (dir.join("gt/drive/proj_depth/groundtruth/image_02"), dir.join("pred"));
+    std::fs::create_dir_all(&gt).unwrap();
+    std::fs::create_dir_all(&pred).unwrap();
+    let (w, h) = (40, 30);
+    let depth: Vec<f32> = (0..w * h).map(|i| 2.0 + (i % 97) as f32 * 0.5).collect();
+    let map = |d: Vec<f32>| DepthMap { width: w, height: h, data: d };
+    for k in 0..4 {
+        write_png16(&gt.join(format!("{k:010}.png")), &map(depth.clone())).unwrap();
+    }
+    // 0: exact (as PNG); 1: 10 % too far, as .npy; 2: missing; 3: the wrong size.
+    write_png16(&pred.join("0000000000.png"), &map(depth.clone())).unwrap();
+    let far: Vec<f32> = depth.iter().map(|v| (v * 256.0).round() / 256.0 * 1.1).collect();
+    write_npy(&pred.join("0000000001.npy"), &map(far)).unwrap();
+    write_png16(&pred.join("0000000003.png"), &DepthMap { width: 4, height: 3, data: vec![1.0; 12] }).unwrap();
+    let json = dir.join("m.json");
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+        .args(["eval", "--pred", &s(&pred), "--gt", &s(&dir.join("gt")), "--json", &s(&json), "--crop", "garg"])
+        .output()
+        .unwrap();
+    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{err}");
+    assert!(out.contains("AbsRel") && out.contains("2 images") && out.contains("2 of 4"), "{out}");
+    assert!(err.contains("0000000002") && err.contains("no prediction"), "{err}");
+    assert!(err.contains("0000000003") && err.contains("4x3"), "{err}");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for k in Metrics::NAMES {
+        assert!(v[k].is_f64(), "{k} in {v}");
+    }
+    assert_eq!(v["images"], 2);
+    // Image 0 is exact, image 1 is 10 % off everywhere: AbsRel averages to 0.05.
+    assert!((v["abs_rel"].as_f64().unwrap() - 0.05).abs() < 1e-4, "{v}");
+    assert_eq!(v["per_image"][0]["abs_rel"], 0.0);
+    // Nothing evaluable is an error.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+        .args(["eval", "--pred", &s(&dir.join("gt")), "--gt", &s(&pred.join("nope"))])
+        .output()
+        .unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("not a folder"));
+}

@@ -1,0 +1,138 @@
+//! `odgpu eval`: depth metrics of predictions against KITTI-format ground truth.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+
+use odgpu::eval::{evaluate, table, Crop, Metrics};
+use odgpu::io::depth_files::{read_npy, read_png16, DepthMap};
+use odgpu::io::write_atomic;
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Predicted depth: uint16 PNGs (m x 256) or float .npy, named as the ground truth.
+    #[arg(long)]
+    pred: PathBuf,
+    /// Ground-truth depth PNGs (uint16, m x 256, 0 = invalid), searched recursively.
+    #[arg(long)]
+    gt: PathBuf,
+    #[arg(long, default_value_t = 0.001)]
+    min_depth: f64,
+    #[arg(long, default_value_t = 80.0)]
+    max_depth: f64,
+    #[arg(long, default_value = "none")]
+    crop: Crop,
+    /// Also write the averages and per-image metrics as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+fn pngs(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    for e in std::fs::read_dir(dir).with_context(|| format!("cannot list {}", dir.display()))? {
+        let p = e?.path();
+        if p.is_dir() {
+            pngs(&p, out)?;
+        } else if p.extension().is_some_and(|e| e == "png") {
+            out.push(p);
+        }
+    }
+    Ok(())
+}
+
+/// The prediction for ground truth `rel` (its path under --gt): the same relative path, else
+/// the same file name at the top of --pred; .png or .npy.
+fn find_pred(pred: &Path, rel: &Path) -> Option<PathBuf> {
+    let name = rel.file_name()?;
+    let candidates = [pred.join(rel), pred.join(name)];
+    candidates.iter().flat_map(|c| [c.clone(), c.with_extension("npy")]).find(|p| p.is_file())
+}
+
+fn read_pred(p: &Path) -> Result<DepthMap> {
+    if p.extension().is_some_and(|e| e == "npy") {
+        read_npy(p)
+    } else {
+        read_png16(p)
+    }
+}
+
+pub fn run(a: &EvalArgs) -> Result<()> {
+    if !(a.min_depth > 0.0 && a.max_depth > a.min_depth) {
+        bail!("--min-depth {} / --max-depth {}: need 0 < min < max", a.min_depth, a.max_depth);
+    }
+    for (flag, d) in [("--pred", &a.pred), ("--gt", &a.gt)] {
+        if !d.is_dir() {
+            bail!("{flag} {}: not a folder", d.display());
+        }
+    }
+    let mut gts = Vec::new();
+    pngs(&a.gt, &mut gts)?;
+    gts.sort();
+    if gts.is_empty() {
+        bail!("{}: no ground-truth .png files", a.gt.display());
+    }
+    let mut per_image: Vec<(String, Metrics)> = Vec::new();
+    let mut skipped = 0;
+    for g in &gts {
+        let rel = g.strip_prefix(&a.gt).unwrap_or(g).to_path_buf();
+        let result = (|| -> Result<Option<Metrics>> {
+            let p = find_pred(&a.pred, &rel)
+                .with_context(|| format!("no prediction for {} in {}", rel.display(), a.pred.display()))?;
+            let gt = read_png16(g)?;
+            let pred = read_pred(&p)?;
+            if (pred.width, pred.height) != (gt.width, gt.height) {
+                bail!(
+                    "{} is {}x{} but its ground truth {} is {}x{}",
+                    p.display(),
+                    pred.width,
+                    pred.height,
+                    g.display(),
+                    gt.width,
+                    gt.height
+                );
+            }
+            Ok(evaluate(&pred, &gt, a.min_depth, a.max_depth, a.crop))
+        })();
+        match result {
+            Ok(Some(m)) => per_image.push((rel.display().to_string(), m)),
+            Ok(None) => {
+                eprintln!("skipped {}: no valid ground-truth pixel in the crop", g.display());
+                skipped += 1;
+            }
+            Err(e) => {
+                eprintln!("skipped {}: {e:#}", g.display());
+                skipped += 1;
+            }
+        }
+    }
+    if per_image.is_empty() {
+        bail!("none of the {} ground-truth images could be evaluated", gts.len());
+    }
+    let metrics: Vec<Metrics> = per_image.iter().map(|(_, m)| *m).collect();
+    let mean = Metrics::mean(&metrics);
+    print!("{}", table(&[(format!("{} images", per_image.len()), mean)]));
+    if skipped > 0 {
+        println!("{skipped} of {} ground-truth images skipped (listed above)", gts.len());
+    }
+    if let Some(j) = &a.json {
+        let mut v = serde_json::to_value(mean)?;
+        let obj = v.as_object_mut().unwrap();
+        obj.insert("images".into(), per_image.len().into());
+        obj.insert("skipped".into(), skipped.into());
+        obj.insert(
+            "per_image".into(),
+            serde_json::Value::Array(
+                per_image
+                    .iter()
+                    .map(|(n, m)| {
+                        let mut e = serde_json::to_value(m).unwrap();
+                        e.as_object_mut().unwrap().insert("name".into(), n.clone().into());
+                        e
+                    })
+                    .collect(),
+            ),
+        );
+        write_atomic(j, serde_json::to_string_pretty(&v)?.as_bytes())?;
+    }
+    Ok(())
+}
