@@ -99,3 +99,41 @@ fn synth_rejects_bad_sizes_and_outputs() {
     assert!(generate(&c, &|_, _| {}).unwrap_err().to_string().contains("not a folder"));
     let _ = std::fs::remove_file(&c.out);
 }
+
+#[test]
+fn prepared_synth_sequences_load_as_training_datasets() {
+    use odgpu::data::dataset::{mean_focal, Dataset, Supervision};
+    use odgpu::data::prepare::prepare_sequence;
+    with_gpu(|gpu| {
+        let c = cfg("datasets", 5);
+        let info = generate(&c, &|_, _| {}).unwrap();
+        for s in &info.sequences {
+            let dense = (s.domain == Domain::Street).then_some((gpu, s.focal, s.baseline, 80.0));
+            prepare_sequence(&c.out.join(&s.name), s.frames, dense).unwrap();
+        }
+        let mut skipped = Vec::new();
+        let street =
+            Dataset::from_kitti_tree(&c.out.join(&info.sequences[0].name), Supervision::Dense, &mut skipped).unwrap();
+        let orchard =
+            Dataset::from_kitti_tree(&c.out.join(&info.sequences[1].name), Supervision::Sparse, &mut skipped).unwrap();
+        assert!(skipped.is_empty(), "{skipped:?}");
+        assert_eq!((street.samples.len(), orchard.samples.len()), (2, 2));
+        assert!(street.samples.iter().all(|s| s.dense.is_some()) && orchard.samples.iter().all(|s| s.dense.is_none()));
+        let want = (info.sequences[0].focal * 2.0 + info.sequences[1].focal * 2.0) / 4.0;
+        assert_eq!(mean_focal(&[street.clone(), orchard]), Some(want));
+        // The dense layer is stereo depth: close to the exact depth where it exists.
+        let s = &street.samples[0];
+        let dense = read_png16(s.dense.as_ref().unwrap()).unwrap();
+        let truth =
+            read_png16(&c.out.join(&info.sequences[0].name).join("proj_depth/groundtruth/image_02/0000000000.png"))
+                .unwrap();
+        let (mut n, mut err) = (0, 0.0);
+        for (d, t) in dense.data.iter().zip(&truth.data) {
+            if *d > 0.0 && *t > 0.0 {
+                n += 1;
+                err += ((d - t).abs() / t) as f64;
+            }
+        }
+        assert!(n > 128 * 96 / 2 && err / (n as f64) < 0.2, "{n} pixels, AbsRel {}", err / n as f64);
+    });
+}

@@ -50,6 +50,10 @@ enum Command {
         height: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Only render: skip writing the training layers (sparse depth from the LiDARs, dense
+        /// depth from stereo for the street sequences).
+        #[arg(long)]
+        no_prepare: bool,
     },
     /// Depth metrics of predictions against KITTI-format ground truth.
     Eval(eval::EvalArgs),
@@ -129,7 +133,7 @@ pub fn run() -> Result<()> {
         Command::Project(args) => project::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Stereo(args) => stereo::run(&open_gpu(&cli.adapter)?, &args),
-        Command::Synth { out, street, orchard, frames, width, height, seed } => {
+        Command::Synth { out, street, orchard, frames, width, height, seed, no_prepare } => {
             let cfg = odgpu::synth::SynthConfig {
                 out,
                 street_sequences: street,
@@ -156,6 +160,22 @@ pub fn run() -> Result<()> {
                 println!(
                     "  {:<12} {:?}, focal {} px, baseline {:.3} m, {}",
                     s.name, s.domain, s.focal, s.baseline, s.lighting
+                );
+            }
+            if !no_prepare {
+                let gpu = open_gpu(&cli.adapter)?;
+                let t = std::time::Instant::now();
+                let bar = indicatif::ProgressBar::new(info.sequences.len() as u64);
+                for s in &info.sequences {
+                    let dense = (s.domain == odgpu::synth::Domain::Street).then_some((&gpu, s.focal, s.baseline, 80.0));
+                    odgpu::data::prepare::prepare_sequence(&cfg.out.join(&s.name), s.frames, dense)?;
+                    bar.inc(1);
+                }
+                bar.finish_and_clear();
+                println!(
+                    "training layers: sparse LiDAR depth (3 units, occlusion-filtered) for every sequence, dense \
+                     stereo depth for the street ones, in {:.1} s",
+                    t.elapsed().as_secs_f64()
                 );
             }
             Ok(())
