@@ -74,3 +74,64 @@ fn silog_cpu_backward_matches_finite_differences() {
         assert_close64(&format!("silog {variant:?}"), &cpu::silog_backward(&cfg, &pred, &gt, 1.0), &fd, 1e-8, 1e-5);
     }
 }
+
+#[test]
+fn loss_combine_matches_reference_and_finite_differences() {
+    with_gpu(|gpu| {
+        for (ls, ld, w) in
+            [(0.3, Some(0.7), [1.2, 1.2, 0.5]), (0.05, Some(0.02), [0.4, 1.9, 0.9]), (0.6, None, [1.2, 1.2, 0.5])]
+        {
+            let tls = upload(gpu, &[1], &[ls]);
+            let tld = ld.map(|v| upload(gpu, &[1], &[v]));
+            let tw = upload(gpu, &[3], &w);
+            let got = read(gpu, &k::loss_combine_forward(gpu, &tls, tld.as_ref(), &tw).unwrap());
+            assert_close("loss_combine_forward", &got, &[cpu::loss_combine_forward(ls, ld, w)], 1e-7, 1e-6);
+            let g =
+                read(gpu, &k::loss_combine_backward(gpu, &tls, tld.as_ref(), &tw, &upload(gpu, &[1], &[1.0])).unwrap());
+            let want = cpu::loss_combine_backward(ls, ld, w);
+            assert_close("loss_combine_backward", &g, &want, 1e-6, 1e-5);
+            // The CPU backward against central differences in every input.
+            let f = |x: &[f64]| cpu::loss_combine_forward(x[0], ld.map(|_| x[1]), [x[2], x[3], x[4]]);
+            let x = [ls, ld.unwrap_or(0.0), w[0], w[1], w[2]];
+            let mut fd = finite_diff(&x, 1e-6, f);
+            if ld.is_none() {
+                fd[1] = 0.0;
+            }
+            assert_close64("loss_combine fd", &want, &fd, 1e-6, 1e-5);
+        }
+        let w = upload(gpu, &[3], &[-1.0, 3.0, 2.0]);
+        k::loss_weights_clamp(gpu, &w).unwrap();
+        assert_eq!(read(gpu, &w), vec![0.0, 2.0, 1.0]);
+    });
+}
+
+#[test]
+fn graph_total_loss_gradients_reach_the_prediction_and_the_weights() {
+    use odgpu::autograd::{Graph, Param};
+    with_gpu(|gpu| {
+        let cfg = SilogConfig { variant: SilogVariant::Paper, lambda: 0.3, min_depth: 1e-3, max_depth: 80.0 };
+        let n = 64;
+        let pred = depths(n, 11);
+        let sparse: Vec<f64> =
+            depths(n, 12).iter().enumerate().map(|(i, v)| if i % 3 == 0 { *v } else { 0.0 }).collect();
+        let dense = depths(n, 13);
+        let w0 = [1.2, 1.2, 0.5];
+        let composite = |p: &[f64], w: &[f64]| {
+            let ls = cpu::silog_forward(&cfg, p, &sparse);
+            let ld = cpu::silog_forward(&cfg, p, &dense);
+            cpu::loss_combine_forward(ls, Some(ld), [w[0], w[1], w[2]])
+        };
+        let g = Graph::new(gpu);
+        let weights = Param::new("loss_weights", upload(gpu, &[3], &w0));
+        let pv = g.input(upload(gpu, &[n], &pred), true);
+        let ls = g.silog(&pv, &upload(gpu, &[n], &sparse), &cfg).unwrap();
+        let ld = g.silog(&pv, &upload(gpu, &[n], &dense), &cfg).unwrap();
+        let total = g.loss_combine(&ls, Some(&ld), &g.param(&weights)).unwrap();
+        assert_close("total", &read(gpu, &total.value), &[composite(&pred, &w0)], 1e-6, 1e-5);
+        let grads = g.backward(&total).unwrap();
+        let dp = read(gpu, grads.get(&pv).unwrap());
+        assert_close("d total / d pred", &dp, &finite_diff(&pred, 1e-5, |p| composite(p, &w0)), 1e-6, 1e-3);
+        let dw = read(gpu, weights.grad.borrow().as_ref().unwrap());
+        assert_close("d total / d weights", &dw, &finite_diff(&w0, 1e-6, |w| composite(&pred, w)), 1e-6, 1e-4);
+    });
+}

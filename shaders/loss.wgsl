@@ -105,3 +105,60 @@ fn silog_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     }
     if (p.accumulate == 1u) { dpred[i] = dpred[i] + g; } else { dpred[i] = g; }
 }
+
+// The paper's total loss over two SiLog losses (one-element tensors) with learnable weights
+// w = (alpha, beta, gamma): with s = ls + ld + 1e-6 and r = (ls - ld) / s,
+//   L = alpha ls + beta ld + gamma r^2      (p.n == 1: the sample has dense depth)
+//   L = alpha ls                            (p.n == 0: sparse only)
+// r^2 is the paper's L_con = MSE(L_gt / s, L_dense / s). The backward writes
+// grads = [dL/dls, dL/dld, dL/dalpha, dL/dbeta, dL/dgamma] x dL (the launcher routes them).
+@group(0) @binding(9) var<storage, read> ls_in: array<f32>;
+@group(0) @binding(10) var<storage, read> ld_in: array<f32>;
+@group(0) @binding(11) var<storage, read> w_in: array<f32>;
+@group(0) @binding(12) var<storage, read_write> total: array<f32>;
+@group(0) @binding(13) var<storage, read_write> grads: array<f32>;
+@group(0) @binding(14) var<storage, read_write> weights: array<f32>;
+
+const CON_EPS: f32 = 1e-6;
+
+@compute @workgroup_size(1)
+fn loss_combine_forward() {
+    let ls = ls_in[0];
+    var l = w_in[0] * ls;
+    if (p.n == 1u) {
+        let ld = ld_in[0];
+        let r = (ls - ld) / (ls + ld + CON_EPS);
+        l = l + w_in[1] * ld + w_in[2] * r * r;
+    }
+    total[0] = l;
+}
+
+@compute @workgroup_size(1)
+fn loss_combine_backward() {
+    let g = dloss[0];
+    let ls = ls_in[0];
+    if (p.n == 0u) {
+        grads[0] = g * w_in[0];
+        grads[1] = 0.0;
+        grads[2] = g * ls;
+        grads[3] = 0.0;
+        grads[4] = 0.0;
+        return;
+    }
+    let ld = ld_in[0];
+    let s = ls + ld + CON_EPS;
+    let r = (ls - ld) / s;
+    grads[0] = g * (w_in[0] + w_in[2] * 2.0 * r * (2.0 * ld + CON_EPS) / (s * s));
+    grads[1] = g * (w_in[1] - w_in[2] * 2.0 * r * (2.0 * ls + CON_EPS) / (s * s));
+    grads[2] = g * ls;
+    grads[3] = g * ld;
+    grads[4] = g * r * r;
+}
+
+// After each optimiser step: alpha, beta in [0, 2], gamma in [0, 1] (the paper's ranges).
+@compute @workgroup_size(1)
+fn loss_weights_clamp() {
+    weights[0] = clamp(weights[0], 0.0, 2.0);
+    weights[1] = clamp(weights[1], 0.0, 2.0);
+    weights[2] = clamp(weights[2], 0.0, 1.0);
+}

@@ -128,6 +128,24 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
         Op::Silog { pred, gt, stats, cfg } => {
             sink.add_with(0, pred.shape(), |dst, acc| loss::silog_backward(gpu, pred, gt, stats, g, cfg, dst, acc))?
         }
+        Op::LossCombine { ls, ld, w } => {
+            let grads = loss::loss_combine_backward(gpu, ls, ld.as_ref(), w, g)?;
+            // grads = [dls, dld, dalpha, dbeta, dgamma]: each input takes its slice.
+            for (input, start, n) in [(0, 0, 1), (1, 1, 1), (2, 2, 3)] {
+                if input == 1 && ld.is_none() {
+                    continue;
+                }
+                let shape = if input == 2 { w.shape().to_vec() } else { vec![1] };
+                sink.add_with(input, &shape, |dst, acc| {
+                    if !acc {
+                        return gpu.copy_elements(&grads, start, dst, 0, n);
+                    }
+                    let part = gpu.empty(&[n])?;
+                    gpu.copy_elements(&grads, start, &part, 0, n)?;
+                    elementwise::scale_into(gpu, &part, 1.0, &dst.reshape(&[n])?, true)
+                })?;
+            }
+        }
         Op::Sum { shape } => {
             // d(sum)/dx = 1 everywhere: the one-element gradient repeated.
             sink.add_with(0, shape, |dst, acc| elementwise::broadcast_into(gpu, g, 1.0, dst, acc))?;

@@ -100,6 +100,12 @@ pub enum Op {
     Sum {
         shape: Vec<usize>,
     },
+    /// The paper's weighted total; inputs (ls, ld or a stand-in, weights [3]).
+    LossCombine {
+        ls: Tensor,
+        ld: Option<Tensor>,
+        w: Tensor,
+    },
 }
 
 impl Graph<'_> {
@@ -223,6 +229,19 @@ impl Graph<'_> {
         let stats = loss::silog_forward(self.gpu, &pred.value, gt, cfg)?;
         let l = stats.prefix(1)?;
         Ok(self.record(l, &[pred], || Op::Silog { pred: pred.value.clone(), gt: gt.clone(), stats, cfg: *cfg }))
+    }
+
+    /// alpha ls + beta ld + gamma L_con(ls, ld) (or alpha ls without dense depth), with the
+    /// weights w = (alpha, beta, gamma) a [3] Var (learnable or fixed): the paper's L_Final.
+    pub fn loss_combine(&self, ls: &Var, ld: Option<&Var>, w: &Var) -> Result<Var> {
+        let y = loss::loss_combine_forward(self.gpu, &ls.value, ld.map(|v| &v.value), &w.value)?;
+        let stand_in = self.constant(ls.value.clone());
+        let inputs = [ls, ld.unwrap_or(&stand_in), w];
+        Ok(self.record(y, &inputs, || Op::LossCombine {
+            ls: ls.value.clone(),
+            ld: ld.map(|v| v.value.clone()),
+            w: w.value.clone(),
+        }))
     }
 
     /// Sum of all elements, a one-element Var.

@@ -102,3 +102,69 @@ pub fn silog_backward(
         grid_1d(pred.numel(), 256),
     )
 }
+
+fn combine_params(has_dense: bool) -> Params {
+    Params {
+        n: has_dense as u32,
+        variant: 0,
+        accumulate: 0,
+        _pad: 0,
+        min_depth: 0.0,
+        max_depth: 0.0,
+        lambda: 0.0,
+        _pad1: 0.0,
+    }
+}
+
+fn check_combine(ls: &Tensor, ld: Option<&Tensor>, w: &Tensor) -> Result<()> {
+    ensure_numel("loss_combine ls", ls, 1)?;
+    if let Some(ld) = ld {
+        ensure_numel("loss_combine ld", ld, 1)?;
+    }
+    ensure_numel("loss_combine weights", w, 3)
+}
+
+/// alpha ls + beta ld + gamma ((ls - ld) / (ls + ld + 1e-6))^2, or alpha ls without ld; w = (alpha,
+/// beta, gamma). A one-element tensor.
+pub fn loss_combine_forward(gpu: &Gpu, ls: &Tensor, ld: Option<&Tensor>, w: &Tensor) -> Result<Tensor> {
+    check_combine(ls, ld, w)?;
+    let out = gpu.empty(&[1])?;
+    gpu.dispatch(
+        &KernelKey::new("loss", "loss_combine_forward"),
+        bytemuck::bytes_of(&combine_params(ld.is_some())),
+        &[ls.ro(9), ld.unwrap_or(ls).ro(10), w.ro(11), out.rw(12)],
+        [1, 1, 1],
+    )?;
+    Ok(out)
+}
+
+/// [dL/dls, dL/dld, dL/dalpha, dL/dbeta, dL/dgamma] times the upstream dL (a new tensor).
+pub fn loss_combine_backward(
+    gpu: &Gpu,
+    ls: &Tensor,
+    ld: Option<&Tensor>,
+    w: &Tensor,
+    dloss: &Tensor,
+) -> Result<Tensor> {
+    check_combine(ls, ld, w)?;
+    ensure_numel("loss_combine dloss", dloss, 1)?;
+    let grads = gpu.empty(&[5])?;
+    gpu.dispatch(
+        &KernelKey::new("loss", "loss_combine_backward"),
+        bytemuck::bytes_of(&combine_params(ld.is_some())),
+        &[dloss.ro(7), ls.ro(9), ld.unwrap_or(ls).ro(10), w.ro(11), grads.rw(13)],
+        [1, 1, 1],
+    )?;
+    Ok(grads)
+}
+
+/// Clamps the loss weights in place to the paper's ranges: alpha, beta in [0, 2], gamma in [0, 1].
+pub fn loss_weights_clamp(gpu: &Gpu, w: &Tensor) -> Result<()> {
+    ensure_numel("loss_weights_clamp", w, 3)?;
+    gpu.dispatch(
+        &KernelKey::new("loss", "loss_weights_clamp"),
+        bytemuck::bytes_of(&combine_params(false)),
+        &[w.rw(14)],
+        [1, 1, 1],
+    )
+}

@@ -51,3 +51,32 @@ pub fn silog_backward(cfg: &SilogConfig, pred: &[f64], gt: &[f64], dloss: f64) -
         })
         .collect()
 }
+
+/// CPU twin of loss_combine_forward.
+pub fn loss_combine_forward(ls: f64, ld: Option<f64>, w: [f64; 3]) -> f64 {
+    match ld {
+        None => w[0] * ls,
+        Some(ld) => {
+            let r = (ls - ld) / (ls + ld + 1e-6);
+            w[0] * ls + w[1] * ld + w[2] * r * r
+        }
+    }
+}
+
+/// CPU twin of loss_combine_backward: [dls, dld, dalpha, dbeta, dgamma] for dL = 1.
+pub fn loss_combine_backward(ls: f64, ld: Option<f64>, w: [f64; 3]) -> [f64; 5] {
+    match ld {
+        None => [w[0], 0.0, ls, 0.0, 0.0],
+        Some(ld) => {
+            let s = ls + ld + 1e-6;
+            let r = (ls - ld) / s;
+            [
+                w[0] + w[2] * 2.0 * r * (2.0 * ld + 1e-6) / (s * s),
+                w[1] - w[2] * 2.0 * r * (2.0 * ls + 1e-6) / (s * s),
+                ls,
+                ld,
+                r * r,
+            ]
+        }
+    }
+}
