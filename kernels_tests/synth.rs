@@ -137,3 +137,63 @@ fn prepared_synth_sequences_load_as_training_datasets() {
         assert!(n > 128 * 96 / 2 && err / (n as f64) < 0.2, "{n} pixels, AbsRel {}", err / n as f64);
     });
 }
+
+#[test]
+fn loader_mixes_datasets_in_order_with_canonical_labels() {
+    use odgpu::data::augment::Augment;
+    use odgpu::data::dataset::{mean_focal, Dataset, Supervision};
+    use odgpu::data::loader::{epoch_batches, epoch_order};
+    use odgpu::data::prepare::prepare_sequence;
+    with_gpu(|gpu| {
+        let c = cfg("loader", 9);
+        let info = generate(&c, &|_, _| {}).unwrap();
+        for s in &info.sequences {
+            let dense = (s.domain == Domain::Street).then_some((gpu, s.focal, s.baseline, 80.0));
+            prepare_sequence(&c.out.join(&s.name), s.frames, dense).unwrap();
+        }
+        let mut skipped = Vec::new();
+        let mut sets = vec![
+            Dataset::from_kitti_tree(&c.out.join(&info.sequences[0].name), Supervision::Dense, &mut skipped).unwrap(),
+            Dataset::from_kitti_tree(&c.out.join(&info.sequences[1].name), Supervision::Sparse, &mut skipped).unwrap(),
+        ];
+        // A sample whose image is gone is reported and skipped, not fatal.
+        let mut broken = sets[1].samples[0].clone();
+        broken.image = c.out.join("missing.png");
+        sets[1].samples.push(broken);
+        let f_mean = mean_focal(&sets).unwrap();
+        let sets = std::sync::Arc::new(sets);
+        let aug = Augment { scale_min: 1.0, scale_max: 1.0, crop: (84, 112), flip: false, patch: 14 };
+        let batches: Vec<_> = epoch_batches(sets.clone(), aug, f_mean, 3, 1, 0, 2).collect();
+        assert_eq!(batches.len(), 2);
+        assert_eq!(batches.iter().map(|b| b.size).sum::<usize>(), 4);
+        let skipped: Vec<&String> = batches.iter().flat_map(|b| &b.skipped).collect();
+        assert_eq!(skipped.len(), 1);
+        assert!(skipped[0].contains("missing.png"), "{skipped:?}");
+        let order = epoch_order(&sets, 1, 0);
+        let mut k = 0;
+        for b in &batches {
+            assert_eq!(b.images.len(), b.size * 3 * 84 * 112);
+            assert_eq!(b.sparse.len(), b.size * 84 * 112);
+            for i in 0..b.size {
+                while order[k].1 >= 2 && order[k].0 == 1 && sets[1].samples[order[k].1].image.ends_with("missing.png") {
+                    k += 1;
+                }
+                let (d, _) = order[k];
+                k += 1;
+                assert_eq!(b.has_dense[i], d == 0, "street samples carry dense depth");
+                let ratio = (f_mean / info.sequences[d].focal) as f32;
+                // Labels are the sparse depth mapped into the mean camera: a 16-bit PNG value x ratio.
+                let plane = &b.sparse[i * 84 * 112..(i + 1) * 84 * 112];
+                assert!(plane
+                    .iter()
+                    .filter(|v| **v > 0.0)
+                    .all(|v| ((v / ratio) * 256.0 - ((v / ratio) * 256.0).round()).abs() < 1e-2));
+                assert_eq!(b.focal[i], info.sequences[d].focal);
+            }
+        }
+        // The same seed and epoch give the same batches; another epoch another order.
+        let again: Vec<_> = epoch_batches(sets.clone(), aug, f_mean, 3, 1, 0, 1).collect();
+        assert_eq!(batches[0].images, again[0].images);
+        assert_ne!(epoch_order(&sets, 1, 0), epoch_order(&sets, 1, 1));
+    });
+}

@@ -97,6 +97,8 @@ impl Augment {
         focal: f64,
     ) -> Augmented {
         let s = self.scale_min + (self.scale_max - self.scale_min) * rng.uniform();
+        // Never smaller than the crop: every sample of a batch comes out at the crop's size.
+        let s = s.max(self.crop.0 as f64 / image.height as f64).max(self.crop.1 as f64 / image.width as f64);
         let (w, h) = (
             ((image.width as f64 * s).round() as usize).max(self.patch),
             ((image.height as f64 * s).round() as usize).max(self.patch),

@@ -3,4 +3,5 @@
 pub mod augment;
 pub mod calib;
 pub mod dataset;
+pub mod loader;
 pub mod prepare;

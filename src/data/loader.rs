@@ -1,0 +1,167 @@
+//! Batches for training, prepared in background threads so the GPU is not kept waiting: samples
+//! of several datasets mixed in a seeded shuffle, augmented, labels mapped into the mean canonical
+//! camera (D_mc = f_mean / f x D), images normalised as the network takes them. A sample that
+//! cannot be read is reported with its path and skipped.
+
+use std::collections::BTreeMap;
+use std::sync::mpsc;
+
+use anyhow::{Context, Result};
+
+use super::augment::Augment;
+use super::dataset::{Dataset, Sample, Supervision};
+use crate::io::depth_files::{read_png16, DepthMap};
+use crate::model::init::Rng;
+use crate::model::preprocess::{load_rgb, IMAGENET_MEAN, IMAGENET_STD};
+
+/// One batch, host side, in the layouts the graph takes.
+pub struct Batch {
+    pub size: usize,
+    pub height: usize,
+    pub width: usize,
+    /// [B, 3, H, W], ImageNet-normalised.
+    pub images: Vec<f32>,
+    /// [B, H, W, 1] in the mean canonical camera, 0 = no label.
+    pub sparse: Vec<f32>,
+    /// [B, H, W, 1], zeros for samples of sparse-only datasets.
+    pub dense: Vec<f32>,
+    pub has_dense: Vec<bool>,
+    /// Each sample's (augmented) focal length.
+    pub focal: Vec<f64>,
+    /// Samples that could not be read, with the reason.
+    pub skipped: Vec<String>,
+}
+
+/// The epoch's order: every (dataset, sample) once, shuffled with the seed and epoch.
+pub fn epoch_order(datasets: &[Dataset], seed: u64, epoch: u64) -> Vec<(usize, usize)> {
+    let mut order: Vec<(usize, usize)> =
+        datasets.iter().enumerate().flat_map(|(d, ds)| (0..ds.samples.len()).map(move |s| (d, s))).collect();
+    let mut rng = Rng::new(seed ^ epoch.wrapping_mul(0x9e37_79b9));
+    for i in (1..order.len()).rev() {
+        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+        order.swap(i, j);
+    }
+    order
+}
+
+fn load_sample(
+    s: &Sample,
+    sup: Supervision,
+) -> Result<(crate::model::preprocess::RgbImage, DepthMap, Option<DepthMap>)> {
+    let img = load_rgb(&s.image)?;
+    let sparse = read_png16(&s.sparse)?;
+    let dense = match (&s.dense, sup) {
+        (Some(p), Supervision::Dense) => Some(read_png16(p)?),
+        _ => None,
+    };
+    for d in std::iter::once(&sparse).chain(dense.as_ref()) {
+        if (d.width, d.height) != (img.width, img.height) {
+            anyhow::bail!(
+                "{}: depth is {}x{} but the image is {}x{}",
+                s.image.display(),
+                d.width,
+                d.height,
+                img.width,
+                img.height
+            );
+        }
+    }
+    Ok((img, sparse, dense))
+}
+
+/// Builds the batch of `items` (dataset, sample) with per-sample seeds derived from `seed`.
+pub fn make_batch(datasets: &[Dataset], items: &[(usize, usize)], aug: &Augment, f_mean: f64, seed: u64) -> Batch {
+    let (h, w) = aug.crop;
+    let mut b = Batch {
+        size: 0,
+        height: h,
+        width: w,
+        images: Vec::new(),
+        sparse: Vec::new(),
+        dense: Vec::new(),
+        has_dense: Vec::new(),
+        focal: Vec::new(),
+        skipped: Vec::new(),
+    };
+    for &(d, s) in items {
+        let ds = &datasets[d];
+        let sample = &ds.samples[s];
+        let (img, sparse, dense) =
+            match load_sample(sample, ds.supervision).with_context(|| format!("sample {}", sample.image.display())) {
+                Ok(x) => x,
+                Err(e) => {
+                    b.skipped.push(format!("{e:#}"));
+                    continue;
+                }
+            };
+        let mut rng = Rng::new(seed ^ ((d as u64) << 40) ^ s as u64);
+        let a = aug.apply(&mut rng, &img, &sparse, dense.as_ref(), sample.focal);
+        let to_canonical = (f_mean / a.focal) as f32;
+        let plane = h * w;
+        let base = b.images.len();
+        b.images.resize(base + 3 * plane, 0.0);
+        for i in 0..plane {
+            for c in 0..3 {
+                b.images[base + c * plane + i] =
+                    ((a.image.data[i * 3 + c] as f64 - IMAGENET_MEAN[c]) / IMAGENET_STD[c]) as f32;
+            }
+        }
+        b.sparse.extend(a.sparse.data.iter().map(|v| v * to_canonical));
+        match &a.dense {
+            Some(dd) => b.dense.extend(dd.data.iter().map(|v| v * to_canonical)),
+            None => b.dense.extend(std::iter::repeat_n(0.0, plane)),
+        }
+        b.has_dense.push(a.dense.is_some());
+        b.focal.push(a.focal);
+        b.size += 1;
+    }
+    b
+}
+
+/// Batches of one epoch, built by `threads` workers ahead of the consumer (at most two per
+/// worker in flight) and handed out in order.
+pub fn epoch_batches(
+    datasets: std::sync::Arc<Vec<Dataset>>,
+    aug: Augment,
+    f_mean: f64,
+    batch: usize,
+    seed: u64,
+    epoch: u64,
+    threads: usize,
+) -> impl Iterator<Item = Batch> {
+    let order = epoch_order(&datasets, seed, epoch);
+    let chunks: Vec<Vec<(usize, usize)>> = order.chunks(batch.max(1)).map(|c| c.to_vec()).collect();
+    let n = chunks.len();
+    let threads = threads.clamp(1, n.max(1));
+    let (tx, rx) = mpsc::sync_channel::<(usize, Batch)>(2 * threads);
+    let chunks = std::sync::Arc::new(chunks);
+    for t in 0..threads {
+        let (tx, datasets, chunks) = (tx.clone(), datasets.clone(), chunks.clone());
+        std::thread::spawn(move || {
+            for k in (t..chunks.len()).step_by(threads) {
+                let b = make_batch(&datasets, &chunks[k], &aug, f_mean, seed ^ (epoch << 20) ^ k as u64);
+                if tx.send((k, b)).is_err() {
+                    return;
+                }
+            }
+        });
+    }
+    drop(tx);
+    let mut pending: BTreeMap<usize, Batch> = BTreeMap::new();
+    let mut next = 0;
+    std::iter::from_fn(move || {
+        while next < n {
+            if let Some(b) = pending.remove(&next) {
+                next += 1;
+                return Some(b);
+            }
+            match rx.recv() {
+                Ok((k, b)) => {
+                    pending.insert(k, b);
+                }
+                Err(_) => return None,
+            }
+        }
+        None
+    })
+}
