@@ -31,3 +31,4 @@ mod softmax;
 mod stereo;
 mod synth;
 mod tokens;
+mod train;

@@ -22,3 +22,4 @@ pub mod model;
 pub mod reference;
 pub mod stereo;
 pub mod synth;
+pub mod train;

@@ -4,6 +4,7 @@ mod eval;
 mod infer;
 mod project;
 mod stereo;
+mod train;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -55,6 +56,8 @@ enum Command {
         #[arg(long)]
         no_prepare: bool,
     },
+    /// Train with the paper's method (synthetic data when no dataset is given).
+    Train(train::TrainArgs),
     /// Depth metrics of predictions against KITTI-format ground truth.
     Eval(eval::EvalArgs),
     /// Benchmarks.
@@ -132,6 +135,7 @@ pub fn run() -> Result<()> {
         Command::Infer(args) => infer::run(&open_gpu(&cli.adapter)?, &args),
         Command::Project(args) => project::run(&args),
         Command::Eval(args) => eval::run(&args),
+        Command::Train(args) => train::run(&open_gpu(&cli.adapter)?, &args),
         Command::Stereo(args) => stereo::run(&open_gpu(&cli.adapter)?, &args),
         Command::Synth { out, street, orchard, frames, width, height, seed, no_prepare } => {
             let cfg = odgpu::synth::SynthConfig {

@@ -52,8 +52,9 @@ pub struct ModelConfig {
     pub f_mean: Option<f64>,
 }
 
-/// The preset names, for help texts and errors.
-pub const PRESETS: [&str; 3] = ["vits", "vitb", "vitl"];
+/// The preset names, for help texts and errors (`tiny` is not a released size: a small random
+/// model for tests and for training on a CPU without weights).
+pub const PRESETS: [&str; 4] = ["vits", "vitb", "vitl", "tiny"];
 
 impl ModelConfig {
     /// A released size (`vits`, `vitb`, `vitl`) with a metric output of `max_depth`.
@@ -62,6 +63,7 @@ impl ModelConfig {
             "vits" => (384, 12, 6, [2, 5, 8, 11], 64, [48, 96, 192, 384]),
             "vitb" => (768, 12, 12, [2, 5, 8, 11], 128, [96, 192, 384, 768]),
             "vitl" => (1024, 24, 16, [4, 11, 17, 23], 256, [256, 512, 1024, 1024]),
+            "tiny" => (64, 4, 1, [0, 1, 2, 3], 32, [16, 32, 64, 64]),
             other => bail!("unknown preset '{other}': choose one of {}", PRESETS.join(", ")),
         };
         Ok(ModelConfig {

@@ -1,0 +1,165 @@
+//! `odgpu train`: the paper's training, on given datasets or, with none, on generated synthetic data.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+
+use odgpu::gpu::Gpu;
+use odgpu::train::{train, DataSpec, LossKind, TrainConfig};
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Run folder: config.json, metrics.jsonl, checkpoint.safetensors, optimizer.safetensors, curves.png.
+    #[arg(long)]
+    out: PathBuf,
+    /// Training data as PATH:dense or PATH:sparse (a KITTI-style tree or a manifest), repeatable.
+    /// Without any, synthetic street (dense) and orchard (sparse) data is generated in OUT/data.
+    #[arg(long = "data")]
+    data: Vec<String>,
+    /// Validation data, as --data.
+    #[arg(long = "val")]
+    val: Vec<String>,
+    /// A preset (vits, vitb, vitl, tiny: random weights) or a checkpoint (DAv2, DINOv2 backbone, odgpu).
+    #[arg(long)]
+    model: Option<String>,
+    #[arg(long, default_value = "consistency", value_parser = ["consistency", "silog"])]
+    loss: String,
+    /// Keep alpha, beta, gamma fixed at 1.2, 1.2, 0.5 instead of learning them.
+    #[arg(long)]
+    fixed_weights: bool,
+    /// Learning rate (default 1e-5 as the paper; 1e-3 for the default synthetic run, whose head
+    /// starts random).
+    #[arg(long)]
+    lr: Option<f32>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Cosine annealing period in epochs (default 35 as the paper; the epoch count for the default run).
+    #[arg(long)]
+    t_max: Option<f64>,
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Samples per forward pass (gradients accumulate over batch / micro-batch passes).
+    #[arg(long)]
+    micro_batch: Option<usize>,
+    /// Training crop HxW (multiples of 14).
+    #[arg(long)]
+    crop: Option<String>,
+    #[arg(long, default_value_t = 0)]
+    unfreeze_last: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 80.0)]
+    max_depth: f32,
+    /// Continue the run in --out where it stopped (at its last finished epoch).
+    #[arg(long)]
+    resume: bool,
+}
+
+fn spec(s: &str) -> Result<DataSpec> {
+    let (p, kind) = s.rsplit_once(':').with_context(|| format!("--data {s}: expected PATH:dense or PATH:sparse"))?;
+    if kind != "dense" && kind != "sparse" {
+        bail!("--data {s}: the supervision after ':' must be dense or sparse");
+    }
+    Ok(DataSpec { path: PathBuf::from(p), supervision: kind.into() })
+}
+
+fn parse_crop(s: &str) -> Result<(usize, usize)> {
+    let (h, w) = s.split_once(['x', 'X']).with_context(|| format!("--crop {s}: expected HxW"))?;
+    Ok((h.trim().parse().context("--crop height")?, w.trim().parse().context("--crop width")?))
+}
+
+/// The default data: small synthetic train and validation sets, generated once.
+fn default_data(gpu: &Gpu, out: &std::path::Path, seed: u64) -> Result<(Vec<DataSpec>, Vec<DataSpec>)> {
+    let mut specs = (Vec::new(), Vec::new());
+    for (name, street, orchard, frames, s) in [("train", 2, 2, 16, seed), ("val", 1, 1, 8, seed + 1000)] {
+        let dir = out.join("data").join(name);
+        let info = match odgpu::synth::read_info(&dir) {
+            Ok(i) => i,
+            Err(_) => {
+                eprintln!("generating the synthetic {name} data in {} ...", dir.display());
+                let cfg = odgpu::synth::SynthConfig {
+                    out: dir.clone(),
+                    street_sequences: street,
+                    orchard_sequences: orchard,
+                    frames,
+                    width: 384,
+                    height: 288,
+                    seed: s,
+                };
+                let info = odgpu::synth::generate(&cfg, &|_, _| {})?;
+                for q in &info.sequences {
+                    let dense = (q.domain == odgpu::synth::Domain::Street).then_some((gpu, q.focal, q.baseline, 80.0));
+                    odgpu::data::prepare::prepare_sequence(&dir.join(&q.name), q.frames, dense)?;
+                }
+                info
+            }
+        };
+        let list = if name == "train" { &mut specs.0 } else { &mut specs.1 };
+        for q in &info.sequences {
+            let kind = if q.domain == odgpu::synth::Domain::Street { "dense" } else { "sparse" };
+            list.push(DataSpec { path: dir.join(&q.name), supervision: kind.into() });
+        }
+    }
+    Ok(specs)
+}
+
+pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
+    let synthetic = a.data.is_empty();
+    let (train_specs, val_specs) = if synthetic {
+        default_data(gpu, &a.out, a.seed)?
+    } else {
+        (a.data.iter().map(|s| spec(s)).collect::<Result<_>>()?, a.val.iter().map(|s| spec(s)).collect::<Result<_>>()?)
+    };
+    if val_specs.is_empty() {
+        bail!("give validation data with --val PATH:dense|sparse (metrics.jsonl records validation)");
+    }
+    let epochs = a.epochs.unwrap_or(if synthetic { 3 } else { 35 });
+    let cfg = TrainConfig {
+        train: train_specs,
+        val: val_specs,
+        model: a.model.clone().unwrap_or_else(|| if synthetic { "tiny".into() } else { "vits".into() }),
+        max_depth: a.max_depth,
+        loss: if a.loss == "silog" { LossKind::Silog } else { LossKind::Consistency },
+        fixed_weights: a.fixed_weights,
+        lr: a.lr.unwrap_or(if synthetic { 1e-3 } else { 1e-5 }),
+        weight_decay: 0.01,
+        t_max: a.t_max.unwrap_or(if synthetic { epochs as f64 } else { 35.0 }),
+        eta_min: 1e-8,
+        clip: 1.0,
+        batch: a.batch,
+        micro_batch: a.micro_batch.unwrap_or(a.batch.min(4)),
+        epochs,
+        crop: match &a.crop {
+            Some(c) => parse_crop(c)?,
+            None if synthetic => (224, 294),
+            None => (518, 518),
+        },
+        seed: a.seed,
+        unfreeze_last: a.unfreeze_last,
+        threads: 2,
+    };
+    let bar = indicatif::ProgressBar::new_spinner();
+    let t = std::time::Instant::now();
+    let records = train(gpu, &cfg, &a.out, a.resume, &|msg| {
+        if msg.starts_with("epoch") && msg.contains("step") && !msg.contains("done") {
+            bar.set_message(format!("{msg} ({:.0} s)", t.elapsed().as_secs_f64()));
+            bar.tick();
+        } else {
+            bar.suspend(|| eprintln!("{msg}"));
+        }
+    })?;
+    bar.finish_and_clear();
+    if let (Some(first), Some(last)) = (records.first(), records.last()) {
+        println!(
+            "{} epochs in {:.0} s: AbsRel {:.4} -> {:.4} ({:.2} x), run in {}",
+            last.epoch,
+            t.elapsed().as_secs_f64(),
+            first.metrics.abs_rel,
+            last.metrics.abs_rel,
+            last.metrics.abs_rel / first.metrics.abs_rel,
+            a.out.display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,448 @@
+//! `odgpu train`: the paper's method. A frozen DINOv2 encoder (optionally its last blocks
+//! unfrozen) and a trained DPT head, labels in the mean canonical camera, the SiLog loss on sparse
+//! (and dense) depth with the dense-sparse consistency term and learnable clamped weights, AdamW
+//! with cosine annealing and gradient clipping, validation before the first step and after every
+//! epoch, checkpoints written through temporary files, and an exact resume at epoch boundaries.
+
+pub mod plot;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::rc::Rc;
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::autograd::{Graph, Param};
+use crate::data::augment::Augment;
+use crate::data::dataset::{mean_focal, Dataset, Supervision};
+use crate::data::loader::epoch_batches;
+use crate::eval::{evaluate, Crop, Metrics};
+use crate::gpu::{Gpu, Tensor};
+use crate::io::depth_files::{read_png16, DepthMap};
+use crate::io::write_atomic;
+use crate::kernels::loss::{loss_weights_clamp, SilogConfig, SilogVariant};
+use crate::kernels::{optim, reduce};
+use crate::model::load::{open, LoadOptions};
+use crate::model::preprocess::{load_rgb, IMAGENET_MEAN, IMAGENET_STD};
+use crate::model::weights::{read_safetensors, write_safetensors, HostTensor};
+use crate::model::{DepthAnything, ModelConfig, OutputKind};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LossKind {
+    /// alpha L_silog(sparse) + beta L_silog(dense) + gamma L_con (the paper's).
+    Consistency,
+    /// SiLog on whatever depth each sample has, unweighted (the paper's baseline).
+    Silog,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct DataSpec {
+    pub path: PathBuf,
+    pub supervision: String,
+}
+
+impl DataSpec {
+    fn supervision(&self) -> Result<Supervision> {
+        match self.supervision.as_str() {
+            "dense" => Ok(Supervision::Dense),
+            "sparse" => Ok(Supervision::Sparse),
+            s => bail!("{}: supervision '{s}' is neither dense nor sparse", self.path.display()),
+        }
+    }
+    fn load(&self, skipped: &mut Vec<String>) -> Result<Dataset> {
+        if self.path.is_file() {
+            Dataset::from_manifest(&self.path)
+        } else {
+            Dataset::from_kitti_tree(&self.path, self.supervision()?, skipped)
+        }
+    }
+}
+
+/// Everything a run is, written to `config.json` in the run folder.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub train: Vec<DataSpec>,
+    pub val: Vec<DataSpec>,
+    /// A preset name for a random model, or a checkpoint path.
+    pub model: String,
+    pub max_depth: f32,
+    pub loss: LossKind,
+    /// Keep alpha, beta, gamma at their starting values instead of learning them.
+    pub fixed_weights: bool,
+    pub lr: f32,
+    pub weight_decay: f32,
+    pub t_max: f64,
+    pub eta_min: f64,
+    pub clip: f32,
+    pub batch: usize,
+    /// Samples per forward pass; the batch is accumulated from batch / micro_batch passes.
+    pub micro_batch: usize,
+    pub epochs: usize,
+    pub crop: (usize, usize),
+    pub seed: u64,
+    pub unfreeze_last: usize,
+    pub threads: usize,
+}
+
+/// One line of metrics.jsonl.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Record {
+    pub step: u64,
+    pub epoch: usize,
+    /// The epoch's mean training loss (null before the first step).
+    pub loss: Option<f64>,
+    pub alpha: f64,
+    pub beta: f64,
+    pub gamma: f64,
+    pub lr: f64,
+    #[serde(flatten)]
+    pub metrics: Metrics,
+    /// Per validation set.
+    pub sets: BTreeMap<String, Metrics>,
+    pub seconds: f64,
+}
+
+/// Cosine annealing per epoch: eta_min + (lr - eta_min) (1 + cos(pi e / T_max)) / 2.
+pub fn cosine_lr(lr: f64, eta_min: f64, t_max: f64, epoch: usize) -> f64 {
+    eta_min + (lr - eta_min) * (1.0 + (std::f64::consts::PI * epoch as f64 / t_max).cos()) / 2.0
+}
+
+struct Trainer<'g> {
+    gpu: &'g Gpu,
+    cfg: TrainConfig,
+    model: DepthAnything,
+    weights: Rc<Param>,
+    trainable: Vec<Rc<Param>>,
+    moments: Vec<(Tensor, Tensor)>,
+    step: u64,
+    f_mean: f64,
+}
+
+fn silog_cfg(max_depth: f32) -> SilogConfig {
+    SilogConfig { variant: SilogVariant::Paper, lambda: 0.3, min_depth: 1e-3, max_depth }
+}
+
+impl Trainer<'_> {
+    /// Forward and backward of one micro-batch; returns the (scaled) loss value.
+    fn micro_step(&self, b: &crate::data::loader::Batch, scale: f32) -> Result<f64> {
+        let g = Graph::new(self.gpu);
+        let x = g.constant(self.gpu.upload(&[b.size, 3, b.height, b.width], &b.images)?);
+        let pred = self.model.forward(&g, &x)?.depth;
+        let cfg = silog_cfg(self.cfg.max_depth);
+        let sparse = self.gpu.upload(&[b.size, b.height, b.width, 1], &b.sparse)?;
+        let ls = g.silog(&pred, &sparse, &cfg)?;
+        let ld = if b.has_dense.iter().any(|d| *d) {
+            let dense = self.gpu.upload(&[b.size, b.height, b.width, 1], &b.dense)?;
+            Some(g.silog(&pred, &dense, &cfg)?)
+        } else {
+            None
+        };
+        let total = g.loss_combine(&ls, ld.as_ref(), &g.param(&self.weights))?;
+        let total = g.scale(&total, scale)?;
+        let value = self.gpu.to_vec(&total.value)?[0] as f64;
+        if !value.is_finite() {
+            bail!("the loss is {value} at step {}: stopping (the last checkpoint is intact)", self.step);
+        }
+        g.backward(&total)?;
+        Ok(value)
+    }
+
+    fn optimizer_step(&mut self, lr: f32) -> Result<()> {
+        let norm_sq = self.gpu.empty(&[1])?;
+        let with_grad: Vec<usize> =
+            (0..self.trainable.len()).filter(|&i| self.trainable[i].grad.borrow().is_some()).collect();
+        for (k, &i) in with_grad.iter().enumerate() {
+            reduce::sum_squares_into(self.gpu, self.trainable[i].grad.borrow().as_ref().unwrap(), &norm_sq, k > 0)?;
+        }
+        self.step += 1;
+        let adam = optim::AdamW { lr, weight_decay: self.cfg.weight_decay, ..Default::default() };
+        for &i in &with_grad {
+            let p = &self.trainable[i];
+            let g = p.grad.borrow();
+            optim::clip_grad(self.gpu, g.as_ref().unwrap(), &norm_sq, self.cfg.clip)?;
+            // No weight decay on the loss weights: they are not model weights.
+            let cfg = if Rc::ptr_eq(p, &self.weights) { optim::AdamW { weight_decay: 0.0, ..adam } } else { adam };
+            let (m, v) = &self.moments[i];
+            optim::adamw_update(self.gpu, &cfg, self.step as u32, &p.value, g.as_ref().unwrap(), m, v)?;
+        }
+        for p in &self.trainable {
+            p.zero_grad();
+        }
+        if self.weights.trainable.get() {
+            loss_weights_clamp(self.gpu, &self.weights.value)?;
+        }
+        Ok(())
+    }
+
+    /// Metrics on every validation set: centre crop, prediction mapped back to the camera
+    /// (D = f / f_mean x D_mc), against sparse depth (sparse sets) or dense depth (dense sets).
+    fn validate(&self, sets: &[Dataset]) -> Result<(Metrics, BTreeMap<String, Metrics>)> {
+        let mut per_set = BTreeMap::new();
+        let mut all = Vec::new();
+        for ds in sets {
+            let mut ms = Vec::new();
+            for s in &ds.samples {
+                let img = load_rgb(&s.image)?;
+                let gt_path = match ds.supervision {
+                    Supervision::Dense => s.dense.as_ref().unwrap_or(&s.sparse),
+                    Supervision::Sparse => &s.sparse,
+                };
+                let gt = read_png16(gt_path)?;
+                let (h, w) = (self.cfg.crop.0.min(img.height / 14 * 14), self.cfg.crop.1.min(img.width / 14 * 14));
+                let (y0, x0) = ((img.height - h) / 2, (img.width - w) / 2);
+                let mut x = vec![0f32; 3 * h * w];
+                let mut gtc = vec![0f32; h * w];
+                for y in 0..h {
+                    for xx in 0..w {
+                        let src = (y0 + y) * img.width + x0 + xx;
+                        for c in 0..3 {
+                            x[c * h * w + y * w + xx] =
+                                ((img.data[src * 3 + c] as f64 - IMAGENET_MEAN[c]) / IMAGENET_STD[c]) as f32;
+                        }
+                        gtc[y * w + xx] = gt.data[src];
+                    }
+                }
+                let g = Graph::no_grad(self.gpu);
+                let out = self.model.forward(&g, &g.constant(self.gpu.upload(&[1, 3, h, w], &x)?))?;
+                let to_camera = (s.focal / self.f_mean) as f32;
+                let pred: Vec<f32> = self.gpu.to_vec(&out.depth.value)?.iter().map(|v| v * to_camera).collect();
+                let m = evaluate(
+                    &DepthMap { width: w, height: h, data: pred },
+                    &DepthMap { width: w, height: h, data: gtc },
+                    1e-3,
+                    self.cfg.max_depth as f64,
+                    Crop::None,
+                );
+                ms.extend(m);
+            }
+            let mean = Metrics::mean(&ms);
+            all.push(mean);
+            per_set.insert(ds.name.clone(), mean);
+        }
+        Ok((Metrics::mean(&all), per_set))
+    }
+}
+
+/// Builds the model a config names, with every encoder parameter frozen but the last
+/// `unfreeze_last` blocks.
+fn build_model(gpu: &Gpu, cfg: &TrainConfig, f_mean: f64) -> Result<DepthAnything> {
+    let mut model = if crate::model::config::PRESETS.contains(&cfg.model.as_str()) {
+        let mut mc = ModelConfig::preset(&cfg.model, OutputKind::Metric { max_depth: cfg.max_depth })?;
+        mc.f_mean = Some(f_mean);
+        DepthAnything::random(gpu, &mc, cfg.seed)?
+    } else {
+        let ck = open(
+            Path::new(&cfg.model),
+            &LoadOptions { max_depth: Some(cfg.max_depth), f_mean: Some(f_mean), ..Default::default() },
+        )?;
+        ck.build(gpu)?
+    };
+    model.cfg.f_mean = Some(f_mean);
+    let depth = model.pretrained.blocks.len();
+    if cfg.unfreeze_last > depth {
+        bail!("--unfreeze-last {} is more than the encoder's {depth} blocks", cfg.unfreeze_last);
+    }
+    for p in model.store.params() {
+        let block = p
+            .name
+            .strip_prefix("pretrained.blocks.")
+            .and_then(|r| r.split('.').next())
+            .and_then(|i| i.parse::<usize>().ok());
+        let train = match (p.name.starts_with("pretrained."), block) {
+            (false, _) => true,
+            (true, Some(i)) => i + cfg.unfreeze_last >= depth,
+            (true, None) => false,
+        };
+        p.trainable.set(train);
+    }
+    Ok(model)
+}
+
+fn append_line(path: &Path, line: &str) -> Result<()> {
+    use std::io::Write;
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("cannot append to {}", path.display()))?;
+    writeln!(f, "{line}").with_context(|| format!("cannot append to {}", path.display()))
+}
+
+fn read_records(path: &Path) -> Result<Vec<Record>> {
+    if !path.is_file() {
+        return Ok(Vec::new());
+    }
+    std::fs::read_to_string(path)?
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).with_context(|| format!("{}: a line is not a metrics record", path.display())))
+        .collect()
+}
+
+/// Runs (or, with `resume`, continues) training into `out`, calling `report` with progress.
+pub fn train(gpu: &Gpu, cfg: &TrainConfig, out: &Path, resume: bool, report: &dyn Fn(&str)) -> Result<Vec<Record>> {
+    if cfg.batch == 0 || cfg.micro_batch == 0 || !cfg.batch.is_multiple_of(cfg.micro_batch) {
+        bail!("--batch {} must be a positive multiple of --micro-batch {}", cfg.batch, cfg.micro_batch);
+    }
+    if !cfg.crop.0.is_multiple_of(14) || !cfg.crop.1.is_multiple_of(14) || cfg.crop.0 == 0 || cfg.crop.1 == 0 {
+        bail!("--crop {}x{} must be positive multiples of 14", cfg.crop.0, cfg.crop.1);
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let config_path = out.join("config.json");
+    if resume {
+        let saved: TrainConfig = serde_json::from_str(
+            &std::fs::read_to_string(&config_path).with_context(|| format!("cannot read {}", config_path.display()))?,
+        )
+        .with_context(|| format!("{}: not an odgpu run config", config_path.display()))?;
+        if saved.model != cfg.model {
+            bail!("--resume: {} was trained with model {}, not {}", out.display(), saved.model, cfg.model);
+        }
+    }
+    write_atomic(&config_path, serde_json::to_string_pretty(cfg)?.as_bytes())?;
+    let mut skipped = Vec::new();
+    let train_sets: Vec<Dataset> = cfg.train.iter().map(|d| d.load(&mut skipped)).collect::<Result<_>>()?;
+    let val_sets: Vec<Dataset> = cfg.val.iter().map(|d| d.load(&mut skipped)).collect::<Result<_>>()?;
+    for s in &skipped {
+        report(&format!("skipped {s}"));
+    }
+    let f_mean = mean_focal(&train_sets).context("no training samples")?;
+    let model = build_model(gpu, cfg, f_mean)?;
+    let start = match cfg.loss {
+        LossKind::Consistency => [1.2, 1.2, 0.5],
+        LossKind::Silog => [1.0, 1.0, 0.0],
+    };
+    let weights = Param::new("loss_weights", gpu.upload(&[3], &start)?);
+    weights.trainable.set(cfg.loss == LossKind::Consistency && !cfg.fixed_weights);
+    let mut trainable: Vec<Rc<Param>> = model.store.params().into_iter().filter(|p| p.trainable.get()).collect();
+    if weights.trainable.get() {
+        trainable.push(weights.clone());
+    }
+    let moments = trainable
+        .iter()
+        .map(|p| Ok((gpu.zeros(p.value.shape())?, gpu.zeros(p.value.shape())?)))
+        .collect::<Result<Vec<_>>>()?;
+    let mut t = Trainer { gpu, cfg: cfg.clone(), model, weights, trainable, moments, step: 0, f_mean };
+    let metrics_path = out.join("metrics.jsonl");
+    let ckpt = out.join("checkpoint.safetensors");
+    let opt_path = out.join("optimizer.safetensors");
+    let mut records = if resume { read_records(&metrics_path)? } else { Vec::new() };
+    let mut first_epoch = 0;
+    if resume {
+        let ck = open(&ckpt, &LoadOptions::default())?;
+        if ck.cfg.encoder != t.model.cfg.encoder || ck.cfg.head != t.model.cfg.head {
+            bail!("--resume: {} holds a model of another size than this run's", ckpt.display());
+        }
+        let opt = read_safetensors(&opt_path)?;
+        for p in t.model.store.params() {
+            let v = &ck.tensors[&p.name];
+            let layout = t.model.store.layout_of(&p.name).context("parameter layout")?;
+            let gpu_t = layout.to_gpu(v)?;
+            gpu.overwrite(&p.value, &gpu_t.data)?;
+        }
+        for (i, p) in t.trainable.iter().enumerate() {
+            let (m, v) = &t.moments[i];
+            for (suffix, dst) in [("m", m), ("v", v)] {
+                let k = format!("{}.{suffix}", p.name);
+                let h = opt.tensors.get(&k).with_context(|| format!("{}: no {k}", opt_path.display()))?;
+                gpu.overwrite(dst, &h.data)?;
+            }
+        }
+        let w = &opt.tensors.get("loss_weights").context("optimizer state without loss_weights")?.data;
+        gpu.overwrite(&t.weights.value, w)?;
+        t.step = opt.metadata.get("step").and_then(|s| s.parse().ok()).context("optimizer state without its step")?;
+        first_epoch =
+            opt.metadata.get("epoch").and_then(|s| s.parse().ok()).context("optimizer state without its epoch")?;
+        report(&format!("resuming {} at epoch {first_epoch}, step {}", out.display(), t.step));
+    }
+    let begin = std::time::Instant::now();
+    let record = |t: &Trainer, epoch: usize, loss: Option<f64>, lr: f64| -> Result<Record> {
+        let (m, sets) = t.validate(&val_sets)?;
+        let w = gpu.to_vec(&t.weights.value)?;
+        Ok(Record {
+            step: t.step,
+            epoch,
+            loss,
+            alpha: w[0] as f64,
+            beta: w[1] as f64,
+            gamma: w[2] as f64,
+            lr,
+            metrics: m,
+            sets,
+            seconds: begin.elapsed().as_secs_f64(),
+        })
+    };
+    if records.is_empty() {
+        let r = record(&t, 0, None, cosine_lr(cfg.lr as f64, cfg.eta_min, cfg.t_max, 0))?;
+        append_line(&metrics_path, &serde_json::to_string(&r)?)?;
+        report(&format!(
+            "before training: AbsRel {:.4}, d1 {:.4}, RMSE {:.3}",
+            r.metrics.abs_rel, r.metrics.d1, r.metrics.rmse
+        ));
+        records.push(r);
+    }
+    let train_sets = Arc::new(train_sets);
+    let aug = Augment { crop: cfg.crop, ..Default::default() };
+    let accum = cfg.batch / cfg.micro_batch;
+    for epoch in first_epoch..cfg.epochs {
+        let lr = cosine_lr(cfg.lr as f64, cfg.eta_min, cfg.t_max, epoch);
+        let (mut sum, mut n, mut pending) = (0.0, 0usize, 0usize);
+        for b in epoch_batches(train_sets.clone(), aug, f_mean, cfg.micro_batch, cfg.seed, epoch as u64, cfg.threads) {
+            for s in &b.skipped {
+                report(&format!("skipped {s}"));
+            }
+            if b.size == 0 {
+                continue;
+            }
+            sum += t.micro_step(&b, 1.0 / accum as f32)? * accum as f64;
+            n += 1;
+            pending += 1;
+            if pending == accum {
+                t.optimizer_step(lr as f32)?;
+                pending = 0;
+                report(&format!("epoch {epoch} step {} loss {:.4}", t.step, sum / n as f64));
+            }
+        }
+        if pending > 0 {
+            t.optimizer_step(lr as f32)?;
+        }
+        let r = record(&t, epoch + 1, Some(sum / n.max(1) as f64), lr)?;
+        // The checkpoint and the optimiser state, each through a temporary file and a rename.
+        t.model.save(gpu, &ckpt, &[("step", t.step.to_string()), ("epoch", (epoch + 1).to_string())])?;
+        let mut state = BTreeMap::new();
+        for (i, p) in t.trainable.iter().enumerate() {
+            let (m, v) = &t.moments[i];
+            state.insert(format!("{}.m", p.name), HostTensor { shape: m.shape().to_vec(), data: gpu.to_vec(m)? });
+            state.insert(format!("{}.v", p.name), HostTensor { shape: v.shape().to_vec(), data: gpu.to_vec(v)? });
+        }
+        state.insert("loss_weights".into(), HostTensor { shape: vec![3], data: gpu.to_vec(&t.weights.value)? });
+        let meta = [("step".to_string(), t.step.to_string()), ("epoch".to_string(), (epoch + 1).to_string())]
+            .into_iter()
+            .collect();
+        write_safetensors(&opt_path, &state, meta)?;
+        append_line(&metrics_path, &serde_json::to_string(&r)?)?;
+        report(&format!(
+            "epoch {} done: loss {:.4}, AbsRel {:.4}, d1 {:.4}, RMSE {:.3}, weights {:.3} {:.3} {:.3}",
+            epoch + 1,
+            r.loss.unwrap_or(f64::NAN),
+            r.metrics.abs_rel,
+            r.metrics.d1,
+            r.metrics.rmse,
+            r.alpha,
+            r.beta,
+            r.gamma
+        ));
+        records.push(r);
+        let curve = |f: fn(&Record) -> f64| records.iter().map(|r| (r.step as f64, f(r))).collect::<Vec<_>>();
+        plot::write_plot(
+            &out.join("curves.png"),
+            &[
+                ("loss", [200, 60, 40], curve(|r| r.loss.unwrap_or(f64::NAN))),
+                ("abs_rel", [40, 90, 200], curve(|r| r.metrics.abs_rel)),
+            ],
+        )?;
+    }
+    Ok(records)
+}
