@@ -92,3 +92,67 @@ fn eval_cli_matches_files_reports_problems_and_writes_json() {
         .unwrap();
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("not a folder"));
 }
+
+#[test]
+fn eval_runs_a_model_on_datasets() {
+    use odgpu::data::prepare::prepare_sequence;
+    use odgpu::model::{DepthAnything, ModelConfig, OutputKind};
+    use odgpu::synth::{generate, Domain, SynthConfig};
+    crate::common::with_gpu(|gpu| {
+        let root = std::env::temp_dir().join(format!("odgpu-evalmodel-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let sc = SynthConfig {
+            out: root.join("data"),
+            street_sequences: 1,
+            orchard_sequences: 1,
+            frames: 2,
+            width: 96,
+            height: 72,
+            seed: 2,
+        };
+        let info = generate(&sc, &|_, _| {}).unwrap();
+        for s in &info.sequences {
+            let dense = (s.domain == Domain::Street).then_some((gpu, s.focal, s.baseline, 80.0));
+            prepare_sequence(&sc.out.join(&s.name), s.frames, dense).unwrap();
+        }
+        let mut cfg = ModelConfig::preset("tiny", OutputKind::Metric { max_depth: 80.0 }).unwrap();
+        cfg.f_mean = Some(70.0);
+        let ck = root.join("tiny.safetensors");
+        DepthAnything::random(gpu, &cfg, 1).unwrap().save(gpu, &ck, &[]).unwrap();
+        let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+        let street = format!("{}:dense", s(&sc.out.join(&info.sequences[0].name)));
+        let orchard = format!("{}:sparse", s(&sc.out.join(&info.sequences[1].name)));
+        let json = root.join("m.json");
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+            .args([
+                "eval",
+                "--model",
+                &s(&ck),
+                "--data",
+                &street,
+                "--data",
+                &orchard,
+                "--input-size",
+                "56",
+                "--json",
+                &s(&json),
+            ])
+            .output()
+            .unwrap();
+        let out = String::from_utf8_lossy(&o.stdout);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert!(
+            out.contains("00_street (2 images)")
+                && out.contains("01_orchard (2 images)")
+                && out.contains("mean over datasets"),
+            "{out}"
+        );
+        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert!(v["abs_rel"].is_f64() && v["datasets"]["01_orchard"]["d1"].is_f64(), "{v}");
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+            .args(["eval", "--model", &s(&ck), "--data", "somewhere:maybe"])
+            .output()
+            .unwrap();
+        assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("dense or sparse"));
+    });
+}

@@ -12,11 +12,21 @@ use odgpu::io::write_atomic;
 #[derive(Args)]
 pub struct EvalArgs {
     /// Predicted depth: uint16 PNGs (m x 256) or float .npy, named as the ground truth.
-    #[arg(long)]
-    pred: PathBuf,
+    #[arg(long, required_unless_present = "model", conflicts_with = "model")]
+    pred: Option<PathBuf>,
     /// Ground-truth depth PNGs (uint16, m x 256, 0 = invalid), searched recursively.
+    #[arg(long, required_unless_present = "model")]
+    gt: Option<PathBuf>,
+    /// Run this model first (as `odgpu infer`, with each sample's focal length) on --data.
+    #[arg(long, requires = "data")]
+    model: Option<PathBuf>,
+    /// With --model: datasets as PATH:dense or PATH:sparse (scored against dense or sparse depth),
+    /// repeatable.
     #[arg(long)]
-    gt: PathBuf,
+    data: Vec<String>,
+    /// With --model: the network input's lower bound, as `odgpu infer`.
+    #[arg(long, default_value_t = 518)]
+    input_size: usize,
     #[arg(long, default_value_t = 0.001)]
     min_depth: f64,
     #[arg(long, default_value_t = 80.0)]
@@ -56,28 +66,103 @@ fn read_pred(p: &Path) -> Result<DepthMap> {
     }
 }
 
-pub fn run(a: &EvalArgs) -> Result<()> {
+/// `odgpu eval --model`: predictions made here, per dataset and over all.
+fn run_model(gpu: &odgpu::gpu::Gpu, a: &EvalArgs, model: &Path) -> Result<()> {
+    use odgpu::data::dataset::Supervision;
+    let ck = odgpu::model::load::open(model, &Default::default())?;
+    eprintln!("model {}", ck.describe());
+    let p = odgpu::infer::Predictor::new(gpu, ck.build(gpu)?, a.input_size)?;
+    let mut rows = Vec::new();
+    let mut all = Vec::new();
+    let mut json = serde_json::Map::new();
+    for spec in &a.data {
+        let (path, kind) =
+            spec.rsplit_once(':').with_context(|| format!("--data {spec}: expected PATH:dense or PATH:sparse"))?;
+        let sup = match kind {
+            "dense" => Supervision::Dense,
+            "sparse" => Supervision::Sparse,
+            _ => bail!("--data {spec}: the supervision after ':' must be dense or sparse"),
+        };
+        let mut skipped = Vec::new();
+        let path = Path::new(path);
+        let ds = if path.is_file() {
+            odgpu::data::dataset::Dataset::from_manifest(path)?
+        } else {
+            odgpu::data::dataset::Dataset::from_kitti_tree(path, sup, &mut skipped)?
+        };
+        for s in &skipped {
+            eprintln!("skipped {s}");
+        }
+        let mut ms = Vec::new();
+        for s in &ds.samples {
+            let result = (|| -> Result<Option<Metrics>> {
+                let img = odgpu::model::preprocess::load_rgb(&s.image)?;
+                let gt_path = if sup == Supervision::Dense { s.dense.as_ref().unwrap_or(&s.sparse) } else { &s.sparse };
+                let gt = read_png16(gt_path)?;
+                if (gt.width, gt.height) != (img.width, img.height) {
+                    bail!(
+                        "{} is {}x{} but its image is {}x{}",
+                        gt_path.display(),
+                        gt.width,
+                        gt.height,
+                        img.width,
+                        img.height
+                    );
+                }
+                let pred = p.predict(&img, Some(s.focal))?;
+                Ok(evaluate(&pred.depth, &gt, a.min_depth, a.max_depth, a.crop))
+            })();
+            match result {
+                Ok(Some(m)) => ms.push(m),
+                Ok(None) => eprintln!("skipped {}: no valid ground-truth pixel", s.image.display()),
+                Err(e) => eprintln!("skipped {}: {e:#}", s.image.display()),
+            }
+        }
+        if ms.is_empty() {
+            bail!("{}: no sample could be evaluated", path.display());
+        }
+        let mean = Metrics::mean(&ms);
+        json.insert(ds.name.clone(), serde_json::to_value(mean)?);
+        rows.push((format!("{} ({} images)", ds.name, ms.len()), mean));
+        all.push(mean);
+    }
+    let overall = Metrics::mean(&all);
+    rows.push(("mean over datasets".into(), overall));
+    print!("{}", table(&rows));
+    if let Some(j) = &a.json {
+        let mut v = serde_json::to_value(overall)?;
+        v.as_object_mut().unwrap().insert("datasets".into(), serde_json::Value::Object(json));
+        write_atomic(j, serde_json::to_string_pretty(&v)?.as_bytes())?;
+    }
+    Ok(())
+}
+
+pub fn run(gpu: impl FnOnce() -> Result<odgpu::gpu::Gpu>, a: &EvalArgs) -> Result<()> {
     if !(a.min_depth > 0.0 && a.max_depth > a.min_depth) {
         bail!("--min-depth {} / --max-depth {}: need 0 < min < max", a.min_depth, a.max_depth);
     }
-    for (flag, d) in [("--pred", &a.pred), ("--gt", &a.gt)] {
+    if let Some(m) = &a.model {
+        return run_model(&gpu()?, a, m);
+    }
+    let (pred_dir, gt_dir) = (a.pred.clone().unwrap(), a.gt.clone().unwrap());
+    for (flag, d) in [("--pred", &pred_dir), ("--gt", &gt_dir)] {
         if !d.is_dir() {
             bail!("{flag} {}: not a folder", d.display());
         }
     }
     let mut gts = Vec::new();
-    pngs(&a.gt, &mut gts)?;
+    pngs(&gt_dir, &mut gts)?;
     gts.sort();
     if gts.is_empty() {
-        bail!("{}: no ground-truth .png files", a.gt.display());
+        bail!("{}: no ground-truth .png files", gt_dir.display());
     }
     let mut per_image: Vec<(String, Metrics)> = Vec::new();
     let mut skipped = 0;
     for g in &gts {
-        let rel = g.strip_prefix(&a.gt).unwrap_or(g).to_path_buf();
+        let rel = g.strip_prefix(&gt_dir).unwrap_or(g).to_path_buf();
         let result = (|| -> Result<Option<Metrics>> {
-            let p = find_pred(&a.pred, &rel)
-                .with_context(|| format!("no prediction for {} in {}", rel.display(), a.pred.display()))?;
+            let p = find_pred(&pred_dir, &rel)
+                .with_context(|| format!("no prediction for {} in {}", rel.display(), pred_dir.display()))?;
             let gt = read_png16(g)?;
             let pred = read_pred(&p)?;
             if (pred.width, pred.height) != (gt.width, gt.height) {

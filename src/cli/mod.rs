@@ -134,7 +134,7 @@ pub fn run() -> Result<()> {
         Command::Info => info(&cli.adapter),
         Command::Infer(args) => infer::run(&open_gpu(&cli.adapter)?, &args),
         Command::Project(args) => project::run(&args),
-        Command::Eval(args) => eval::run(&args),
+        Command::Eval(args) => eval::run(|| open_gpu(&cli.adapter), &args),
         Command::Train(args) => train::run(&open_gpu(&cli.adapter)?, &args),
         Command::Stereo(args) => stereo::run(&open_gpu(&cli.adapter)?, &args),
         Command::Synth { out, street, orchard, frames, width, height, seed, no_prepare } => {
