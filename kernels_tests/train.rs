@@ -109,3 +109,31 @@ fn train_writes_a_run_resumes_it_and_refuses_another_model() {
         assert!(train(gpu, &bad, &root.join("bad"), false, &|_| {}).err().unwrap().to_string().contains("multiple"));
     });
 }
+
+#[test]
+fn demo_trains_both_losses_and_writes_the_table_and_predictions() {
+    let out = std::env::temp_dir().join(format!("odgpu-demo-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+        .args(["demo", "--out", out.to_str().unwrap(), "--epochs", "1", "--frames", "2", "--val-frames", "1"])
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{stderr}");
+    let table = std::fs::read_to_string(out.join("table.md")).unwrap();
+    for row in [
+        "street (dense depth) | silog",
+        "street (dense depth) | consistency",
+        "orchard (sparse depth) | silog",
+        "orchard (sparse depth) | consistency",
+    ] {
+        assert!(table.contains(row), "{row} not in\n{table}");
+    }
+    assert!(stdout.contains("AbsRel"), "{stdout}");
+    for f in ["00_street_rgb.png", "00_street_silog.png", "01_orchard_consistency.png"] {
+        assert!(out.join("predictions").join(f).is_file(), "{f}");
+    }
+    for run in ["silog", "consistency"] {
+        assert!(out.join("runs").join(run).join("metrics.jsonl").is_file());
+    }
+}

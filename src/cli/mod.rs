@@ -1,5 +1,6 @@
 //! The `odgpu` command line.
 
+mod demo;
 mod eval;
 mod infer;
 mod project;
@@ -56,6 +57,8 @@ enum Command {
         #[arg(long)]
         no_prepare: bool,
     },
+    /// The paper's ablation on synthetic data: SiLog against the consistency loss, one budget.
+    Demo(demo::DemoArgs),
     /// Train with the paper's method (synthetic data when no dataset is given).
     Train(train::TrainArgs),
     /// Depth metrics of predictions against KITTI-format ground truth.
@@ -136,6 +139,7 @@ pub fn run() -> Result<()> {
         Command::Project(args) => project::run(&args),
         Command::Eval(args) => eval::run(|| open_gpu(&cli.adapter), &args),
         Command::Train(args) => train::run(&open_gpu(&cli.adapter)?, &args),
+        Command::Demo(args) => demo::run(&open_gpu(&cli.adapter)?, &args),
         Command::Stereo(args) => stereo::run(&open_gpu(&cli.adapter)?, &args),
         Command::Synth { out, street, orchard, frames, width, height, seed, no_prepare } => {
             let cfg = odgpu::synth::SynthConfig {

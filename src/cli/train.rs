@@ -70,9 +70,17 @@ fn parse_crop(s: &str) -> Result<(usize, usize)> {
 }
 
 /// The default data: small synthetic train and validation sets, generated once.
-fn default_data(gpu: &Gpu, out: &std::path::Path, seed: u64) -> Result<(Vec<DataSpec>, Vec<DataSpec>)> {
+pub(crate) fn default_data(
+    gpu: &Gpu,
+    out: &std::path::Path,
+    seed: u64,
+    train_frames: usize,
+    val_frames: usize,
+) -> Result<(Vec<DataSpec>, Vec<DataSpec>)> {
     let mut specs = (Vec::new(), Vec::new());
-    for (name, street, orchard, frames, s) in [("train", 2, 2, 16, seed), ("val", 1, 1, 8, seed + 1000)] {
+    for (name, street, orchard, frames, s) in
+        [("train", 2, 2, train_frames, seed), ("val", 1, 1, val_frames, seed + 1000)]
+    {
         let dir = out.join("data").join(name);
         let info = match odgpu::synth::read_info(&dir) {
             Ok(i) => i,
@@ -107,7 +115,7 @@ fn default_data(gpu: &Gpu, out: &std::path::Path, seed: u64) -> Result<(Vec<Data
 pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
     let synthetic = a.data.is_empty();
     let (train_specs, val_specs) = if synthetic {
-        default_data(gpu, &a.out, a.seed)?
+        default_data(gpu, &a.out, a.seed, 16, 8)?
     } else {
         (a.data.iter().map(|s| spec(s)).collect::<Result<_>>()?, a.val.iter().map(|s| spec(s)).collect::<Result<_>>()?)
     };
@@ -139,9 +147,19 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
         unfreeze_last: a.unfreeze_last,
         threads: 2,
     };
+    run_config(gpu, &cfg, &a.out, a.resume).map(|_| ())
+}
+
+/// Trains `cfg` into `out` with a progress line; returns the run's records.
+pub(crate) fn run_config(
+    gpu: &Gpu,
+    cfg: &TrainConfig,
+    out: &std::path::Path,
+    resume: bool,
+) -> Result<Vec<odgpu::train::Record>> {
     let bar = indicatif::ProgressBar::new_spinner();
     let t = std::time::Instant::now();
-    let records = train(gpu, &cfg, &a.out, a.resume, &|msg| {
+    let records = train(gpu, cfg, out, resume, &|msg| {
         if msg.starts_with("epoch") && msg.contains("step") && !msg.contains("done") {
             bar.set_message(format!("{msg} ({:.0} s)", t.elapsed().as_secs_f64()));
             bar.tick();
@@ -158,8 +176,38 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
             first.metrics.abs_rel,
             last.metrics.abs_rel,
             last.metrics.abs_rel / first.metrics.abs_rel,
-            a.out.display()
+            out.display()
         );
     }
-    Ok(())
+    Ok(records)
+}
+
+/// The default run's settings on the given data (what `odgpu train` uses without --data).
+pub(crate) fn synthetic_config(
+    train: Vec<DataSpec>,
+    val: Vec<DataSpec>,
+    loss: LossKind,
+    epochs: usize,
+    seed: u64,
+) -> TrainConfig {
+    TrainConfig {
+        train,
+        val,
+        model: "tiny".into(),
+        max_depth: 80.0,
+        loss,
+        fixed_weights: false,
+        lr: 1e-3,
+        weight_decay: 0.01,
+        t_max: epochs as f64,
+        eta_min: 1e-8,
+        clip: 1.0,
+        batch: 8,
+        micro_batch: 4,
+        epochs,
+        crop: (224, 294),
+        seed,
+        unfreeze_last: 0,
+        threads: 2,
+    }
 }
