@@ -95,11 +95,7 @@ fn write(path: &Path, d: &DepthMap, format: DepthFormat) -> Result<()> {
 
 /// (focal, baseline) from a KITTI calib_cam_to_cam.txt.
 fn kitti_focal_baseline(path: &Path) -> Result<(f64, f64)> {
-    let kv = KeyValues::read(path)?;
-    let p2 = kv.mat3x4("P_rect_02")?;
-    let p3 = kv.mat3x4("P_rect_03")?;
-    let f = p2.x_axis.x;
-    Ok((f, (p2.w_axis.x / -f - p3.w_axis.x / -f).abs()))
+    KeyValues::read(path)?.focal_baseline()
 }
 
 fn read_truth(path: &Path) -> Result<DepthMap> {

@@ -58,6 +58,14 @@ impl KeyValues {
         }
     }
 
+    /// The focal length of camera 2 and the stereo baseline of cameras 2 and 3 of a KITTI
+    /// calib_cam_to_cam.txt: B = |P2[0,3] / -f - P3[0,3] / -f| (0.532725 m for 2011_09_26).
+    pub fn focal_baseline(&self) -> Result<(f64, f64)> {
+        let (p2, p3) = (self.mat3x4("P_rect_02")?, self.mat3x4("P_rect_03")?);
+        let f = p2.x_axis.x;
+        Ok((f, (p2.w_axis.x / -f - p3.w_axis.x / -f).abs()))
+    }
+
     /// A 3x4 row-major matrix as a 4x4 with the last row 0 0 0 1.
     pub fn mat3x4(&self, key: &str) -> Result<DMat4> {
         let v = self.get(key, 12)?;
@@ -118,14 +126,7 @@ impl KittiCalib {
         let r = v2c.get("R", 9)?;
         let t = v2c.get("T", 3)?;
         let rt = mat4_from_3x4(&[r[0], r[1], r[2], t[0], r[3], r[4], r[5], t[1], r[6], r[7], r[8], t[2]]);
-        let baseline = match (c2c.mat3x4("P_rect_02"), c2c.mat3x4("P_rect_03")) {
-            (Ok(p2), Ok(p3)) => {
-                let f = p2.x_axis.x;
-                // KITTI: B = |P2[0,3] / -f - P3[0,3] / -f| (0.532725 m for 2011_09_26).
-                Some((p2.w_axis.x / -f - p3.w_axis.x / -f).abs())
-            }
-            _ => None,
-        };
+        let baseline = c2c.focal_baseline().ok().map(|(_, b)| b);
         Ok(KittiCalib {
             cam: RectCamera { p_rect, width: size[0].round() as usize, height: size[1].round() as usize },
             velo_to_rect: r_rect * rt,

@@ -136,13 +136,14 @@ pub fn evaluate(pred: &DepthMap, gt: &DepthMap, min_depth: f64, max_depth: f64, 
 
 /// The terminal table (the paper's Table 1 columns first).
 pub fn table(rows: &[(String, Metrics)]) -> String {
+    let w = rows.iter().map(|(n, _)| n.len()).max().unwrap_or(0).max(12);
     let mut s = format!(
-        "{:<24} {:>7} {:>7} {:>7} {:>8} {:>8} {:>8} {:>9} {:>7} {:>7}\n",
+        "{:<w$} {:>7} {:>7} {:>7} {:>8} {:>8} {:>8} {:>9} {:>7} {:>7}\n",
         "", "d1", "d2", "d3", "AbsRel", "SqRel", "RMSE", "RMSE_log", "log10", "SiLog"
     );
     for (name, m) in rows {
         s.push_str(&format!(
-            "{:<24} {:>7.4} {:>7.4} {:>7.4} {:>8.4} {:>8.4} {:>8.3} {:>9.4} {:>7.4} {:>7.4}\n",
+            "{:<w$} {:>7.4} {:>7.4} {:>7.4} {:>8.4} {:>8.4} {:>8.3} {:>9.4} {:>7.4} {:>7.4}\n",
             name, m.d1, m.d2, m.d3, m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.log10, m.silog
         ));
     }

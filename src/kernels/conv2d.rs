@@ -282,14 +282,7 @@ fn conv2d_implicit_into(
         ..Default::default()
     };
     let tb = matmul::pack_matrix_cached(gpu, weight, wp)?;
-    let no_bias;
-    let bias_t = match bias {
-        Some(b) => b,
-        None => {
-            no_bias = gpu.empty(&[4])?;
-            &no_bias
-        }
-    };
+    let bias_t = &matmul::bias_binding(gpu, bias)?;
     let key = implicit_key(sg, rows, cols, relu_input);
     let max_groups = gpu.limits.max_compute_workgroups_per_dimension as usize;
     let m_chunk = max_groups * rows_us;

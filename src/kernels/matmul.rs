@@ -275,6 +275,15 @@ pub(crate) fn subgroup_gemm_fits(gpu: &Gpu, n: usize) -> Option<u32> {
     (n.div_ceil(4 * sg as usize) * sg as usize <= gpu.max_texture_side() as usize).then_some(sg)
 }
 
+/// What binds as the bias: the bias, or where there is none a pooled stand-in (the binding still
+/// needs a buffer, and not C: read-only and read-write bindings of one buffer conflict).
+pub(crate) fn bias_binding(gpu: &Gpu, bias: Option<&Tensor>) -> Result<Tensor> {
+    match bias {
+        Some(b) => Ok(b.clone()),
+        None => gpu.empty(&[4]),
+    }
+}
+
 /// Largest K one subgroup GEMM dispatch takes (the B texture's height).
 fn k_chunk_of(gpu: &Gpu, sg: u32) -> usize {
     let side = gpu.max_texture_side() as usize;
@@ -309,16 +318,7 @@ pub(crate) fn gemm_tiles(
     if col_scale.is_some() && k > k_chunk_of(gpu, sg) {
         bail!("matmul: a column-scaled GEMM must fit one K chunk ({k} > {})", k_chunk_of(gpu, sg));
     }
-    // Without a bias the binding still needs a buffer, and not C (read-only and read-write
-    // bindings of one buffer conflict).
-    let no_bias;
-    let bias_t = match bias {
-        Some(b) => b,
-        None => {
-            no_bias = gpu.empty(&[4])?;
-            &no_bias
-        }
-    };
+    let bias_t = &bias_binding(gpu, bias)?;
     for k0 in (0..k.max(1)).step_by(k_chunk) {
         let k_end = (k0 + k_chunk).min(k);
         let kpad = (k_end - k0).div_ceil(4 * sg_us).max(1) * 4 * sg_us;
