@@ -386,6 +386,8 @@ pub fn train(gpu: &Gpu, cfg: &TrainConfig, out: &Path, resume: bool, report: &dy
     let train_sets = Arc::new(train_sets);
     let aug = Augment { crop: cfg.crop, ..Default::default() };
     let accum = cfg.batch / cfg.micro_batch;
+    let (mut samples, mut skipped_total) = (0usize, skipped.len());
+    let clock = std::time::Instant::now();
     for epoch in first_epoch..cfg.epochs {
         let lr = cosine_lr(cfg.lr as f64, cfg.eta_min, cfg.t_max, epoch);
         let (mut sum, mut n, mut pending) = (0.0, 0usize, 0usize);
@@ -393,16 +395,19 @@ pub fn train(gpu: &Gpu, cfg: &TrainConfig, out: &Path, resume: bool, report: &dy
             for s in &b.skipped {
                 report(&format!("skipped {s}"));
             }
+            skipped_total += b.skipped.len();
             if b.size == 0 {
                 continue;
             }
             sum += t.micro_step(&b, 1.0 / accum as f32)? * accum as f64;
             n += 1;
+            samples += b.size;
             pending += 1;
             if pending == accum {
                 t.optimizer_step(lr as f32)?;
                 pending = 0;
-                report(&format!("epoch {epoch} step {} loss {:.4}", t.step, sum / n as f64));
+                let speed = samples as f64 / clock.elapsed().as_secs_f64();
+                report(&format!("epoch {epoch} step {} loss {:.4}, {speed:.2} samples/s", t.step, sum / n as f64));
             }
         }
         if pending > 0 {
@@ -443,6 +448,9 @@ pub fn train(gpu: &Gpu, cfg: &TrainConfig, out: &Path, resume: bool, report: &dy
                 ("abs_rel", [40, 90, 200], curve(|r| r.metrics.abs_rel)),
             ],
         )?;
+    }
+    if skipped_total > 0 {
+        report(&format!("{skipped_total} sample reads failed and were skipped in all (listed above)"));
     }
     Ok(records)
 }
