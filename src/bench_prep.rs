@@ -10,10 +10,9 @@ use crate::data::calib::Rig;
 use crate::gpu::Gpu;
 use crate::io::depth_files::read_png16;
 use crate::lidar::occlusion::OcclusionFilter;
-use crate::lidar::project::{project, Cloud, ProjectOptions};
-use crate::lidar::velodyne::read_bin;
+use crate::lidar::project::{project_rig_frame, ProjectOptions};
 use crate::model::preprocess::load_rgb;
-use crate::stereo::{grey, score, sgm, SgmParams};
+use crate::stereo::{disparity_to_depth, grey, score, sgm, SgmParams};
 use crate::synth::read_info;
 
 #[derive(Clone, Copy, Debug, Default)]
@@ -70,26 +69,15 @@ pub fn bench_prep(gpu: &Gpu, dir: &Path, max_disp: usize, max_frames: usize) -> 
             t.stereo_bad2 += s.bad2;
             t.stereo_density += s.density;
             // Depth clipped to the scenes' 80 m range, as depth evaluations clip predictions.
-            let depth: Vec<f32> =
-                disp.data.iter().map(|&d| if d > 0.0 { (fb / d as f64).min(80.0) as f32 } else { 0.0 }).collect();
+            let mut depth = disparity_to_depth(&disp, seq.focal, seq.baseline, 0.0).data;
+            depth.iter_mut().for_each(|v| *v = v.min(80.0));
             let masked: Vec<f32> =
                 truth.data.iter().zip(&true_disp).map(|(z, d)| if d.is_finite() { *z } else { 0.0 }).collect();
             let (a, n) = abs_rel(&depth, &masked);
             st_ar += a;
             st_n += n;
             // LiDAR: the three scans through the rig.
-            let scans: Vec<Vec<[f32; 4]>> = rig
-                .lidars
-                .iter()
-                .map(|(name, _)| read_bin(&sd.join(format!("velodyne/{name}/{f}.bin"))))
-                .collect::<Result<_>>()?;
-            let clouds: Vec<Cloud> = rig
-                .lidars
-                .iter()
-                .zip(&scans)
-                .map(|((_, m), pts)| Cloud { points: pts, proj: rig.cam.p_rect * *m, front_only: false })
-                .collect();
-            let (mut sparse, _) = project(&clouds, rig.cam.width, rig.cam.height, &ProjectOptions::default());
+            let (mut sparse, _) = project_rig_frame(&rig, &sd.join("velodyne"), &f, &ProjectOptions::default())?;
             let wrong = |d: &[f32]| {
                 let (mut px, mut bad) = (0usize, 0usize);
                 for (e, g) in d.iter().zip(&truth.data) {

@@ -12,7 +12,7 @@ use super::augment::Augment;
 use super::dataset::{Dataset, Sample, Supervision};
 use crate::io::depth_files::{read_png16, DepthMap};
 use crate::model::init::Rng;
-use crate::model::preprocess::{load_rgb, IMAGENET_MEAN, IMAGENET_STD};
+use crate::model::preprocess::{load_rgb, normalise_chw};
 
 /// One batch, host side, in the layouts the graph takes.
 pub struct Batch {
@@ -98,14 +98,7 @@ pub fn make_batch(datasets: &[Dataset], items: &[(usize, usize)], aug: &Augment,
         let a = aug.apply(&mut rng, &img, &sparse, dense.as_ref(), sample.focal);
         let to_canonical = (f_mean / a.focal) as f32;
         let plane = h * w;
-        let base = b.images.len();
-        b.images.resize(base + 3 * plane, 0.0);
-        for i in 0..plane {
-            for c in 0..3 {
-                b.images[base + c * plane + i] =
-                    ((a.image.data[i * 3 + c] as f64 - IMAGENET_MEAN[c]) / IMAGENET_STD[c]) as f32;
-            }
-        }
+        b.images.extend(normalise_chw(&a.image.data, plane));
         b.sparse.extend(a.sparse.data.iter().map(|v| v * to_canonical));
         match &a.dense {
             Some(dd) => b.dense.extend(dd.data.iter().map(|v| v * to_canonical)),

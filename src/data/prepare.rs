@@ -11,8 +11,7 @@ use super::dataset::{DENSE, IMAGES, SPARSE};
 use crate::gpu::Gpu;
 use crate::io::depth_files::write_png16;
 use crate::lidar::occlusion::OcclusionFilter;
-use crate::lidar::project::{project, Cloud, ProjectOptions};
-use crate::lidar::velodyne::read_bin;
+use crate::lidar::project::{project_rig_frame, ProjectOptions};
 use crate::model::preprocess::load_rgb;
 use crate::stereo::{disparity_to_depth, grey, sgm, SgmParams};
 
@@ -29,18 +28,7 @@ pub fn prepare_sequence(seq: &Path, frames: usize, dense: Option<(&Gpu, f64, f64
     let filter = OcclusionFilter::default();
     for frame in 0..frames {
         let f = format!("{frame:010}");
-        let scans: Vec<Vec<[f32; 4]>> = rig
-            .lidars
-            .iter()
-            .map(|(name, _)| read_bin(&seq.join(format!("velodyne/{name}/{f}.bin"))))
-            .collect::<Result<_>>()?;
-        let clouds: Vec<Cloud> = rig
-            .lidars
-            .iter()
-            .zip(&scans)
-            .map(|((_, t), pts)| Cloud { points: pts, proj: rig.cam.p_rect * *t, front_only: false })
-            .collect();
-        let (mut sparse, _) = project(&clouds, rig.cam.width, rig.cam.height, &ProjectOptions::default());
+        let (mut sparse, _) = project_rig_frame(&rig, &seq.join("velodyne"), &f, &ProjectOptions::default())?;
         filter.apply(&mut sparse);
         write_png16(&seq.join(SPARSE).join(format!("{f}.png")), &sparse)?;
         if let Some((gpu, focal, baseline, max_depth)) = dense {

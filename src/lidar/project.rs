@@ -2,7 +2,12 @@
 //! project with P, u = round(u) - 1 and v = round(v) - 1 (MATLAB indexing, numpy's half-to-even
 //! rounding), keep what lands in the image, nearest point per pixel, depth = (P X)[2].
 
+use std::path::Path;
+
+use anyhow::Result;
 use glam::{DMat4, DVec4};
+
+use crate::data::calib::Rig;
 
 use crate::io::depth_files::DepthMap;
 
@@ -96,4 +101,26 @@ pub fn project(clouds: &[Cloud], width: usize, height: usize, opts: &ProjectOpti
     }
     s.pixels = best.iter().filter(|b| b.is_finite()).count();
     (DepthMap { width, height, data: depth }, s)
+}
+
+/// One frame of a rig: every LiDAR's scan `<velodyne>/<name>/<frame>.bin` through its own
+/// extrinsic into the rig's camera, merged with the nearest-point rule.
+pub fn project_rig_frame(
+    rig: &Rig,
+    velodyne: &Path,
+    frame: &str,
+    opts: &ProjectOptions,
+) -> Result<(DepthMap, ProjectStats)> {
+    let scans: Vec<Vec<[f32; 4]>> = rig
+        .lidars
+        .iter()
+        .map(|(name, _)| super::velodyne::read_bin(&velodyne.join(name).join(format!("{frame}.bin"))))
+        .collect::<Result<_>>()?;
+    let clouds: Vec<Cloud> = rig
+        .lidars
+        .iter()
+        .zip(&scans)
+        .map(|((_, t), pts)| Cloud { points: pts, proj: rig.cam.p_rect * *t, front_only: false })
+        .collect();
+    Ok(project(&clouds, rig.cam.width, rig.cam.height, opts))
 }

@@ -120,11 +120,16 @@ pub fn resize_bicubic(data: &[f32], h: usize, w: usize, c: usize, out_h: usize, 
 pub fn image_to_tensor(img: &RgbImage, input_size: usize, patch: usize) -> (Vec<f32>, usize, usize) {
     let (h, w) = network_size(img.height, img.width, input_size, patch);
     let resized = resize_bicubic(&img.data, img.height, img.width, 3, h, w);
-    let mut out = vec![0f32; 3 * h * w];
-    for i in 0..h * w {
+    (normalise_chw(&resized, h * w), h, w)
+}
+
+/// Interleaved RGB in [0, 1] (`pixels` of them) -> ImageNet-normalised, channels first [3, pixels].
+pub fn normalise_chw(rgb: &[f32], pixels: usize) -> Vec<f32> {
+    let mut out = vec![0f32; 3 * pixels];
+    for i in 0..pixels {
         for c in 0..3 {
-            out[c * h * w + i] = ((resized[i * 3 + c] as f64 - IMAGENET_MEAN[c]) / IMAGENET_STD[c]) as f32;
+            out[c * pixels + i] = ((rgb[i * 3 + c] as f64 - IMAGENET_MEAN[c]) / IMAGENET_STD[c]) as f32;
         }
     }
-    (out, h, w)
+    out
 }

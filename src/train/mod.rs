@@ -25,7 +25,7 @@ use crate::io::write_atomic;
 use crate::kernels::loss::{loss_weights_clamp, SilogConfig, SilogVariant};
 use crate::kernels::{optim, reduce};
 use crate::model::load::{open, LoadOptions};
-use crate::model::preprocess::{load_rgb, IMAGENET_MEAN, IMAGENET_STD};
+use crate::model::preprocess::{load_rgb, normalise_chw};
 use crate::model::weights::{read_safetensors, write_safetensors, HostTensor};
 use crate::model::{DepthAnything, ModelConfig, OutputKind};
 
@@ -193,18 +193,13 @@ impl Trainer<'_> {
                 let gt = read_png16(gt_path)?;
                 let (h, w) = (self.cfg.crop.0.min(img.height / 14 * 14), self.cfg.crop.1.min(img.width / 14 * 14));
                 let (y0, x0) = ((img.height - h) / 2, (img.width - w) / 2);
-                let mut x = vec![0f32; 3 * h * w];
-                let mut gtc = vec![0f32; h * w];
-                for y in 0..h {
-                    for xx in 0..w {
-                        let src = (y0 + y) * img.width + x0 + xx;
-                        for c in 0..3 {
-                            x[c * h * w + y * w + xx] =
-                                ((img.data[src * 3 + c] as f64 - IMAGENET_MEAN[c]) / IMAGENET_STD[c]) as f32;
-                        }
-                        gtc[y * w + xx] = gt.data[src];
-                    }
+                let mut rgb = Vec::with_capacity(3 * h * w);
+                let mut gtc = Vec::with_capacity(h * w);
+                for y in y0..y0 + h {
+                    rgb.extend_from_slice(&img.data[(y * img.width + x0) * 3..(y * img.width + x0 + w) * 3]);
+                    gtc.extend_from_slice(&gt.data[y * img.width + x0..y * img.width + x0 + w]);
                 }
+                let x = normalise_chw(&rgb, h * w);
                 let g = Graph::no_grad(self.gpu);
                 let out = self.model.forward(&g, &g.constant(self.gpu.upload(&[1, 3, h, w], &x)?))?;
                 let to_camera = (s.focal / self.f_mean) as f32;
