@@ -1,15 +1,20 @@
-// Masked scale-invariant log loss (SiLog) over valid pixels (min_depth <= gt <= max_depth,
-// finite, pred > 0), d = log(pred) - log(gt), n valid pixels:
+// Masked scale-invariant log loss (SiLog), one loss per sample of a batch. Over a sample's
+// valid pixels (gt finite and in [min_depth, max_depth], pred > 0), d = log(pred) - log(gt), n
+// valid pixels:
 //   variant 0 (the paper's): L = sum(d^2) / (2n) - lambda * sum(d)^2 / (2 n^2)
 //   variant 1 (DAv2's):      L = sqrt(sum(d^2) / n - lambda * (sum(d) / n)^2)   (lambda 0.5 there)
-// Stage 1 writes per-workgroup partials (n, sum d, sum d^2); stage 2 reduces them and writes
-// stats = [L, n, sum d, sum d^2] (the loss first, so that a one-element view of stats is the loss). The backward reads stats and the upstream gradient dL.
+// A sample's loss is NaN when any of its predictions is NaN or infinite: that means the network
+// has diverged, and masking those pixels would hide it from the trainer's check.
+// Stage 1 writes per-workgroup partials (n, sum d, sum d^2, non-finite predictions) for each
+// sample; stage 2 reduces them and writes stats as four rows of `samples` values,
+// [L_b..., n_b..., sum d_b..., sum d^2_b...]: the losses first, so that a view of the first
+// `samples` elements is the per-sample loss. The backward reads stats and dL/dL_b.
 
 struct Params {
-    n: u32,           // pixels (silog_partials, silog_backward) or partials (silog_final)
+    n: u32,           // pixels of the batch (silog_partials, silog_backward) or partials per sample (silog_final)
     variant: u32,
     accumulate: u32,
-    _pad: u32,
+    samples: u32,
     min_depth: f32,
     max_depth: f32,
     lambda: f32,
@@ -28,9 +33,18 @@ struct Params {
 
 var<workgroup> scratch: array<vec4<f32>, 256>;
 
+// NaN and infinity by their bits: a driver may compile float comparisons assuming neither exists.
+fn is_finite(x: f32) -> bool {
+    return (bitcast<u32>(x) & 0x7f800000u) != 0x7f800000u;
+}
+
+// A NaN made at run time (WGSL rejects a constant expression that evaluates to NaN).
+fn nan() -> f32 {
+    return bitcast<f32>(0x7fc00000u | (p.samples & 0u));
+}
+
 fn valid(g: f32, pr: f32) -> bool {
-    // g == g rejects NaN; the bounds reject infinities.
-    return g == g && g >= p.min_depth && g <= p.max_depth && pr > 0.0 && pr < 3.0e38;
+    return is_finite(g) && g >= p.min_depth && g <= p.max_depth && is_finite(pr) && pr > 0.0;
 }
 
 fn tree_sum(lid: u32) -> vec4<f32> {
@@ -42,22 +56,26 @@ fn tree_sum(lid: u32) -> vec4<f32> {
     return scratch[0];
 }
 
+// Grid (partials per sample, samples).
 @compute @workgroup_size(256)
 fn silog_partials(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
                   @builtin(num_workgroups) nwg: vec3<u32>) {
     var acc = vec4<f32>(0.0);
-    let stride = nwg.x * 256u;
-    for (var i = wid.x * 256u + lid; i < p.n; i = i + stride) {
-        let g = gt[i];
-        let pr = pred[i];
-        if (valid(g, pr)) {
+    let per = p.n / p.samples;
+    let base = wid.y * per;
+    for (var i = wid.x * 256u + lid; i < per; i = i + nwg.x * 256u) {
+        let g = gt[base + i];
+        let pr = pred[base + i];
+        if (!is_finite(pr)) {
+            acc.w = acc.w + 1.0;
+        } else if (valid(g, pr)) {
             let d = log(pr) - log(g);
             acc = acc + vec4<f32>(1.0, d, d * d, 0.0);
         }
     }
     scratch[lid] = acc;
     let total = tree_sum(lid);
-    if (lid == 0u) { partials[wid.x] = total; }
+    if (lid == 0u) { partials[wid.y * nwg.x + wid.x] = total; }
 }
 
 fn loss_of(n: f32, sd: f32, sd2: f32) -> f32 {
@@ -68,28 +86,33 @@ fn loss_of(n: f32, sd: f32, sd2: f32) -> f32 {
     return sqrt(max(sd2 / n - p.lambda * (sd / n) * (sd / n), 0.0));
 }
 
+// Grid (samples): one workgroup reduces one sample's partials.
 @compute @workgroup_size(256)
-fn silog_final(@builtin(local_invocation_index) lid: u32) {
+fn silog_final(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>) {
     var acc = vec4<f32>(0.0);
-    for (var i = lid; i < p.n; i = i + 256u) { acc = acc + partials_in[i]; }
+    let b = wid.x;
+    for (var i = lid; i < p.n; i = i + 256u) { acc = acc + partials_in[b * p.n + i]; }
     scratch[lid] = acc;
     let t = tree_sum(lid);
     if (lid == 0u) {
-        stats[0] = loss_of(t.x, t.y, t.z);
-        stats[1] = t.x;
-        stats[2] = t.y;
-        stats[3] = t.z;
+        let s = p.samples;
+        stats[b] = select(loss_of(t.x, t.y, t.z), nan(), t.w > 0.5);
+        stats[s + b] = t.x;
+        stats[2u * s + b] = t.y;
+        stats[3u * s + b] = t.z;
     }
 }
 
-// dpred_i = dL * dL/dd_i / pred_i on valid pixels, 0 elsewhere.
+// dpred_i = dL/dL_b * dL_b/dd_i / pred_i on valid pixels of sample b, 0 elsewhere.
 @compute @workgroup_size(256)
 fn silog_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * 256u;
     if (i >= p.n) { return; }
-    let l = stats_in[0];
-    let n = stats_in[1];
-    let sd = stats_in[2];
+    let s = p.samples;
+    let b = i / (p.n / s);
+    let l = stats_in[b];
+    let n = stats_in[s + b];
+    let sd = stats_in[2u * s + b];
     var g = 0.0;
     let gv = gt[i];
     let pr = pred[i];
@@ -101,58 +124,71 @@ fn silog_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
         } else {
             dd = select(0.0, (d / n - p.lambda * sd / (n * n)) / l, l > 0.0);
         }
-        g = dloss[0] * dd / pr;
+        g = dloss[b] * dd / pr;
     }
     if (p.accumulate == 1u) { dpred[i] = dpred[i] + g; } else { dpred[i] = g; }
 }
 
-// The paper's total loss over two SiLog losses (one-element tensors) with learnable weights
-// w = (alpha, beta, gamma): with s = ls + ld + 1e-6 and r = (ls - ld) / s,
-//   L = alpha ls + beta ld + gamma r^2      (p.n == 1: the sample has dense depth)
-//   L = alpha ls                            (p.n == 0: sparse only)
-// r^2 is the paper's L_con = MSE(L_gt / s, L_dense / s). The backward writes
-// grads = [dL/dls, dL/dld, dL/dalpha, dL/dbeta, dL/dgamma] x dL (the launcher routes them).
+// The paper's total loss, the mean over the batch of each sample's
+//   L_b = alpha ls_b + beta ld_b + gamma r_b^2    (dense_mask_b == 1: the sample has dense depth)
+//   L_b = alpha ls_b                              (dense_mask_b == 0: sparse only)
+// with r_b = (ls_b - ld_b) / (ls_b + ld_b + 1e-6) and w = (alpha, beta, gamma). r_b^2 is the
+// paper's L_con = MSE(L_gt / s, L_dense / s). p.samples is the batch size; p.n == 0 means the
+// batch has no dense depth at all (ld and the mask are stand-ins). The backward writes
+// grads = [dL/dls_b..., dL/dld_b..., dL/dalpha, dL/dbeta, dL/dgamma] x dL (the launcher routes them).
 @group(0) @binding(9) var<storage, read> ls_in: array<f32>;
 @group(0) @binding(10) var<storage, read> ld_in: array<f32>;
 @group(0) @binding(11) var<storage, read> w_in: array<f32>;
 @group(0) @binding(12) var<storage, read_write> total: array<f32>;
 @group(0) @binding(13) var<storage, read_write> grads: array<f32>;
 @group(0) @binding(14) var<storage, read_write> weights: array<f32>;
+@group(0) @binding(15) var<storage, read> dense_mask: array<f32>;
 
 const CON_EPS: f32 = 1e-6;
 
+fn has_dense(b: u32) -> bool {
+    return p.n == 1u && dense_mask[b] > 0.5;
+}
+
 @compute @workgroup_size(1)
 fn loss_combine_forward() {
-    let ls = ls_in[0];
-    var l = w_in[0] * ls;
-    if (p.n == 1u) {
-        let ld = ld_in[0];
-        let r = (ls - ld) / (ls + ld + CON_EPS);
-        l = l + w_in[1] * ld + w_in[2] * r * r;
+    var l = 0.0;
+    for (var b = 0u; b < p.samples; b = b + 1u) {
+        let ls = ls_in[b];
+        l = l + w_in[0] * ls;
+        if (has_dense(b)) {
+            let ld = ld_in[b];
+            let r = (ls - ld) / (ls + ld + CON_EPS);
+            l = l + w_in[1] * ld + w_in[2] * r * r;
+        }
     }
-    total[0] = l;
+    total[0] = l / f32(p.samples);
 }
 
 @compute @workgroup_size(1)
 fn loss_combine_backward() {
-    let g = dloss[0];
-    let ls = ls_in[0];
-    if (p.n == 0u) {
-        grads[0] = g * w_in[0];
-        grads[1] = 0.0;
-        grads[2] = g * ls;
-        grads[3] = 0.0;
-        grads[4] = 0.0;
-        return;
+    let s = p.samples;
+    let g = dloss[0] / f32(s);
+    var dw = vec3<f32>(0.0);
+    for (var b = 0u; b < s; b = b + 1u) {
+        let ls = ls_in[b];
+        dw.x = dw.x + g * ls;
+        if (!has_dense(b)) {
+            grads[b] = g * w_in[0];
+            grads[s + b] = 0.0;
+            continue;
+        }
+        let ld = ld_in[b];
+        let sum = ls + ld + CON_EPS;
+        let r = (ls - ld) / sum;
+        grads[b] = g * (w_in[0] + w_in[2] * 2.0 * r * (2.0 * ld + CON_EPS) / (sum * sum));
+        grads[s + b] = g * (w_in[1] - w_in[2] * 2.0 * r * (2.0 * ls + CON_EPS) / (sum * sum));
+        dw.y = dw.y + g * ld;
+        dw.z = dw.z + g * r * r;
     }
-    let ld = ld_in[0];
-    let s = ls + ld + CON_EPS;
-    let r = (ls - ld) / s;
-    grads[0] = g * (w_in[0] + w_in[2] * 2.0 * r * (2.0 * ld + CON_EPS) / (s * s));
-    grads[1] = g * (w_in[1] - w_in[2] * 2.0 * r * (2.0 * ls + CON_EPS) / (s * s));
-    grads[2] = g * ls;
-    grads[3] = g * ld;
-    grads[4] = g * r * r;
+    grads[2u * s] = dw.x;
+    grads[2u * s + 1u] = dw.y;
+    grads[2u * s + 2u] = dw.z;
 }
 
 // After each optimiser step: alpha, beta in [0, 2], gamma in [0, 1] (the paper's ranges).

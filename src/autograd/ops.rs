@@ -90,7 +90,7 @@ pub enum Op {
     Reshape {
         in_shape: Vec<usize>,
     },
-    /// inputs (pred); the output is a view of stats[0].
+    /// inputs (pred); the output is a view of stats' first row (the per-sample losses).
     Silog {
         pred: Tensor,
         gt: Tensor,
@@ -103,7 +103,8 @@ pub enum Op {
     /// The paper's weighted total; inputs (ls, ld or a stand-in, weights [3]).
     LossCombine {
         ls: Tensor,
-        ld: Option<Tensor>,
+        /// The dense losses and the mask of samples that have dense depth.
+        dense: Option<(Tensor, Tensor)>,
         w: Tensor,
     },
 }
@@ -224,22 +225,26 @@ impl Graph<'_> {
         Ok(self.record(y, &[x], || Op::Reshape { in_shape: x.shape().to_vec() }))
     }
 
-    /// The masked SiLog loss of pred against a constant gt, a one-element Var.
+    /// The masked SiLog loss of each sample of pred (leading dimension the sample) against a
+    /// constant gt: a Var of `samples` losses.
     pub fn silog(&self, pred: &Var, gt: &Tensor, cfg: &SilogConfig) -> Result<Var> {
-        let stats = loss::silog_forward(self.gpu, &pred.value, gt, cfg)?;
-        let l = stats.prefix(1)?;
+        let samples = pred.shape()[0];
+        let stats = loss::silog_forward(self.gpu, &pred.value, gt, cfg, samples)?;
+        let l = stats.prefix(samples)?;
         Ok(self.record(l, &[pred], || Op::Silog { pred: pred.value.clone(), gt: gt.clone(), stats, cfg: *cfg }))
     }
 
-    /// alpha ls + beta ld + gamma L_con(ls, ld) (or alpha ls without dense depth), with the
-    /// weights w = (alpha, beta, gamma) a [3] Var (learnable or fixed): the paper's L_Final.
-    pub fn loss_combine(&self, ls: &Var, ld: Option<&Var>, w: &Var) -> Result<Var> {
-        let y = loss::loss_combine_forward(self.gpu, &ls.value, ld.map(|v| &v.value), &w.value)?;
+    /// The batch mean of alpha ls + beta ld + gamma L_con(ls, ld) per sample (alpha ls alone for
+    /// samples whose `dense_mask` is 0, or for all without `dense`), with the weights
+    /// w = (alpha, beta, gamma) a [3] Var (learnable or fixed): the paper's L_Final.
+    pub fn loss_combine(&self, ls: &Var, dense: Option<(&Var, &Tensor)>, w: &Var) -> Result<Var> {
+        let d = dense.map(|(ld, mask)| loss::DenseLosses { loss: &ld.value, mask });
+        let y = loss::loss_combine_forward(self.gpu, &ls.value, d.as_ref(), &w.value)?;
         let stand_in = self.constant(ls.value.clone());
-        let inputs = [ls, ld.unwrap_or(&stand_in), w];
+        let inputs = [ls, dense.map(|(ld, _)| ld).unwrap_or(&stand_in), w];
         Ok(self.record(y, &inputs, || Op::LossCombine {
             ls: ls.value.clone(),
-            ld: ld.map(|v| v.value.clone()),
+            dense: dense.map(|(ld, mask)| (ld.value.clone(), mask.clone())),
             w: w.value.clone(),
         }))
     }

@@ -1,6 +1,7 @@
-//! Launchers for shaders/loss.wgsl.
+//! Launchers for shaders/loss.wgsl. The losses are per sample: a batch of `samples` images gives
+//! `samples` SiLog losses, and loss_combine averages the paper's per-sample total over the batch.
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::{ensure_numel, ensure_u32, flag, grid_1d};
@@ -12,7 +13,7 @@ struct Params {
     n: u32,
     variant: u32,
     accumulate: u32,
-    _pad: u32,
+    samples: u32,
     min_depth: f32,
     max_depth: f32,
     lambda: f32,
@@ -37,7 +38,7 @@ pub struct SilogConfig {
 }
 
 impl SilogConfig {
-    fn params(&self, n: usize, accumulate: bool) -> Result<Params> {
+    fn params(&self, n: usize, samples: usize, accumulate: bool) -> Result<Params> {
         Ok(Params {
             n: ensure_u32("silog", n)?,
             variant: match self.variant {
@@ -45,41 +46,57 @@ impl SilogConfig {
                 SilogVariant::Sqrt => 1,
             },
             accumulate: flag(accumulate),
-            _pad: 0,
+            samples: ensure_u32("silog samples", samples)?,
             min_depth: self.min_depth,
             max_depth: self.max_depth,
             lambda: self.lambda,
             _pad1: 0.0,
         })
     }
+    /// Whether a label counts: finite and inside [min_depth, max_depth] (the shader's rule).
+    pub fn label_valid(&self, g: f32) -> bool {
+        g.is_finite() && g >= self.min_depth && g <= self.max_depth
+    }
 }
 
+/// At most this many partial sums per sample.
 const PARTIALS: usize = 256;
 
-/// Returns stats [4] = (loss, valid pixels, sum d, sum d^2); `stats.prefix(1)` is the loss.
-pub fn silog_forward(gpu: &Gpu, pred: &Tensor, gt: &Tensor, cfg: &SilogConfig) -> Result<Tensor> {
+/// The batch's sample count, checked against the pixel count.
+fn pixels_per_sample(what: &str, pred: &Tensor, samples: usize) -> Result<usize> {
+    if samples == 0 || !pred.numel().is_multiple_of(samples) {
+        bail!("{what}: {} predictions do not split into {samples} samples", pred.numel());
+    }
+    Ok(pred.numel() / samples)
+}
+
+/// Per-sample stats [4, samples] = rows (loss, valid pixels, sum d, sum d^2) for a prediction
+/// whose leading dimension is the sample; `stats.prefix(samples)` is the per-sample loss.
+pub fn silog_forward(gpu: &Gpu, pred: &Tensor, gt: &Tensor, cfg: &SilogConfig, samples: usize) -> Result<Tensor> {
     ensure_numel("silog_forward gt", gt, pred.numel())?;
-    let groups = pred.numel().div_ceil(256).clamp(1, PARTIALS);
-    let partials = gpu.empty(&[groups, 4])?;
-    let p = cfg.params(pred.numel(), false)?;
+    let per = pixels_per_sample("silog_forward", pred, samples)?;
+    let groups = per.div_ceil(256).clamp(1, PARTIALS);
+    let partials = gpu.empty(&[samples, groups, 4])?;
+    let p = cfg.params(pred.numel(), samples, false)?;
     gpu.dispatch(
         &KernelKey::new("loss", "silog_partials"),
         bytemuck::bytes_of(&p),
         &[pred.ro(1), gt.ro(2), partials.rw(3)],
-        [groups as u32, 1, 1],
+        [groups as u32, samples as u32, 1],
     )?;
-    let stats = gpu.empty(&[4])?;
-    let p = cfg.params(groups, false)?;
+    let stats = gpu.empty(&[4, samples])?;
+    let p = cfg.params(groups, samples, false)?;
     gpu.dispatch(
         &KernelKey::new("loss", "silog_final"),
         bytemuck::bytes_of(&p),
         &[partials.ro(4), stats.rw(5)],
-        [1, 1, 1],
+        [samples as u32, 1, 1],
     )?;
     Ok(stats)
 }
 
-/// Writes (or adds) dpred = dloss[0] * dL/dpred, reading the forward's stats.
+/// Writes (or adds) dpred = dloss[b] * dL_b/dpred for each sample b, reading the forward's stats.
+#[allow(clippy::too_many_arguments)]
 pub fn silog_backward(
     gpu: &Gpu,
     pred: &Tensor,
@@ -90,11 +107,12 @@ pub fn silog_backward(
     dpred: &Tensor,
     accumulate: bool,
 ) -> Result<()> {
+    let samples = dloss.numel();
+    pixels_per_sample("silog_backward", pred, samples)?;
     ensure_numel("silog_backward gt", gt, pred.numel())?;
     ensure_numel("silog_backward dpred", dpred, pred.numel())?;
-    ensure_numel("silog_backward stats", stats, 4)?;
-    ensure_numel("silog_backward dloss", dloss, 1)?;
-    let p = cfg.params(pred.numel(), accumulate)?;
+    ensure_numel("silog_backward stats", stats, 4 * samples)?;
+    let p = cfg.params(pred.numel(), samples, accumulate)?;
     gpu.dispatch(
         &KernelKey::new("loss", "silog_backward"),
         bytemuck::bytes_of(&p),
@@ -103,56 +121,71 @@ pub fn silog_backward(
     )
 }
 
-fn combine_params(has_dense: bool) -> Params {
-    Params {
+fn combine_params(samples: usize, has_dense: bool) -> Result<Params> {
+    Ok(Params {
         n: has_dense as u32,
         variant: 0,
         accumulate: 0,
-        _pad: 0,
+        samples: ensure_u32("loss_combine samples", samples)?,
         min_depth: 0.0,
         max_depth: 0.0,
         lambda: 0.0,
         _pad1: 0.0,
-    }
+    })
 }
 
-fn check_combine(ls: &Tensor, ld: Option<&Tensor>, w: &Tensor) -> Result<()> {
-    ensure_numel("loss_combine ls", ls, 1)?;
-    if let Some(ld) = ld {
-        ensure_numel("loss_combine ld", ld, 1)?;
-    }
-    ensure_numel("loss_combine weights", w, 3)
+/// The dense side of loss_combine: each sample's dense SiLog loss and a mask that is 1 where the
+/// sample has dense depth (with at least one valid pixel) and 0 where it has none.
+pub struct DenseLosses<'a> {
+    pub loss: &'a Tensor,
+    pub mask: &'a Tensor,
 }
 
-/// alpha ls + beta ld + gamma ((ls - ld) / (ls + ld + 1e-6))^2, or alpha ls without ld; w = (alpha,
-/// beta, gamma). A one-element tensor.
-pub fn loss_combine_forward(gpu: &Gpu, ls: &Tensor, ld: Option<&Tensor>, w: &Tensor) -> Result<Tensor> {
-    check_combine(ls, ld, w)?;
+fn check_combine(ls: &Tensor, dense: Option<&DenseLosses>, w: &Tensor) -> Result<usize> {
+    let samples = ls.numel();
+    if samples == 0 {
+        bail!("loss_combine: no samples");
+    }
+    if let Some(d) = dense {
+        ensure_numel("loss_combine ld", d.loss, samples)?;
+        ensure_numel("loss_combine dense mask", d.mask, samples)?;
+    }
+    ensure_numel("loss_combine weights", w, 3)?;
+    Ok(samples)
+}
+
+/// The mean over samples of alpha ls + beta ld + gamma ((ls - ld) / (ls + ld + 1e-6))^2, or of
+/// alpha ls for samples without dense depth; w = (alpha, beta, gamma). A one-element tensor.
+pub fn loss_combine_forward(gpu: &Gpu, ls: &Tensor, dense: Option<&DenseLosses>, w: &Tensor) -> Result<Tensor> {
+    let samples = check_combine(ls, dense, w)?;
     let out = gpu.empty(&[1])?;
+    let (ld, mask) = dense.map(|d| (d.loss, d.mask)).unwrap_or((ls, ls));
     gpu.dispatch(
         &KernelKey::new("loss", "loss_combine_forward"),
-        bytemuck::bytes_of(&combine_params(ld.is_some())),
-        &[ls.ro(9), ld.unwrap_or(ls).ro(10), w.ro(11), out.rw(12)],
+        bytemuck::bytes_of(&combine_params(samples, dense.is_some())?),
+        &[ls.ro(9), ld.ro(10), w.ro(11), out.rw(12), mask.ro(15)],
         [1, 1, 1],
     )?;
     Ok(out)
 }
 
-/// [dL/dls, dL/dld, dL/dalpha, dL/dbeta, dL/dgamma] times the upstream dL (a new tensor).
+/// [dL/dls (samples), dL/dld (samples), dL/dalpha, dL/dbeta, dL/dgamma] times the upstream dL
+/// (a new tensor of 2 samples + 3 elements).
 pub fn loss_combine_backward(
     gpu: &Gpu,
     ls: &Tensor,
-    ld: Option<&Tensor>,
+    dense: Option<&DenseLosses>,
     w: &Tensor,
     dloss: &Tensor,
 ) -> Result<Tensor> {
-    check_combine(ls, ld, w)?;
+    let samples = check_combine(ls, dense, w)?;
     ensure_numel("loss_combine dloss", dloss, 1)?;
-    let grads = gpu.empty(&[5])?;
+    let grads = gpu.empty(&[2 * samples + 3])?;
+    let (ld, mask) = dense.map(|d| (d.loss, d.mask)).unwrap_or((ls, ls));
     gpu.dispatch(
         &KernelKey::new("loss", "loss_combine_backward"),
-        bytemuck::bytes_of(&combine_params(ld.is_some())),
-        &[dloss.ro(7), ls.ro(9), ld.unwrap_or(ls).ro(10), w.ro(11), grads.rw(13)],
+        bytemuck::bytes_of(&combine_params(samples, dense.is_some())?),
+        &[dloss.ro(7), ls.ro(9), ld.ro(10), w.ro(11), grads.rw(13), mask.ro(15)],
         [1, 1, 1],
     )?;
     Ok(grads)
@@ -163,7 +196,7 @@ pub fn loss_weights_clamp(gpu: &Gpu, w: &Tensor) -> Result<()> {
     ensure_numel("loss_weights_clamp", w, 3)?;
     gpu.dispatch(
         &KernelKey::new("loss", "loss_weights_clamp"),
-        bytemuck::bytes_of(&combine_params(false)),
+        bytemuck::bytes_of(&combine_params(1, false)?),
         &[w.rw(14)],
         [1, 1, 1],
     )

@@ -19,7 +19,11 @@ fn sums(cfg: &SilogConfig, pred: &[f64], gt: &[f64]) -> (f64, f64, f64) {
     (n, sd, sd2)
 }
 
+/// One sample's loss; NaN when any prediction is not finite (the shader's divergence signal).
 pub fn silog_forward(cfg: &SilogConfig, pred: &[f64], gt: &[f64]) -> f64 {
+    if pred.iter().any(|p| !p.is_finite()) {
+        return f64::NAN;
+    }
     let (n, sd, sd2) = sums(cfg, pred, gt);
     let l = cfg.lambda as f64;
     if n == 0.0 {
@@ -52,31 +56,39 @@ pub fn silog_backward(cfg: &SilogConfig, pred: &[f64], gt: &[f64], dloss: f64) -
         .collect()
 }
 
-/// CPU twin of loss_combine_forward.
-pub fn loss_combine_forward(ls: f64, ld: Option<f64>, w: [f64; 3]) -> f64 {
-    match ld {
-        None => w[0] * ls,
-        Some(ld) => {
-            let r = (ls - ld) / (ls + ld + 1e-6);
-            w[0] * ls + w[1] * ld + w[2] * r * r
-        }
-    }
+/// CPU twin of loss_combine_forward: the batch mean of each sample's total, where `dense` holds
+/// each sample's dense loss and whether it has dense depth.
+pub fn loss_combine_forward(ls: &[f64], dense: Option<(&[f64], &[bool])>, w: [f64; 3]) -> f64 {
+    let total: f64 = (0..ls.len())
+        .map(|b| match dense {
+            Some((ld, mask)) if mask[b] => {
+                let r = (ls[b] - ld[b]) / (ls[b] + ld[b] + 1e-6);
+                w[0] * ls[b] + w[1] * ld[b] + w[2] * r * r
+            }
+            _ => w[0] * ls[b],
+        })
+        .sum();
+    total / ls.len() as f64
 }
 
-/// CPU twin of loss_combine_backward: [dls, dld, dalpha, dbeta, dgamma] for dL = 1.
-pub fn loss_combine_backward(ls: f64, ld: Option<f64>, w: [f64; 3]) -> [f64; 5] {
-    match ld {
-        None => [w[0], 0.0, ls, 0.0, 0.0],
-        Some(ld) => {
-            let s = ls + ld + 1e-6;
-            let r = (ls - ld) / s;
-            [
-                w[0] + w[2] * 2.0 * r * (2.0 * ld + 1e-6) / (s * s),
-                w[1] - w[2] * 2.0 * r * (2.0 * ls + 1e-6) / (s * s),
-                ls,
-                ld,
-                r * r,
-            ]
+/// CPU twin of loss_combine_backward for dL = 1: [dls_b..., dld_b..., dalpha, dbeta, dgamma].
+pub fn loss_combine_backward(ls: &[f64], dense: Option<(&[f64], &[bool])>, w: [f64; 3]) -> Vec<f64> {
+    let s = ls.len();
+    let k = 1.0 / s as f64;
+    let mut g = vec![0.0; 2 * s + 3];
+    for b in 0..s {
+        g[2 * s] += k * ls[b];
+        match dense {
+            Some((ld, mask)) if mask[b] => {
+                let sum = ls[b] + ld[b] + 1e-6;
+                let r = (ls[b] - ld[b]) / sum;
+                g[b] = k * (w[0] + w[2] * 2.0 * r * (2.0 * ld[b] + 1e-6) / (sum * sum));
+                g[s + b] = k * (w[1] - w[2] * 2.0 * r * (2.0 * ls[b] + 1e-6) / (sum * sum));
+                g[2 * s + 1] += k * ld[b];
+                g[2 * s + 2] += k * r * r;
+            }
+            _ => g[b] = k * w[0],
         }
     }
+    g
 }

@@ -125,6 +125,18 @@ fn silog_cfg(max_depth: f32) -> SilogConfig {
     SilogConfig { variant: SilogVariant::Paper, lambda: 0.3, min_depth: 1e-3, max_depth }
 }
 
+/// 1 for each sample of the batch that has dense depth with at least one valid pixel, else 0: the
+/// sparse-only (orchard) samples, whose dense map is an empty placeholder, take only the alpha term.
+fn dense_mask(b: &crate::data::loader::Batch, cfg: &SilogConfig) -> Vec<f32> {
+    let plane = b.height * b.width;
+    (0..b.size)
+        .map(|i| {
+            let any = b.dense[i * plane..(i + 1) * plane].iter().any(|&v| cfg.label_valid(v));
+            (b.has_dense[i] && any) as u8 as f32
+        })
+        .collect()
+}
+
 impl Trainer<'_> {
     /// Forward and backward of one micro-batch; returns the (scaled) loss value.
     fn micro_step(&self, b: &crate::data::loader::Batch, scale: f32) -> Result<f64> {
@@ -134,13 +146,15 @@ impl Trainer<'_> {
         let cfg = silog_cfg(self.cfg.max_depth);
         let sparse = self.gpu.upload(&[b.size, b.height, b.width, 1], &b.sparse)?;
         let ls = g.silog(&pred, &sparse, &cfg)?;
-        let ld = if b.has_dense.iter().any(|d| *d) {
+        let mask = dense_mask(b, &cfg);
+        let total = if mask.iter().any(|m| *m > 0.0) {
             let dense = self.gpu.upload(&[b.size, b.height, b.width, 1], &b.dense)?;
-            Some(g.silog(&pred, &dense, &cfg)?)
+            let ld = g.silog(&pred, &dense, &cfg)?;
+            let mask = self.gpu.upload(&[b.size], &mask)?;
+            g.loss_combine(&ls, Some((&ld, &mask)), &g.param(&self.weights))?
         } else {
-            None
+            g.loss_combine(&ls, None, &g.param(&self.weights))?
         };
-        let total = g.loss_combine(&ls, ld.as_ref(), &g.param(&self.weights))?;
         let total = g.scale(&total, scale)?;
         let value = self.gpu.to_vec(&total.value)?[0] as f64;
         if !value.is_finite() {
