@@ -142,7 +142,7 @@ fn prepared_synth_sequences_load_as_training_datasets() {
 fn loader_mixes_datasets_in_order_with_canonical_labels() {
     use odgpu::data::augment::Augment;
     use odgpu::data::dataset::{mean_focal, Dataset, Supervision};
-    use odgpu::data::loader::{epoch_batches, epoch_order};
+    use odgpu::data::loader::{epoch_batches, epoch_order, LoaderConfig};
     use odgpu::data::prepare::prepare_sequence;
     with_gpu(|gpu| {
         let c = cfg("loader", 9);
@@ -163,7 +163,8 @@ fn loader_mixes_datasets_in_order_with_canonical_labels() {
         let f_mean = mean_focal(&sets).unwrap();
         let sets = std::sync::Arc::new(sets);
         let aug = Augment { scale_min: 1.0, scale_max: 1.0, crop: (84, 112), flip: false, patch: 14 };
-        let batches: Vec<_> = epoch_batches(sets.clone(), aug, f_mean, 3, 1, 0, 2).collect();
+        let lc = LoaderConfig { aug, f_mean, batch: 3, seed: 1, threads: 2 };
+        let batches: Vec<_> = epoch_batches(sets.clone(), &lc, 0, 0).collect();
         assert_eq!(batches.len(), 2);
         assert_eq!(batches.iter().map(|b| b.size).sum::<usize>(), 4);
         let skipped: Vec<&String> = batches.iter().flat_map(|b| &b.skipped).collect();
@@ -192,8 +193,12 @@ fn loader_mixes_datasets_in_order_with_canonical_labels() {
             }
         }
         // The same seed and epoch give the same batches; another epoch another order.
-        let again: Vec<_> = epoch_batches(sets.clone(), aug, f_mean, 3, 1, 0, 1).collect();
+        let again: Vec<_> = epoch_batches(sets.clone(), &LoaderConfig { threads: 1, ..lc }, 0, 0).collect();
         assert_eq!(batches[0].images, again[0].images);
+        // Skipping the first batch (a resumed run) gives the same second batch.
+        let rest: Vec<_> = epoch_batches(sets.clone(), &lc, 0, 1).collect();
+        assert_eq!(rest.len(), 1);
+        assert_eq!((&rest[0].images, &rest[0].sparse), (&batches[1].images, &batches[1].sparse));
         assert_ne!(epoch_order(&sets, 1, 0), epoch_order(&sets, 1, 1));
     });
 }

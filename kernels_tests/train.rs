@@ -6,6 +6,10 @@ use odgpu::train::{cosine_lr, train, DataSpec, LossKind, TrainConfig};
 
 use crate::common::with_gpu;
 
+fn no_stop() -> std::sync::atomic::AtomicBool {
+    std::sync::atomic::AtomicBool::new(false)
+}
+
 #[test]
 fn cosine_schedule_matches_pytorch() {
     // torch.optim.lr_scheduler.CosineAnnealingLR(T_max=35, eta_min=1e-8) from lr 1e-5.
@@ -16,51 +20,64 @@ fn cosine_schedule_matches_pytorch() {
     assert!((cosine_lr(1e-5, 1e-8, 34.0, 17) - half).abs() < 1e-15);
 }
 
+/// Two tiny synthetic sequences (street dense, orchard sparse) of two frames each, prepared, in
+/// `root`/data; returns their specs and the mean focal length.
+fn tiny_data(gpu: &odgpu::gpu::Gpu, root: &std::path::Path) -> (Vec<DataSpec>, f64) {
+    let _ = std::fs::remove_dir_all(root);
+    let data = root.join("data");
+    let sc = SynthConfig {
+        out: data.clone(),
+        street_sequences: 1,
+        orchard_sequences: 1,
+        frames: 2,
+        width: 128,
+        height: 96,
+        seed: 4,
+    };
+    let info = generate(&sc, &|_, _| {}).unwrap();
+    let mut specs = Vec::new();
+    for s in &info.sequences {
+        let dense = (s.domain == Domain::Street).then_some((gpu, s.focal, s.baseline, 80.0));
+        prepare_sequence(&data.join(&s.name), s.frames, dense).unwrap();
+        let kind = if s.domain == Domain::Street { "dense" } else { "sparse" };
+        specs.push(DataSpec { path: data.join(&s.name), supervision: kind.into() });
+    }
+    let f_mean = (info.sequences[0].focal * 2.0 + info.sequences[1].focal * 2.0) / 4.0;
+    (specs, f_mean)
+}
+
+fn tiny_config(specs: Vec<DataSpec>) -> TrainConfig {
+    TrainConfig {
+        train: specs.clone(),
+        val: specs,
+        model: "tiny".into(),
+        max_depth: 80.0,
+        loss: LossKind::Consistency,
+        fixed_weights: false,
+        lr: 1e-3,
+        weight_decay: 0.01,
+        t_max: 2.0,
+        eta_min: 1e-8,
+        clip: 1.0,
+        batch: 2,
+        micro_batch: 1,
+        epochs: 1,
+        crop: (84, 112),
+        seed: 0,
+        unfreeze_last: 1,
+        threads: 2,
+        save_every: 0,
+    }
+}
+
 #[test]
 fn train_writes_a_run_resumes_it_and_refuses_another_model() {
     with_gpu(|gpu| {
         let root = std::env::temp_dir().join(format!("odgpu-train-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&root);
-        let data = root.join("data");
-        let sc = SynthConfig {
-            out: data.clone(),
-            street_sequences: 1,
-            orchard_sequences: 1,
-            frames: 2,
-            width: 128,
-            height: 96,
-            seed: 4,
-        };
-        let info = generate(&sc, &|_, _| {}).unwrap();
-        let mut specs = Vec::new();
-        for s in &info.sequences {
-            let dense = (s.domain == Domain::Street).then_some((gpu, s.focal, s.baseline, 80.0));
-            prepare_sequence(&data.join(&s.name), s.frames, dense).unwrap();
-            let kind = if s.domain == Domain::Street { "dense" } else { "sparse" };
-            specs.push(DataSpec { path: data.join(&s.name), supervision: kind.into() });
-        }
-        let cfg = TrainConfig {
-            train: specs.clone(),
-            val: specs,
-            model: "tiny".into(),
-            max_depth: 80.0,
-            loss: LossKind::Consistency,
-            fixed_weights: false,
-            lr: 1e-3,
-            weight_decay: 0.01,
-            t_max: 2.0,
-            eta_min: 1e-8,
-            clip: 1.0,
-            batch: 2,
-            micro_batch: 1,
-            epochs: 1,
-            crop: (84, 112),
-            seed: 0,
-            unfreeze_last: 1,
-            threads: 2,
-        };
+        let (specs, f_mean) = tiny_data(gpu, &root);
+        let cfg = tiny_config(specs);
         let run = root.join("run");
-        let recs = train(gpu, &cfg, &run, false, &|_| {}).unwrap();
+        let recs = train(gpu, &cfg, &run, false, &no_stop(), &|_| {}).unwrap();
         assert_eq!(recs.len(), 2, "one validation before training, one per epoch");
         assert_eq!((recs[0].step, recs[1].step), (0, 2), "4 samples in batches of 2");
         for f in ["config.json", "metrics.jsonl", "checkpoint.safetensors", "optimizer.safetensors", "curves.png"] {
@@ -82,32 +99,173 @@ fn train_writes_a_run_resumes_it_and_refuses_another_model() {
         assert!(a != 1.2 && (0.0..=2.0).contains(&a) && (0.0..=1.0).contains(&g), "{}", lines[1]);
         // The checkpoint carries f_mean and loads for inference.
         let ck = odgpu::model::load::open(&run.join("checkpoint.safetensors"), &Default::default()).unwrap();
-        let f_mean = (info.sequences[0].focal * 2.0 + info.sequences[1].focal * 2.0) / 4.0;
         assert_eq!(ck.cfg.f_mean, Some(f_mean));
         // Resume: one more epoch, continuing the step count and the metrics file.
         let more = TrainConfig { epochs: 2, ..cfg.clone() };
-        let recs = train(gpu, &more, &run, true, &|_| {}).unwrap();
+        let recs = train(gpu, &more, &run, true, &no_stop(), &|_| {}).unwrap();
         assert_eq!(recs.len(), 3);
         assert_eq!(recs[2].step, 4);
         assert_eq!(std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().count(), 3);
         // Resuming with another model is refused.
         let other = TrainConfig { model: "vits".into(), epochs: 3, ..cfg.clone() };
-        let e = train(gpu, &other, &run, true, &|_| {}).err().unwrap().to_string();
+        let e = train(gpu, &other, &run, true, &no_stop(), &|_| {}).err().unwrap().to_string();
         assert!(e.contains("--resume") && e.contains("tiny"), "{e}");
+        // Resuming with another batch or seed is refused (the rest of the epoch would not be the same).
+        let other = TrainConfig { micro_batch: 2, seed: 3, epochs: 3, ..cfg.clone() };
+        let e = train(gpu, &other, &run, true, &no_stop(), &|_| {}).err().unwrap().to_string();
+        assert!(e.contains("micro_batch, seed"), "{e}");
         // The baseline loss runs with fixed weights 1, 1, 0.
         let base = TrainConfig { loss: LossKind::Silog, ..cfg.clone() };
-        let recs = train(gpu, &base, &root.join("baseline"), false, &|_| {}).unwrap();
+        let recs = train(gpu, &base, &root.join("baseline"), false, &no_stop(), &|_| {}).unwrap();
         assert_eq!((recs[1].alpha, recs[1].beta, recs[1].gamma), (1.0, 1.0, 0.0));
         // Bad settings.
         let bad = TrainConfig { crop: (80, 112), ..cfg.clone() };
-        assert!(train(gpu, &bad, &root.join("bad"), false, &|_| {})
+        assert!(train(gpu, &bad, &root.join("bad"), false, &no_stop(), &|_| {})
             .err()
             .unwrap()
             .to_string()
             .contains("multiples of 14"));
         let bad = TrainConfig { batch: 3, micro_batch: 2, ..cfg };
-        assert!(train(gpu, &bad, &root.join("bad"), false, &|_| {}).err().unwrap().to_string().contains("multiple"));
+        assert!(train(gpu, &bad, &root.join("bad"), false, &no_stop(), &|_| {})
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("multiple"));
     });
+}
+
+fn tensors(path: &std::path::Path) -> std::collections::BTreeMap<String, Vec<f32>> {
+    let sd = odgpu::model::weights::read_safetensors(path).unwrap();
+    sd.tensors.into_iter().map(|(k, v)| (k, v.data)).collect()
+}
+
+#[test]
+fn an_interrupted_run_resumes_exactly_and_a_diverging_run_stops_with_its_checkpoint_intact() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    with_gpu(|gpu| {
+        let root = std::env::temp_dir().join(format!("odgpu-resume-{}", std::process::id()));
+        let (specs, _) = tiny_data(gpu, &root);
+        // Two epochs of two steps (four samples, batches of two, micro-batches of one).
+        let cfg = TrainConfig { epochs: 2, ..tiny_config(specs) };
+        let straight = root.join("straight");
+        let a = train(gpu, &cfg, &straight, false, &no_stop(), &|_| {}).unwrap();
+        // The same run, stopped (as by Ctrl-C) in the middle of the second epoch, then resumed.
+        let cut = root.join("cut");
+        let stop = AtomicBool::new(false);
+        let report = |msg: &str| {
+            if msg.starts_with("epoch 1 step 3 ") {
+                stop.store(true, Ordering::SeqCst);
+            }
+        };
+        let first = train(gpu, &cfg, &cut, false, &stop, &report).unwrap();
+        assert_eq!(first.len(), 2, "stopped before the second epoch's validation");
+        let opt = odgpu::model::weights::read_safetensors(&cut.join("optimizer.safetensors")).unwrap();
+        let at: Vec<&str> = ["step", "epoch", "batch"].iter().map(|k| opt.metadata[*k].as_str()).collect();
+        assert_eq!(at, ["3", "1", "2"], "saved at step 3, two micro-batches into epoch 1");
+        let b = train(gpu, &cfg, &cut, true, &no_stop(), &|_| {}).unwrap();
+        assert_eq!(b.len(), a.len());
+        for (ra, rb) in a.iter().zip(&b) {
+            assert_eq!(
+                (ra.step, ra.epoch, ra.loss, ra.alpha, ra.gamma),
+                (rb.step, rb.epoch, rb.loss, rb.alpha, rb.gamma)
+            );
+            assert_eq!(ra.metrics.abs_rel, rb.metrics.abs_rel, "epoch {}", ra.epoch);
+        }
+        let (ta, tb) =
+            (tensors(&straight.join("checkpoint.safetensors")), tensors(&cut.join("checkpoint.safetensors")));
+        let differ: Vec<&String> = ta.keys().filter(|k| ta[*k] != tb[*k]).collect();
+        assert!(differ.is_empty(), "weights differ after the resumed run: {differ:?}");
+        assert_eq!(
+            tensors(&straight.join("optimizer.safetensors")),
+            tensors(&cut.join("optimizer.safetensors")),
+            "optimiser state"
+        );
+        // A checkpoint and optimiser state from different steps are refused.
+        std::fs::copy(straight.join("optimizer.safetensors"), root.join("opt_step4.safetensors")).unwrap();
+        let stop = AtomicBool::new(true);
+        let mid = root.join("mid");
+        train(gpu, &cfg, &mid, false, &stop, &|_| {}).unwrap();
+        std::fs::copy(root.join("opt_step4.safetensors"), mid.join("optimizer.safetensors")).unwrap();
+        let e = train(gpu, &cfg, &mid, true, &no_stop(), &|_| {}).err().unwrap().to_string();
+        assert!(e.contains("from step 1") && e.contains("from step 4"), "{e}");
+        // A learning rate far too high diverges in the third epoch: the run stops with a message and
+        // leaves the checkpoint of epoch 2 and the metrics as they were.
+        let before = (
+            std::fs::read(straight.join("checkpoint.safetensors")).unwrap(),
+            std::fs::read_to_string(straight.join("metrics.jsonl")).unwrap(),
+        );
+        let wild = TrainConfig { epochs: 3, lr: 1e4, t_max: 1e9, ..cfg.clone() };
+        let e = train(gpu, &wild, &straight, true, &no_stop(), &|_| {}).err().unwrap().to_string();
+        assert!(e.contains("gradient norm is NaN") && e.contains("checkpoint is intact"), "{e}");
+        let after = (
+            std::fs::read(straight.join("checkpoint.safetensors")).unwrap(),
+            std::fs::read_to_string(straight.join("metrics.jsonl")).unwrap(),
+        );
+        assert!(before == after, "the checkpoint or metrics changed");
+        // A model whose last convolution gives NaN stops at the first loss. (NaN further up is
+        // laundered to 0 by the ReLUs in the forward pass and caught by the gradient norm.)
+        let mut sd = odgpu::model::weights::read_safetensors(&straight.join("checkpoint.safetensors")).unwrap();
+        let key = "depth_head.scratch.output_conv2.2.bias".to_string();
+        sd.tensors.get_mut(&key).unwrap().data.iter_mut().for_each(|v| *v = f32::NAN);
+        let poisoned = root.join("poisoned.safetensors");
+        odgpu::model::weights::write_safetensors(&poisoned, &sd.tensors, sd.metadata).unwrap();
+        let nan = TrainConfig { model: poisoned.to_string_lossy().into(), ..cfg.clone() };
+        let e = train(gpu, &nan, &root.join("nan"), false, &no_stop(), &|_| {}).err().unwrap().to_string();
+        assert!(e.contains("the loss is NaN at step 1") && e.contains("not finite"), "{e}");
+    });
+}
+
+#[test]
+fn ctrl_c_saves_the_cli_run_and_resume_continues_it() {
+    let root = std::env::temp_dir().join(format!("odgpu-ctrlc-{}", std::process::id()));
+    let specs = with_gpu(|gpu| tiny_data(gpu, &root).0);
+    let run = root.join("run");
+    let args = |epochs: &str| {
+        let mut v: Vec<String> = ["train", "--out", run.to_str().unwrap(), "--model", "tiny", "--crop", "84x112"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        for s in &specs {
+            let spec = format!("{}:{}", s.path.display(), s.supervision);
+            v.extend(["--data".into(), spec.clone(), "--val".into(), spec]);
+        }
+        v.extend(
+            ["--batch", "2", "--micro-batch", "1", "--lr", "1e-3", "--epochs", epochs].iter().map(|s| s.to_string()),
+        );
+        v
+    };
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+        .args(args("500"))
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Interrupt once the first epoch is saved (well before 500 epochs are done).
+    let opt = run.join("optimizer.safetensors");
+    let t = std::time::Instant::now();
+    while !opt.is_file() {
+        assert!(t.elapsed().as_secs() < 300, "no checkpoint after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    let kill = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(kill.success());
+    let o = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "an interrupted run exits with an error: {stderr}");
+    assert!(stderr.contains("interrupted") && stderr.contains("--resume"), "{stderr}");
+    let meta = odgpu::model::weights::read_safetensors(&opt).unwrap().metadata;
+    let step: u64 = meta["step"].parse().unwrap();
+    assert!(step >= 2 && meta["epoch"].parse::<usize>().unwrap() < 500, "{meta:?}");
+    // Resume to a few epochs past the interruption.
+    let epochs = (meta["epoch"].parse::<usize>().unwrap() + 2).to_string();
+    let mut resume = args(&epochs);
+    resume.push("--resume".into());
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu")).args(&resume).output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(stderr.contains(&format!("step {step}")), "resumes at the saved step: {stderr}");
+    let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(lines.lines().last().unwrap()).unwrap();
+    assert_eq!(last["epoch"].to_string(), epochs);
 }
 
 #[test]

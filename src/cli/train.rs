@@ -1,6 +1,7 @@
 //! `odgpu train`: the paper's training, on given datasets or, with none, on generated synthetic data.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -51,9 +52,13 @@ pub struct TrainArgs {
     seed: u64,
     #[arg(long, default_value_t = 80.0)]
     max_depth: f32,
-    /// Continue the run in --out where it stopped (at its last finished epoch).
+    /// Continue the run in --out exactly where it stopped: at its last saved step (an epoch's end,
+    /// a --save-every step, or the step where Ctrl-C stopped it).
     #[arg(long)]
     resume: bool,
+    /// Also save the run every N optimiser steps, not only at the end of each epoch.
+    #[arg(long, default_value_t = 0)]
+    save_every: usize,
 }
 
 fn spec(s: &str) -> Result<DataSpec> {
@@ -146,11 +151,33 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
         seed: a.seed,
         unfreeze_last: a.unfreeze_last,
         threads: 2,
+        save_every: a.save_every,
     };
     run_config(gpu, &cfg, &a.out, a.resume).map(|_| ())
 }
 
-/// Trains `cfg` into `out` with a progress line; returns the run's records.
+/// Set by Ctrl-C: the run saves itself at the next optimiser step and stops.
+static STOP: AtomicBool = AtomicBool::new(false);
+
+/// The first Ctrl-C asks the run to save and stop; a second one quits at once.
+fn install_interrupt_handler() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let handler = || {
+            if STOP.swap(true, Ordering::SeqCst) {
+                eprintln!("\nquitting without saving");
+                std::process::exit(130);
+            }
+            eprintln!("\nstopping: saving the run at the next step (Ctrl-C again quits without saving)");
+        };
+        if let Err(e) = ctrlc::set_handler(handler) {
+            eprintln!("warning: Ctrl-C will not save the run ({e})");
+        }
+    });
+}
+
+/// Trains `cfg` into `out` with a progress line; returns the run's records, or an error when
+/// Ctrl-C stopped it (the run is saved and resumable).
 pub(crate) fn run_config(
     gpu: &Gpu,
     cfg: &TrainConfig,
@@ -159,7 +186,8 @@ pub(crate) fn run_config(
 ) -> Result<Vec<odgpu::train::Record>> {
     let bar = indicatif::ProgressBar::new_spinner();
     let t = std::time::Instant::now();
-    let records = train(gpu, cfg, out, resume, &|msg| {
+    install_interrupt_handler();
+    let records = train(gpu, cfg, out, resume, &STOP, &|msg| {
         if msg.starts_with("epoch") && msg.contains("step") && !msg.contains("done") {
             bar.set_message(format!("{msg} ({:.0} s)", t.elapsed().as_secs_f64()));
             bar.tick();
@@ -168,6 +196,9 @@ pub(crate) fn run_config(
         }
     })?;
     bar.finish_and_clear();
+    if STOP.load(Ordering::SeqCst) {
+        bail!("interrupted: the run in {} is saved; continue it with --resume", out.display());
+    }
     if let (Some(first), Some(last)) = (records.first(), records.last()) {
         println!(
             "{} epochs in {:.0} s: AbsRel {:.4} -> {:.4} ({:.2} x), run in {}",
@@ -209,5 +240,6 @@ pub(crate) fn synthetic_config(
         seed,
         unfreeze_last: 0,
         threads: 2,
+        save_every: 0,
     }
 }

@@ -111,17 +111,27 @@ pub fn make_batch(datasets: &[Dataset], items: &[(usize, usize)], aug: &Augment,
     b
 }
 
-/// Batches of one epoch, built by `threads` workers ahead of the consumer (at most two per
-/// worker in flight) and handed out in order.
+/// How batches are made, the same for every epoch of a run.
+#[derive(Clone, Copy, Debug)]
+pub struct LoaderConfig {
+    pub aug: Augment,
+    pub f_mean: f64,
+    pub batch: usize,
+    pub seed: u64,
+    /// Worker threads reading and augmenting samples.
+    pub threads: usize,
+}
+
+/// Batches of one epoch from batch `skip` on (a resumed run skips what it trained; each batch's
+/// augmentation is seeded by its index, so the rest are the same batches), built by `threads`
+/// workers ahead of the consumer (at most two per worker in flight) and handed out in order.
 pub fn epoch_batches(
     datasets: std::sync::Arc<Vec<Dataset>>,
-    aug: Augment,
-    f_mean: f64,
-    batch: usize,
-    seed: u64,
+    lc: &LoaderConfig,
     epoch: u64,
-    threads: usize,
+    skip: usize,
 ) -> impl Iterator<Item = Batch> {
+    let LoaderConfig { aug, f_mean, batch, seed, threads } = *lc;
     let order = epoch_order(&datasets, seed, epoch);
     let chunks: Vec<Vec<(usize, usize)>> = order.chunks(batch.max(1)).map(|c| c.to_vec()).collect();
     let n = chunks.len();
@@ -131,7 +141,7 @@ pub fn epoch_batches(
     for t in 0..threads {
         let (tx, datasets, chunks) = (tx.clone(), datasets.clone(), chunks.clone());
         std::thread::spawn(move || {
-            for k in (t..chunks.len()).step_by(threads) {
+            for k in (skip + t..chunks.len()).step_by(threads) {
                 let b = make_batch(&datasets, &chunks[k], &aug, f_mean, seed ^ (epoch << 20) ^ k as u64);
                 if tx.send((k, b)).is_err() {
                     return;
@@ -141,7 +151,7 @@ pub fn epoch_batches(
     }
     drop(tx);
     let mut pending: BTreeMap<usize, Batch> = BTreeMap::new();
-    let mut next = 0;
+    let mut next = skip;
     std::iter::from_fn(move || {
         while next < n {
             if let Some(b) = pending.remove(&next) {

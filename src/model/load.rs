@@ -37,6 +37,8 @@ pub struct Checkpoint {
     pub config_source: String,
     /// The head was freshly initialised (a backbone-only file).
     pub fresh_head: bool,
+    /// The safetensors header's metadata (odgpu writes its run position there).
+    pub metadata: std::collections::HashMap<String, String>,
 }
 
 impl Checkpoint {
@@ -97,6 +99,7 @@ pub fn open(path: &Path, opts: &LoadOptions) -> Result<Checkpoint> {
         bail!("{}: no such model file or folder", path.display());
     };
     let sd = read_safetensors(&file)?;
+    let metadata = sd.metadata.clone();
     let names = sd.tensors.keys().map(|s| s.as_str()).collect();
     let layout = Layout::detect(&names, &file)?;
     let (mut cfg, config_source) = resolve_config(&sd, layout, hf_config.as_deref(), &file, opts)?;
@@ -114,7 +117,7 @@ pub fn open(path: &Path, opts: &LoadOptions) -> Result<Checkpoint> {
     if fresh_head {
         tensors.extend(random_tensors(&cfg, opts.head_seed, InitScope::Head));
     }
-    Ok(Checkpoint { cfg, tensors, layout, file, config_source, fresh_head })
+    Ok(Checkpoint { cfg, tensors, layout, file, config_source, fresh_head, metadata })
 }
 
 fn resolve_config(

@@ -9,6 +9,7 @@ pub mod plot;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
@@ -17,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use crate::autograd::{Graph, Param};
 use crate::data::augment::Augment;
 use crate::data::dataset::{mean_focal, Dataset, Supervision};
-use crate::data::loader::epoch_batches;
+use crate::data::loader::{epoch_batches, LoaderConfig};
 use crate::eval::{evaluate, Crop, Metrics};
 use crate::gpu::{Gpu, Tensor};
 use crate::io::depth_files::{read_png16, DepthMap};
@@ -85,6 +86,9 @@ pub struct TrainConfig {
     pub seed: u64,
     pub unfreeze_last: usize,
     pub threads: usize,
+    /// Also save the run every this many optimiser steps (0: at the end of each epoch only).
+    #[serde(default)]
+    pub save_every: usize,
 }
 
 /// One line of metrics.jsonl.
@@ -108,6 +112,73 @@ pub struct Record {
 /// Cosine annealing per epoch: eta_min + (lr - eta_min) (1 + cos(pi e / T_max)) / 2.
 pub fn cosine_lr(lr: f64, eta_min: f64, t_max: f64, epoch: usize) -> f64 {
     eta_min + (lr - eta_min) * (1.0 + (std::f64::consts::PI * epoch as f64 / t_max).cos()) / 2.0
+}
+
+/// Where a run stands: the epoch in progress, the micro-batches of it already trained and their
+/// loss so far. Saved with the optimiser state, it is what lets `--resume` continue exactly.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Position {
+    epoch: usize,
+    batch: usize,
+    loss_sum: f64,
+    loss_n: usize,
+    /// The mean loss of the epoch just finished (saved at an epoch's end, for its record).
+    finished_loss: Option<f64>,
+}
+
+impl Position {
+    fn metadata(&self, step: u64) -> Vec<(String, String)> {
+        // f64's Display is the shortest string that parses back to the same value.
+        [
+            ("step", step.to_string()),
+            ("epoch", self.epoch.to_string()),
+            ("batch", self.batch.to_string()),
+            ("loss_sum", self.loss_sum.to_string()),
+            ("loss_n", self.loss_n.to_string()),
+        ]
+        .into_iter()
+        .chain(self.finished_loss.map(|l| ("finished_loss", l.to_string())))
+        .map(|(k, v)| (k.to_string(), v))
+        .collect()
+    }
+    fn from_metadata(meta: &std::collections::HashMap<String, String>, file: &Path) -> Result<(u64, Position)> {
+        fn get<T: std::str::FromStr>(
+            meta: &std::collections::HashMap<String, String>,
+            k: &str,
+            file: &Path,
+        ) -> Result<T> {
+            meta.get(k)
+                .and_then(|v| v.parse().ok())
+                .with_context(|| format!("{}: no run position ('{k}') in the metadata", file.display()))
+        }
+        Ok((
+            get(meta, "step", file)?,
+            Position {
+                epoch: get(meta, "epoch", file)?,
+                batch: get(meta, "batch", file)?,
+                loss_sum: get(meta, "loss_sum", file)?,
+                loss_n: get(meta, "loss_n", file)?,
+                finished_loss: meta.get("finished_loss").map(|_| get(meta, "finished_loss", file)).transpose()?,
+            },
+        ))
+    }
+}
+
+/// The files of a run folder.
+struct RunFiles {
+    metrics: PathBuf,
+    checkpoint: PathBuf,
+    optimizer: PathBuf,
+}
+
+impl RunFiles {
+    fn new(out: &Path) -> RunFiles {
+        RunFiles {
+            metrics: out.join("metrics.jsonl"),
+            checkpoint: out.join("checkpoint.safetensors"),
+            optimizer: out.join("optimizer.safetensors"),
+        }
+    }
 }
 
 struct Trainer<'g> {
@@ -158,7 +229,11 @@ impl Trainer<'_> {
         let total = g.scale(&total, scale)?;
         let value = self.gpu.to_vec(&total.value)?[0] as f64;
         if !value.is_finite() {
-            bail!("the loss is {value} at step {}: stopping (the last checkpoint is intact)", self.step);
+            bail!(
+                "the loss is {value} at step {}: training diverged (a prediction is not finite); stopping \
+                 (the last saved checkpoint is intact; try a lower --lr and --resume)",
+                self.step + 1
+            );
         }
         g.backward(&total)?;
         Ok(value)
@@ -170,6 +245,15 @@ impl Trainer<'_> {
             (0..self.trainable.len()).filter(|&i| self.trainable[i].grad.borrow().is_some()).collect();
         for (k, &i) in with_grad.iter().enumerate() {
             reduce::sum_squares_into(self.gpu, self.trainable[i].grad.borrow().as_ref().unwrap(), &norm_sq, k > 0)?;
+        }
+        // A non-finite gradient would turn every weight into NaN: stop before the update.
+        let norm = self.gpu.to_vec(&norm_sq)?[0].sqrt();
+        if !norm.is_finite() {
+            bail!(
+                "the gradient norm is {norm} at step {}: training diverged; stopping before the update \
+                 (the last saved checkpoint is intact; try a lower --lr and --resume)",
+                self.step + 1
+            );
         }
         self.step += 1;
         let adam = optim::AdamW { lr, weight_decay: self.cfg.weight_decay, ..Default::default() };
@@ -189,6 +273,61 @@ impl Trainer<'_> {
             loss_weights_clamp(self.gpu, &self.weights.value)?;
         }
         Ok(())
+    }
+
+    /// The checkpoint and the optimiser state, each through a temporary file and a rename, both
+    /// stamped with the step and position (a resume checks that they agree).
+    fn save(&self, files: &RunFiles, at: &Position) -> Result<()> {
+        let meta = at.metadata(self.step);
+        let mut state = BTreeMap::new();
+        for (i, p) in self.trainable.iter().enumerate() {
+            let (m, v) = &self.moments[i];
+            state.insert(format!("{}.m", p.name), HostTensor { shape: m.shape().to_vec(), data: self.gpu.to_vec(m)? });
+            state.insert(format!("{}.v", p.name), HostTensor { shape: v.shape().to_vec(), data: self.gpu.to_vec(v)? });
+        }
+        let w = self.gpu.to_vec(&self.weights.value)?;
+        state.insert("loss_weights".into(), HostTensor { shape: vec![3], data: w });
+        write_safetensors(&files.optimizer, &state, meta.iter().cloned().collect())?;
+        let extra: Vec<(&str, String)> = meta.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
+        self.model.save(self.gpu, &files.checkpoint, &extra)
+    }
+
+    /// Loads a saved run's weights, moments, loss weights and step; returns where it stood.
+    fn restore(&mut self, files: &RunFiles) -> Result<Position> {
+        let ck = open(&files.checkpoint, &LoadOptions::default())?;
+        if ck.cfg.encoder != self.model.cfg.encoder || ck.cfg.head != self.model.cfg.head {
+            bail!("--resume: {} holds a model of another size than this run's", files.checkpoint.display());
+        }
+        let opt = read_safetensors(&files.optimizer)?;
+        let (step, at) = Position::from_metadata(&opt.metadata, &files.optimizer)?;
+        let (ck_step, ck_at) = Position::from_metadata(&ck.metadata, &files.checkpoint)?;
+        if (ck_step, ck_at.epoch, ck_at.batch) != (step, at.epoch, at.batch) {
+            bail!(
+                "--resume: {} is from step {ck_step} but {} from step {step} (the run was stopped while saving); \
+                 start a new run or restore the pair from a backup",
+                files.checkpoint.display(),
+                files.optimizer.display()
+            );
+        }
+        for p in self.model.store.params() {
+            let v = &ck.tensors[&p.name];
+            let layout = self.model.store.layout_of(&p.name).context("parameter layout")?;
+            self.gpu.overwrite(&p.value, &layout.to_gpu(v)?.data)?;
+        }
+        for (i, p) in self.trainable.iter().enumerate() {
+            let (m, v) = &self.moments[i];
+            for (suffix, dst) in [("m", m), ("v", v)] {
+                let k = format!("{}.{suffix}", p.name);
+                let h = opt.tensors.get(&k).with_context(|| {
+                    format!("{}: no {k} (was the run trained with other --unfreeze-last?)", files.optimizer.display())
+                })?;
+                self.gpu.overwrite(dst, &h.data)?;
+            }
+        }
+        let w = &opt.tensors.get("loss_weights").context("optimizer state without loss_weights")?.data;
+        self.gpu.overwrite(&self.weights.value, w)?;
+        self.step = step;
+        Ok(at)
     }
 
     /// Metrics on every validation set: centre crop, prediction mapped back to the camera
@@ -291,8 +430,30 @@ fn read_records(path: &Path) -> Result<Vec<Record>> {
         .collect()
 }
 
+/// The settings a resumed run must share with the saved one (config.json's keys).
+const FIXED_ON_RESUME: [&str; 10] = [
+    "train",
+    "max_depth",
+    "loss",
+    "fixed_weights",
+    "batch",
+    "micro_batch",
+    "crop",
+    "seed",
+    "unfreeze_last",
+    "weight_decay",
+];
+
 /// Runs (or, with `resume`, continues) training into `out`, calling `report` with progress.
-pub fn train(gpu: &Gpu, cfg: &TrainConfig, out: &Path, resume: bool, report: &dyn Fn(&str)) -> Result<Vec<Record>> {
+/// When `stop` is set (Ctrl-C), the run saves itself at the next optimiser step and returns.
+pub fn train(
+    gpu: &Gpu,
+    cfg: &TrainConfig,
+    out: &Path,
+    resume: bool,
+    stop: &AtomicBool,
+    report: &dyn Fn(&str),
+) -> Result<Vec<Record>> {
     if cfg.batch == 0 || cfg.micro_batch == 0 || !cfg.batch.is_multiple_of(cfg.micro_batch) {
         bail!("--batch {} must be a positive multiple of --micro-batch {}", cfg.batch, cfg.micro_batch);
     }
@@ -308,6 +469,17 @@ pub fn train(gpu: &Gpu, cfg: &TrainConfig, out: &Path, resume: bool, report: &dy
         .with_context(|| format!("{}: not an odgpu run config", config_path.display()))?;
         if saved.model != cfg.model {
             bail!("--resume: {} was trained with model {}, not {}", out.display(), saved.model, cfg.model);
+        }
+        // What the epochs, the schedule and the learning rate may change, these may not: the
+        // continuation would not be the same run.
+        let (old, new) = (serde_json::to_value(&saved)?, serde_json::to_value(cfg)?);
+        let changed: Vec<&str> = FIXED_ON_RESUME.iter().copied().filter(|k| old[*k] != new[*k]).collect();
+        if !changed.is_empty() {
+            bail!(
+                "--resume: {} was trained with other {} (see its config.json); a resumed run keeps them",
+                out.display(),
+                changed.join(", ")
+            );
         }
     }
     write_atomic(&config_path, serde_json::to_string_pretty(cfg)?.as_bytes())?;
@@ -334,37 +506,18 @@ pub fn train(gpu: &Gpu, cfg: &TrainConfig, out: &Path, resume: bool, report: &dy
         .map(|p| Ok((gpu.zeros(p.value.shape())?, gpu.zeros(p.value.shape())?)))
         .collect::<Result<Vec<_>>>()?;
     let mut t = Trainer { gpu, cfg: cfg.clone(), model, weights, trainable, moments, step: 0, f_mean };
-    let metrics_path = out.join("metrics.jsonl");
-    let ckpt = out.join("checkpoint.safetensors");
-    let opt_path = out.join("optimizer.safetensors");
-    let mut records = if resume { read_records(&metrics_path)? } else { Vec::new() };
-    let mut first_epoch = 0;
+    let files = RunFiles::new(out);
+    let mut records = if resume { read_records(&files.metrics)? } else { Vec::new() };
+    let mut at = Position::default();
     if resume {
-        let ck = open(&ckpt, &LoadOptions::default())?;
-        if ck.cfg.encoder != t.model.cfg.encoder || ck.cfg.head != t.model.cfg.head {
-            bail!("--resume: {} holds a model of another size than this run's", ckpt.display());
-        }
-        let opt = read_safetensors(&opt_path)?;
-        for p in t.model.store.params() {
-            let v = &ck.tensors[&p.name];
-            let layout = t.model.store.layout_of(&p.name).context("parameter layout")?;
-            let gpu_t = layout.to_gpu(v)?;
-            gpu.overwrite(&p.value, &gpu_t.data)?;
-        }
-        for (i, p) in t.trainable.iter().enumerate() {
-            let (m, v) = &t.moments[i];
-            for (suffix, dst) in [("m", m), ("v", v)] {
-                let k = format!("{}.{suffix}", p.name);
-                let h = opt.tensors.get(&k).with_context(|| format!("{}: no {k}", opt_path.display()))?;
-                gpu.overwrite(dst, &h.data)?;
-            }
-        }
-        let w = &opt.tensors.get("loss_weights").context("optimizer state without loss_weights")?.data;
-        gpu.overwrite(&t.weights.value, w)?;
-        t.step = opt.metadata.get("step").and_then(|s| s.parse().ok()).context("optimizer state without its step")?;
-        first_epoch =
-            opt.metadata.get("epoch").and_then(|s| s.parse().ok()).context("optimizer state without its epoch")?;
-        report(&format!("resuming {} at epoch {first_epoch}, step {}", out.display(), t.step));
+        at = t.restore(&files)?;
+        report(&format!(
+            "resuming {} at epoch {}{}, step {}",
+            out.display(),
+            at.epoch,
+            if at.batch > 0 { format!(" batch {}", at.batch) } else { String::new() },
+            t.step
+        ));
     }
     let begin = std::time::Instant::now();
     let record = |t: &Trainer, epoch: usize, loss: Option<f64>, lr: f64| -> Result<Record> {
@@ -383,9 +536,15 @@ pub fn train(gpu: &Gpu, cfg: &TrainConfig, out: &Path, resume: bool, report: &dy
             seconds: begin.elapsed().as_secs_f64(),
         })
     };
+    if resume && at.batch == 0 && at.epoch > 0 && records.last().is_some_and(|r| r.epoch < at.epoch) {
+        // Stopped between saving an epoch's end and recording its validation.
+        let r = record(&t, at.epoch, at.finished_loss, cosine_lr(cfg.lr as f64, cfg.eta_min, cfg.t_max, at.epoch - 1))?;
+        append_line(&files.metrics, &serde_json::to_string(&r)?)?;
+        records.push(r);
+    }
     if records.is_empty() {
         let r = record(&t, 0, None, cosine_lr(cfg.lr as f64, cfg.eta_min, cfg.t_max, 0))?;
-        append_line(&metrics_path, &serde_json::to_string(&r)?)?;
+        append_line(&files.metrics, &serde_json::to_string(&r)?)?;
         report(&format!(
             "before training: AbsRel {:.4}, d1 {:.4}, RMSE {:.3}",
             r.metrics.abs_rel, r.metrics.d1, r.metrics.rmse
@@ -393,54 +552,68 @@ pub fn train(gpu: &Gpu, cfg: &TrainConfig, out: &Path, resume: bool, report: &dy
         records.push(r);
     }
     let train_sets = Arc::new(train_sets);
-    let aug = Augment { crop: cfg.crop, ..Default::default() };
+    let loader = LoaderConfig {
+        aug: Augment { crop: cfg.crop, ..Default::default() },
+        f_mean,
+        batch: cfg.micro_batch,
+        seed: cfg.seed,
+        threads: cfg.threads,
+    };
     let accum = cfg.batch / cfg.micro_batch;
     let (mut samples, mut skipped_total) = (0usize, skipped.len());
     let clock = std::time::Instant::now();
-    for epoch in first_epoch..cfg.epochs {
+    while at.epoch < cfg.epochs {
+        let epoch = at.epoch;
         let lr = cosine_lr(cfg.lr as f64, cfg.eta_min, cfg.t_max, epoch);
-        let (mut sum, mut n, mut pending) = (0.0, 0usize, 0usize);
-        for b in epoch_batches(train_sets.clone(), aug, f_mean, cfg.micro_batch, cfg.seed, epoch as u64, cfg.threads) {
+        let mut pending = 0usize;
+        for b in epoch_batches(train_sets.clone(), &loader, epoch as u64, at.batch) {
             for s in &b.skipped {
                 report(&format!("skipped {s}"));
             }
             skipped_total += b.skipped.len();
-            if b.size == 0 {
-                continue;
+            at.batch += 1;
+            if b.size > 0 {
+                at.loss_sum += t.micro_step(&b, 1.0 / accum as f32)? * accum as f64;
+                at.loss_n += 1;
+                samples += b.size;
+                pending += 1;
             }
-            sum += t.micro_step(&b, 1.0 / accum as f32)? * accum as f64;
-            n += 1;
-            samples += b.size;
-            pending += 1;
             if pending == accum {
                 t.optimizer_step(lr as f32)?;
                 pending = 0;
                 let speed = samples as f64 / clock.elapsed().as_secs_f64();
-                report(&format!("epoch {epoch} step {} loss {:.4}, {speed:.2} samples/s", t.step, sum / n as f64));
+                report(&format!(
+                    "epoch {epoch} step {} loss {:.4}, {speed:.2} samples/s",
+                    t.step,
+                    at.loss_sum / at.loss_n as f64
+                ));
+                let every = cfg.save_every > 0 && t.step.is_multiple_of(cfg.save_every as u64);
+                if every || stop.load(Ordering::Relaxed) {
+                    t.save(&files, &at)?;
+                }
+                if stop.load(Ordering::Relaxed) {
+                    report(&format!(
+                        "interrupted at epoch {epoch} step {}: saved; continue with --resume --out {}",
+                        t.step,
+                        out.display()
+                    ));
+                    return Ok(records);
+                }
             }
         }
         if pending > 0 {
             t.optimizer_step(lr as f32)?;
         }
-        let r = record(&t, epoch + 1, Some(sum / n.max(1) as f64), lr)?;
-        // The checkpoint and the optimiser state, each through a temporary file and a rename.
-        t.model.save(gpu, &ckpt, &[("step", t.step.to_string()), ("epoch", (epoch + 1).to_string())])?;
-        let mut state = BTreeMap::new();
-        for (i, p) in t.trainable.iter().enumerate() {
-            let (m, v) = &t.moments[i];
-            state.insert(format!("{}.m", p.name), HostTensor { shape: m.shape().to_vec(), data: gpu.to_vec(m)? });
-            state.insert(format!("{}.v", p.name), HostTensor { shape: v.shape().to_vec(), data: gpu.to_vec(v)? });
-        }
-        state.insert("loss_weights".into(), HostTensor { shape: vec![3], data: gpu.to_vec(&t.weights.value)? });
-        let meta = [("step".to_string(), t.step.to_string()), ("epoch".to_string(), (epoch + 1).to_string())]
-            .into_iter()
-            .collect();
-        write_safetensors(&opt_path, &state, meta)?;
-        append_line(&metrics_path, &serde_json::to_string(&r)?)?;
+        let mean_loss = at.loss_sum / at.loss_n.max(1) as f64;
+        at = Position { epoch: epoch + 1, finished_loss: Some(mean_loss), ..Default::default() };
+        // The state first, then the record: a run killed in between re-validates on resume.
+        t.save(&files, &at)?;
+        let r = record(&t, epoch + 1, Some(mean_loss), lr)?;
+        append_line(&files.metrics, &serde_json::to_string(&r)?)?;
         report(&format!(
             "epoch {} done: loss {:.4}, AbsRel {:.4}, d1 {:.4}, RMSE {:.3}, weights {:.3} {:.3} {:.3}",
             epoch + 1,
-            r.loss.unwrap_or(f64::NAN),
+            mean_loss,
             r.metrics.abs_rel,
             r.metrics.d1,
             r.metrics.rmse,
