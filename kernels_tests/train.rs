@@ -295,3 +295,30 @@ fn demo_trains_both_losses_and_writes_the_table_and_predictions() {
         assert!(out.join("runs").join(run).join("metrics.jsonl").is_file());
     }
 }
+
+#[test]
+fn bench_train_times_the_three_phases_of_a_step() {
+    with_gpu(|gpu| {
+        let b = odgpu::train::bench::bench_train(gpu, "tiny", (28, 42), 2, 1, 1, true).unwrap();
+        assert!(b.forward_s > 0.0 && b.backward_s > 0.0 && b.optimizer_s > 0.0);
+        assert!(b.peak > 0 && b.weights_bytes > 0);
+        // The head, the last encoder block and the three loss weights train.
+        let cfg =
+            odgpu::model::ModelConfig::preset("tiny", odgpu::model::OutputKind::Metric { max_depth: 80.0 }).unwrap();
+        let model = odgpu::model::DepthAnything::random(gpu, &cfg, 0).unwrap();
+        let last = format!("pretrained.blocks.{}.", cfg.encoder.depth - 1);
+        let want: usize = model
+            .store
+            .params()
+            .iter()
+            .filter(|p| !p.name.starts_with("pretrained.") || p.name.starts_with(&last))
+            .map(|p| p.value.numel())
+            .sum();
+        assert_eq!(b.trainable, want + 3);
+        let names: Vec<&str> = b.kernels.iter().map(|k| k.0).collect();
+        for k in ["silog_backward", "loss_combine_backward", "adamw_update", "clip_grad"] {
+            assert!(names.contains(&k), "{k} not in the profile {names:?}");
+        }
+        assert!(odgpu::train::bench::bench_train(gpu, "tiny", (30, 42), 2, 0, 1, false).is_err());
+    });
+}

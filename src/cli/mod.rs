@@ -100,6 +100,26 @@ enum BenchWhat {
         #[arg(long)]
         profile: bool,
     },
+    /// Time of one training step of a random model on a synthetic batch: forward, backward and
+    /// optimiser update, and the peak GPU memory.
+    Train {
+        #[arg(long, default_value = "vits")]
+        preset: String,
+        /// Crop HxW (multiples of 14).
+        #[arg(long, default_value = "518x518")]
+        crop: String,
+        /// Samples per forward pass.
+        #[arg(long, default_value_t = 1)]
+        micro_batch: usize,
+        #[arg(long, default_value_t = 0)]
+        unfreeze_last: usize,
+        /// Timed steps after one warm-up (the median is printed).
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
+        /// Also time every kernel of one more step (each dispatch waited for alone).
+        #[arg(long)]
+        profile: bool,
+    },
     /// Time per kernel at ViT-S and DPT sizes.
     Kernels {
         /// Timed repetitions per kernel (the median is printed).
@@ -230,13 +250,44 @@ pub fn run() -> Result<()> {
                 mib(b.texture_bytes),
                 b.first_s
             );
-            if !b.kernels.is_empty() {
-                let total: f64 = b.kernels.iter().map(|k| k.2).sum();
-                println!("per kernel (one profiled run, {total:.3} s in all):");
-                for (name, n, secs) in &b.kernels {
-                    println!("  {name:<36} {n:>5} x  {:>8.3} s  {:>5.1} %", secs, 100.0 * secs / total);
-                }
-            }
+            print_kernel_profile(&b.kernels);
+            Ok(())
+        }
+        Command::Bench { what: BenchWhat::Train { preset, crop, micro_batch, unfreeze_last, reps, profile } } => {
+            let gpu = open_gpu(&cli.adapter)?;
+            print_adapter_line(&gpu);
+            let crop = train::parse_crop(&crop)?;
+            let b = odgpu::train::bench::bench_train(
+                &gpu,
+                &preset,
+                crop,
+                micro_batch,
+                unfreeze_last,
+                reps.max(1),
+                profile,
+            )?;
+            let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
+            println!(
+                "{} at {}x{}, micro-batch {}, last {} encoder blocks unfrozen ({} trainable parameters), median of {}:",
+                b.preset,
+                b.crop.0,
+                b.crop.1,
+                b.micro_batch,
+                b.unfreeze_last,
+                b.trainable,
+                reps.max(1)
+            );
+            let step = b.forward_s + b.backward_s + b.optimizer_s;
+            println!("  forward    {:>8.3} s  (encoder, head and losses)", b.forward_s);
+            println!("  backward   {:>8.3} s", b.backward_s);
+            println!("  optimizer  {:>8.3} s  (clip and AdamW)", b.optimizer_s);
+            println!("  step       {:>8.3} s  = {:.3} samples/s", step, b.micro_batch as f64 / step);
+            println!(
+                "  peak {:.1} MiB of activations and gradients above {:.1} MiB of weights and moments",
+                mib(b.peak),
+                mib(b.weights_bytes)
+            );
+            print_kernel_profile(&b.kernels);
             Ok(())
         }
         Command::Bench { what: BenchWhat::Kernels { reps, filter, gemm_tile } } => {
@@ -252,6 +303,18 @@ pub fn run() -> Result<()> {
             }
             Ok(())
         }
+    }
+}
+
+/// The `--profile` table: kernel, dispatches, seconds and share of one profiled run.
+fn print_kernel_profile(kernels: &[(&'static str, u32, f64)]) {
+    if kernels.is_empty() {
+        return;
+    }
+    let total: f64 = kernels.iter().map(|k| k.2).sum();
+    println!("per kernel (one profiled run, {total:.3} s in all):");
+    for (name, n, secs) in kernels {
+        println!("  {name:<36} {n:>5} x  {:>8.3} s  {:>5.1} %", secs, 100.0 * secs / total);
     }
 }
 

@@ -69,7 +69,7 @@ fn spec(s: &str) -> Result<DataSpec> {
     Ok(DataSpec { path: PathBuf::from(p), supervision: kind.into() })
 }
 
-fn parse_crop(s: &str) -> Result<(usize, usize)> {
+pub(crate) fn parse_crop(s: &str) -> Result<(usize, usize)> {
     let (h, w) = s.split_once(['x', 'X']).with_context(|| format!("--crop {s}: expected HxW"))?;
     Ok((h.trim().parse().context("--crop height")?, w.trim().parse().context("--crop width")?))
 }

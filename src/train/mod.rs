@@ -4,6 +4,7 @@
 //! with cosine annealing and gradient clipping, validation before the first step and after every
 //! epoch, checkpoints written through temporary files, and an exact resume at epoch boundaries.
 
+pub mod bench;
 pub mod plot;
 
 use std::collections::BTreeMap;
@@ -208,12 +209,48 @@ fn dense_mask(b: &crate::data::loader::Batch, cfg: &SilogConfig) -> Vec<f32> {
         .collect()
 }
 
-impl Trainer<'_> {
+impl<'g> Trainer<'g> {
+    /// The model a config names, its trainable parameters (and the loss weights where they
+    /// learn) with zeroed AdamW moments, at step 0.
+    fn new(gpu: &'g Gpu, cfg: &TrainConfig, f_mean: f64) -> Result<Trainer<'g>> {
+        let model = build_model(gpu, cfg, f_mean)?;
+        let start = match cfg.loss {
+            LossKind::Consistency => [1.2, 1.2, 0.5],
+            LossKind::Silog => [1.0, 1.0, 0.0],
+        };
+        let weights = Param::new("loss_weights", gpu.upload(&[3], &start)?);
+        weights.trainable.set(cfg.loss == LossKind::Consistency && !cfg.fixed_weights);
+        let mut trainable: Vec<Rc<Param>> = model.store.params().into_iter().filter(|p| p.trainable.get()).collect();
+        if weights.trainable.get() {
+            trainable.push(weights.clone());
+        }
+        let moments = trainable
+            .iter()
+            .map(|p| Ok((gpu.zeros(p.value.shape())?, gpu.zeros(p.value.shape())?)))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Trainer { gpu, cfg: cfg.clone(), model, weights, trainable, moments, step: 0, f_mean })
+    }
+
     /// Forward and backward of one micro-batch; returns the (scaled) loss value.
     fn micro_step(&self, b: &crate::data::loader::Batch, scale: f32) -> Result<f64> {
         let g = Graph::new(self.gpu);
+        let total = self.loss(&g, b, scale)?;
+        let value = self.gpu.to_vec(&total.value)?[0] as f64;
+        if !value.is_finite() {
+            bail!(
+                "the loss is {value} at step {}: training diverged (a prediction is not finite); stopping \
+                 (the last saved checkpoint is intact; try a lower --lr and --resume)",
+                self.step + 1
+            );
+        }
+        g.backward(&total)?;
+        Ok(value)
+    }
+
+    /// The forward pass of one micro-batch recorded on `g`, to the scaled total loss.
+    fn loss(&self, g: &Graph, b: &crate::data::loader::Batch, scale: f32) -> Result<crate::autograd::Var> {
         let x = g.constant(self.gpu.upload(&[b.size, 3, b.height, b.width], &b.images)?);
-        let pred = self.model.forward(&g, &x)?.depth;
+        let pred = self.model.forward(g, &x)?.depth;
         let cfg = silog_cfg(self.cfg.max_depth);
         let sparse = self.gpu.upload(&[b.size, b.height, b.width, 1], &b.sparse)?;
         let ls = g.silog(&pred, &sparse, &cfg)?;
@@ -226,17 +263,7 @@ impl Trainer<'_> {
         } else {
             g.loss_combine(&ls, None, &g.param(&self.weights))?
         };
-        let total = g.scale(&total, scale)?;
-        let value = self.gpu.to_vec(&total.value)?[0] as f64;
-        if !value.is_finite() {
-            bail!(
-                "the loss is {value} at step {}: training diverged (a prediction is not finite); stopping \
-                 (the last saved checkpoint is intact; try a lower --lr and --resume)",
-                self.step + 1
-            );
-        }
-        g.backward(&total)?;
-        Ok(value)
+        g.scale(&total, scale)
     }
 
     fn optimizer_step(&mut self, lr: f32) -> Result<()> {
@@ -490,22 +517,7 @@ pub fn train(
         report(&format!("skipped {s}"));
     }
     let f_mean = mean_focal(&train_sets).context("no training samples")?;
-    let model = build_model(gpu, cfg, f_mean)?;
-    let start = match cfg.loss {
-        LossKind::Consistency => [1.2, 1.2, 0.5],
-        LossKind::Silog => [1.0, 1.0, 0.0],
-    };
-    let weights = Param::new("loss_weights", gpu.upload(&[3], &start)?);
-    weights.trainable.set(cfg.loss == LossKind::Consistency && !cfg.fixed_weights);
-    let mut trainable: Vec<Rc<Param>> = model.store.params().into_iter().filter(|p| p.trainable.get()).collect();
-    if weights.trainable.get() {
-        trainable.push(weights.clone());
-    }
-    let moments = trainable
-        .iter()
-        .map(|p| Ok((gpu.zeros(p.value.shape())?, gpu.zeros(p.value.shape())?)))
-        .collect::<Result<Vec<_>>>()?;
-    let mut t = Trainer { gpu, cfg: cfg.clone(), model, weights, trainable, moments, step: 0, f_mean };
+    let mut t = Trainer::new(gpu, cfg, f_mean)?;
     let files = RunFiles::new(out);
     let mut records = if resume { read_records(&files.metrics)? } else { Vec::new() };
     let mut at = Position::default();
