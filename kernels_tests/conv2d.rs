@@ -31,6 +31,9 @@ fn cases() -> Vec<ConvDims> {
         c(1, 13, 10, 12, 5, 3, 2, 1),
         c(3, 8, 8, 4, 4, 3, 2, 1),
         c(1, 5, 6, 16, 9, 1, 1, 0),
+        // More output pixels than one chunk of the weight gradient's dy^T texture (4 x the
+        // texture side: 65536 on lavapipe), so the chunks accumulate.
+        c(1, 130, 520, 4, 4, 3, 1, 1),
     ]
 }
 
@@ -68,6 +71,10 @@ fn conv2d_forward_and_backward_match_reference() {
             .unwrap();
             assert_close(&format!("conv2d_backward dx {d:?}"), &read(gpu, &dx), &rdx, 1e-5, 1e-4);
             assert_close(&format!("conv2d_backward dweight {d:?}"), &read(gpu, &dw), &rdw, 1e-4, 1e-4);
+            // Parameter gradients accumulate: a second call adds the same again.
+            k::conv2d_backward(gpu, &tx, &tw, &tdy, d.stride, d.pad, None, Some((&dw, true)), None).unwrap();
+            let twice: Vec<f64> = rdw.iter().map(|v| 2.0 * v).collect();
+            assert_close(&format!("conv2d_backward dweight accumulated {d:?}"), &read(gpu, &dw), &twice, 2e-4, 1e-4);
             assert_close(&format!("conv2d_backward dbias {d:?}"), &read(gpu, &db), &rdb, 1e-4, 1e-5);
         }
     });

@@ -18,7 +18,13 @@ fn every_shader_validates_with_naga() {
     let mut entry_points = 0;
     for (name, text) in SHADER_FILES {
         let m = match *name {
-            "matmul_subgroup" | "attention_subgroup" | "conv2d_subgroup" | "layernorm_subgroup" => continue, // below
+            "matmul_subgroup"
+            | "attention_subgroup"
+            | "conv2d_subgroup"
+            | "conv2d_subgroup_weight"
+            | "layernorm_subgroup" => {
+                continue; // below
+            }
             "stereo" => validate(
                 name,
                 &KernelKey::new("stereo", "sgm_path").with_consts("const MAXD: u32 = 64u;".into()).source().text,
@@ -60,6 +66,11 @@ fn subgroup_conv_and_layernorm_validate_for_every_subgroup_size() {
                 let m = validate(&format!("conv2d_subgroup sg={sg} tile={rows}x{cols} relu={relu}"), &text, true);
                 assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
             }
+        }
+        for (rows, cols) in [(8, 1), (32, 2)] {
+            let text = odgpu::kernels::conv2d::weight_grad_key(sg, rows, cols).source().text;
+            let m = validate(&format!("conv2d_subgroup_weight sg={sg} tile={rows}x{cols}"), &text, true);
+            assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
         }
         let text = odgpu::kernels::layernorm::subgroup_key(sg).source().text;
         validate(&format!("layernorm_subgroup sg={sg}"), &text, true);

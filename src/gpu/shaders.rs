@@ -7,6 +7,7 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("attention_subgroup", include_str!("../../shaders/attention_subgroup.wgsl")),
     ("conv2d", include_str!("../../shaders/conv2d.wgsl")),
     ("conv2d_subgroup", include_str!("../../shaders/conv2d_subgroup.wgsl")),
+    ("conv2d_subgroup_weight", include_str!("../../shaders/conv2d_subgroup_weight.wgsl")),
     ("conv_transpose2d", include_str!("../../shaders/conv_transpose2d.wgsl")),
     ("elementwise", include_str!("../../shaders/elementwise.wgsl")),
     ("layernorm", include_str!("../../shaders/layernorm.wgsl")),

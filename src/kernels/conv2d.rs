@@ -3,7 +3,7 @@
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
-use super::matmul::{self, PackParams};
+use super::matmul::{self, Operands, PackParams};
 use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
 use crate::gpu::{Gpu, KernelKey, Tensor};
 
@@ -236,7 +236,120 @@ pub fn implicit_key(sg: u32, rows: u32, cols: u32, relu_input: bool) -> KernelKe
         .with_consts(format!(
             "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst RELU_INPUT: bool = {relu_input};\n"
         ))
-        .with_generated(|a| matmul::subgroup_body(a[0], a[1], a[2], true), [sg, rows, cols, relu_input as u32])
+        .with_generated(
+            |a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitA),
+            [sg, rows, cols, relu_input as u32],
+        )
+}
+
+/// The implicit-im2col weight-gradient kernel's key (public for the shader validation test).
+pub fn weight_grad_key(sg: u32, rows: u32, cols: u32) -> KernelKey {
+    KernelKey::new("conv2d_subgroup_weight", "conv2d_subgroup_backward_weight")
+        .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\n"))
+        .with_generated(|a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitB), [sg, rows, cols, 0])
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct WeightGradParams {
+    m: u32,
+    n: u32,
+    kpad: u32,
+    accumulate: u32,
+    c_row0: u32,
+    ld: u32,
+    k_base: u32,
+    k_end: u32,
+    n4: u32,
+    cin4: u32,
+    kw: u32,
+    in_h: u32,
+    in_w: u32,
+    out_h: u32,
+    out_w: u32,
+    stride: u32,
+    pad: u32,
+    _pad: [u32; 3],
+}
+
+/// dW (+)= im2col(x)^T @ dy with conv2d_subgroup_weight.wgsl: dy^T packed per chunk of pixels,
+/// im2col(x) read from x staged once as a texture; false where it cannot (Cin not a multiple of
+/// 4, x past the texture side).
+fn conv2d_weight_grad_implicit_into(
+    gpu: &Gpu,
+    sg: u32,
+    s: &Conv2dShape,
+    x: &Tensor,
+    dy: &Tensor,
+    dw: &Tensor,
+    accumulate: bool,
+) -> Result<bool> {
+    let side = gpu.max_texture_side() as usize;
+    let (m, n, npix) = (s.cout, s.kh * s.kw * s.cin, s.batch * s.out_h() * s.out_w());
+    let (rows, cols) = matmul::gemm_tile_for(gpu, n);
+    let (sg_us, rows_us, cols_us) = (sg as usize, rows as usize, cols as usize);
+    let x_w = s.in_w * s.cin / 4;
+    let x_h = s.batch * s.in_h;
+    let m_tex = m.div_ceil(rows_us) * rows_us;
+    if !s.cin.is_multiple_of(4) || x_w > side || x_h > side || m_tex > side {
+        return Ok(false);
+    }
+    let row = PackParams {
+        ld: (s.in_w * s.cin) as u32,
+        rows_end: x_h as u32,
+        cols_end: (s.in_w * s.cin) as u32,
+        tex_w: x_w as u32,
+        tex_h: x_h as u32,
+        ..Default::default()
+    };
+    let tx = matmul::pack_matrix(gpu, x, row)?;
+    let n_tex = n.div_ceil(4 * sg_us * cols_us) * sg_us * cols_us;
+    let key = weight_grad_key(sg, rows, cols);
+    // dy^T's texture is K/4 texels wide: chunks of pixels up to the texture side.
+    let k_chunk = (4 * side / (4 * sg_us)) * 4 * sg_us;
+    for k0 in (0..npix).step_by(k_chunk) {
+        let k_end = (k0 + k_chunk).min(npix);
+        let kpad = (k_end - k0).div_ceil(4 * sg_us) * 4 * sg_us;
+        // A = dy^T: element (co, q) is dy[q * Cout + co].
+        let a = PackParams {
+            ld: m as u32,
+            trans: 1,
+            rows_end: m as u32,
+            col0: k0 as u32,
+            cols_end: k_end as u32,
+            tex_w: (kpad / 4) as u32,
+            tex_h: m_tex as u32,
+            ..Default::default()
+        };
+        let ta = matmul::pack_matrix(gpu, dy, a)?;
+        let p = WeightGradParams {
+            m: m as u32,
+            n: n as u32,
+            kpad: kpad as u32,
+            accumulate: flag(accumulate || k0 > 0),
+            c_row0: 0,
+            ld: m as u32,
+            k_base: k0 as u32,
+            k_end: k_end as u32,
+            n4: (n / 4) as u32,
+            cin4: (s.cin / 4) as u32,
+            kw: s.kw as u32,
+            in_h: s.in_h as u32,
+            in_w: s.in_w as u32,
+            out_h: s.out_h() as u32,
+            out_w: s.out_w() as u32,
+            stride: s.stride as u32,
+            pad: s.pad as u32,
+            _pad: [0; 3],
+        };
+        gpu.dispatch(
+            &key,
+            bytemuck::bytes_of(&p),
+            &[dw.rw(4), ta.sampled(5), tx.sampled(6)],
+            [n_tex.div_ceil(sg_us * cols_us) as u32, m.div_ceil(rows_us) as u32, 1],
+        )?;
+    }
+    Ok(true)
 }
 
 /// y (+)= conv2d(relu?(x), weight) + bias with conv2d_subgroup.wgsl, which reads x staged once as
@@ -389,7 +502,13 @@ pub fn conv2d_backward(
     if let Some((dw, acc)) = dweight {
         ensure_shape("conv2d_backward dweight", dw, weight.shape())?;
         let npix = s.batch * s.out_h() * s.out_w();
-        if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
+        let done = match gpu.subgroup_size {
+            Some(sg) => conv2d_weight_grad_implicit_into(gpu, sg, &s, x, dy, dw, acc)?,
+            None => false,
+        };
+        if done {
+            // The implicit-im2col GEMM took it.
+        } else if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
             // dW [(ky, kx, ci), co] = im2col(x)^T [(ky, kx, ci), pixels] @ dy [pixels, co].
             let pack_a = |r: PackParams| matmul::pack(gpu, "matmul_pack_im2col_t", x, im2col_geometry(&s, r));
             let pack_b = |r: PackParams| matmul::pack_matrix(gpu, dy, PackParams { ld: s.cout as u32, ..r });

@@ -118,15 +118,32 @@ pub fn gemm_tile_for(gpu: &Gpu, n: usize) -> (u32, u32) {
     }
 }
 
+/// Where the subgroup GEMM's operands come from.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Operands {
+    /// Both pre-packed textures (`ta`, `tb`).
+    Packed,
+    /// A texels from conv2d_subgroup.wgsl's `load_a` (an implicit im2col: rows are output pixels).
+    ImplicitA,
+    /// B texels from conv2d_subgroup_weight.wgsl's `load_b` (an implicit im2col: k rows are
+    /// output pixels, columns (ky, kx, ci)), A packed.
+    ImplicitB,
+}
+
 /// The GEMM body, unrolled over the rows, the lane's column groups and the SG broadcast lanes.
-/// With `conv`, the A texels come from conv2d_subgroup.wgsl's `load_a` (an implicit im2col) in
-/// place of a packed A texture.
-pub(crate) fn subgroup_body(sg: u32, rows: u32, cols: u32, conv: bool) -> String {
+pub(crate) fn subgroup_body(sg: u32, rows: u32, cols: u32, operands: Operands) -> String {
     let mut s = String::from("    let row0 = wid.y * ROWS;\n");
     for c in 0..cols {
         s.push_str(&format!("    let col4_{c} = (wid.x * {cols}u + {c}u) * SG + lane;\n"));
+        if operands == Operands::ImplicitB {
+            // The lane's B column group is one tap and four channels, fixed over the K loop.
+            s.push_str(&format!(
+                "    let bok{c} = col4_{c} < p.n4; let bc4_{c} = i32(col4_{c} % p.cin4); let btap{c} = col4_{c} / p.cin4; \
+                 let bkx{c} = i32(btap{c} % p.kw); let bky{c} = i32(btap{c} / p.kw);\n"
+            ));
+        }
     }
-    if conv {
+    if operands == Operands::ImplicitA {
         // Each row's output pixel, clamped into the tile (rows past it are computed, not stored).
         for r in 0..rows {
             s.push_str(&format!(
@@ -142,26 +159,43 @@ pub(crate) fn subgroup_body(sg: u32, rows: u32, cols: u32, conv: bool) -> String
         }
     }
     s.push_str("    for (var k0 = 0u; k0 < p.kpad; k0 = k0 + 4u * SG) {\n");
-    if conv {
-        s.push_str(
-            "        let k4 = k0 / 4u + lane; let k_ok = k4 < p.k4; let c4 = i32(k4 % p.cin4); \
-             let tk = k4 / p.cin4; let kx = i32(tk % p.kw); let ky = i32(tk / p.kw);\n",
-        );
-        for r in 0..rows {
-            s.push_str(&format!("        let a{r} = load_a(k_ok, brow{r}, by{r}, bx{r}, ky, kx, c4);\n"));
+    match operands {
+        Operands::ImplicitA => {
+            s.push_str(
+                "        let k4 = k0 / 4u + lane; let k_ok = k4 < p.k4; let c4 = i32(k4 % p.cin4); \
+                 let tk = k4 / p.cin4; let kx = i32(tk % p.kw); let ky = i32(tk / p.kw);\n",
+            );
+            for r in 0..rows {
+                s.push_str(&format!("        let a{r} = load_a(k_ok, brow{r}, by{r}, bx{r}, ky, kx, c4);\n"));
+            }
         }
-    } else {
-        for r in 0..rows {
-            s.push_str(&format!("        let a{r} = textureLoad(ta, vec2<u32>(k0 / 4u + lane, row0 + {r}u), 0);\n"));
+        Operands::Packed | Operands::ImplicitB => {
+            for r in 0..rows {
+                s.push_str(&format!(
+                    "        let a{r} = textureLoad(ta, vec2<u32>(k0 / 4u + lane, row0 + {r}u), 0);\n"
+                ));
+            }
         }
     }
     for j in 0..sg {
-        for c in 0..cols {
-            for t in 0..4 {
+        for t in 0..4 {
+            let q = 4 * j + t;
+            if operands == Operands::ImplicitB {
+                // The output pixel of k row q: the same for every lane.
                 s.push_str(&format!(
-                    "        let b{j}_{t}_{c} = textureLoad(tb, vec2<u32>(col4_{c}, k0 + {}u), 0);\n",
-                    4 * j + t
+                    "        let q{q} = p.k_base + k0 + {q}u; let qok{q} = q{q} < p.k_end; let qx{q} = q{q} % p.out_w; \
+                     let qt{q} = q{q} / p.out_w; let qy{q} = i32((qt{q} % p.out_h) * p.stride) - i32(p.pad); \
+                     let qxs{q} = i32(qx{q} * p.stride) - i32(p.pad); let qrow{q} = i32((qt{q} / p.out_h) * p.in_h);\n"
                 ));
+            }
+            for c in 0..cols {
+                let load = match operands {
+                    Operands::ImplicitB => {
+                        format!("load_b(qok{q} && bok{c}, qrow{q}, qy{q}, qxs{q}, bky{c}, bkx{c}, bc4_{c})")
+                    }
+                    _ => format!("textureLoad(tb, vec2<u32>(col4_{c}, k0 + {q}u), 0)"),
+                };
+                s.push_str(&format!("        let b{j}_{t}_{c} = {load};\n"));
             }
         }
         for r in 0..rows {
@@ -195,7 +229,7 @@ pub fn scaled_subgroup_key(sg: u32, rows: u32, cols: u32, scale_cols: bool) -> K
         .with_consts(format!(
             "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst SCALE_COLS: bool = {scale_cols};\n"
         ))
-        .with_generated(|a| subgroup_body(a[0], a[1], a[2], false), [sg, rows, cols, 0])
+        .with_generated(|a| subgroup_body(a[0], a[1], a[2], Operands::Packed), [sg, rows, cols, 0])
 }
 
 fn check_operands(s: &MatmulShape, a: &Tensor, b: &Tensor, bias: Option<&Tensor>, c: &Tensor) -> Result<()> {
