@@ -154,6 +154,35 @@ fn resize_bilinear_backward(@builtin(global_invocation_id) gid: vec3<u32>, @buil
     if (p.accumulate == 1u) { y[idx] = y[idx] + acc; } else { y[idx] = acc; }
 }
 
+// resize_bilinear_backward four channels per invocation (x4 is dy, y4 is dx): the candidate
+// range and tap weights are found once for four channels, and the loads and stores are vec4s.
+@compute @workgroup_size(64)
+fn resize_bilinear_backward_vec4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    let c4s = p.channels / 4u;
+    if (idx >= p.total / 4u) { return; }
+    let c = idx % c4s;
+    let pix = idx / c4s;
+    let ix = pix % p.in_w;
+    let iy = (pix / p.in_w) % p.in_h;
+    let b = pix / (p.in_w * p.in_h);
+    let sh = linear_scale(p.in_h, p.out_h);
+    let sw = linear_scale(p.in_w, p.out_w);
+    let ry = candidates(iy, p.in_h, p.out_h, sh);
+    let rx = candidates(ix, p.in_w, p.out_w, sw);
+    var acc = vec4<f32>(0.0);
+    for (var oy = ry.x; oy <= ry.y; oy = oy + 1u) {
+        let wy = tap_weight(linear_taps(oy, p.in_h, sh), iy);
+        if (wy == 0.0) { continue; }
+        for (var ox = rx.x; ox <= rx.y; ox = ox + 1u) {
+            let wx = tap_weight(linear_taps(ox, p.in_w, sw), ix);
+            if (wx == 0.0) { continue; }
+            acc = acc + (wy * wx) * x4[((b * p.out_h + oy) * p.out_w + ox) * c4s + c];
+        }
+    }
+    if (p.accumulate == 1u) { y4[idx] = y4[idx] + acc; } else { y4[idx] = acc; }
+}
+
 const CUBIC_A: f32 = -0.75;
 
 fn cubic_near(t: f32) -> f32 { // |t| <= 1

@@ -121,7 +121,15 @@ pub fn resize_bilinear_backward(
     let i = nhwc("resize_bilinear_backward dx", dx)?;
     let o = nhwc("resize_bilinear_backward dy", dy)?;
     ensure_shape("resize_bilinear_backward dy", dy, &[i[0], o[1], o[2], i[3]])?;
-    let p = params(i, o[1], o[2], align_corners, accumulate, dy.numel(), (0.0, 0.0))?;
+    let p = params(i, o[1], o[2], align_corners, accumulate, dx.numel(), (0.0, 0.0))?;
+    if i[3].is_multiple_of(4) {
+        return gpu.dispatch(
+            &KernelKey::new("resample", "resize_bilinear_backward_vec4"),
+            bytemuck::bytes_of(&p),
+            &[dy.ro(3), dx.rw(4)],
+            grid_1d(dx.numel() / 4, 64),
+        );
+    }
     gpu.dispatch(
         &KernelKey::new("resample", "resize_bilinear_backward"),
         bytemuck::bytes_of(&p),
