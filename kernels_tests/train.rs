@@ -266,6 +266,22 @@ fn ctrl_c_saves_the_cli_run_and_resume_continues_it() {
     let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     let last: serde_json::Value = serde_json::from_str(lines.lines().last().unwrap()).unwrap();
     assert_eq!(last["epoch"].to_string(), epochs);
+    // --resume with nothing but --out takes the run's config.json: one epoch more, then nothing to do.
+    let more = (epochs.parse::<usize>().unwrap() + 1).to_string();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+        .args(["train", "--out", run.to_str().unwrap(), "--resume", "--epochs", &more])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(lines.lines().last().unwrap()).unwrap();
+    assert_eq!(last["epoch"].to_string(), more);
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+        .args(["train", "--out", run.to_str().unwrap(), "--resume"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && stdout.contains("has finished its"), "{stdout}");
 }
 
 #[test]

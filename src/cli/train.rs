@@ -53,12 +53,13 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 80.0)]
     max_depth: f32,
     /// Continue the run in --out exactly where it stopped: at its last saved step (an epoch's end,
-    /// a --save-every step, or the step where Ctrl-C stopped it).
+    /// a --save-every step, or the step where Ctrl-C stopped it). Without --data and --model the
+    /// run's own config.json is used, with --epochs, --lr, --t-max and --save-every as given.
     #[arg(long)]
     resume: bool,
     /// Also save the run every N optimiser steps, not only at the end of each epoch.
-    #[arg(long, default_value_t = 0)]
-    save_every: usize,
+    #[arg(long)]
+    save_every: Option<usize>,
 }
 
 fn spec(s: &str) -> Result<DataSpec> {
@@ -117,7 +118,36 @@ pub(crate) fn default_data(
     Ok(specs)
 }
 
+/// `--resume` with nothing but --out (and what a resume may change): the saved config.json.
+fn resume_saved(gpu: &Gpu, a: &TrainArgs, config: &std::path::Path) -> Result<()> {
+    let text = std::fs::read_to_string(config).with_context(|| format!("cannot read {}", config.display()))?;
+    let mut cfg: TrainConfig =
+        serde_json::from_str(&text).with_context(|| format!("{}: not an odgpu run config", config.display()))?;
+    cfg.epochs = a.epochs.unwrap_or(cfg.epochs);
+    cfg.lr = a.lr.unwrap_or(cfg.lr);
+    cfg.t_max = a.t_max.unwrap_or(cfg.t_max);
+    cfg.save_every = a.save_every.unwrap_or(cfg.save_every);
+    let done = std::fs::read_to_string(a.out.join("metrics.jsonl"))
+        .ok()
+        .and_then(|m| m.lines().last().and_then(|l| serde_json::from_str::<serde_json::Value>(l).ok()))
+        .and_then(|r| r["epoch"].as_u64());
+    if done.is_some_and(|e| e as usize >= cfg.epochs) {
+        println!(
+            "{} has finished its {} epochs; give --epochs N (more than that) to train further",
+            a.out.display(),
+            cfg.epochs
+        );
+        return Ok(());
+    }
+    eprintln!("resuming with {} (data, model, batch and crop as saved)", config.display());
+    run_config(gpu, &cfg, &a.out, true).map(|_| ())
+}
+
 pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
+    let config = a.out.join("config.json");
+    if a.resume && a.data.is_empty() && a.model.is_none() && config.is_file() {
+        return resume_saved(gpu, a, &config);
+    }
     let synthetic = a.data.is_empty();
     let (train_specs, val_specs) = if synthetic {
         default_data(gpu, &a.out, a.seed, 16, 8)?
@@ -151,7 +181,7 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
         seed: a.seed,
         unfreeze_last: a.unfreeze_last,
         threads: 2,
-        save_every: a.save_every,
+        save_every: a.save_every.unwrap_or(0),
     };
     run_config(gpu, &cfg, &a.out, a.resume).map(|_| ())
 }
