@@ -1,11 +1,13 @@
 //! Launchers for shaders/conv2d.wgsl (channels last, HWIO weights).
 
+use std::rc::Rc;
+
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::matmul::{self, Operands, PackParams};
 use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
-use crate::gpu::{Gpu, KernelKey, Tensor};
+use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -219,6 +221,13 @@ struct ImplicitParams {
     c_base: u32,
     c_row0: u32,
     k4: u32,
+    geometry: ImplicitGeometry,
+}
+
+/// The convolution's geometry as both implicit-im2col shaders read it (the tail of their Params).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct ImplicitGeometry {
     cin4: u32,
     kw: u32,
     in_h: u32,
@@ -228,6 +237,42 @@ struct ImplicitParams {
     stride: u32,
     pad: u32,
     _pad: [u32; 3],
+}
+
+impl ImplicitGeometry {
+    fn of(s: &Conv2dShape) -> ImplicitGeometry {
+        ImplicitGeometry {
+            cin4: (s.cin / 4) as u32,
+            kw: s.kw as u32,
+            in_h: s.in_h as u32,
+            in_w: s.in_w as u32,
+            out_h: s.out_h() as u32,
+            out_w: s.out_w() as u32,
+            stride: s.stride as u32,
+            pad: s.pad as u32,
+            _pad: [0; 3],
+        }
+    }
+}
+
+/// x [B, H, W, Cin] staged as the texture both implicit-im2col shaders read (texel
+/// (x*cin4 + c4, b*H + y) = channels 4c4.. of pixel (b, y, x)); None where it cannot be (Cin not a
+/// multiple of 4, or past the texture side).
+fn stage_input(gpu: &Gpu, s: &Conv2dShape, x: &Tensor) -> Result<Option<Rc<Texture>>> {
+    let side = gpu.max_texture_side() as usize;
+    let (x_w, x_h) = (s.in_w * s.cin / 4, s.batch * s.in_h);
+    if !s.cin.is_multiple_of(4) || x_w > side || x_h > side {
+        return Ok(None);
+    }
+    let row = PackParams {
+        ld: (s.in_w * s.cin) as u32,
+        rows_end: x_h as u32,
+        cols_end: (s.in_w * s.cin) as u32,
+        tex_w: x_w as u32,
+        tex_h: x_h as u32,
+        ..Default::default()
+    };
+    Ok(Some(matmul::pack_matrix(gpu, x, row)?))
 }
 
 /// The implicit-im2col kernel's key (public for the shader validation test).
@@ -261,15 +306,7 @@ struct WeightGradParams {
     k_base: u32,
     k_end: u32,
     n4: u32,
-    cin4: u32,
-    kw: u32,
-    in_h: u32,
-    in_w: u32,
-    out_h: u32,
-    out_w: u32,
-    stride: u32,
-    pad: u32,
-    _pad: [u32; 3],
+    geometry: ImplicitGeometry,
 }
 
 /// dW (+)= im2col(x)^T @ dy with conv2d_subgroup_weight.wgsl: dy^T packed per chunk of pixels,
@@ -288,21 +325,13 @@ fn conv2d_weight_grad_implicit_into(
     let (m, n, npix) = (s.cout, s.kh * s.kw * s.cin, s.batch * s.out_h() * s.out_w());
     let (rows, cols) = matmul::gemm_tile_for(gpu, n);
     let (sg_us, rows_us, cols_us) = (sg as usize, rows as usize, cols as usize);
-    let x_w = s.in_w * s.cin / 4;
-    let x_h = s.batch * s.in_h;
     let m_tex = m.div_ceil(rows_us) * rows_us;
-    if !s.cin.is_multiple_of(4) || x_w > side || x_h > side || m_tex > side {
+    if m_tex > side {
         return Ok(false);
     }
-    let row = PackParams {
-        ld: (s.in_w * s.cin) as u32,
-        rows_end: x_h as u32,
-        cols_end: (s.in_w * s.cin) as u32,
-        tex_w: x_w as u32,
-        tex_h: x_h as u32,
-        ..Default::default()
+    let Some(tx) = stage_input(gpu, s, x)? else {
+        return Ok(false);
     };
-    let tx = matmul::pack_matrix(gpu, x, row)?;
     let n_tex = n.div_ceil(4 * sg_us * cols_us) * sg_us * cols_us;
     let key = weight_grad_key(sg, rows, cols);
     // dy^T's texture is K/4 texels wide: chunks of pixels up to the texture side.
@@ -332,15 +361,7 @@ fn conv2d_weight_grad_implicit_into(
             k_base: k0 as u32,
             k_end: k_end as u32,
             n4: (n / 4) as u32,
-            cin4: (s.cin / 4) as u32,
-            kw: s.kw as u32,
-            in_h: s.in_h as u32,
-            in_w: s.in_w as u32,
-            out_h: s.out_h() as u32,
-            out_w: s.out_w() as u32,
-            stride: s.stride as u32,
-            pad: s.pad as u32,
-            _pad: [0; 3],
+            geometry: ImplicitGeometry::of(s),
         };
         gpu.dispatch(
             &key,
@@ -371,21 +392,13 @@ fn conv2d_implicit_into(
     let (rows, cols) = matmul::gemm_tile_for(gpu, n);
     let (sg_us, rows_us, cols_us) = (sg as usize, rows as usize, cols as usize);
     let kpad = k.div_ceil(4 * sg_us).max(1) * 4 * sg_us;
-    let x_w = s.in_w * s.cin / 4;
-    let x_h = s.batch * s.in_h;
-    if !s.cin.is_multiple_of(4) || x_w > side || x_h > side || kpad > side {
+    if kpad > side {
         return Ok(false);
     }
-    let n_tex = n.div_ceil(4 * sg_us * cols_us) * sg_us * cols_us;
-    let row = PackParams {
-        ld: (s.in_w * s.cin) as u32,
-        rows_end: x_h as u32,
-        cols_end: (s.in_w * s.cin) as u32,
-        tex_w: x_w as u32,
-        tex_h: x_h as u32,
-        ..Default::default()
+    let Some(tx) = stage_input(gpu, s, x)? else {
+        return Ok(false);
     };
-    let tx = matmul::pack_matrix(gpu, x, row)?;
+    let n_tex = n.div_ceil(4 * sg_us * cols_us) * sg_us * cols_us;
     let wp = PackParams {
         ld: n as u32,
         rows_end: k as u32,
@@ -411,15 +424,7 @@ fn conv2d_implicit_into(
             c_base: 0,
             c_row0: ensure_u32("conv2d", m0)?,
             k4: (k / 4) as u32,
-            cin4: (s.cin / 4) as u32,
-            kw: s.kw as u32,
-            in_h: s.in_h as u32,
-            in_w: s.in_w as u32,
-            out_h: s.out_h() as u32,
-            out_w: s.out_w() as u32,
-            stride: s.stride as u32,
-            pad: s.pad as u32,
-            _pad: [0; 3],
+            geometry: ImplicitGeometry::of(s),
         };
         gpu.dispatch(
             &key,
