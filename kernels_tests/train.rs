@@ -216,6 +216,44 @@ fn an_interrupted_run_resumes_exactly_and_a_diverging_run_stops_with_its_checkpo
 }
 
 #[test]
+fn training_from_a_dinov2_backbone_changes_the_head_and_the_unfrozen_blocks_only() {
+    use odgpu::model::{DepthAnything, ModelConfig, OutputKind};
+    with_gpu(|gpu| {
+        let root = std::env::temp_dir().join(format!("odgpu-backbone-{}", std::process::id()));
+        let (specs, _) = tiny_data(gpu, &root);
+        // A DINOv2 backbone alone (original names, no head), its config in the metadata.
+        let mc = ModelConfig::preset("tiny", OutputKind::Metric { max_depth: 80.0 }).unwrap();
+        let full = root.join("full.safetensors");
+        DepthAnything::random(gpu, &mc, 5).unwrap().save(gpu, &full, &[]).unwrap();
+        let sd = odgpu::model::weights::read_safetensors(&full).unwrap();
+        let backbone: std::collections::BTreeMap<_, _> = sd
+            .tensors
+            .into_iter()
+            .filter_map(|(k, v)| k.strip_prefix("pretrained.").map(|s| (s.to_string(), v)))
+            .collect();
+        let file = root.join("dinov2_tiny.safetensors");
+        odgpu::model::weights::write_safetensors(&file, &backbone, sd.metadata).unwrap();
+        let cfg = TrainConfig { model: file.to_string_lossy().into(), ..tiny_config(specs) };
+        let run = root.join("run");
+        train(gpu, &cfg, &run, false, &no_stop(), &|_| {}).unwrap();
+        let trained = tensors(&run.join("checkpoint.safetensors"));
+        let last = format!("blocks.{}.", mc.encoder.depth - 1);
+        let (mut changed, mut kept) = (Vec::new(), Vec::new());
+        for (k, v) in &backbone {
+            let same = trained[&format!("pretrained.{k}")] == v.data;
+            if k.starts_with(&last) {
+                changed.push((k.clone(), !same));
+            } else {
+                kept.push((k.clone(), same));
+            }
+        }
+        assert!(kept.iter().all(|(_, same)| *same), "frozen tensors changed: {kept:?}");
+        assert!(changed.iter().any(|(_, c)| *c), "the unfrozen block did not train: {changed:?}");
+        assert!(trained.keys().any(|k| k.starts_with("depth_head.")), "the fresh head is saved");
+    });
+}
+
+#[test]
 fn ctrl_c_saves_the_cli_run_and_resume_continues_it() {
     let root = std::env::temp_dir().join(format!("odgpu-ctrlc-{}", std::process::id()));
     let specs = with_gpu(|gpu| tiny_data(gpu, &root).0);
