@@ -2,12 +2,25 @@
 
 use odgpu::data::prepare::prepare_sequence;
 use odgpu::synth::{generate, Domain, SynthConfig};
-use odgpu::train::{cosine_lr, train, DataSpec, LossKind, TrainConfig};
+use odgpu::train::{cosine_lr, train, DataSpec, LossKind, SilogForm, TrainConfig};
 
 use crate::common::with_gpu;
 
 fn no_stop() -> std::sync::atomic::AtomicBool {
     std::sync::atomic::AtomicBool::new(false)
+}
+
+#[test]
+fn silog_forms_are_the_paper_s_and_depth_anything_v2_s() {
+    use odgpu::kernels::loss::SilogVariant;
+    let (p, d) = (SilogForm::Paper.config(80.0), SilogForm::Dav2.config(80.0));
+    assert_eq!((p.variant, p.lambda), (SilogVariant::Paper, 0.3));
+    assert_eq!((d.variant, d.lambda), (SilogVariant::Sqrt, 0.5));
+    assert_eq!(serde_json::to_string(&SilogForm::Dav2).unwrap(), "\"dav2\"");
+    // A config.json from before the option reads as the paper's form.
+    let mut v = serde_json::to_value(tiny_config(Vec::new())).unwrap();
+    v.as_object_mut().unwrap().remove("silog");
+    assert_eq!(serde_json::from_value::<TrainConfig>(v).unwrap().silog, SilogForm::Paper);
 }
 
 #[test]
@@ -53,6 +66,7 @@ fn tiny_config(specs: Vec<DataSpec>) -> TrainConfig {
         model: "tiny".into(),
         max_depth: 80.0,
         loss: LossKind::Consistency,
+        silog: SilogForm::Paper,
         fixed_weights: false,
         lr: 1e-3,
         weight_decay: 0.01,
@@ -114,6 +128,11 @@ fn train_writes_a_run_resumes_it_and_refuses_another_model() {
         let other = TrainConfig { micro_batch: 2, seed: 3, epochs: 3, ..cfg.clone() };
         let e = train(gpu, &other, &run, true, &no_stop(), &|_| {}).err().unwrap().to_string();
         assert!(e.contains("micro_batch, seed"), "{e}");
+        // Depth Anything V2's SiLog is another loss: the same seed and data give another value.
+        let dav2 = TrainConfig { silog: SilogForm::Dav2, ..cfg.clone() };
+        let recs = train(gpu, &dav2, &root.join("dav2"), false, &no_stop(), &|_| {}).unwrap();
+        let (l_paper, l_dav2) = (lines[1]["loss"].as_f64().unwrap(), recs[1].loss.unwrap());
+        assert!(l_dav2.is_finite() && l_dav2 != l_paper, "dav2 {l_dav2} against paper {l_paper}");
         // The baseline loss runs with fixed weights 1, 1, 0.
         let base = TrainConfig { loss: LossKind::Silog, ..cfg.clone() };
         let recs = train(gpu, &base, &root.join("baseline"), false, &no_stop(), &|_| {}).unwrap();

@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use odgpu::gpu::Gpu;
-use odgpu::train::{train, DataSpec, LossKind, TrainConfig};
+use odgpu::train::{train, DataSpec, LossKind, SilogForm, TrainConfig};
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -26,6 +26,10 @@ pub struct TrainArgs {
     model: Option<String>,
     #[arg(long, default_value = "consistency", value_parser = ["consistency", "silog"])]
     loss: String,
+    /// The SiLog formula: the paper's (sum d^2 / 2N - 0.3 (sum d)^2 / 2N^2) or Depth Anything V2's
+    /// (sqrt(mean d^2 - 0.5 mean(d)^2)).
+    #[arg(long, default_value = "paper", value_parser = ["paper", "dav2"])]
+    silog: String,
     /// Keep alpha, beta, gamma fixed at 1.2, 1.2, 0.5 instead of learning them.
     #[arg(long)]
     fixed_weights: bool,
@@ -164,6 +168,7 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
         model: a.model.clone().unwrap_or_else(|| if synthetic { "tiny".into() } else { "vits".into() }),
         max_depth: a.max_depth,
         loss: if a.loss == "silog" { LossKind::Silog } else { LossKind::Consistency },
+        silog: if a.silog == "dav2" { SilogForm::Dav2 } else { SilogForm::Paper },
         fixed_weights: a.fixed_weights,
         lr: a.lr.unwrap_or(if synthetic { 1e-3 } else { 1e-5 }),
         weight_decay: 0.01,
@@ -257,6 +262,7 @@ pub(crate) fn synthetic_config(
         model: "tiny".into(),
         max_depth: 80.0,
         loss,
+        silog: SilogForm::Paper,
         fixed_weights: false,
         lr: 1e-3,
         weight_decay: 0.01,

@@ -85,6 +85,7 @@ pub fn bench_train(
         model: preset.to_string(),
         max_depth: 80.0,
         loss: LossKind::Consistency,
+        silog: Default::default(),
         fixed_weights: false,
         lr: 1e-5,
         weight_decay: 0.01,

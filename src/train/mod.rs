@@ -40,6 +40,27 @@ pub enum LossKind {
     Silog,
 }
 
+/// Which SiLog formula the training losses use.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SilogForm {
+    /// The paper's: sum(d^2)/(2N) - 0.3 sum(d)^2/(2N^2).
+    #[default]
+    Paper,
+    /// Depth Anything V2's: sqrt(mean(d^2) - 0.5 mean(d)^2).
+    Dav2,
+}
+
+impl SilogForm {
+    pub fn config(self, max_depth: f32) -> SilogConfig {
+        let (variant, lambda) = match self {
+            SilogForm::Paper => (SilogVariant::Paper, 0.3),
+            SilogForm::Dav2 => (SilogVariant::Sqrt, 0.5),
+        };
+        SilogConfig { variant, lambda, min_depth: 1e-3, max_depth }
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct DataSpec {
     pub path: PathBuf,
@@ -72,6 +93,9 @@ pub struct TrainConfig {
     pub model: String,
     pub max_depth: f32,
     pub loss: LossKind,
+    /// The SiLog formula of every loss term.
+    #[serde(default)]
+    pub silog: SilogForm,
     /// Keep alpha, beta, gamma at their starting values instead of learning them.
     pub fixed_weights: bool,
     pub lr: f32,
@@ -193,10 +217,6 @@ struct Trainer<'g> {
     f_mean: f64,
 }
 
-fn silog_cfg(max_depth: f32) -> SilogConfig {
-    SilogConfig { variant: SilogVariant::Paper, lambda: 0.3, min_depth: 1e-3, max_depth }
-}
-
 /// 1 for each sample of the batch that has dense depth with at least one valid pixel, else 0: the
 /// sparse-only (orchard) samples, whose dense map is an empty placeholder, take only the alpha term.
 fn dense_mask(b: &crate::data::loader::Batch, cfg: &SilogConfig) -> Vec<f32> {
@@ -251,7 +271,7 @@ impl<'g> Trainer<'g> {
     fn loss(&self, g: &Graph, b: &crate::data::loader::Batch, scale: f32) -> Result<crate::autograd::Var> {
         let x = g.constant(self.gpu.upload(&[b.size, 3, b.height, b.width], &b.images)?);
         let pred = self.model.forward(g, &x)?.depth;
-        let cfg = silog_cfg(self.cfg.max_depth);
+        let cfg = self.cfg.silog.config(self.cfg.max_depth);
         let sparse = self.gpu.upload(&[b.size, b.height, b.width, 1], &b.sparse)?;
         let ls = g.silog(&pred, &sparse, &cfg)?;
         let mask = dense_mask(b, &cfg);
