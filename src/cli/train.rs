@@ -221,11 +221,20 @@ pub(crate) fn run_config(
 ) -> Result<Vec<odgpu::train::Record>> {
     let bar = indicatif::ProgressBar::new_spinner();
     let t = std::time::Instant::now();
+    // Without a terminal (a log file, nohup) the spinner draws nothing: a step line every 30 s.
+    let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let last_line = std::cell::Cell::new(0u64);
     install_interrupt_handler();
     let records = train(gpu, cfg, out, resume, &STOP, &|msg| {
         if msg.starts_with("epoch") && msg.contains("step") && !msg.contains("done") {
-            bar.set_message(format!("{msg} ({:.0} s)", t.elapsed().as_secs_f64()));
-            bar.tick();
+            let secs = t.elapsed().as_secs();
+            if terminal {
+                bar.set_message(format!("{msg} ({secs} s)"));
+                bar.tick();
+            } else if secs >= last_line.get() + 30 {
+                last_line.set(secs);
+                eprintln!("{msg} ({secs} s)");
+            }
         } else {
             bar.suspend(|| eprintln!("{msg}"));
         }
