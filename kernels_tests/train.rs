@@ -339,6 +339,16 @@ fn ctrl_c_saves_the_cli_run_and_resume_continues_it() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success() && stdout.contains("has finished its"), "{stdout}");
+    // A folder that is not a run is refused at once (before any data is generated).
+    let empty = root.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+        .args(["train", "--out", empty.to_str().unwrap(), "--resume"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && stderr.contains("not an odgpu run"), "{stderr}");
+    assert!(!empty.join("data").exists());
 }
 
 #[test]

@@ -149,7 +149,10 @@ fn resume_saved(gpu: &Gpu, a: &TrainArgs, config: &std::path::Path) -> Result<()
 
 pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
     let config = a.out.join("config.json");
-    if a.resume && a.data.is_empty() && a.model.is_none() && config.is_file() {
+    if a.resume && !config.is_file() {
+        bail!("--resume: {} is not an odgpu run (it has no config.json)", a.out.display());
+    }
+    if a.resume && a.data.is_empty() && a.model.is_none() {
         return resume_saved(gpu, a, &config);
     }
     let synthetic = a.data.is_empty();
