@@ -95,6 +95,45 @@ fn conv2d_backward_input(@builtin(global_invocation_id) gid: vec3<u32>, @builtin
     if (p.accumulate == 1u) { dx[idx] = dx[idx] + acc; } else { dx[idx] = acc; }
 }
 
+// conv2d_backward_input for four input channels per invocation (Cin a multiple of 4): each dy
+// value is loaded once for the four, which is what makes it worth it where Cout is small (the
+// depth head's last convolution, 32 -> 1 at full resolution).
+@compute @workgroup_size(64)
+fn conv2d_backward_input_vec4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total / 4u) { return; }
+    let c4s = p.cin / 4u;
+    let ci = 4u * (idx % c4s);
+    let pix = idx / c4s;
+    let ix = pix % p.in_w;
+    let iy = (pix / p.in_w) % p.in_h;
+    let b = pix / (p.in_w * p.in_h);
+    var acc = vec4<f32>(0.0);
+    for (var ky = 0u; ky < p.kh; ky = ky + 1u) {
+        let ty = i32(iy + p.pad) - i32(ky);
+        if (ty < 0 || ty % i32(p.stride) != 0) { continue; }
+        let oy = u32(ty) / p.stride;
+        if (oy >= p.out_h) { continue; }
+        for (var kx = 0u; kx < p.kw; kx = kx + 1u) {
+            let tx = i32(ix + p.pad) - i32(kx);
+            if (tx < 0 || tx % i32(p.stride) != 0) { continue; }
+            let ox = u32(tx) / p.stride;
+            if (ox >= p.out_w) { continue; }
+            let ya = ((b * p.out_h + oy) * p.out_w + ox) * p.cout;
+            let wa = ((ky * p.kw + kx) * p.cin + ci) * p.cout;
+            for (var co = 0u; co < p.cout; co = co + 1u) {
+                let w = vec4<f32>(weight[wa + co], weight[wa + p.cout + co], weight[wa + 2u * p.cout + co],
+                                  weight[wa + 3u * p.cout + co]);
+                acc = acc + dy[ya + co] * w;
+            }
+        }
+    }
+    let o = pix * p.cin + ci;
+    for (var j = 0u; j < 4u; j = j + 1u) {
+        if (p.accumulate == 1u) { dx[o + j] = dx[o + j] + acc[j]; } else { dx[o + j] = acc[j]; }
+    }
+}
+
 // partials[chunk, w] = sum over the chunk's output pixels of x[input under w] * dy[pixel, co].
 @compute @workgroup_size(64)
 fn conv2d_backward_weight(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

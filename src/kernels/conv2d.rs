@@ -480,6 +480,7 @@ pub fn conv2d_backward(
             && s.pad < s.kh
             && s.pad < s.kw
             && s.kh == s.kw
+            && (s.cout.is_multiple_of(4) || !s.cin.is_multiple_of(4))
             && matmul::subgroup_gemm_fits(gpu, s.cin).is_some()
         {
             let p = s.params(weight.numel(), false, false, 0)?;
@@ -496,11 +497,16 @@ pub fn conv2d_backward(
         }
         if !done {
             let p = s.params(x.numel(), false, acc, 0)?;
+            let (entry, per) = if s.cin.is_multiple_of(4) {
+                ("conv2d_backward_input_vec4", 4)
+            } else {
+                ("conv2d_backward_input", 1)
+            };
             gpu.dispatch(
-                &KernelKey::new("conv2d", "conv2d_backward_input"),
+                &KernelKey::new("conv2d", entry),
                 bytemuck::bytes_of(&p),
                 &[weight.ro(2), dy.ro(5), dx.rw(6)],
-                grid_1d(x.numel(), 64),
+                grid_1d(x.numel() / per, 64),
             )?;
         }
     }
