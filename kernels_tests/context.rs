@@ -43,3 +43,17 @@ fn odgpu_info_reports_the_adapter_and_refuses_an_unknown_one() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("no-such-adapter-xyz"));
 }
+
+#[test]
+fn a_device_error_comes_back_from_sync_as_an_error_not_a_panic() {
+    // Its own device: the error must not reach the shared one the other tests use.
+    let gpu = odgpu::gpu::Gpu::new().unwrap();
+    gpu.sync().unwrap();
+    gpu.provoke_device_error();
+    let e = gpu.sync().err().expect("the validation error is returned").to_string();
+    assert!(e.contains("the GPU reported an error"), "{e}");
+    // It is reported once; the device goes on working.
+    gpu.sync().unwrap();
+    let t = gpu.upload(&[3], &[1.0, 2.0, 3.0]).unwrap();
+    assert_eq!(gpu.to_vec(&t).unwrap(), vec![1.0, 2.0, 3.0]);
+}

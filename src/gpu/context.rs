@@ -100,6 +100,9 @@ pub struct Gpu {
     transfers: Cell<u64>,
     /// Per-entry-point (count, seconds) while profiling: every dispatch waited for on its own.
     profile: RefCell<Option<HashMap<&'static str, (u32, f64)>>>,
+    /// The first error the device reported (out of memory, validation), returned by the next
+    /// `sync`: wgpu's default handler would panic instead.
+    device_error: std::sync::Arc<std::sync::Mutex<Option<String>>>,
 }
 
 struct Pipeline {
@@ -228,6 +231,19 @@ impl Gpu {
             trace: wgpu::Trace::Off,
         }))
         .with_context(|| format!("opening device on adapter '{}'", info.name))?;
+        let device_error = std::sync::Arc::new(std::sync::Mutex::new(None));
+        let slot = device_error.clone();
+        device.on_uncaptured_error(std::sync::Arc::new(move |e: wgpu::Error| {
+            let message = match &e {
+                wgpu::Error::OutOfMemory { .. } => "the GPU ran out of memory (a smaller --micro-batch, --crop or \
+                     --input-size needs less)"
+                    .to_string(),
+                other => format!("the GPU reported an error: {other}"),
+            };
+            if let Ok(mut first) = slot.lock() {
+                first.get_or_insert(message);
+            }
+        }));
         let fixed_subgroup = info.subgroup_min_size == info.subgroup_max_size;
         let subgroup_size =
             (subgroups && fixed_subgroup && info.subgroup_min_size >= 4).then_some(info.subgroup_min_size);
@@ -257,6 +273,7 @@ impl Gpu {
             gemm_tile: Cell::new(None),
             transfers: Cell::new(0),
             profile: RefCell::new(None),
+            device_error,
             binding_limit: Cell::new(None),
             device,
             queue,
@@ -528,7 +545,22 @@ impl Gpu {
         self.device
             .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
             .map_err(|e| anyhow!("waiting for the GPU: {e}"))?;
+        if let Some(e) = self.device_error.lock().ok().and_then(|mut first| first.take()) {
+            bail!("{e}");
+        }
         Ok(())
+    }
+
+    /// Makes the device report a validation error (a buffer with a usage the device does not
+    /// allow), for the test that such errors come back from `sync` as errors, not panics.
+    #[doc(hidden)]
+    pub fn provoke_device_error(&self) {
+        let _invalid = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("invalid on purpose"),
+            size: 16,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        });
     }
 
     /// Writes `data` at the start of `buffer`, after all work recorded so far.

@@ -497,11 +497,8 @@ pub fn conv2d_backward(
         }
         if !done {
             let p = s.params(x.numel(), false, acc, 0)?;
-            let (entry, per) = if s.cin.is_multiple_of(4) {
-                ("conv2d_backward_input_vec4", 4)
-            } else {
-                ("conv2d_backward_input", 1)
-            };
+            let (entry, per) =
+                if s.cin.is_multiple_of(4) { ("conv2d_backward_input_vec4", 4) } else { ("conv2d_backward_input", 1) };
             gpu.dispatch(
                 &KernelKey::new("conv2d", entry),
                 bytemuck::bytes_of(&p),
