@@ -50,7 +50,7 @@ fn a_device_error_comes_back_from_sync_as_an_error_not_a_panic() {
     let gpu = odgpu::gpu::Gpu::new().unwrap();
     gpu.sync().unwrap();
     gpu.provoke_device_error();
-    let e = gpu.sync().err().expect("the validation error is returned").to_string();
+    let e = gpu.sync().expect_err("the validation error is returned").to_string();
     assert!(e.contains("the GPU reported an error"), "{e}");
     // It is reported once; the device goes on working.
     gpu.sync().unwrap();
