@@ -199,6 +199,11 @@ fn an_interrupted_run_resumes_exactly_and_a_diverging_run_stops_with_its_checkpo
             tensors(&cut.join("optimizer.safetensors")),
             "optimiser state"
         );
+        // best.safetensors holds the trained epoch with the lowest validation AbsRel, the same in both.
+        let best_epoch = a[1..].iter().min_by(|x, y| x.metrics.abs_rel.total_cmp(&y.metrics.abs_rel)).unwrap().epoch;
+        let best = odgpu::model::weights::read_safetensors(&straight.join("best.safetensors")).unwrap();
+        assert_eq!(best.metadata["epoch"], best_epoch.to_string());
+        assert_eq!(tensors(&straight.join("best.safetensors")), tensors(&cut.join("best.safetensors")));
         // A checkpoint and optimiser state from different steps are refused.
         std::fs::copy(straight.join("optimizer.safetensors"), root.join("opt_step4.safetensors")).unwrap();
         let stop = AtomicBool::new(true);

@@ -11,7 +11,8 @@ use odgpu::train::{train, DataSpec, LossKind, SilogForm, TrainConfig};
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// Run folder: config.json, metrics.jsonl, checkpoint.safetensors, optimizer.safetensors, curves.png.
+    /// Run folder: config.json, metrics.jsonl, checkpoint.safetensors, best.safetensors,
+    /// optimizer.safetensors, curves.png.
     #[arg(long)]
     out: PathBuf,
     /// Training data as PATH:dense or PATH:sparse (a KITTI-style tree or a manifest), repeatable.

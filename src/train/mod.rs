@@ -194,6 +194,7 @@ struct RunFiles {
     metrics: PathBuf,
     checkpoint: PathBuf,
     optimizer: PathBuf,
+    best: PathBuf,
 }
 
 impl RunFiles {
@@ -202,6 +203,7 @@ impl RunFiles {
             metrics: out.join("metrics.jsonl"),
             checkpoint: out.join("checkpoint.safetensors"),
             optimizer: out.join("optimizer.safetensors"),
+            best: out.join("best.safetensors"),
         }
     }
 }
@@ -337,6 +339,20 @@ impl<'g> Trainer<'g> {
         write_safetensors(&files.optimizer, &state, meta.iter().cloned().collect())?;
         let extra: Vec<(&str, String)> = meta.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
         self.model.save(self.gpu, &files.checkpoint, &extra)
+    }
+
+    /// Writes the model as best.safetensors when `r` (just validated) has the lowest mean AbsRel
+    /// of the run's trained epochs so far (`earlier` are the records before it).
+    fn keep_best(&self, files: &RunFiles, earlier: &[Record], r: &Record) -> Result<bool> {
+        let best_before =
+            earlier.iter().filter(|e| e.epoch > 0).map(|e| e.metrics.abs_rel).fold(f64::INFINITY, f64::min);
+        if r.epoch == 0 || !(r.metrics.abs_rel < best_before) {
+            return Ok(false);
+        }
+        let meta =
+            [("epoch", r.epoch.to_string()), ("step", r.step.to_string()), ("abs_rel", r.metrics.abs_rel.to_string())];
+        self.model.save(self.gpu, &files.best, &meta)?;
+        Ok(true)
     }
 
     /// Loads a saved run's weights, moments, loss weights and step; returns where it stood.
@@ -572,6 +588,7 @@ pub fn train(
         // Stopped between saving an epoch's end and recording its validation.
         let r = record(&t, at.epoch, at.finished_loss, cosine_lr(cfg.lr as f64, cfg.eta_min, cfg.t_max, at.epoch - 1))?;
         append_line(&files.metrics, &serde_json::to_string(&r)?)?;
+        t.keep_best(&files, &records, &r)?;
         records.push(r);
     }
     if records.is_empty() {
@@ -642,11 +659,13 @@ pub fn train(
         t.save(&files, &at)?;
         let r = record(&t, epoch + 1, Some(mean_loss), lr)?;
         append_line(&files.metrics, &serde_json::to_string(&r)?)?;
+        let best = t.keep_best(&files, &records, &r)?;
         report(&format!(
-            "epoch {} done: loss {:.4}, AbsRel {:.4}, d1 {:.4}, RMSE {:.3}, weights {:.3} {:.3} {:.3}",
+            "epoch {} done: loss {:.4}, AbsRel {:.4}{}, d1 {:.4}, RMSE {:.3}, weights {:.3} {:.3} {:.3}",
             epoch + 1,
             mean_loss,
             r.metrics.abs_rel,
+            if best { " (best so far)" } else { "" },
             r.metrics.d1,
             r.metrics.rmse,
             r.alpha,
