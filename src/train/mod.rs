@@ -346,7 +346,9 @@ impl<'g> Trainer<'g> {
     fn keep_best(&self, files: &RunFiles, earlier: &[Record], r: &Record) -> Result<bool> {
         let best_before =
             earlier.iter().filter(|e| e.epoch > 0).map(|e| e.metrics.abs_rel).fold(f64::INFINITY, f64::min);
-        if r.epoch == 0 || !(r.metrics.abs_rel < best_before) {
+        // A NaN AbsRel never improves.
+        let improves = r.metrics.abs_rel < best_before;
+        if r.epoch == 0 || !improves {
             return Ok(false);
         }
         let meta =
