@@ -602,6 +602,7 @@ pub fn train(
         ));
         records.push(r);
     }
+    let per_epoch: usize = train_sets.iter().map(|d| d.samples.len()).sum();
     let train_sets = Arc::new(train_sets);
     let loader = LoaderConfig {
         aug: Augment { crop: cfg.crop, ..Default::default() },
@@ -633,10 +634,15 @@ pub fn train(
                 t.optimizer_step(lr as f32)?;
                 pending = 0;
                 let speed = samples as f64 / clock.elapsed().as_secs_f64();
+                // Samples still to train (this epoch's rest and the epochs after), at this speed;
+                // validation time is not in it.
+                let left =
+                    (per_epoch * (cfg.epochs - epoch)).saturating_sub((at.batch * cfg.micro_batch).min(per_epoch));
                 report(&format!(
-                    "epoch {epoch} step {} loss {:.4}, {speed:.2} samples/s",
+                    "epoch {epoch} step {} loss {:.4}, {speed:.2} samples/s, about {:.0} min of training left",
                     t.step,
-                    at.loss_sum / at.loss_n as f64
+                    at.loss_sum / at.loss_n as f64,
+                    left as f64 / speed / 60.0
                 ));
                 let every = cfg.save_every > 0 && t.step.is_multiple_of(cfg.save_every as u64);
                 if every || stop.load(Ordering::Relaxed) {
