@@ -128,6 +128,9 @@ fn train_writes_a_run_resumes_it_and_refuses_another_model() {
         let other = TrainConfig { micro_batch: 2, seed: 3, epochs: 3, ..cfg.clone() };
         let e = train(gpu, &other, &run, true, &no_stop(), &|_| {}).err().unwrap().to_string();
         assert!(e.contains("micro_batch, seed"), "{e}");
+        let other = TrainConfig { silog: SilogForm::Dav2, epochs: 3, ..cfg.clone() };
+        let e = train(gpu, &other, &run, true, &no_stop(), &|_| {}).err().unwrap().to_string();
+        assert!(e.contains("other silog"), "{e}");
         // Depth Anything V2's SiLog is another loss: the same seed and data give another value.
         let dav2 = TrainConfig { silog: SilogForm::Dav2, ..cfg.clone() };
         let recs = train(gpu, &dav2, &root.join("dav2"), false, &no_stop(), &|_| {}).unwrap();

@@ -2,7 +2,7 @@
 //! unfrozen) and a trained DPT head, labels in the mean canonical camera, the SiLog loss on sparse
 //! (and dense) depth with the dense-sparse consistency term and learnable clamped weights, AdamW
 //! with cosine annealing and gradient clipping, validation before the first step and after every
-//! epoch, checkpoints written through temporary files, and an exact resume at epoch boundaries.
+//! epoch, checkpoints written through temporary files, and an exact resume from any saved step.
 
 pub mod bench;
 pub mod plot;
@@ -496,10 +496,11 @@ fn read_records(path: &Path) -> Result<Vec<Record>> {
 }
 
 /// The settings a resumed run must share with the saved one (config.json's keys).
-const FIXED_ON_RESUME: [&str; 10] = [
+const FIXED_ON_RESUME: [&str; 11] = [
     "train",
     "max_depth",
     "loss",
+    "silog",
     "fixed_weights",
     "batch",
     "micro_batch",
