@@ -124,17 +124,19 @@ fn loss_combine_matches_reference_and_finite_differences() {
         for (ls, dense, w) in cases {
             let b = ls.len();
             let tls = upload(gpu, &[b], ls);
+            // The dense SiLog's stats [4, b]: its losses, then valid pixels (none where the mask is off).
             let dense_t = dense.map(|(ld, m)| {
-                let mask: Vec<f64> = m.iter().map(|&x| x as u8 as f64).collect();
-                (upload(gpu, &[b], ld), upload(gpu, &[b], &mask))
+                let mut stats = ld.to_vec();
+                stats.extend(m.iter().map(|&x| if x { 37.0 } else { 0.0 }));
+                stats.extend(vec![0.0; 2 * b]);
+                upload(gpu, &[4, b], &stats)
             });
-            let d = dense_t.as_ref().map(|(loss, mask)| k::DenseLosses { loss, mask });
+            let d = dense_t.as_ref();
             let tw = upload(gpu, &[3], &w);
             let what = format!("loss_combine {ls:?} {dense:?}");
-            let got = read(gpu, &k::loss_combine_forward(gpu, &tls, d.as_ref(), &tw).unwrap());
+            let got = read(gpu, &k::loss_combine_forward(gpu, &tls, d, &tw).unwrap());
             assert_close(&what, &got, &[cpu::loss_combine_forward(ls, dense, w)], 1e-7, 1e-6);
-            let g =
-                read(gpu, &k::loss_combine_backward(gpu, &tls, d.as_ref(), &tw, &upload(gpu, &[1], &[1.0])).unwrap());
+            let g = read(gpu, &k::loss_combine_backward(gpu, &tls, d, &tw, &upload(gpu, &[1], &[1.0])).unwrap());
             let want = cpu::loss_combine_backward(ls, dense, w);
             assert_close(&format!("{what} backward"), &g, &want, 1e-6, 1e-5);
             // The CPU backward against central differences in every input: x = (ls, ld, w).
@@ -183,8 +185,8 @@ fn graph_total_loss_gradients_reach_the_prediction_and_the_weights() {
         let pv = g.input(upload(gpu, &[b, per], &pred), true);
         let ls = g.silog(&pv, &upload(gpu, &[b, per], &sparse), &cfg).unwrap();
         let ld = g.silog(&pv, &upload(gpu, &[b, per], &dense), &cfg).unwrap();
-        let tmask = upload(gpu, &[b], &[1.0, 0.0]);
-        let total = g.loss_combine(&ls, Some((&ld, &tmask)), &g.param(&weights)).unwrap();
+        // Sample 1's dense map is empty: its zero valid-pixel count leaves it the alpha term alone.
+        let total = g.loss_combine(&ls.loss, Some(&ld), &g.param(&weights)).unwrap();
         assert_close("total", &read(gpu, &total.value), &[composite(&pred, &w0)], 1e-6, 1e-5);
         let grads = g.backward(&total).unwrap();
         let dp = read(gpu, grads.get(&pv).unwrap());

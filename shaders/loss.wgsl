@@ -130,24 +130,24 @@ fn silog_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
 }
 
 // The paper's total loss, the mean over the batch of each sample's
-//   L_b = alpha ls_b + beta ld_b + gamma r_b^2    (dense_mask_b == 1: the sample has dense depth)
-//   L_b = alpha ls_b                              (dense_mask_b == 0: sparse only)
+//   L_b = alpha ls_b + beta ld_b + gamma r_b^2    (the sample's dense map has valid pixels)
+//   L_b = alpha ls_b                              (it has none: sparse only, an empty placeholder)
 // with r_b = (ls_b - ld_b) / (ls_b + ld_b + 1e-6) and w = (alpha, beta, gamma). r_b^2 is the
-// paper's L_con = MSE(L_gt / s, L_dense / s). p.samples is the batch size; p.n == 0 means the
-// batch has no dense depth at all (ld and the mask are stand-ins). The backward writes
+// paper's L_con = MSE(L_gt / s, L_dense / s). ld_stats is the dense SiLog's stats [4, samples]
+// (row 0 the losses, row 1 the valid pixels). p.samples is the batch size; p.n == 0 means the
+// batch has no dense depth at all (ld_stats is a stand-in). The backward writes
 // grads = [dL/dls_b..., dL/dld_b..., dL/dalpha, dL/dbeta, dL/dgamma] x dL (the launcher routes them).
 @group(0) @binding(9) var<storage, read> ls_in: array<f32>;
-@group(0) @binding(10) var<storage, read> ld_in: array<f32>;
+@group(0) @binding(10) var<storage, read> ld_stats: array<f32>;
 @group(0) @binding(11) var<storage, read> w_in: array<f32>;
 @group(0) @binding(12) var<storage, read_write> total: array<f32>;
 @group(0) @binding(13) var<storage, read_write> grads: array<f32>;
 @group(0) @binding(14) var<storage, read_write> weights: array<f32>;
-@group(0) @binding(15) var<storage, read> dense_mask: array<f32>;
 
 const CON_EPS: f32 = 1e-6;
 
 fn has_dense(b: u32) -> bool {
-    return p.n == 1u && dense_mask[b] > 0.5;
+    return p.n == 1u && ld_stats[p.samples + b] > 0.5;
 }
 
 @compute @workgroup_size(1)
@@ -157,7 +157,7 @@ fn loss_combine_forward() {
         let ls = ls_in[b];
         l = l + w_in[0] * ls;
         if (has_dense(b)) {
-            let ld = ld_in[b];
+            let ld = ld_stats[b];
             let r = (ls - ld) / (ls + ld + CON_EPS);
             l = l + w_in[1] * ld + w_in[2] * r * r;
         }
@@ -178,7 +178,7 @@ fn loss_combine_backward() {
             grads[s + b] = 0.0;
             continue;
         }
-        let ld = ld_in[b];
+        let ld = ld_stats[b];
         let sum = ls + ld + CON_EPS;
         let r = (ls - ld) / sum;
         grads[b] = g * (w_in[0] + w_in[2] * 2.0 * r * (2.0 * ld + CON_EPS) / (sum * sum));

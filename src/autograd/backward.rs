@@ -128,13 +128,12 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
         Op::Silog { pred, gt, stats, cfg } => {
             sink.add_with(0, pred.shape(), |dst, acc| loss::silog_backward(gpu, pred, gt, stats, g, cfg, dst, acc))?
         }
-        Op::LossCombine { ls, dense, w } => {
-            let d = dense.as_ref().map(|(loss, mask)| loss::DenseLosses { loss, mask });
-            let grads = loss::loss_combine_backward(gpu, ls, d.as_ref(), w, g)?;
+        Op::LossCombine { ls, dense_stats, w } => {
+            let grads = loss::loss_combine_backward(gpu, ls, dense_stats.as_ref(), w, g)?;
             // grads = [dls (b), dld (b), dalpha, dbeta, dgamma]: each input takes its slice.
             let b = ls.numel();
             for (input, start, n) in [(0, 0, b), (1, b, b), (2, 2 * b, 3)] {
-                if input == 1 && dense.is_none() {
+                if input == 1 && dense_stats.is_none() {
                     continue;
                 }
                 let shape = if input == 2 { w.shape().to_vec() } else { ls.shape().to_vec() };

@@ -103,10 +103,17 @@ pub enum Op {
     /// The paper's weighted total; inputs (ls, ld or a stand-in, weights [3]).
     LossCombine {
         ls: Tensor,
-        /// The dense losses and the mask of samples that have dense depth.
-        dense: Option<(Tensor, Tensor)>,
+        /// The dense SiLog's stats [4, samples] (its losses and valid-pixel counts).
+        dense_stats: Option<Tensor>,
         w: Tensor,
     },
+}
+
+/// A per-sample SiLog loss: the recorded losses and the forward's stats [4, samples] (rows:
+/// loss, valid pixels, sum d, sum d^2), which loss_combine reads for the valid-pixel counts.
+pub struct SilogLoss {
+    pub loss: Var,
+    pub stats: Tensor,
 }
 
 impl Graph<'_> {
@@ -226,25 +233,31 @@ impl Graph<'_> {
     }
 
     /// The masked SiLog loss of each sample of pred (leading dimension the sample) against a
-    /// constant gt: a Var of `samples` losses.
-    pub fn silog(&self, pred: &Var, gt: &Tensor, cfg: &SilogConfig) -> Result<Var> {
+    /// constant gt: `loss` is a Var of `samples` losses, `stats` the forward's [4, samples].
+    pub fn silog(&self, pred: &Var, gt: &Tensor, cfg: &SilogConfig) -> Result<SilogLoss> {
         let samples = pred.shape()[0];
         let stats = loss::silog_forward(self.gpu, &pred.value, gt, cfg, samples)?;
         let l = stats.prefix(samples)?;
-        Ok(self.record(l, &[pred], || Op::Silog { pred: pred.value.clone(), gt: gt.clone(), stats, cfg: *cfg }))
+        let op_stats = stats.clone();
+        let loss = self.record(l, &[pred], || Op::Silog {
+            pred: pred.value.clone(),
+            gt: gt.clone(),
+            stats: op_stats,
+            cfg: *cfg,
+        });
+        Ok(SilogLoss { loss, stats })
     }
 
     /// The batch mean of alpha ls + beta ld + gamma L_con(ls, ld) per sample (alpha ls alone for
-    /// samples whose `dense_mask` is 0, or for all without `dense`), with the weights
+    /// samples whose dense map has no valid pixel, or for all without `dense`), with the weights
     /// w = (alpha, beta, gamma) a [3] Var (learnable or fixed): the paper's L_Final.
-    pub fn loss_combine(&self, ls: &Var, dense: Option<(&Var, &Tensor)>, w: &Var) -> Result<Var> {
-        let d = dense.map(|(ld, mask)| loss::DenseLosses { loss: &ld.value, mask });
-        let y = loss::loss_combine_forward(self.gpu, &ls.value, d.as_ref(), &w.value)?;
+    pub fn loss_combine(&self, ls: &Var, dense: Option<&SilogLoss>, w: &Var) -> Result<Var> {
+        let y = loss::loss_combine_forward(self.gpu, &ls.value, dense.map(|d| &d.stats), &w.value)?;
         let stand_in = self.constant(ls.value.clone());
-        let inputs = [ls, dense.map(|(ld, _)| ld).unwrap_or(&stand_in), w];
+        let inputs = [ls, dense.map(|d| &d.loss).unwrap_or(&stand_in), w];
         Ok(self.record(y, &inputs, || Op::LossCombine {
             ls: ls.value.clone(),
-            dense: dense.map(|(ld, mask)| (ld.value.clone(), mask.clone())),
+            dense_stats: dense.map(|d| d.stats.clone()),
             w: w.value.clone(),
         }))
     }

@@ -53,10 +53,6 @@ impl SilogConfig {
             _pad1: 0.0,
         })
     }
-    /// Whether a label counts: finite and inside [min_depth, max_depth] (the shader's rule).
-    pub fn label_valid(&self, g: f32) -> bool {
-        g.is_finite() && g >= self.min_depth && g <= self.max_depth
-    }
 }
 
 /// At most this many partial sums per sample.
@@ -134,36 +130,29 @@ fn combine_params(samples: usize, has_dense: bool) -> Result<Params> {
     })
 }
 
-/// The dense side of loss_combine: each sample's dense SiLog loss and a mask that is 1 where the
-/// sample has dense depth (with at least one valid pixel) and 0 where it has none.
-pub struct DenseLosses<'a> {
-    pub loss: &'a Tensor,
-    pub mask: &'a Tensor,
-}
-
-fn check_combine(ls: &Tensor, dense: Option<&DenseLosses>, w: &Tensor) -> Result<usize> {
+fn check_combine(ls: &Tensor, dense_stats: Option<&Tensor>, w: &Tensor) -> Result<usize> {
     let samples = ls.numel();
     if samples == 0 {
         bail!("loss_combine: no samples");
     }
-    if let Some(d) = dense {
-        ensure_numel("loss_combine ld", d.loss, samples)?;
-        ensure_numel("loss_combine dense mask", d.mask, samples)?;
+    if let Some(d) = dense_stats {
+        ensure_numel("loss_combine dense stats", d, 4 * samples)?;
     }
     ensure_numel("loss_combine weights", w, 3)?;
     Ok(samples)
 }
 
 /// The mean over samples of alpha ls + beta ld + gamma ((ls - ld) / (ls + ld + 1e-6))^2, or of
-/// alpha ls for samples without dense depth; w = (alpha, beta, gamma). A one-element tensor.
-pub fn loss_combine_forward(gpu: &Gpu, ls: &Tensor, dense: Option<&DenseLosses>, w: &Tensor) -> Result<Tensor> {
-    let samples = check_combine(ls, dense, w)?;
+/// alpha ls for samples without valid dense depth; `dense_stats` is the dense SiLog's stats
+/// [4, samples] (silog_forward's output: the losses and each sample's valid pixels), w = (alpha,
+/// beta, gamma). A one-element tensor.
+pub fn loss_combine_forward(gpu: &Gpu, ls: &Tensor, dense_stats: Option<&Tensor>, w: &Tensor) -> Result<Tensor> {
+    let samples = check_combine(ls, dense_stats, w)?;
     let out = gpu.empty(&[1])?;
-    let (ld, mask) = dense.map(|d| (d.loss, d.mask)).unwrap_or((ls, ls));
     gpu.dispatch(
         &KernelKey::new("loss", "loss_combine_forward"),
-        bytemuck::bytes_of(&combine_params(samples, dense.is_some())?),
-        &[ls.ro(9), ld.ro(10), w.ro(11), out.rw(12), mask.ro(15)],
+        bytemuck::bytes_of(&combine_params(samples, dense_stats.is_some())?),
+        &[ls.ro(9), dense_stats.unwrap_or(ls).ro(10), w.ro(11), out.rw(12)],
         [1, 1, 1],
     )?;
     Ok(out)
@@ -174,18 +163,17 @@ pub fn loss_combine_forward(gpu: &Gpu, ls: &Tensor, dense: Option<&DenseLosses>,
 pub fn loss_combine_backward(
     gpu: &Gpu,
     ls: &Tensor,
-    dense: Option<&DenseLosses>,
+    dense_stats: Option<&Tensor>,
     w: &Tensor,
     dloss: &Tensor,
 ) -> Result<Tensor> {
-    let samples = check_combine(ls, dense, w)?;
+    let samples = check_combine(ls, dense_stats, w)?;
     ensure_numel("loss_combine dloss", dloss, 1)?;
     let grads = gpu.empty(&[2 * samples + 3])?;
-    let (ld, mask) = dense.map(|d| (d.loss, d.mask)).unwrap_or((ls, ls));
     gpu.dispatch(
         &KernelKey::new("loss", "loss_combine_backward"),
-        bytemuck::bytes_of(&combine_params(samples, dense.is_some())?),
-        &[dloss.ro(7), ls.ro(9), ld.ro(10), w.ro(11), grads.rw(13), mask.ro(15)],
+        bytemuck::bytes_of(&combine_params(samples, dense_stats.is_some())?),
+        &[dloss.ro(7), ls.ro(9), dense_stats.unwrap_or(ls).ro(10), w.ro(11), grads.rw(13)],
         [1, 1, 1],
     )?;
     Ok(grads)

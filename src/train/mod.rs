@@ -219,18 +219,6 @@ struct Trainer<'g> {
     f_mean: f64,
 }
 
-/// 1 for each sample of the batch that has dense depth with at least one valid pixel, else 0: the
-/// sparse-only (orchard) samples, whose dense map is an empty placeholder, take only the alpha term.
-fn dense_mask(b: &crate::data::loader::Batch, cfg: &SilogConfig) -> Vec<f32> {
-    let plane = b.height * b.width;
-    (0..b.size)
-        .map(|i| {
-            let any = b.dense[i * plane..(i + 1) * plane].iter().any(|&v| cfg.label_valid(v));
-            (b.has_dense[i] && any) as u8 as f32
-        })
-        .collect()
-}
-
 impl<'g> Trainer<'g> {
     /// The model a config names, its trainable parameters (and the loss weights where they
     /// learn) with zeroed AdamW moments, at step 0.
@@ -276,14 +264,14 @@ impl<'g> Trainer<'g> {
         let cfg = self.cfg.silog.config(self.cfg.max_depth);
         let sparse = self.gpu.upload(&[b.size, b.height, b.width, 1], &b.sparse)?;
         let ls = g.silog(&pred, &sparse, &cfg)?;
-        let mask = dense_mask(b, &cfg);
-        let total = if mask.iter().any(|m| *m > 0.0) {
+        // Sparse-only (orchard) samples carry an empty dense placeholder: loss_combine reads their
+        // zero valid-pixel count and gives them the alpha term alone.
+        let total = if b.has_dense.iter().any(|d| *d) {
             let dense = self.gpu.upload(&[b.size, b.height, b.width, 1], &b.dense)?;
             let ld = g.silog(&pred, &dense, &cfg)?;
-            let mask = self.gpu.upload(&[b.size], &mask)?;
-            g.loss_combine(&ls, Some((&ld, &mask)), &g.param(&self.weights))?
+            g.loss_combine(&ls.loss, Some(&ld), &g.param(&self.weights))?
         } else {
-            g.loss_combine(&ls, None, &g.param(&self.weights))?
+            g.loss_combine(&ls.loss, None, &g.param(&self.weights))?
         };
         g.scale(&total, scale)
     }
