@@ -207,6 +207,27 @@ fn an_interrupted_run_resumes_exactly_and_a_diverging_run_stops_with_its_checkpo
         let best = odgpu::model::weights::read_safetensors(&straight.join("best.safetensors")).unwrap();
         assert_eq!(best.metadata["epoch"], best_epoch.to_string());
         assert_eq!(tensors(&straight.join("best.safetensors")), tensors(&cut.join("best.safetensors")));
+        // A checkpoint of another model size in the run folder is refused.
+        let swapped = root.join("swapped");
+        std::fs::create_dir_all(&swapped).unwrap();
+        for f in ["config.json", "metrics.jsonl", "optimizer.safetensors"] {
+            std::fs::copy(straight.join(f), swapped.join(f)).unwrap();
+        }
+        let mut other =
+            odgpu::model::ModelConfig::preset("tiny", odgpu::model::OutputKind::Metric { max_depth: 80.0 }).unwrap();
+        other.head.features = 48;
+        let meta = odgpu::model::weights::read_safetensors(&straight.join("checkpoint.safetensors")).unwrap().metadata;
+        let extra: Vec<(&str, String)> = meta
+            .iter()
+            .filter(|(k, _)| !k.starts_with("odgpu") && *k != "format")
+            .map(|(k, v)| (k.as_str(), v.clone()))
+            .collect();
+        odgpu::model::DepthAnything::random(gpu, &other, 1)
+            .unwrap()
+            .save(gpu, &swapped.join("checkpoint.safetensors"), &extra)
+            .unwrap();
+        let e = train(gpu, &cfg, &swapped, true, &no_stop(), &|_| {}).err().unwrap().to_string();
+        assert!(e.contains("another size"), "{e}");
         // A checkpoint and optimiser state from different steps are refused.
         std::fs::copy(straight.join("optimizer.safetensors"), root.join("opt_step4.safetensors")).unwrap();
         let stop = AtomicBool::new(true);

@@ -106,10 +106,6 @@ impl ParamStore {
     pub fn is_empty(&self) -> bool {
         self.entries.borrow().is_empty()
     }
-    /// The GPU layout of the parameter named `name`.
-    pub fn layout_of(&self, name: &str) -> Option<GpuLayout> {
-        self.entries.borrow().iter().find(|(p, _, _)| p.name == name).map(|(_, _, l)| *l)
-    }
     /// Reads every parameter back in PyTorch layout under its canonical name.
     pub fn state_dict(&self, gpu: &Gpu) -> Result<BTreeMap<String, HostTensor>> {
         let mut out = BTreeMap::new();

@@ -104,7 +104,7 @@ pub fn bench_train(
     if !crate::model::config::PRESETS.contains(&preset) {
         bail!("bench train: '{preset}' is not a preset ({})", crate::model::config::PRESETS.join(", "));
     }
-    let mut t = Trainer::new(gpu, &cfg, 700.0)?;
+    let mut t = Trainer::new(gpu, &cfg, 700.0, None)?;
     gpu.sync()?;
     let weights_bytes = gpu.memory().1;
     let batch = synthetic_batch(micro_batch, crop.0, crop.1, 7);

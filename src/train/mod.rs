@@ -26,7 +26,7 @@ use crate::io::depth_files::{read_png16, DepthMap};
 use crate::io::write_atomic;
 use crate::kernels::loss::{loss_weights_clamp, SilogConfig, SilogVariant};
 use crate::kernels::{optim, reduce};
-use crate::model::load::{open, LoadOptions};
+use crate::model::load::{open, Checkpoint, LoadOptions};
 use crate::model::preprocess::{load_rgb, normalise_chw};
 use crate::model::weights::{read_safetensors, write_safetensors, HostTensor};
 use crate::model::{DepthAnything, ModelConfig, OutputKind};
@@ -216,14 +216,13 @@ struct Trainer<'g> {
     trainable: Vec<Rc<Param>>,
     moments: Vec<(Tensor, Tensor)>,
     step: u64,
-    f_mean: f64,
 }
 
 impl<'g> Trainer<'g> {
-    /// The model a config names, its trainable parameters (and the loss weights where they
-    /// learn) with zeroed AdamW moments, at step 0.
-    fn new(gpu: &'g Gpu, cfg: &TrainConfig, f_mean: f64) -> Result<Trainer<'g>> {
-        let model = build_model(gpu, cfg, f_mean)?;
+    /// The model a config names (or, resuming, the saved checkpoint of it), its trainable
+    /// parameters (and the loss weights where they learn) with zeroed AdamW moments, at step 0.
+    fn new(gpu: &'g Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpoint>) -> Result<Trainer<'g>> {
+        let model = build_model(gpu, cfg, f_mean, saved)?;
         let start = match cfg.loss {
             LossKind::Consistency => [1.2, 1.2, 0.5],
             LossKind::Silog => [1.0, 1.0, 0.0],
@@ -238,13 +237,16 @@ impl<'g> Trainer<'g> {
             .iter()
             .map(|p| Ok((gpu.zeros(p.value.shape())?, gpu.zeros(p.value.shape())?)))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Trainer { gpu, cfg: cfg.clone(), model, weights, trainable, moments, step: 0, f_mean })
+        Ok(Trainer { gpu, cfg: cfg.clone(), model, weights, trainable, moments, step: 0 })
     }
 
     /// Forward and backward of one micro-batch; returns the (scaled) loss value.
     fn micro_step(&self, b: &crate::data::loader::Batch, scale: f32) -> Result<f64> {
         let g = Graph::new(self.gpu);
         let total = self.loss(&g, b, scale)?;
+        g.backward(&total)?;
+        // Read once the backward is recorded, so the device is not idle while the host records
+        // it; a non-finite loss stops the run before an optimiser step uses these gradients.
         let value = self.gpu.to_vec(&total.value)?[0] as f64;
         if !value.is_finite() {
             bail!(
@@ -253,7 +255,6 @@ impl<'g> Trainer<'g> {
                 self.step + 1
             );
         }
-        g.backward(&total)?;
         Ok(value)
     }
 
@@ -329,8 +330,8 @@ impl<'g> Trainer<'g> {
         self.model.save(self.gpu, &files.checkpoint, &extra)
     }
 
-    /// Writes the model as best.safetensors when `r` (just validated) has the lowest mean AbsRel
-    /// of the run's trained epochs so far (`earlier` are the records before it).
+    /// Copies the checkpoint to best.safetensors when `r` (just validated) has the lowest mean
+    /// AbsRel of the run's trained epochs so far (`earlier` are the records before it).
     fn keep_best(&self, files: &RunFiles, earlier: &[Record], r: &Record) -> Result<bool> {
         let best_before =
             earlier.iter().filter(|e| e.epoch > 0).map(|e| e.metrics.abs_rel).fold(f64::INFINITY, f64::min);
@@ -339,18 +340,17 @@ impl<'g> Trainer<'g> {
         if r.epoch == 0 || !improves {
             return Ok(false);
         }
-        let meta =
-            [("epoch", r.epoch.to_string()), ("step", r.step.to_string()), ("abs_rel", r.metrics.abs_rel.to_string())];
-        self.model.save(self.gpu, &files.best, &meta)?;
+        // The checkpoint was saved from these very weights just before this validation (with the
+        // step and epoch in its metadata): a copy, not a second readback of every parameter.
+        let bytes =
+            std::fs::read(&files.checkpoint).with_context(|| format!("cannot read {}", files.checkpoint.display()))?;
+        write_atomic(&files.best, &bytes)?;
         Ok(true)
     }
 
-    /// Loads a saved run's weights, moments, loss weights and step; returns where it stood.
-    fn restore(&mut self, files: &RunFiles) -> Result<Position> {
-        let ck = open(&files.checkpoint, &LoadOptions::default())?;
-        if ck.cfg.encoder != self.model.cfg.encoder || ck.cfg.head != self.model.cfg.head {
-            bail!("--resume: {} holds a model of another size than this run's", files.checkpoint.display());
-        }
+    /// Loads a saved run's moments, loss weights and step (the weights came with the model from
+    /// the checkpoint `ck`); returns where the run stood.
+    fn restore(&mut self, files: &RunFiles, ck: &Checkpoint) -> Result<Position> {
         let opt = read_safetensors(&files.optimizer)?;
         let (step, at) = Position::from_metadata(&opt.metadata, &files.optimizer)?;
         let (ck_step, ck_at) = Position::from_metadata(&ck.metadata, &files.checkpoint)?;
@@ -361,11 +361,6 @@ impl<'g> Trainer<'g> {
                 files.checkpoint.display(),
                 files.optimizer.display()
             );
-        }
-        for p in self.model.store.params() {
-            let v = &ck.tensors[&p.name];
-            let layout = self.model.store.layout_of(&p.name).context("parameter layout")?;
-            self.gpu.overwrite(&p.value, &layout.to_gpu(v)?.data)?;
         }
         for (i, p) in self.trainable.iter().enumerate() {
             let (m, v) = &self.moments[i];
@@ -386,6 +381,7 @@ impl<'g> Trainer<'g> {
     /// Metrics on every validation set: centre crop, prediction mapped back to the camera
     /// (D = f / f_mean x D_mc), against sparse depth (sparse sets) or dense depth (dense sets).
     fn validate(&self, sets: &[Dataset]) -> Result<(Metrics, BTreeMap<String, Metrics>)> {
+        let f_mean = self.model.cfg.f_mean.context("the model has no mean focal length")?;
         let mut per_set = BTreeMap::new();
         let mut all = Vec::new();
         for ds in sets {
@@ -408,7 +404,7 @@ impl<'g> Trainer<'g> {
                 let x = normalise_chw(&rgb, h * w);
                 let g = Graph::no_grad(self.gpu);
                 let out = self.model.forward(&g, &g.constant(self.gpu.upload(&[1, 3, h, w], &x)?))?;
-                let to_camera = (s.focal / self.f_mean) as f32;
+                let to_camera = (s.focal / f_mean) as f32;
                 let pred: Vec<f32> = self.gpu.to_vec(&out.depth.value)?.iter().map(|v| v * to_camera).collect();
                 let m = evaluate(
                     &DepthMap { width: w, height: h, data: pred },
@@ -427,19 +423,26 @@ impl<'g> Trainer<'g> {
     }
 }
 
-/// Builds the model a config names, with every encoder parameter frozen but the last
-/// `unfreeze_last` blocks.
-fn build_model(gpu: &Gpu, cfg: &TrainConfig, f_mean: f64) -> Result<DepthAnything> {
-    let mut model = if crate::model::config::PRESETS.contains(&cfg.model.as_str()) {
-        let mut mc = ModelConfig::preset(&cfg.model, OutputKind::Metric { max_depth: cfg.max_depth })?;
-        mc.f_mean = Some(f_mean);
-        DepthAnything::random(gpu, &mc, cfg.seed)?
-    } else {
-        let ck = open(
-            Path::new(&cfg.model),
-            &LoadOptions { max_depth: Some(cfg.max_depth), f_mean: Some(f_mean), ..Default::default() },
-        )?;
-        ck.build(gpu)?
+/// Builds the model a config names, or with `saved` (a resume) that run's checkpoint of it, which
+/// must be of the same size; every encoder parameter frozen but the last `unfreeze_last` blocks.
+fn build_model(gpu: &Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpoint>) -> Result<DepthAnything> {
+    let opts = LoadOptions { max_depth: Some(cfg.max_depth), f_mean: Some(f_mean), ..Default::default() };
+    let preset = || ModelConfig::preset(&cfg.model, OutputKind::Metric { max_depth: cfg.max_depth });
+    let is_preset = crate::model::config::PRESETS.contains(&cfg.model.as_str());
+    let mut model = match saved {
+        Some(ck) => {
+            let named = if is_preset { preset()? } else { open(Path::new(&cfg.model), &opts)?.cfg };
+            if ck.cfg.encoder != named.encoder || ck.cfg.head != named.head {
+                bail!("--resume: {} holds a model of another size than this run's", ck.file.display());
+            }
+            ck.build(gpu)?
+        }
+        None if is_preset => {
+            let mut mc = preset()?;
+            mc.f_mean = Some(f_mean);
+            DepthAnything::random(gpu, &mc, cfg.seed)?
+        }
+        None => open(Path::new(&cfg.model), &opts)?.build(gpu)?,
     };
     model.cfg.f_mean = Some(f_mean);
     let depth = model.pretrained.blocks.len();
@@ -544,12 +547,14 @@ pub fn train(
         report(&format!("skipped {s}"));
     }
     let f_mean = mean_focal(&train_sets).context("no training samples")?;
-    let mut t = Trainer::new(gpu, cfg, f_mean)?;
     let files = RunFiles::new(out);
+    let opts = LoadOptions { max_depth: Some(cfg.max_depth), f_mean: Some(f_mean), ..Default::default() };
+    let saved = if resume { Some(open(&files.checkpoint, &opts)?) } else { None };
+    let mut t = Trainer::new(gpu, cfg, f_mean, saved.as_ref())?;
     let mut records = if resume { read_records(&files.metrics)? } else { Vec::new() };
     let mut at = Position::default();
-    if resume {
-        at = t.restore(&files)?;
+    if let Some(ck) = &saved {
+        at = t.restore(&files, ck)?;
         report(&format!(
             "resuming {} at epoch {}{}, step {}",
             out.display(),
