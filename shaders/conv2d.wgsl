@@ -65,6 +65,18 @@ fn conv2d_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
 }
 
 // dx[b, iy, ix, ci] = sum over (ky, kx, co) with iy = oy*stride + ky - pad of dy * w.
+// Two entry points, one or four input channels per invocation, on purpose: one kernel testing
+// the group's channel count per weight load ran 15 % slower on lavapipe (it runs both arms of a
+// branch under a mask), even where every group is whole.
+
+// The output coordinate that tap k of input coordinate i meets (i = o*stride + k - pad), or -1
+// where it meets none; `size` is the output's extent.
+fn tap_out(i: u32, k: u32, size: u32) -> i32 {
+    let t = i32(i + p.pad) - i32(k);
+    if (t < 0 || t % i32(p.stride) != 0 || u32(t) / p.stride >= size) { return -1; }
+    return t / i32(p.stride);
+}
+
 @compute @workgroup_size(64)
 fn conv2d_backward_input(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let idx = index(gid, nwg);
@@ -76,16 +88,12 @@ fn conv2d_backward_input(@builtin(global_invocation_id) gid: vec3<u32>, @builtin
     let b = pix / (p.in_w * p.in_h);
     var acc = 0.0;
     for (var ky = 0u; ky < p.kh; ky = ky + 1u) {
-        let ty = i32(iy + p.pad) - i32(ky);
-        if (ty < 0 || ty % i32(p.stride) != 0) { continue; }
-        let oy = u32(ty) / p.stride;
-        if (oy >= p.out_h) { continue; }
+        let oy = tap_out(iy, ky, p.out_h);
+        if (oy < 0) { continue; }
         for (var kx = 0u; kx < p.kw; kx = kx + 1u) {
-            let tx = i32(ix + p.pad) - i32(kx);
-            if (tx < 0 || tx % i32(p.stride) != 0) { continue; }
-            let ox = u32(tx) / p.stride;
-            if (ox >= p.out_w) { continue; }
-            let ya = ((b * p.out_h + oy) * p.out_w + ox) * p.cout;
+            let ox = tap_out(ix, kx, p.out_w);
+            if (ox < 0) { continue; }
+            let ya = ((b * p.out_h + u32(oy)) * p.out_w + u32(ox)) * p.cout;
             let wa = ((ky * p.kw + kx) * p.cin + ci) * p.cout;
             for (var co = 0u; co < p.cout; co = co + 1u) {
                 acc = acc + dy[ya + co] * weight[wa + co];
@@ -110,16 +118,12 @@ fn conv2d_backward_input_vec4(@builtin(global_invocation_id) gid: vec3<u32>, @bu
     let b = pix / (p.in_w * p.in_h);
     var acc = vec4<f32>(0.0);
     for (var ky = 0u; ky < p.kh; ky = ky + 1u) {
-        let ty = i32(iy + p.pad) - i32(ky);
-        if (ty < 0 || ty % i32(p.stride) != 0) { continue; }
-        let oy = u32(ty) / p.stride;
-        if (oy >= p.out_h) { continue; }
+        let oy = tap_out(iy, ky, p.out_h);
+        if (oy < 0) { continue; }
         for (var kx = 0u; kx < p.kw; kx = kx + 1u) {
-            let tx = i32(ix + p.pad) - i32(kx);
-            if (tx < 0 || tx % i32(p.stride) != 0) { continue; }
-            let ox = u32(tx) / p.stride;
-            if (ox >= p.out_w) { continue; }
-            let ya = ((b * p.out_h + oy) * p.out_w + ox) * p.cout;
+            let ox = tap_out(ix, kx, p.out_w);
+            if (ox < 0) { continue; }
+            let ya = ((b * p.out_h + u32(oy)) * p.out_w + u32(ox)) * p.cout;
             let wa = ((ky * p.kw + kx) * p.cin + ci) * p.cout;
             for (var co = 0u; co < p.cout; co = co + 1u) {
                 let w = vec4<f32>(weight[wa + co], weight[wa + p.cout + co], weight[wa + 2u * p.cout + co],

@@ -158,7 +158,7 @@ fn conv2d_gemm_into(
     accumulate: bool,
 ) -> Result<bool> {
     let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) else { return Ok(false) };
-    if conv2d_implicit_into(gpu, sg, s, x, weight, bias, y, accumulate, false)? {
+    if conv2d_implicit_into(gpu, sg, s, x, weight, bias, y, accumulate, false, None)? {
         return Ok(true);
     }
     let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
@@ -194,10 +194,7 @@ pub fn conv2d_fused_forward(
     }
     if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
         let y = gpu.empty(&s.out_shape())?;
-        if let Some(r) = residual {
-            gpu.copy(r.buffer(), y.buffer(), r.bytes());
-        }
-        if conv2d_implicit_into(gpu, sg, &s, x, weight, bias, &y, residual.is_some(), relu_input)? {
+        if conv2d_implicit_into(gpu, sg, &s, x, weight, bias, &y, false, relu_input, residual)? {
             return Ok(y);
         }
     }
@@ -373,9 +370,9 @@ fn conv2d_weight_grad_implicit_into(
     Ok(true)
 }
 
-/// y (+)= conv2d(relu?(x), weight) + bias with conv2d_subgroup.wgsl, which reads x staged once as
-/// a texture instead of a 9x im2col; false where it cannot (Cin not a multiple of 4, sizes past
-/// the texture side).
+/// y (+)= conv2d(relu?(x), weight) + bias (+ residual, copied into y first) with
+/// conv2d_subgroup.wgsl, which reads x staged once as a texture instead of a 9x im2col; false,
+/// with nothing done, where it cannot (Cin not a multiple of 4, sizes past the texture side).
 fn conv2d_implicit_into(
     gpu: &Gpu,
     sg: u32,
@@ -386,6 +383,7 @@ fn conv2d_implicit_into(
     y: &Tensor,
     accumulate: bool,
     relu_input: bool,
+    residual: Option<&Tensor>,
 ) -> Result<bool> {
     let side = gpu.max_texture_side() as usize;
     let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
@@ -398,6 +396,10 @@ fn conv2d_implicit_into(
     let Some(tx) = stage_input(gpu, s, x)? else {
         return Ok(false);
     };
+    if let Some(r) = residual {
+        gpu.copy(r.buffer(), y.buffer(), r.bytes());
+    }
+    let accumulate = accumulate || residual.is_some();
     let n_tex = n.div_ceil(4 * sg_us * cols_us) * sg_us * cols_us;
     let wp = PackParams {
         ld: n as u32,
@@ -453,6 +455,34 @@ fn conv2d_direct_into(
     )
 }
 
+/// dW (+)= the weight gradient: the implicit-im2col GEMM where it runs, else the GEMM over a
+/// packed transposed im2col (subgroups, Cin not a multiple of 4), else partial sums.
+fn conv2d_weight_grad_into(gpu: &Gpu, s: &Conv2dShape, x: &Tensor, dy: &Tensor, dw: &Tensor, acc: bool) -> Result<()> {
+    if let Some(sg) = gpu.subgroup_size {
+        if conv2d_weight_grad_implicit_into(gpu, sg, s, x, dy, dw, acc)? {
+            return Ok(());
+        }
+    }
+    let npix = s.batch * s.out_h() * s.out_w();
+    if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
+        // dW [(ky, kx, ci), co] = im2col(x)^T [(ky, kx, ci), pixels] @ dy [pixels, co].
+        let pack_a = |r: PackParams| matmul::pack(gpu, "matmul_pack_im2col_t", x, im2col_geometry(s, r));
+        let pack_b = |r: PackParams| matmul::pack_matrix(gpu, dy, PackParams { ld: s.cout as u32, ..r });
+        let mnk = (s.kh * s.kw * s.cin, s.cout, npix);
+        return matmul::gemm_tiles(gpu, sg, mnk, 0, None, dw, 1.0, acc, &pack_a, &pack_b, None);
+    }
+    let chunks = npix.div_ceil(WEIGHT_CHUNK).max(1);
+    let partials = gpu.empty(&[chunks, s.weight_len()])?;
+    let p = s.params(partials.numel(), false, false, WEIGHT_CHUNK)?;
+    gpu.dispatch(
+        &KernelKey::new("conv2d", "conv2d_backward_weight"),
+        bytemuck::bytes_of(&p),
+        &[x.ro(1), dy.ro(5), partials.rw(7)],
+        grid_1d(partials.numel(), 64),
+    )?;
+    reduce::sum_rows_into(gpu, &partials, s.weight_len(), dw, acc)
+}
+
 /// Output pixels per partial sum in the weight gradient: the partials stay small and there are
 /// enough of them to keep every core busy.
 const WEIGHT_CHUNK: usize = 1024;
@@ -480,7 +510,10 @@ pub fn conv2d_backward(
             && s.pad < s.kh
             && s.pad < s.kw
             && s.kh == s.kw
-            && (s.cout.is_multiple_of(4) || !s.cin.is_multiple_of(4))
+            // The flipped convolution reads dy (Cout channels) through the implicit im2col only
+            // when Cout is a multiple of 4; otherwise it would pack a 9x im2col of dy, and the
+            // direct kernel is faster.
+            && s.cout.is_multiple_of(4)
             && matmul::subgroup_gemm_fits(gpu, s.cin).is_some()
         {
             let p = s.params(weight.numel(), false, false, 0)?;
@@ -509,31 +542,7 @@ pub fn conv2d_backward(
     }
     if let Some((dw, acc)) = dweight {
         ensure_shape("conv2d_backward dweight", dw, weight.shape())?;
-        let npix = s.batch * s.out_h() * s.out_w();
-        let done = match gpu.subgroup_size {
-            Some(sg) => conv2d_weight_grad_implicit_into(gpu, sg, &s, x, dy, dw, acc)?,
-            None => false,
-        };
-        if done {
-            // The implicit-im2col GEMM took it.
-        } else if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
-            // dW [(ky, kx, ci), co] = im2col(x)^T [(ky, kx, ci), pixels] @ dy [pixels, co].
-            let pack_a = |r: PackParams| matmul::pack(gpu, "matmul_pack_im2col_t", x, im2col_geometry(&s, r));
-            let pack_b = |r: PackParams| matmul::pack_matrix(gpu, dy, PackParams { ld: s.cout as u32, ..r });
-            let mnk = (s.kh * s.kw * s.cin, s.cout, npix);
-            matmul::gemm_tiles(gpu, sg, mnk, 0, None, dw, 1.0, acc, &pack_a, &pack_b, None)?;
-        } else {
-            let chunks = npix.div_ceil(WEIGHT_CHUNK).max(1);
-            let partials = gpu.empty(&[chunks, s.weight_len()])?;
-            let p = s.params(partials.numel(), false, false, WEIGHT_CHUNK)?;
-            gpu.dispatch(
-                &KernelKey::new("conv2d", "conv2d_backward_weight"),
-                bytemuck::bytes_of(&p),
-                &[x.ro(1), dy.ro(5), partials.rw(7)],
-                grid_1d(partials.numel(), 64),
-            )?;
-            reduce::sum_rows_into(gpu, &partials, s.weight_len(), dw, acc)?;
-        }
+        conv2d_weight_grad_into(gpu, &s, x, dy, dw, acc)?;
     }
     if let Some((db, acc)) = dbias {
         reduce::sum_rows_into(gpu, dy, s.cout, db, acc)?;

@@ -345,12 +345,12 @@ pub(crate) fn gemm_tiles(
     let (rows, cols) = gemm_tile_for(gpu, n);
     let (sg_us, rows, cols) = (sg as usize, rows as usize, cols as usize);
     let side = gpu.max_texture_side() as usize;
-    let k_chunk = (side / (4 * sg_us)) * 4 * sg_us;
+    let k_chunk = k_chunk_of(gpu, sg);
     let m_chunk = (side / rows) * rows;
     let n_tex = n.div_ceil(4 * sg_us * cols) * sg_us * cols;
     let key = scaled_subgroup_key(sg, rows as u32, cols as u32, col_scale.is_some());
-    if col_scale.is_some() && k > k_chunk_of(gpu, sg) {
-        bail!("matmul: a column-scaled GEMM must fit one K chunk ({k} > {})", k_chunk_of(gpu, sg));
+    if col_scale.is_some() && k > k_chunk {
+        bail!("matmul: a column-scaled GEMM must fit one K chunk ({k} > {k_chunk})");
     }
     let bias_t = &bias_binding(gpu, bias)?;
     for k0 in (0..k.max(1)).step_by(k_chunk) {
@@ -500,23 +500,22 @@ pub fn linear_scaled_residual_forward(
             residual.shape()
         );
     }
-    let out = gpu.empty(residual.shape())?;
     match subgroup_gemm_fits(gpu, n).filter(|&sg| k <= k_chunk_of(gpu, sg)) {
         Some(sg) => {
+            let out = gpu.empty(residual.shape())?;
             gpu.copy(residual.buffer(), out.buffer(), residual.bytes());
             let entry = if gelu_input { "matmul_pack_gelu" } else { "matmul_pack" };
             let pack_a = |r: PackParams| pack(gpu, entry, x, PackParams { ld: k as u32, ..r });
             let pack_b = |r: PackParams| pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r });
             gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), &out, 1.0, true, &pack_a, &pack_b, Some(gamma))?;
+            Ok(out)
         }
         None => {
             use super::elementwise;
             let h = if gelu_input { elementwise::gelu_forward(gpu, x)? } else { x.clone() };
             let y = matmul_forward(gpu, &s, &h, w, Some(b))?;
             let y = elementwise::mul_forward(gpu, &y.reshape(residual.shape())?, gamma)?;
-            let sum = elementwise::add_forward(gpu, residual, &y)?;
-            gpu.copy(sum.buffer(), out.buffer(), sum.bytes());
+            elementwise::add_forward(gpu, residual, &y)
         }
     }
-    Ok(out)
 }
