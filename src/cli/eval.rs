@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use odgpu::eval::{evaluate, table, Crop, Metrics};
-use odgpu::io::depth_files::{read_npy, read_png16, DepthMap};
+use odgpu::io::depth_files::{read_depth_map, read_png16};
 use odgpu::io::write_atomic;
 
 #[derive(Args)]
@@ -56,14 +56,6 @@ fn find_pred(pred: &Path, rel: &Path) -> Option<PathBuf> {
     let name = rel.file_name()?;
     let candidates = [pred.join(rel), pred.join(name)];
     candidates.iter().flat_map(|c| [c.clone(), c.with_extension("npy")]).find(|p| p.is_file())
-}
-
-fn read_pred(p: &Path) -> Result<DepthMap> {
-    if p.extension().is_some_and(|e| e == "npy") {
-        read_npy(p)
-    } else {
-        read_png16(p)
-    }
 }
 
 /// `odgpu eval --model`: predictions made here, per dataset and over all.
@@ -164,7 +156,7 @@ pub fn run(gpu: impl FnOnce() -> Result<odgpu::gpu::Gpu>, a: &EvalArgs) -> Resul
             let p = find_pred(&pred_dir, &rel)
                 .with_context(|| format!("no prediction for {} in {}", rel.display(), pred_dir.display()))?;
             let gt = read_png16(g)?;
-            let pred = read_pred(&p)?;
+            let pred = read_depth_map(&p)?;
             if (pred.width, pred.height) != (gt.width, gt.height) {
                 bail!(
                     "{} is {}x{} but its ground truth {} is {}x{}",

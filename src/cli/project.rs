@@ -7,7 +7,7 @@ use clap::Args;
 use glam::DMat4;
 
 use odgpu::data::calib::{KittiCalib, Rig};
-use odgpu::io::depth_files::{write_npy, write_pfm, write_png16, DepthFormat, DepthMap};
+use odgpu::io::depth_files::{write_depth_map, DepthFormat};
 use odgpu::lidar::occlusion::OcclusionFilter;
 use odgpu::lidar::project::{project, Cloud, ProjectOptions, ProjectStats};
 use odgpu::lidar::velodyne::read_bin;
@@ -58,15 +58,6 @@ fn bins_in(dir: &Path) -> Result<Vec<PathBuf>> {
         .collect();
     v.sort();
     Ok(v)
-}
-
-fn write(path: &Path, d: &DepthMap, format: DepthFormat) -> Result<()> {
-    match format {
-        DepthFormat::Png16 => write_png16(path, d).map(|_| ()),
-        DepthFormat::Npy => write_npy(path, d),
-        DepthFormat::Pfm => write_pfm(path, d),
-        DepthFormat::Ply => bail!("{}: project writes depth maps (.png, .npy, .pfm), not point clouds", path.display()),
-    }
 }
 
 /// One frame: its scans (one per sensor) with their projections.
@@ -166,7 +157,7 @@ pub fn run(args: &ProjectArgs) -> Result<()> {
         }
         let out =
             if single { args.output.clone() } else { args.output.join(format!("{}.{}", fr.name, format.extension())) };
-        write(&out, &depth, format)?;
+        write_depth_map(&out, &depth, format)?;
         total += stats;
         bar.inc(1);
     }

@@ -8,9 +8,7 @@ use clap::Args;
 
 use odgpu::data::calib::KeyValues;
 use odgpu::gpu::Gpu;
-use odgpu::io::depth_files::{
-    read_npy, read_pfm, read_png16, write_npy, write_pfm, write_png16, DepthFormat, DepthMap,
-};
+use odgpu::io::depth_files::{read_depth_map, write_depth_map, write_png16, DepthFormat};
 use odgpu::model::preprocess::load_rgb;
 use odgpu::stereo::{disparity_to_depth, grey, score, sgm, SgmParams};
 
@@ -84,29 +82,7 @@ fn load_grey(path: &Path) -> Result<(Vec<f32>, usize, usize)> {
     Ok((grey(&img), img.width, img.height))
 }
 
-fn write(path: &Path, d: &DepthMap, format: DepthFormat) -> Result<()> {
-    match format {
-        DepthFormat::Png16 => write_png16(path, d).map(|_| ()),
-        DepthFormat::Npy => write_npy(path, d),
-        DepthFormat::Pfm => write_pfm(path, d),
-        DepthFormat::Ply => bail!("{}: stereo writes maps (.png, .npy, .pfm)", path.display()),
-    }
-}
-
 /// (focal, baseline) from a KITTI calib_cam_to_cam.txt.
-fn kitti_focal_baseline(path: &Path) -> Result<(f64, f64)> {
-    KeyValues::read(path)?.focal_baseline()
-}
-
-fn read_truth(path: &Path) -> Result<DepthMap> {
-    match path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref() {
-        Some("pfm") => read_pfm(path),
-        Some("npy") => read_npy(path),
-        Some("png") => read_png16(path),
-        _ => bail!("--truth {}: expected a .pfm, .npy or .png disparity", path.display()),
-    }
-}
-
 pub fn run(gpu: &Gpu, a: &StereoArgs) -> Result<()> {
     let p = params(a);
     if let Some(drive) = &a.drive {
@@ -120,7 +96,7 @@ pub fn run(gpu: &Gpu, a: &StereoArgs) -> Result<()> {
         bail!("{} is {w}x{h} but {} is {wr}x{hr}: a rectified pair has one size", left.display(), right.display());
     }
     let cal = match (&a.calib, a.focal, a.baseline) {
-        (Some(c), _, _) => Some(kitti_focal_baseline(c)?),
+        (Some(c), _, _) => Some(KeyValues::read(c)?.focal_baseline()?),
         (None, Some(f), Some(b)) => Some((f, b)),
         _ => None,
     };
@@ -137,7 +113,7 @@ pub fn run(gpu: &Gpu, a: &StereoArgs) -> Result<()> {
         Some((f, b)) => disparity_to_depth(&disp, f, b, a.doffs),
         None => disp.clone(),
     };
-    write(&a.output, &out, format)?;
+    write_depth_map(&a.output, &out, format)?;
     let what = if cal.is_some() { "depth (m)" } else { "disparity (px)" };
     println!(
         "{} ({w}x{h}, {} disparities, {} paths): {what}, {:.1} % of pixels valid, {secs:.2} s",
@@ -147,7 +123,7 @@ pub fn run(gpu: &Gpu, a: &StereoArgs) -> Result<()> {
         100.0 * valid as f64 / (w * h) as f64
     );
     if let Some(tp) = &a.truth {
-        let truth = read_truth(tp)?;
+        let truth = read_depth_map(tp).with_context(|| format!("--truth {}", tp.display()))?;
         if (truth.width, truth.height) != (w, h) {
             bail!("{}: {}x{} truth for a {w}x{h} pair", tp.display(), truth.width, truth.height);
         }
@@ -167,7 +143,7 @@ pub fn run(gpu: &Gpu, a: &StereoArgs) -> Result<()> {
 fn run_drive(gpu: &Gpu, a: &StereoArgs, drive: &Path, p: &SgmParams) -> Result<()> {
     let calib_dir = a.calib_dir.as_ref().context("--drive needs --calib-dir")?;
     // Only calib_cam_to_cam.txt is needed (focal length and baseline).
-    let (focal, baseline) = kitti_focal_baseline(&calib_dir.join("calib_cam_to_cam.txt"))?;
+    let (focal, baseline) = KeyValues::read(&calib_dir.join("calib_cam_to_cam.txt"))?.focal_baseline()?;
     let (d2, d3) = (drive.join("image_02/data"), drive.join("image_03/data"));
     for d in [&d2, &d3] {
         if !d.is_dir() {

@@ -186,7 +186,6 @@ impl Gpu {
         Ok(out)
     }
 
-    /// Bytes the pool holds now and the peak of live tensor bytes since the last reset.
     /// Copies `n` elements of `src` from `src_start` into `dst` at `dst_start` (on the device).
     pub fn copy_elements(
         &self,
@@ -208,6 +207,7 @@ impl Gpu {
         Ok(())
     }
 
+    /// Bytes the pool holds now and the peak of live tensor bytes since the last reset.
     pub fn memory(&self) -> (u64, u64) {
         let p = self.pool.borrow();
         (p.held_bytes, p.peak_live_bytes)

@@ -251,6 +251,28 @@ pub fn ply_bytes(d: &DepthMap, k: &Intrinsics, rgb: &[f32]) -> Vec<u8> {
     out
 }
 
+/// Reads a depth (or disparity) map in any of the map formats, by its extension: .png (uint16 x
+/// 256), .npy (float32) or .pfm.
+pub fn read_depth_map(path: &Path) -> Result<DepthMap> {
+    match DepthFormat::from_path(path)? {
+        DepthFormat::Png16 => read_png16(path),
+        DepthFormat::Npy => read_npy(path),
+        DepthFormat::Pfm => read_pfm(path),
+        DepthFormat::Ply => bail!("{}: a point cloud, not a depth map (.png, .npy, .pfm)", path.display()),
+    }
+}
+
+/// Writes a depth (or disparity) map as `format` (atomically); a point cloud is refused, since
+/// it needs the camera (`infer` writes those).
+pub fn write_depth_map(path: &Path, d: &DepthMap, format: DepthFormat) -> Result<()> {
+    match format {
+        DepthFormat::Png16 => write_png16(path, d).map(|_| ()),
+        DepthFormat::Npy => write_npy(path, d),
+        DepthFormat::Pfm => write_pfm(path, d),
+        DepthFormat::Ply => bail!("{}: this writes depth maps (.png, .npy, .pfm), not point clouds", path.display()),
+    }
+}
+
 pub fn write_npy(path: &Path, d: &DepthMap) -> Result<()> {
     write_atomic(path, &npy_bytes(d))
 }
