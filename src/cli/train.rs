@@ -165,33 +165,35 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
     if val_specs.is_empty() {
         bail!("give validation data with --val PATH:dense|sparse (metrics.jsonl records validation)");
     }
+    let loss = if a.loss == "silog" { LossKind::Silog } else { LossKind::Consistency };
     let epochs = a.epochs.unwrap_or(if synthetic { 3 } else { 35 });
-    let cfg = TrainConfig {
-        train: train_specs,
-        val: val_specs,
-        model: a.model.clone().unwrap_or_else(|| if synthetic { "tiny".into() } else { "vits".into() }),
-        max_depth: a.max_depth,
-        loss: if a.loss == "silog" { LossKind::Silog } else { LossKind::Consistency },
-        silog: if a.silog == "dav2" { SilogForm::Dav2 } else { SilogForm::Paper },
-        fixed_weights: a.fixed_weights,
-        lr: a.lr.unwrap_or(if synthetic { 1e-3 } else { 1e-5 }),
-        weight_decay: 0.01,
-        t_max: a.t_max.unwrap_or(if synthetic { epochs as f64 } else { 35.0 }),
-        eta_min: 1e-8,
-        clip: 1.0,
-        batch: a.batch,
-        micro_batch: a.micro_batch.unwrap_or(a.batch.min(4)),
-        epochs,
-        crop: match &a.crop {
-            Some(c) => parse_crop(c)?,
-            None if synthetic => (224, 294),
-            None => (518, 518),
-        },
-        seed: a.seed,
-        unfreeze_last: a.unfreeze_last,
-        threads: 2,
-        save_every: a.save_every.unwrap_or(0),
+    let mut cfg = if synthetic {
+        synthetic_config(train_specs, val_specs, loss, epochs, a.seed)
+    } else {
+        TrainConfig {
+            model: "vits".into(),
+            lr: 1e-5,
+            t_max: 35.0,
+            crop: (518, 518),
+            ..synthetic_config(train_specs, val_specs, loss, epochs, a.seed)
+        }
     };
+    // What the command line says over the defaults.
+    if let Some(m) = &a.model {
+        cfg.model = m.clone();
+    }
+    if let Some(c) = &a.crop {
+        cfg.crop = parse_crop(c)?;
+    }
+    cfg.lr = a.lr.unwrap_or(cfg.lr);
+    cfg.t_max = a.t_max.unwrap_or(cfg.t_max);
+    cfg.max_depth = a.max_depth;
+    cfg.silog = if a.silog == "dav2" { SilogForm::Dav2 } else { SilogForm::Paper };
+    cfg.fixed_weights = a.fixed_weights;
+    cfg.batch = a.batch;
+    cfg.micro_batch = a.micro_batch.unwrap_or(a.batch.min(4));
+    cfg.unfreeze_last = a.unfreeze_last;
+    cfg.save_every = a.save_every.unwrap_or(0);
     run_config(gpu, &cfg, &a.out, a.resume).map(|_| ())
 }
 
@@ -261,7 +263,8 @@ pub(crate) fn run_config(
     Ok(records)
 }
 
-/// The default run's settings on the given data (what `odgpu train` uses without --data).
+/// The default run's settings on the given data (what `odgpu train` uses without --data; with
+/// data, the paper's model, learning rate, schedule and crop replace the first four).
 pub(crate) fn synthetic_config(
     train: Vec<DataSpec>,
     val: Vec<DataSpec>,
