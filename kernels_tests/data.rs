@@ -47,6 +47,18 @@ fn datasets_from_a_tree_and_a_manifest() {
     assert_eq!(md.samples[0].image, root.join("00_orchard/image_02/data/0000000000.png"));
     assert_eq!(md.samples[1].dense, Some(root.join("d.png")));
     assert_eq!(mean_focal(&[sparse, md]), Some((300.0 + 300.0 + 250.0 + 350.0) / 4.0));
+    // Through --data, the supervision written after ':' is the dataset's, also for a manifest.
+    let all_dense = root.join("dense_list.txt");
+    std::fs::write(
+        &all_dense,
+        "b.png c.png d.png 350
+",
+    )
+    .unwrap();
+    let spec = |s: &str| odgpu::train::DataSpec::parse(&format!("{}:{s}", all_dense.display())).unwrap();
+    assert_eq!(spec("sparse").load(&mut skipped).unwrap().supervision, Supervision::Sparse);
+    assert_eq!(spec("dense").load(&mut skipped).unwrap().supervision, Supervision::Dense);
+    assert!(odgpu::train::DataSpec::parse("list.txt:both").unwrap_err().to_string().contains("dense or sparse"));
     std::fs::write(&m, "a.png b.png 250\n").unwrap();
     let e = Dataset::from_manifest(&m).unwrap_err().to_string();
     assert!(e.contains("list.txt:1") && e.contains("3 fields"), "{e}");

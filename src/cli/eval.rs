@@ -68,20 +68,10 @@ fn run_model(gpu: &odgpu::gpu::Gpu, a: &EvalArgs, model: &Path) -> Result<()> {
     let mut all = Vec::new();
     let mut json = serde_json::Map::new();
     for spec in &a.data {
-        let (path, kind) =
-            spec.rsplit_once(':').with_context(|| format!("--data {spec}: expected PATH:dense or PATH:sparse"))?;
-        let sup = match kind {
-            "dense" => Supervision::Dense,
-            "sparse" => Supervision::Sparse,
-            _ => bail!("--data {spec}: the supervision after ':' must be dense or sparse"),
-        };
+        let spec = odgpu::train::DataSpec::parse(spec)?;
         let mut skipped = Vec::new();
-        let path = Path::new(path);
-        let ds = if path.is_file() {
-            odgpu::data::dataset::Dataset::from_manifest(path)?
-        } else {
-            odgpu::data::dataset::Dataset::from_kitti_tree(path, sup, &mut skipped)?
-        };
+        let ds = spec.load(&mut skipped)?;
+        let (path, sup) = (spec.path.as_path(), ds.supervision);
         for s in &skipped {
             eprintln!("skipped {s}");
         }

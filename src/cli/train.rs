@@ -67,14 +67,6 @@ pub struct TrainArgs {
     save_every: Option<usize>,
 }
 
-fn spec(s: &str) -> Result<DataSpec> {
-    let (p, kind) = s.rsplit_once(':').with_context(|| format!("--data {s}: expected PATH:dense or PATH:sparse"))?;
-    if kind != "dense" && kind != "sparse" {
-        bail!("--data {s}: the supervision after ':' must be dense or sparse");
-    }
-    Ok(DataSpec { path: PathBuf::from(p), supervision: kind.into() })
-}
-
 pub(crate) fn parse_crop(s: &str) -> Result<(usize, usize)> {
     let (h, w) = s.split_once(['x', 'X']).with_context(|| format!("--crop {s}: expected HxW"))?;
     Ok((h.trim().parse().context("--crop height")?, w.trim().parse().context("--crop width")?))
@@ -160,7 +152,10 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
     let (train_specs, val_specs) = if synthetic {
         default_data(gpu, &a.out, a.seed, 16, 8)?
     } else {
-        (a.data.iter().map(|s| spec(s)).collect::<Result<_>>()?, a.val.iter().map(|s| spec(s)).collect::<Result<_>>()?)
+        (
+            a.data.iter().map(|s| DataSpec::parse(s)).collect::<Result<_>>()?,
+            a.val.iter().map(|s| DataSpec::parse(s)).collect::<Result<_>>()?,
+        )
     };
     if val_specs.is_empty() {
         bail!("give validation data with --val PATH:dense|sparse (metrics.jsonl records validation)");

@@ -68,6 +68,15 @@ pub struct DataSpec {
 }
 
 impl DataSpec {
+    /// `PATH:dense` or `PATH:sparse`, as `--data` and `--val` take them.
+    pub fn parse(s: &str) -> Result<DataSpec> {
+        let (p, kind) =
+            s.rsplit_once(':').with_context(|| format!("--data {s}: expected PATH:dense or PATH:sparse"))?;
+        if kind != "dense" && kind != "sparse" {
+            bail!("--data {s}: the supervision after ':' must be dense or sparse");
+        }
+        Ok(DataSpec { path: PathBuf::from(p), supervision: kind.into() })
+    }
     fn supervision(&self) -> Result<Supervision> {
         match self.supervision.as_str() {
             "dense" => Ok(Supervision::Dense),
@@ -75,9 +84,13 @@ impl DataSpec {
             s => bail!("{}: supervision '{s}' is neither dense nor sparse", self.path.display()),
         }
     }
-    fn load(&self, skipped: &mut Vec<String>) -> Result<Dataset> {
+    /// The dataset: a manifest file or a KITTI-style tree, with the supervision the spec names
+    /// (a manifest's dense column is not used for a `:sparse` dataset).
+    pub fn load(&self, skipped: &mut Vec<String>) -> Result<Dataset> {
         if self.path.is_file() {
-            Dataset::from_manifest(&self.path)
+            let mut ds = Dataset::from_manifest(&self.path)?;
+            ds.supervision = self.supervision()?;
+            Ok(ds)
         } else {
             Dataset::from_kitti_tree(&self.path, self.supervision()?, skipped)
         }
