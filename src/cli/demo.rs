@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 
 use odgpu::eval::{table, Metrics};
@@ -70,13 +70,15 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
         let p = Predictor::new(gpu, ck.build(gpu)?, 224)?;
         for spec in &val {
             let seq = spec.path.file_name().unwrap().to_string_lossy().to_string();
-            let img_path = spec.path.join("image_02/data/0000000000.png");
+            let first = spec
+                .load(&mut Vec::new())?
+                .samples
+                .into_iter()
+                .next()
+                .with_context(|| format!("{}: no validation frame", spec.path.display()))?;
+            let img_path = first.image;
             let img = load_rgb(&img_path)?;
-            let focal = odgpu::data::calib::KeyValues::read(&spec.path.join("calib_cam_to_cam.txt"))?
-                .mat3x4("P_rect_02")?
-                .x_axis
-                .x;
-            let d = p.predict(&img, Some(focal))?;
+            let d = p.predict(&img, Some(first.focal))?;
             write_color_png(
                 &preds.join(format!("{seq}_{name}.png")),
                 &d.depth.data,
