@@ -1,7 +1,7 @@
 //! Every shader validates with naga: plain files as they are, specialised ones (matmul_subgroup
 //! for every subgroup size an adapter may report, attention per head dim) with their preludes.
 
-use odgpu::gpu::shaders::{KernelKey, SHADER_FILES};
+use odgpu::gpu::shaders::{shader_text, KernelKey, SHADER_FILES};
 use odgpu::kernels::matmul::subgroup_key;
 
 fn validate(what: &str, text: &str, subgroups: bool) -> naga::Module {
@@ -16,7 +16,8 @@ fn validate(what: &str, text: &str, subgroups: bool) -> naga::Module {
 #[test]
 fn every_shader_validates_with_naga() {
     let mut entry_points = 0;
-    for (name, text) in SHADER_FILES {
+    for (name, _) in SHADER_FILES {
+        let text = &shader_text(name);
         let m = match *name {
             "matmul_subgroup"
             | "attention_subgroup"

@@ -52,16 +52,7 @@ fn store4(row: u32, col0: u32, v: vec4<f32>) {
     }
 }
 
-// A[pixel, texel k4] for a pixel whose top-left tap is (by, bx) in image rows from brow.
-fn load_a(k_ok: bool, brow: i32, by: i32, bx: i32, ky: i32, kx: i32, c4: i32) -> vec4<f32> {
-    let iy = by + ky;
-    let ix = bx + kx;
-    let ok = k_ok && iy >= 0 && ix >= 0 && iy < i32(p.in_h) && ix < i32(p.in_w);
-    let at = vec2<i32>(clamp(ix, 0, i32(p.in_w) - 1) * i32(p.cin4) + c4, brow + clamp(iy, 0, i32(p.in_h) - 1));
-    let v = select(vec4<f32>(0.0), textureLoad(tx, at, 0), ok);
-    if (RELU_INPUT) { return max(v, vec4<f32>(0.0)); }
-    return v;
-}
+//@INCLUDE im2col_load
 
 @compute @workgroup_size(SG)
 fn conv2d_subgroup_forward(@builtin(workgroup_id) wid: vec3<u32>,

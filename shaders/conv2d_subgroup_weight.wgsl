@@ -52,15 +52,10 @@ fn store4(row: u32, col0: u32, v: vec4<f32>) {
     }
 }
 
-// B[q, texel c4 of tap (ky, kx)] for an output pixel q whose top-left tap is (qy, qx) in image
-// rows from qrow.
-fn load_b(ok_in: bool, qrow: i32, qy: i32, qx: i32, ky: i32, kx: i32, c4: i32) -> vec4<f32> {
-    let iy = qy + ky;
-    let ix = qx + kx;
-    let ok = ok_in && iy >= 0 && ix >= 0 && iy < i32(p.in_h) && ix < i32(p.in_w);
-    let at = vec2<i32>(clamp(ix, 0, i32(p.in_w) - 1) * i32(p.cin4) + c4, qrow + clamp(iy, 0, i32(p.in_h) - 1));
-    return select(vec4<f32>(0.0), textureLoad(tx, at, 0), ok);
-}
+// The B texel of output pixel q for tap (ky, kx): x is read as it is (no ReLU).
+const RELU_INPUT: bool = false;
+
+//@INCLUDE im2col_load
 
 @compute @workgroup_size(SG)
 fn conv2d_subgroup_backward_weight(@builtin(workgroup_id) wid: vec3<u32>,

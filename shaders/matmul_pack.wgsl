@@ -54,14 +54,7 @@ fn matmul_pack(@builtin(global_invocation_id) gid: vec3<u32>) {
 
 // matmul_pack with GELU applied to every element: the fc2 operand of an MLP straight from fc1's
 // output, with no GELU pass between them (inference; training keeps the pre-activation).
-fn erf_approx(x: f32) -> f32 {
-    // |error| < 1.5e-7 (Abramowitz & Stegun 7.1.26), as in elementwise.wgsl.
-    let s = sign(x);
-    let z = abs(x);
-    let t = 1.0 / (1.0 + 0.3275911 * z);
-    let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
-    return s * (1.0 - poly * exp(-z * z));
-}
+//@INCLUDE erf
 
 fn gelu(x: f32) -> f32 {
     return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752));

@@ -24,12 +24,31 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("tokens", include_str!("../../shaders/tokens.wgsl")),
 ];
 
-pub fn shader_text(name: &str) -> &'static str {
-    SHADER_FILES
+/// Pieces several shader files share (WGSL has no includes), each placed where a file has the
+/// line `//@INCLUDE <name>`.
+pub const SHARED_SNIPPETS: &[(&str, &str)] = &[
+    ("erf", include_str!("../../shaders/common/erf.wgsl")),
+    ("im2col_load", include_str!("../../shaders/common/im2col_load.wgsl")),
+];
+
+/// A shader file's text with its `//@INCLUDE` lines replaced by the snippets they name.
+pub fn shader_text(name: &str) -> String {
+    let text = SHADER_FILES
         .iter()
         .find(|(n, _)| *n == name)
         .map(|(_, t)| *t)
-        .unwrap_or_else(|| panic!("no shader file named {name}"))
+        .unwrap_or_else(|| panic!("no shader file named {name}"));
+    text.lines()
+        .map(|line| match line.trim().strip_prefix("//@INCLUDE ") {
+            Some(snippet) => SHARED_SNIPPETS
+                .iter()
+                .find(|(n, _)| *n == snippet.trim())
+                .map(|(_, t)| *t)
+                .unwrap_or_else(|| panic!("{name}.wgsl includes an unknown snippet '{snippet}'")),
+            None => line,
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
 }
 
 /// Code generated for a `//@GENERATED` line: a builder and its arguments. Keys compare and hash
@@ -89,7 +108,7 @@ impl KernelKey {
         let body = shader_text(self.file);
         let body = match &self.generated {
             Some(g) => body.replace("//@GENERATED", &(g.build)(g.args)),
-            None => body.to_string(),
+            None => body,
         };
         ShaderSource { text: format!("{}\n{}", self.consts, body) }
     }

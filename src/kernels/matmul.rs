@@ -123,9 +123,9 @@ pub fn gemm_tile_for(gpu: &Gpu, n: usize) -> (u32, u32) {
 pub(crate) enum Operands {
     /// Both pre-packed textures (`ta`, `tb`).
     Packed,
-    /// A texels from conv2d_subgroup.wgsl's `load_a` (an implicit im2col: rows are output pixels).
+    /// A texels from `load_im2col` (shaders/common/im2col_load.wgsl: rows are output pixels).
     ImplicitA,
-    /// B texels from conv2d_subgroup_weight.wgsl's `load_b` (an implicit im2col: k rows are
+    /// B texels from `load_im2col` (shaders/common/im2col_load.wgsl: k rows are
     /// output pixels, columns (ky, kx, ci)), A packed.
     ImplicitB,
 }
@@ -166,7 +166,7 @@ pub(crate) fn subgroup_body(sg: u32, rows: u32, cols: u32, operands: Operands) -
                  let tk = k4 / p.cin4; let kx = i32(tk % p.kw); let ky = i32(tk / p.kw);\n",
             );
             for r in 0..rows {
-                s.push_str(&format!("        let a{r} = load_a(k_ok, brow{r}, by{r}, bx{r}, ky, kx, c4);\n"));
+                s.push_str(&format!("        let a{r} = load_im2col(k_ok, brow{r}, by{r}, bx{r}, ky, kx, c4);\n"));
             }
         }
         Operands::Packed | Operands::ImplicitB => {
@@ -191,7 +191,7 @@ pub(crate) fn subgroup_body(sg: u32, rows: u32, cols: u32, operands: Operands) -
             for c in 0..cols {
                 let load = match operands {
                     Operands::ImplicitB => {
-                        format!("load_b(qok{q} && bok{c}, qrow{q}, qy{q}, qxs{q}, bky{c}, bkx{c}, bc4_{c})")
+                        format!("load_im2col(qok{q} && bok{c}, qrow{q}, qy{q}, qxs{q}, bky{c}, bkx{c}, bc4_{c})")
                     }
                     _ => format!("textureLoad(tb, vec2<u32>(col4_{c}, k0 + {q}u), 0)"),
                 };
