@@ -185,15 +185,16 @@ fn saved_checkpoints_round_trip_with_config_and_f_mean() {
             assert_eq!(&orig[k].shape, &t.shape, "{k}");
             assert_eq!(&orig[k].data, &t.data, "{k}");
         }
-        // The mean canonical camera: depth x focal / f_mean.
+        // The mean canonical camera: depth x F_net / f_mean, with F_net the focal length of the
+        // network's input (the 74x74 image goes in at 518x518: 7 x 1443 px).
         let img = load_rgb(&fixtures().join("square.png")).unwrap();
         let p = Predictor::new(gpu, back.build(gpu).unwrap(), 518).unwrap();
         let plain = p.predict(&img, None).unwrap();
         assert_eq!(plain.scaling, FocalScaling::NoFocalGiven);
         let scaled = p.predict(&img, Some(1443.0)).unwrap();
-        assert_eq!(scaled.scaling, FocalScaling::Rescaled { focal: 1443.0, f_mean: 721.5 });
+        assert_eq!(scaled.scaling, FocalScaling::Rescaled { focal: 1443.0, net_focal: 7.0 * 1443.0, f_mean: 721.5 });
         for (a, b) in plain.depth.data.iter().zip(&scaled.depth.data) {
-            assert!((a * 2.0 - b).abs() <= 1e-5 * b.abs(), "{a} x 2 != {b}");
+            assert!((a * 14.0 - b).abs() <= 1e-5 * b.abs(), "{a} x 14 != {b}");
         }
         assert!(p.predict(&img, Some(-3.0)).is_err());
         // No file is left behind under a temporary name.

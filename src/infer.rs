@@ -12,8 +12,11 @@ use crate::model::{DepthAnything, OutputKind};
 /// How the camera focal length was used.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum FocalScaling {
-    /// depth x F / f_mean (the paper's D_rc = f_gt / f_mean x D_mc).
-    Rescaled { focal: f64, f_mean: f64 },
+    /// depth x F_net / f_mean (the paper's D_rc = f_gt / f_mean x D_mc), where F_net is the
+    /// focal length `focal` (at the image's size) scaled to the network input's size: the
+    /// camera the network saw, as training maps labels with the focal length of the resized
+    /// image it trains on.
+    Rescaled { focal: f64, net_focal: f64, f_mean: f64 },
     /// The model carries no f_mean: the output is as the network gave it.
     ModelHasNoFMean,
     /// No --focal given: the output is in the model's canonical camera.
@@ -23,9 +26,11 @@ pub enum FocalScaling {
 impl FocalScaling {
     pub fn describe(&self) -> String {
         match self {
-            FocalScaling::Rescaled { focal, f_mean } => {
-                format!("depth rescaled by focal {focal} / f_mean {f_mean} = {:.4}", focal / f_mean)
-            }
+            FocalScaling::Rescaled { focal, net_focal, f_mean } => format!(
+                "depth rescaled by the network input's focal length {net_focal:.2} (focal {focal} at the \
+                 image's size) / f_mean {f_mean} = {:.4}",
+                net_focal / f_mean
+            ),
             FocalScaling::ModelHasNoFMean => "no focal rescaling: the model carries no mean focal length".into(),
             FocalScaling::NoFocalGiven => {
                 "no focal rescaling: no --focal given, depth is in the model's canonical camera".into()
@@ -81,9 +86,12 @@ impl<'g> Predictor<'g> {
         let mut data = self.gpu.to_vec(&back)?;
         let scaling = match (focal, self.model.cfg.f_mean) {
             (Some(focal), Some(f_mean)) => {
-                let s = (focal / f_mean) as f32;
+                // The horizontal scale of the resize to the network, as augmentation scales the
+                // focal length in training.
+                let net_focal = focal * w as f64 / img.width as f64;
+                let s = (net_focal / f_mean) as f32;
                 data.iter_mut().for_each(|v| *v *= s);
-                FocalScaling::Rescaled { focal, f_mean }
+                FocalScaling::Rescaled { focal, net_focal, f_mean }
             }
             (Some(_), None) => FocalScaling::ModelHasNoFMean,
             (None, _) => FocalScaling::NoFocalGiven,
