@@ -156,3 +156,65 @@ fn eval_runs_a_model_on_datasets() {
         assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("dense or sparse"));
     });
 }
+
+#[test]
+fn gt_disparity_table_is_the_paper_s_second_table() {
+    // Stereo (dense) against LiDAR (sparse) depth, per image over the pixels where both are > 0.
+    let dir = std::env::temp_dir().join(format!("odgpu-gtdisp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (dense, sparse) = (dir.join("stereo"), dir.join("lidar"));
+    std::fs::create_dir_all(&dense).unwrap();
+    std::fs::create_dir_all(&sparse).unwrap();
+    let map = |d: Vec<f32>| DepthMap { width: 3, height: 2, data: d };
+    // a: both valid at (10, 11), (30, 27), (100, 90), (5, 130): e = -1, 3, 10, -125.
+    write_png16(&dense.join("a.png"), &map(vec![10.0, 20.0, 0.0, 30.0, 100.0, 5.0])).unwrap();
+    write_png16(&sparse.join("a.png"), &map(vec![11.0, 0.0, 7.0, 27.0, 90.0, 130.0])).unwrap();
+    // b: e = -1, 1 (dense as .npy).
+    write_npy(&dense.join("b.npy"), &map(vec![4.0, 4.0, 4.0, 0.0, 0.0, 0.0])).unwrap();
+    write_png16(&sparse.join("b.png"), &map(vec![5.0, 3.0, 0.0, 9.0, 0.0, 0.0])).unwrap();
+    // c: no pixel valid in both: reported and skipped.
+    write_png16(&dense.join("c.png"), &map(vec![0.0, 0.0, 0.0, 1.0, 1.0, 1.0])).unwrap();
+    write_png16(&sparse.join("c.png"), &map(vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0])).unwrap();
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let run = |extra: &[&str]| {
+        let json = dir.join("t.json");
+        let _ = std::fs::remove_file(&json);
+        let mut args = vec!["eval", "--table", "gt-disparity"];
+        let (d, sp, j) = (s(&dense), s(&sparse), s(&json));
+        args.extend(["--pred", &d, "--gt", &sp, "--json", &j]);
+        args.extend(extra);
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu")).args(&args).output().unwrap();
+        let (out, err) =
+            (String::from_utf8_lossy(&o.stdout).to_string(), String::from_utf8_lossy(&o.stderr).to_string());
+        assert!(o.status.success(), "{err}");
+        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        (out, err, v)
+    };
+    let close = |v: &serde_json::Value, want: f64| (v.as_f64().unwrap() - want).abs() < 1e-9 * want.max(1.0);
+    let (out, err, v) = run(&[]);
+    assert!(out.contains("Minimum") && out.contains("Maximum") && out.contains("Average"), "{out}");
+    assert!(err.contains("c.png") && err.contains("no valid pixel"), "{err}");
+    assert_eq!((v["images"].as_u64(), v["skipped"].as_u64()), (Some(2), Some(1)), "{v}");
+    // a: L1 139/4, MSE (1 + 9 + 100 + 15625)/4, variance MSE - (-113/4)^2; b: 1, 1, 1.
+    let (l1, mse) = (139.0 / 4.0, 15735.0 / 4.0);
+    let var = mse - (113.0f64 / 4.0).powi(2);
+    for (k, hi) in [("l1", l1), ("mse", mse), ("variance", var)] {
+        assert!(
+            close(&v[k]["min"], 1.0) && close(&v[k]["max"], hi) && close(&v[k]["average"], (1.0 + hi) / 2.0),
+            "{k}: {v}"
+        );
+    }
+    assert_eq!(v["per_image"][0]["pixels"], 4);
+    // The paper's caps: LiDAR <= 80 m, stereo <= 120 m leave a with e = -1, 3 (L1 2, MSE 5, var 4).
+    let (_, _, v) = run(&["--max-depth", "80", "--pred-max-depth", "120"]);
+    for (k, hi) in [("l1", 2.0), ("mse", 5.0), ("variance", 4.0)] {
+        assert!(close(&v[k]["max"], hi) && close(&v[k]["average"], (1.0 + hi) / 2.0), "{k}: {v}");
+    }
+    assert_eq!((v["max_sparse"].as_f64(), v["max_dense"].as_f64()), (Some(80.0), Some(120.0)));
+    // A cap that is not positive is refused.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+        .args(["eval", "--table", "gt-disparity", "--pred", &s(&dense), "--gt", &s(&sparse), "--pred-max-depth", "0"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("must be positive"));
+}

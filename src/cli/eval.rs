@@ -5,8 +5,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
+use odgpu::eval::gt_disparity::{gt_disparity, summarise, Caps, GtDisparity};
 use odgpu::eval::{evaluate, table, Crop, Metrics};
-use odgpu::io::depth_files::{read_depth_map, read_png16};
+use odgpu::io::depth_files::{read_depth_map, read_png16, DepthMap};
 use odgpu::io::write_atomic;
 
 #[derive(Args)]
@@ -29,8 +30,19 @@ pub struct EvalArgs {
     input_size: usize,
     #[arg(long, default_value_t = 0.001)]
     min_depth: f64,
-    #[arg(long, default_value_t = 80.0)]
-    max_depth: f64,
+    /// The metrics' range (default 80 m); with --table gt-disparity, a cap on the --gt depth
+    /// (none by default).
+    #[arg(long)]
+    max_depth: Option<f64>,
+    /// With --table gt-disparity: a cap on the --pred depth (none by default; the paper's second
+    /// experiment caps the stereo depth at 120 m and the LiDAR at 80 m).
+    #[arg(long, requires = "table")]
+    pred_max_depth: Option<f64>,
+    /// Instead of the depth metrics, the paper's second table: --pred is dense (stereo) depth and
+    /// --gt sparse (LiDAR) depth, and the table gives, per image over the pixels where both are
+    /// valid, L1, MSE and variance of dense - sparse, and their minimum, maximum and average.
+    #[arg(long, value_parser = ["gt-disparity"], conflicts_with = "model")]
+    table: Option<String>,
     #[arg(long, default_value = "none")]
     crop: Crop,
     /// Also write the averages and per-image metrics as JSON.
@@ -59,7 +71,7 @@ fn find_pred(pred: &Path, rel: &Path) -> Option<PathBuf> {
 }
 
 /// `odgpu eval --model`: predictions made here, per dataset and over all.
-fn run_model(gpu: &odgpu::gpu::Gpu, a: &EvalArgs, model: &Path) -> Result<()> {
+fn run_model(gpu: &odgpu::gpu::Gpu, a: &EvalArgs, model: &Path, max_depth: f64) -> Result<()> {
     use odgpu::data::dataset::Supervision;
     let ck = odgpu::model::load::open(model, &Default::default())?;
     eprintln!("model {}", ck.describe());
@@ -92,7 +104,7 @@ fn run_model(gpu: &odgpu::gpu::Gpu, a: &EvalArgs, model: &Path) -> Result<()> {
                     );
                 }
                 let pred = p.predict(&img, Some(s.focal))?;
-                Ok(evaluate(&pred.depth, &gt, a.min_depth, a.max_depth, a.crop))
+                Ok(evaluate(&pred.depth, &gt, a.min_depth, max_depth, a.crop))
             })();
             match result {
                 Ok(Some(m)) => ms.push(m),
@@ -119,31 +131,32 @@ fn run_model(gpu: &odgpu::gpu::Gpu, a: &EvalArgs, model: &Path) -> Result<()> {
     Ok(())
 }
 
-pub fn run(gpu: impl FnOnce() -> Result<odgpu::gpu::Gpu>, a: &EvalArgs) -> Result<()> {
-    if !(a.min_depth > 0.0 && a.max_depth > a.min_depth) {
-        bail!("--min-depth {} / --max-depth {}: need 0 < min < max", a.min_depth, a.max_depth);
-    }
-    if let Some(m) = &a.model {
-        return run_model(&gpu()?, a, m);
-    }
-    let (pred_dir, gt_dir) = (a.pred.clone().unwrap(), a.gt.clone().unwrap());
-    for (flag, d) in [("--pred", &pred_dir), ("--gt", &gt_dir)] {
+/// Calls `score` with every ground-truth PNG under `gt_dir` (its path relative to it) and its
+/// prediction from `pred_dir`, read and checked for size; a pair that cannot be read, or that
+/// `score` finds nothing to score in (it returns None), is reported and skipped. Returns the
+/// scores and how many ground-truth files there were and were skipped.
+fn score_pairs<T>(
+    pred_dir: &Path,
+    gt_dir: &Path,
+    mut score: impl FnMut(&DepthMap, &DepthMap) -> Option<T>,
+) -> Result<(Vec<(String, T)>, usize, usize)> {
+    for (flag, d) in [("--pred", pred_dir), ("--gt", gt_dir)] {
         if !d.is_dir() {
             bail!("{flag} {}: not a folder", d.display());
         }
     }
     let mut gts = Vec::new();
-    pngs(&gt_dir, &mut gts)?;
+    pngs(gt_dir, &mut gts)?;
     gts.sort();
     if gts.is_empty() {
         bail!("{}: no ground-truth .png files", gt_dir.display());
     }
-    let mut per_image: Vec<(String, Metrics)> = Vec::new();
+    let mut scored = Vec::new();
     let mut skipped = 0;
     for g in &gts {
-        let rel = g.strip_prefix(&gt_dir).unwrap_or(g).to_path_buf();
-        let result = (|| -> Result<Option<Metrics>> {
-            let p = find_pred(&pred_dir, &rel)
+        let rel = g.strip_prefix(gt_dir).unwrap_or(g).to_path_buf();
+        let result = (|| -> Result<Option<T>> {
+            let p = find_pred(pred_dir, &rel)
                 .with_context(|| format!("no prediction for {} in {}", rel.display(), pred_dir.display()))?;
             let gt = read_png16(g)?;
             let pred = read_depth_map(&p)?;
@@ -158,12 +171,12 @@ pub fn run(gpu: impl FnOnce() -> Result<odgpu::gpu::Gpu>, a: &EvalArgs) -> Resul
                     gt.height
                 );
             }
-            Ok(evaluate(&pred, &gt, a.min_depth, a.max_depth, a.crop))
+            Ok(score(&pred, &gt))
         })();
         match result {
-            Ok(Some(m)) => per_image.push((rel.display().to_string(), m)),
+            Ok(Some(m)) => scored.push((rel.display().to_string(), m)),
             Ok(None) => {
-                eprintln!("skipped {}: no valid ground-truth pixel in the crop", g.display());
+                eprintln!("skipped {}: no valid pixel to score", g.display());
                 skipped += 1;
             }
             Err(e) => {
@@ -172,14 +185,76 @@ pub fn run(gpu: impl FnOnce() -> Result<odgpu::gpu::Gpu>, a: &EvalArgs) -> Resul
             }
         }
     }
-    if per_image.is_empty() {
+    if scored.is_empty() {
         bail!("none of the {} ground-truth images could be evaluated", gts.len());
     }
+    Ok((scored, gts.len(), skipped))
+}
+
+/// `odgpu eval --table gt-disparity`: the paper's second table, per image and summarised.
+fn run_gt_disparity(a: &EvalArgs, pred_dir: &Path, gt_dir: &Path) -> Result<()> {
+    for (flag, cap) in [("--max-depth", a.max_depth), ("--pred-max-depth", a.pred_max_depth)] {
+        if cap.is_some_and(|c| !(c > 0.0)) {
+            bail!("{flag} {}: must be positive", cap.unwrap());
+        }
+    }
+    let caps = Caps { max_sparse: a.max_depth, max_dense: a.pred_max_depth };
+    let (per_image, total, skipped) = score_pairs(pred_dir, gt_dir, |dense, sparse| gt_disparity(dense, sparse, caps))?;
+    let w = per_image.iter().map(|(n, _)| n.len()).max().unwrap_or(5).max(5);
+    println!("{:<w$} {:>10} {:>12} {:>12} {:>8}", "image", "L1", "MSE", "Variance", "pixels");
+    for (name, g) in &per_image {
+        println!("{name:<w$} {:>10.4} {:>12.4} {:>12.4} {:>8}", g.l1, g.mse, g.variance, g.pixels);
+    }
+    let figures: Vec<GtDisparity> = per_image.iter().map(|(_, g)| *g).collect();
+    let t = summarise(&figures);
+    let cap = |c: Option<f64>| c.map_or("no cap".to_string(), |c| format!("<= {c} m"));
+    println!(
+        "\ndense ({}) - sparse ({}) over {} images, in metres:\n{}",
+        cap(caps.max_dense),
+        cap(caps.max_sparse),
+        t.images,
+        t.render()
+    );
+    if skipped > 0 {
+        println!("{skipped} of {total} ground-truth images skipped (listed above)");
+    }
+    if let Some(j) = &a.json {
+        let mut v = serde_json::to_value(t)?;
+        let obj = v.as_object_mut().unwrap();
+        obj.insert("skipped".into(), skipped.into());
+        obj.insert("max_sparse".into(), serde_json::to_value(caps.max_sparse)?);
+        obj.insert("max_dense".into(), serde_json::to_value(caps.max_dense)?);
+        let rows = per_image.iter().map(|(n, g)| {
+            let mut e = serde_json::to_value(g).unwrap();
+            e.as_object_mut().unwrap().insert("name".into(), n.clone().into());
+            e
+        });
+        obj.insert("per_image".into(), serde_json::Value::Array(rows.collect()));
+        write_atomic(j, serde_json::to_string_pretty(&v)?.as_bytes())?;
+    }
+    Ok(())
+}
+
+pub fn run(gpu: impl FnOnce() -> Result<odgpu::gpu::Gpu>, a: &EvalArgs) -> Result<()> {
+    let (pred_dir, gt_dir) = (a.pred.clone(), a.gt.clone());
+    if a.table.is_some() {
+        return run_gt_disparity(a, &pred_dir.unwrap(), &gt_dir.unwrap());
+    }
+    let max_depth = a.max_depth.unwrap_or(80.0);
+    if !(a.min_depth > 0.0 && max_depth > a.min_depth) {
+        bail!("--min-depth {} / --max-depth {max_depth}: need 0 < min < max", a.min_depth);
+    }
+    if let Some(m) = &a.model {
+        return run_model(&gpu()?, a, m, max_depth);
+    }
+    let (pred_dir, gt_dir) = (pred_dir.unwrap(), gt_dir.unwrap());
+    let (per_image, total, skipped) =
+        score_pairs(&pred_dir, &gt_dir, |pred, gt| evaluate(pred, gt, a.min_depth, max_depth, a.crop))?;
     let metrics: Vec<Metrics> = per_image.iter().map(|(_, m)| *m).collect();
     let mean = Metrics::mean(&metrics);
     print!("{}", table(&[(format!("{} images", per_image.len()), mean)]));
     if skipped > 0 {
-        println!("{skipped} of {} ground-truth images skipped (listed above)", gts.len());
+        println!("{skipped} of {total} ground-truth images skipped (listed above)");
     }
     if let Some(j) = &a.json {
         let mut v = serde_json::to_value(mean)?;

@@ -2,6 +2,8 @@
 //! over valid ground-truth pixels (min_depth <= gt <= max_depth, inside the crop), predictions
 //! clipped to [min_depth, max_depth], per image, then averaged over images.
 
+pub mod gt_disparity;
+
 use serde::{Deserialize, Serialize};
 
 use crate::io::depth_files::DepthMap;
