@@ -76,7 +76,7 @@ fn augmentation_scales_focal_crops_to_the_patch_and_flips_consistently() {
     let aug = Augment { crop: (28, 42), ..Default::default() };
     let values: HashSet<u32> = depth.iter().map(|v| v.to_bits()).collect();
     for seed in 0..20 {
-        let a = aug.apply(&mut Rng::new(seed), &img, &d, Some(&d), 500.0);
+        let a = aug.apply(&mut Rng::new(seed), &img, &d, Some(&d), 500.0).unwrap();
         assert_eq!((a.image.width, a.image.height), (42, 28));
         assert_eq!((a.sparse.width, a.sparse.height), (42, 28));
         let s = a.focal / 500.0;
@@ -86,14 +86,14 @@ fn augmentation_scales_focal_crops_to_the_patch_and_flips_consistently() {
         assert_eq!(a.sparse.data, a.dense.unwrap().data, "sparse and dense see the same geometry");
     }
     // The same seed, the same sample.
-    let a = aug.apply(&mut Rng::new(3), &img, &d, None, 500.0);
-    let b = aug.apply(&mut Rng::new(3), &img, &d, None, 500.0);
+    let a = aug.apply(&mut Rng::new(3), &img, &d, None, 500.0).unwrap();
+    let b = aug.apply(&mut Rng::new(3), &img, &d, None, 500.0).unwrap();
     assert_eq!(a.image.data, b.image.data);
     // Without scaling and at full size, a flip mirrors image and depth together.
-    let plain = Augment { scale_min: 1.0, scale_max: 1.0, crop: (h, w), flip: true, patch: 1 };
+    let plain = Augment { scale_min: 1.0, scale_max: 1.0, crop: (h, w), flip: true, patch: 1, random_crop: true };
     let mut flipped = 0;
     for seed in 0..10 {
-        let a = plain.apply(&mut Rng::new(seed), &img, &d, None, 500.0);
+        let a = plain.apply(&mut Rng::new(seed), &img, &d, None, 500.0).unwrap();
         let mirrored = a.sparse.data[1] == depth[w - 2];
         if a.sparse.data == depth {
             assert_eq!(a.image.data, img.data);
@@ -104,4 +104,32 @@ fn augmentation_scales_focal_crops_to_the_patch_and_flips_consistently() {
         }
     }
     assert!(flipped > 0 && flipped < 10, "flips happen about half the time ({flipped} of 10)");
+}
+
+#[test]
+fn no_augmentation_is_the_centre_crop_of_the_image_as_it_is() {
+    let (w, h) = (70, 56);
+    let img = RgbImage { width: w, height: h, data: (0..w * h * 3).map(|i| (i % 251) as f32 / 251.0).collect() };
+    let depth: Vec<f32> = (0..w * h).map(|i| (i % 17) as f32).collect();
+    let d = DepthMap { width: w, height: h, data: depth.clone() };
+    // The crop equal to the image: the image, its depth and its focal length as they are, every seed.
+    let whole = Augment::none((h, w));
+    for seed in 0..5 {
+        let a = whole.apply(&mut Rng::new(seed), &img, &d, Some(&d), 500.0).unwrap();
+        assert!(
+            a.image.data == img.data && a.sparse.data == depth && a.focal == 500.0,
+            "seed {seed} changed the sample"
+        );
+        assert!(a.dense.unwrap().data == depth);
+    }
+    // A smaller crop: the centre one, (56 - 28) / 2 = 14 rows and (70 - 42) / 2 = 14 columns in.
+    let a = Augment::none((28, 42)).apply(&mut Rng::new(1), &img, &d, None, 500.0).unwrap();
+    assert_eq!((a.image.width, a.image.height, a.focal), (42, 28, 500.0));
+    for y in 0..28 {
+        assert!(a.sparse.data[y * 42..(y + 1) * 42] == depth[(y + 14) * w + 14..(y + 14) * w + 56], "row {y}");
+    }
+    assert_eq!(&a.image.data[..3], &img.data[(14 * w + 14) * 3..(14 * w + 14) * 3 + 3]);
+    // An image smaller than the crop is refused, not resized.
+    let e = Augment::none((70, 42)).apply(&mut Rng::new(1), &img, &d, None, 500.0).err().expect("refused");
+    assert!(format!("{e}").contains("smaller than the 70x42 crop"), "{e}");
 }

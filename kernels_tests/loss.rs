@@ -1,6 +1,6 @@
 //! shaders/loss.wgsl against reference::loss.
 
-use odgpu::kernels::loss::{self as k, SilogConfig, SilogVariant};
+use odgpu::kernels::loss::{self as k, CombineRule, SilogConfig, SilogVariant};
 use odgpu::reference::loss as cpu;
 
 use crate::common::*;
@@ -112,48 +112,90 @@ fn silog_cpu_backward_matches_finite_differences() {
     }
 }
 
+/// The stats [4, b] of a SiLog term: its losses, then valid pixels (none where `valid` is off).
+fn stats_of(gpu: &odgpu::gpu::Gpu, loss: &[f64], valid: &[bool]) -> odgpu::gpu::Tensor {
+    let b = loss.len();
+    let mut stats = loss.to_vec();
+    stats.extend(valid.iter().map(|&x| if x { 37.0 } else { 0.0 }));
+    stats.extend(vec![0.0; 2 * b]);
+    upload(gpu, &[4, b], &stats)
+}
+
 #[test]
 fn loss_combine_matches_reference_and_finite_differences() {
     with_gpu(|gpu| {
-        let cases: [(&[f64], Option<(&[f64], &[bool])>, [f64; 3]); 4] = [
-            (&[0.3], Some((&[0.7], &[true])), [1.2, 1.2, 0.5]),
-            (&[0.05, 0.4, 0.2], Some((&[0.02, 0.0, 0.5], &[true, false, true])), [0.4, 1.9, 0.9]),
-            (&[0.6, 0.1], None, [1.2, 1.2, 0.5]),
-            (&[0.6, 0.1], Some((&[0.3, 0.3], &[false, false])), [1.2, 1.2, 0.5]),
+        type Case<'a> = (&'a [f64], Option<(&'a [f64], &'a [bool])>, Option<cpu::Capped<'a>>, [f64; 3]);
+        let cases: [Case; 6] = [
+            (&[0.3], Some((&[0.7], &[true])), None, [1.2, 1.2, 0.5]),
+            (&[0.05, 0.4, 0.2], Some((&[0.02, 0.0, 0.5], &[true, false, true])), None, [0.4, 1.9, 0.9]),
+            (&[0.6, 0.1], None, None, [1.2, 1.2, 0.5]),
+            (&[0.6, 0.1], Some((&[0.3, 0.3], &[false, false])), None, [1.2, 1.2, 0.5]),
+            // L_con from range-capped terms; sample 1 has no capped pixel, sample 2 no dense depth.
+            (
+                &[0.3, 0.5, 0.2],
+                Some((&[0.7, 0.1, 0.0], &[true, true, false])),
+                Some((&[0.25, 0.0, 0.4], &[0.5, 0.2, 0.3], &[true, false, true])),
+                [1.2, 1.2, 0.5],
+            ),
+            (&[0.3], Some((&[0.7], &[true])), Some((&[0.1], &[0.9], &[true])), [0.4, 1.9, 0.9]),
         ];
-        for (ls, dense, w) in cases {
+        // The uncertainty rule takes log variances, negative ones too.
+        let rules = [(CombineRule::Weights, [0.0; 3]), (CombineRule::Uncertainty, [-1.5, 0.2, 0.6])];
+        for ((ls, dense, con, w), (rule, shift)) in cases.iter().flat_map(|c| rules.iter().map(move |r| (*c, *r))) {
+            let w = if rule == CombineRule::Weights { w } else { [w[0] + shift[0], w[1] + shift[1], w[2] + shift[2]] };
             let b = ls.len();
             let tls = upload(gpu, &[b], ls);
-            // The dense SiLog's stats [4, b]: its losses, then valid pixels (none where the mask is off).
-            let dense_t = dense.map(|(ld, m)| {
-                let mut stats = ld.to_vec();
-                stats.extend(m.iter().map(|&x| if x { 37.0 } else { 0.0 }));
-                stats.extend(vec![0.0; 2 * b]);
-                upload(gpu, &[4, b], &stats)
-            });
-            let d = dense_t.as_ref();
+            let dense_t = dense.map(|(ld, m)| stats_of(gpu, ld, m));
+            let con_t = con.map(|(cs, cd, m)| (stats_of(gpu, cs, m), stats_of(gpu, cd, m)));
+            let x = k::CombineInputs {
+                ls: &tls,
+                dense_stats: dense_t.as_ref(),
+                con_stats: con_t.as_ref().map(|(s, d)| (s, d)),
+            };
             let tw = upload(gpu, &[3], &w);
-            let what = format!("loss_combine {ls:?} {dense:?}");
-            let got = read(gpu, &k::loss_combine_forward(gpu, &tls, d, &tw).unwrap());
-            assert_close(&what, &got, &[cpu::loss_combine_forward(ls, dense, w)], 1e-7, 1e-6);
-            let g = read(gpu, &k::loss_combine_backward(gpu, &tls, d, &tw, &upload(gpu, &[1], &[1.0])).unwrap());
-            let want = cpu::loss_combine_backward(ls, dense, w);
+            let what = format!("loss_combine {rule:?} {ls:?} {dense:?} {con:?} {w:?}");
+            let got = read(gpu, &k::loss_combine_forward(gpu, &x, &tw, rule).unwrap());
+            assert_close(&what, &got, &[cpu::loss_combine_forward(ls, dense, con, w, rule)], 1e-7, 1e-6);
+            let one = upload(gpu, &[1], &[1.0]);
+            let g = read(gpu, &k::loss_combine_backward(gpu, &x, &tw, rule, &one).unwrap());
+            let want = cpu::loss_combine_backward(ls, dense, con, w, rule);
             assert_close(&format!("{what} backward"), &g, &want, 1e-6, 1e-5);
-            // The CPU backward against central differences in every input: x = (ls, ld, w).
+            // The CPU backward against central differences in every input: x = (ls, ld, [cs, cd,]
+            // w); uncapped, the ratio term's slots add to dls and dld.
             let ld0: Vec<f64> = dense.map(|(ld, _)| ld.to_vec()).unwrap_or(vec![0.0; b]);
             let mut x = ls.to_vec();
             x.extend(&ld0);
+            let analytic: Vec<f64> = match con {
+                Some((cs, cd, _)) => {
+                    x.extend(cs.iter().chain(cd.iter()));
+                    want.clone()
+                }
+                None => {
+                    let mut t: Vec<f64> = (0..2 * b).map(|i| want[i] + want[2 * b + i]).collect();
+                    t.extend(&want[4 * b..]);
+                    t
+                }
+            };
             x.extend(w);
             let f = |x: &[f64]| {
+                let n = x.len();
+                let capped = con.map(|(_, _, m)| (&x[2 * b..3 * b], &x[3 * b..4 * b], m));
                 cpu::loss_combine_forward(
                     &x[..b],
                     dense.map(|(_, m)| (&x[b..2 * b], m)),
-                    [x[2 * b], x[2 * b + 1], x[2 * b + 2]],
+                    capped,
+                    [x[n - 3], x[n - 2], x[n - 1]],
+                    rule,
                 )
             };
             let fd = finite_diff(&x, 1e-6, f);
-            assert_close64(&format!("{what} fd"), &want, &fd, 1e-6, 1e-5);
+            assert_close64(&format!("{what} fd"), &analytic, &fd, 1e-6, 1e-5);
         }
+        // Kendall's rule by hand: one sparse-only sample, s = (0.5, *, *): exp(-0.5) 0.3 + 0.5.
+        let (l1, s0) = (upload(gpu, &[1], &[0.3]), upload(gpu, &[3], &[0.5, 9.0, 9.0]));
+        let x = k::CombineInputs { ls: &l1, dense_stats: None, con_stats: None };
+        let got = read(gpu, &k::loss_combine_forward(gpu, &x, &s0, CombineRule::Uncertainty).unwrap());
+        assert_close("uncertainty by hand", &got, &[(-0.5f64).exp() * 0.3 + 0.5], 1e-7, 1e-6);
         let w = upload(gpu, &[3], &[-1.0, 3.0, 2.0]);
         k::loss_weights_clamp(gpu, &w).unwrap();
         assert_eq!(read(gpu, &w), vec![0.0, 2.0, 1.0]);
@@ -174,24 +216,51 @@ fn graph_total_loss_gradients_reach_the_prediction_and_the_weights() {
         let dense: Vec<f64> = depths(n, 13).iter().enumerate().map(|(i, v)| if i < per { *v } else { 0.0 }).collect();
         let mask = [true, false];
         let w0 = [1.2, 1.2, 0.5];
-        let composite = |p: &[f64], w: &[f64]| {
-            let part = |v: &[f64], s: usize| v[s * per..(s + 1) * per].to_vec();
-            let ls: Vec<f64> = (0..b).map(|s| cpu::silog_forward(&cfg, &part(p, s), &part(&sparse, s))).collect();
-            let ld: Vec<f64> = (0..b).map(|s| cpu::silog_forward(&cfg, &part(p, s), &part(&dense, s))).collect();
-            cpu::loss_combine_forward(&ls, Some((&ld, &mask)), [w[0], w[1], w[2]])
-        };
-        let g = Graph::new(gpu);
-        let weights = Param::new("loss_weights", upload(gpu, &[3], &w0));
-        let pv = g.input(upload(gpu, &[b, per], &pred), true);
-        let ls = g.silog(&pv, &upload(gpu, &[b, per], &sparse), &cfg).unwrap();
-        let ld = g.silog(&pv, &upload(gpu, &[b, per], &dense), &cfg).unwrap();
-        // Sample 1's dense map is empty: its zero valid-pixel count leaves it the alpha term alone.
-        let total = g.loss_combine(&ls.loss, Some(&ld), &g.param(&weights)).unwrap();
-        assert_close("total", &read(gpu, &total.value), &[composite(&pred, &w0)], 1e-6, 1e-5);
-        let grads = g.backward(&total).unwrap();
-        let dp = read(gpu, grads.get(&pv).unwrap());
-        assert_close("d total / d pred", &dp, &finite_diff(&pred, 1e-5, |p| composite(p, &w0)), 1e-6, 1e-3);
-        let dw = read(gpu, weights.grad.borrow().as_ref().unwrap());
-        assert_close("d total / d weights", &dw, &finite_diff(&w0, 1e-6, |w| composite(&pred, w)), 1e-6, 1e-4);
+        // Uncapped, and L_con from the terms over labels up to 12 m (about half of them).
+        for cap in [None, Some(12.0f32)] {
+            let capped_cfg = cap.map(|c| SilogConfig { max_depth: c, ..cfg });
+            let composite = |p: &[f64], w: &[f64]| {
+                let part = |v: &[f64], s: usize| v[s * per..(s + 1) * per].to_vec();
+                let loss = |c: &SilogConfig, gt: &[f64]| -> Vec<f64> {
+                    (0..b).map(|s| cpu::silog_forward(c, &part(p, s), &part(gt, s))).collect()
+                };
+                let (ls, ld) = (loss(&cfg, &sparse), loss(&cfg, &dense));
+                let w = [w[0], w[1], w[2]];
+                let Some(cc) = capped_cfg else {
+                    return cpu::loss_combine_forward(&ls, Some((&ld, &mask)), None, w, CombineRule::Weights);
+                };
+                let (cs, cd) = (loss(&cc, &sparse), loss(&cc, &dense));
+                let any = |gt: &[f64], s: usize| part(gt, s).iter().any(|&g| g >= 1e-3 && g <= cc.max_depth as f64);
+                let present: Vec<bool> = (0..b).map(|s| any(&sparse, s) && any(&dense, s)).collect();
+                assert!(present[0] && !present[1]);
+                cpu::loss_combine_forward(&ls, Some((&ld, &mask)), Some((&cs, &cd, &present)), w, CombineRule::Weights)
+            };
+            let g = Graph::new(gpu);
+            let weights = Param::new("loss_weights", upload(gpu, &[3], &w0));
+            let pv = g.input(upload(gpu, &[b, per], &pred), true);
+            let (sp, de) = (upload(gpu, &[b, per], &sparse), upload(gpu, &[b, per], &dense));
+            let ls = g.silog(&pv, &sp, &cfg).unwrap();
+            let ld = g.silog(&pv, &de, &cfg).unwrap();
+            let con = capped_cfg.map(|cc| (g.silog(&pv, &sp, &cc).unwrap(), g.silog(&pv, &de, &cc).unwrap()));
+            // Sample 1's dense map is empty: its zero valid-pixel count leaves it the alpha term alone.
+            let total = g
+                .loss_combine(
+                    &ls.loss,
+                    Some(&ld),
+                    con.as_ref().map(|(s, d)| (s, d)),
+                    &g.param(&weights),
+                    CombineRule::Weights,
+                )
+                .unwrap();
+            let what = format!("cap {cap:?}");
+            assert_close(&format!("{what} total"), &read(gpu, &total.value), &[composite(&pred, &w0)], 1e-6, 1e-5);
+            let grads = g.backward(&total).unwrap();
+            let dp = read(gpu, grads.get(&pv).unwrap());
+            let fd = finite_diff(&pred, 1e-5, |p| composite(p, &w0));
+            assert_close(&format!("{what} d total / d pred"), &dp, &fd, 1e-6, 1e-3);
+            let dw = read(gpu, weights.grad.borrow().as_ref().unwrap());
+            let fd = finite_diff(&w0, 1e-6, |w| composite(&pred, w));
+            assert_close(&format!("{what} d total / d weights"), &dw, &fd, 1e-6, 1e-4);
+        }
     });
 }

@@ -32,3 +32,4 @@ mod stereo;
 mod synth;
 mod tokens;
 mod train;
+mod train_parity;

@@ -162,7 +162,7 @@ fn loader_mixes_datasets_in_order_with_canonical_labels() {
         sets[1].samples.push(broken);
         let f_mean = mean_focal(&sets).unwrap();
         let sets = std::sync::Arc::new(sets);
-        let aug = Augment { scale_min: 1.0, scale_max: 1.0, crop: (84, 112), flip: false, patch: 14 };
+        let aug = Augment::none((84, 112));
         let lc = LoaderConfig { aug, f_mean, batch: 3, seed: 1, threads: 2 };
         let batches: Vec<_> = epoch_batches(sets.clone(), &lc, 0, 0).collect();
         assert_eq!(batches.len(), 2);

@@ -2,7 +2,7 @@
 
 use odgpu::data::prepare::prepare_sequence;
 use odgpu::synth::{generate, Domain, SynthConfig};
-use odgpu::train::{cosine_lr, train, DataSpec, LossKind, SilogForm, TrainConfig};
+use odgpu::train::{cosine_lr, train, AugmentMode, DataSpec, LossKind, SilogForm, TrainConfig};
 
 use crate::common::with_gpu;
 
@@ -67,7 +67,8 @@ fn tiny_config(specs: Vec<DataSpec>) -> TrainConfig {
         max_depth: 80.0,
         loss: LossKind::Consistency,
         silog: SilogForm::Paper,
-        fixed_weights: false,
+        loss_weights: Default::default(),
+        con_max_depth: None,
         lr: 1e-3,
         weight_decay: 0.01,
         t_max: 2.0,
@@ -77,6 +78,7 @@ fn tiny_config(specs: Vec<DataSpec>) -> TrainConfig {
         micro_batch: 1,
         epochs: 1,
         crop: (84, 112),
+        augment: AugmentMode::Paper,
         seed: 0,
         unfreeze_last: 1,
         threads: 2,

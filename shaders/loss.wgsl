@@ -133,16 +133,24 @@ fn silog_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
 //   L_b = alpha ls_b + beta ld_b + gamma r_b^2    (the sample's dense map has valid pixels)
 //   L_b = alpha ls_b                              (it has none: sparse only, an empty placeholder)
 // with r_b = (ls_b - ld_b) / (ls_b + ld_b + 1e-6) and w = (alpha, beta, gamma). r_b^2 is the
-// paper's L_con = MSE(L_gt / s, L_dense / s). ld_stats is the dense SiLog's stats [4, samples]
+// paper's L_con = MSE(L_gt / s, L_dense / s). With p.variant == 1 (homoscedastic uncertainty,
+// Kendall, Gal and Cipolla 2018) w holds s = log sigma^2 per term and each term present is
+// exp(-s_i) L_i + s_i instead. ld_stats is the dense SiLog's stats [4, samples]
 // (row 0 the losses, row 1 the valid pixels). p.samples is the batch size; p.n == 0 means the
-// batch has no dense depth at all (ld_stats is a stand-in). The backward writes
-// grads = [dL/dls_b..., dL/dld_b..., dL/dalpha, dL/dbeta, dL/dgamma] x dL (the launcher routes them).
+// batch has no dense depth at all (ld_stats is a stand-in). With p.accumulate == 1, r_b is
+// computed from SiLog terms of its own, con_s_stats and con_d_stats (stats as ld_stats: the
+// range-capped losses), and the term is there only where both have valid pixels.
+// The backward writes grads = [dL/dls_b..., dL/dld_b..., dL/dcon_s_b..., dL/dcon_d_b...,
+// dL/dw0, dL/dw1, dL/dw2] x dL (the launcher routes them; uncapped, the r term's parts go to
+// the con slots, which the graph adds to ls and ld).
 @group(0) @binding(9) var<storage, read> ls_in: array<f32>;
 @group(0) @binding(10) var<storage, read> ld_stats: array<f32>;
 @group(0) @binding(11) var<storage, read> w_in: array<f32>;
 @group(0) @binding(12) var<storage, read_write> total: array<f32>;
 @group(0) @binding(13) var<storage, read_write> grads: array<f32>;
 @group(0) @binding(14) var<storage, read_write> weights: array<f32>;
+@group(0) @binding(15) var<storage, read> con_s_stats: array<f32>;
+@group(0) @binding(16) var<storage, read> con_d_stats: array<f32>;
 
 const CON_EPS: f32 = 1e-6;
 
@@ -150,16 +158,48 @@ fn has_dense(b: u32) -> bool {
     return p.n == 1u && ld_stats[p.samples + b] > 0.5;
 }
 
+// The sparse and dense losses L_con compares for sample b, and whether it has the term.
+fn con_pair(b: u32) -> vec3<f32> {
+    if (p.accumulate == 1u) {
+        let s = p.samples;
+        let present = has_dense(b) && con_s_stats[s + b] > 0.5 && con_d_stats[s + b] > 0.5;
+        return vec3<f32>(con_s_stats[b], con_d_stats[b], select(0.0, 1.0, present));
+    }
+    let present = has_dense(b);
+    return vec3<f32>(ls_in[b], select(0.0, ld_stats[b], present), select(0.0, 1.0, present));
+}
+
+// The factor of term i: w_i, or exp(-s_i) under the uncertainty rule.
+fn term_weight(i: u32) -> f32 {
+    if (p.variant == 1u) { return exp(-w_in[i]); }
+    return w_in[i];
+}
+
+// What term i adds besides its weighted loss: s_i under the uncertainty rule, else nothing.
+fn term_offset(i: u32) -> f32 {
+    return select(0.0, w_in[i], p.variant == 1u);
+}
+
+// d(term i)/dw_i for a term whose loss is l: l, or 1 - exp(-s_i) l under the uncertainty rule.
+fn term_weight_grad(i: u32, l: f32) -> f32 {
+    if (p.variant == 1u) { return 1.0 - exp(-w_in[i]) * l; }
+    return l;
+}
+
 @compute @workgroup_size(1)
 fn loss_combine_forward() {
     var l = 0.0;
+    let w = vec3<f32>(term_weight(0u), term_weight(1u), term_weight(2u));
+    let o = vec3<f32>(term_offset(0u), term_offset(1u), term_offset(2u));
     for (var b = 0u; b < p.samples; b = b + 1u) {
-        let ls = ls_in[b];
-        l = l + w_in[0] * ls;
+        l = l + w.x * ls_in[b] + o.x;
         if (has_dense(b)) {
-            let ld = ld_stats[b];
-            let r = (ls - ld) / (ls + ld + CON_EPS);
-            l = l + w_in[1] * ld + w_in[2] * r * r;
+            l = l + w.y * ld_stats[b] + o.y;
+        }
+        let c = con_pair(b);
+        if (c.z > 0.5) {
+            let r = (c.x - c.y) / (c.x + c.y + CON_EPS);
+            l = l + w.z * r * r + o.z;
         }
     }
     total[0] = l / f32(p.samples);
@@ -169,26 +209,30 @@ fn loss_combine_forward() {
 fn loss_combine_backward() {
     let s = p.samples;
     let g = dloss[0] / f32(s);
+    let w = vec3<f32>(term_weight(0u), term_weight(1u), term_weight(2u));
     var dw = vec3<f32>(0.0);
     for (var b = 0u; b < s; b = b + 1u) {
-        let ls = ls_in[b];
-        dw.x = dw.x + g * ls;
-        if (!has_dense(b)) {
-            grads[b] = g * w_in[0];
-            grads[s + b] = 0.0;
-            continue;
+        grads[b] = g * w.x;
+        dw.x = dw.x + g * term_weight_grad(0u, ls_in[b]);
+        grads[s + b] = 0.0;
+        if (has_dense(b)) {
+            grads[s + b] = g * w.y;
+            dw.y = dw.y + g * term_weight_grad(1u, ld_stats[b]);
         }
-        let ld = ld_stats[b];
-        let sum = ls + ld + CON_EPS;
-        let r = (ls - ld) / sum;
-        grads[b] = g * (w_in[0] + w_in[2] * 2.0 * r * (2.0 * ld + CON_EPS) / (sum * sum));
-        grads[s + b] = g * (w_in[1] - w_in[2] * 2.0 * r * (2.0 * ls + CON_EPS) / (sum * sum));
-        dw.y = dw.y + g * ld;
-        dw.z = dw.z + g * r * r;
+        grads[2u * s + b] = 0.0;
+        grads[3u * s + b] = 0.0;
+        let c = con_pair(b);
+        if (c.z > 0.5) {
+            let sum = c.x + c.y + CON_EPS;
+            let r = (c.x - c.y) / sum;
+            grads[2u * s + b] = g * w.z * 2.0 * r * (2.0 * c.y + CON_EPS) / (sum * sum);
+            grads[3u * s + b] = -g * w.z * 2.0 * r * (2.0 * c.x + CON_EPS) / (sum * sum);
+            dw.z = dw.z + g * term_weight_grad(2u, r * r);
+        }
     }
-    grads[2u * s] = dw.x;
-    grads[2u * s + 1u] = dw.y;
-    grads[2u * s + 2u] = dw.z;
+    grads[4u * s] = dw.x;
+    grads[4u * s + 1u] = dw.y;
+    grads[4u * s + 2u] = dw.z;
 }
 
 // After each optimiser step: alpha, beta in [0, 2], gamma in [0, 1] (the paper's ranges).

@@ -128,12 +128,18 @@ pub(crate) fn backward(gpu: &Gpu, op: &Op, g: &Tensor, sink: &mut Sink) -> Resul
         Op::Silog { pred, gt, stats, cfg } => {
             sink.add_with(0, pred.shape(), |dst, acc| loss::silog_backward(gpu, pred, gt, stats, g, cfg, dst, acc))?
         }
-        Op::LossCombine { ls, dense_stats, w } => {
-            let grads = loss::loss_combine_backward(gpu, ls, dense_stats.as_ref(), w, g)?;
-            // grads = [dls (b), dld (b), dalpha, dbeta, dgamma]: each input takes its slice.
+        Op::LossCombine { ls, dense_stats, con_stats, w, rule } => {
+            let x = loss::CombineInputs {
+                ls,
+                dense_stats: dense_stats.as_ref(),
+                con_stats: con_stats.as_ref().map(|(s, d)| (s, d)),
+            };
+            let grads = loss::loss_combine_backward(gpu, &x, w, *rule, g)?;
+            // grads = [dls, dld, dcon_s, dcon_d (b each), dw (3)]: each input takes its slice
+            // (inputs ls, ld, w, con_s, con_d; uncapped, con_s and con_d are ls and ld again).
             let b = ls.numel();
-            for (input, start, n) in [(0, 0, b), (1, b, b), (2, 2 * b, 3)] {
-                if input == 1 && dense_stats.is_none() {
+            for (input, start, n) in [(0, 0, b), (1, b, b), (2, 4 * b, 3), (3, 2 * b, b), (4, 3 * b, b)] {
+                if (input == 1 || input == 4) && dense_stats.is_none() {
                     continue;
                 }
                 let shape = if input == 2 { w.shape().to_vec() } else { ls.shape().to_vec() };

@@ -100,12 +100,16 @@ pub enum Op {
     Sum {
         shape: Vec<usize>,
     },
-    /// The paper's weighted total; inputs (ls, ld or a stand-in, weights [3]).
+    /// The paper's weighted total; inputs (ls, ld or a stand-in, weights [3], the capped sparse
+    /// and dense losses or ls and ld again).
     LossCombine {
         ls: Tensor,
         /// The dense SiLog's stats [4, samples] (its losses and valid-pixel counts).
         dense_stats: Option<Tensor>,
+        /// The range-capped sparse and dense SiLog stats L_con is computed from, if capped.
+        con_stats: Option<(Tensor, Tensor)>,
         w: Tensor,
+        rule: crate::kernels::loss::CombineRule,
     },
 }
 
@@ -248,17 +252,34 @@ impl Graph<'_> {
         Ok(SilogLoss { loss, stats })
     }
 
-    /// The batch mean of alpha ls + beta ld + gamma L_con(ls, ld) per sample (alpha ls alone for
-    /// samples whose dense map has no valid pixel, or for all without `dense`), with the weights
-    /// w = (alpha, beta, gamma) a [3] Var (learnable or fixed): the paper's L_Final.
-    pub fn loss_combine(&self, ls: &Var, dense: Option<&SilogLoss>, w: &Var) -> Result<Var> {
-        let y = loss::loss_combine_forward(self.gpu, &ls.value, dense.map(|d| &d.stats), &w.value)?;
+    /// The paper's total from the per-sample SiLog losses (`loss_combine_forward`): `ls` against
+    /// sparse depth, `dense` against dense depth where the batch has it, and `con` the
+    /// range-capped sparse and dense terms L_con is computed from instead of `ls` and `dense`.
+    pub fn loss_combine(
+        &self,
+        ls: &Var,
+        dense: Option<&SilogLoss>,
+        con: Option<(&SilogLoss, &SilogLoss)>,
+        w: &Var,
+        rule: loss::CombineRule,
+    ) -> Result<Var> {
+        let x = loss::CombineInputs {
+            ls: &ls.value,
+            dense_stats: dense.map(|d| &d.stats),
+            con_stats: con.map(|(s, d)| (&s.stats, &d.stats)),
+        };
+        let y = loss::loss_combine_forward(self.gpu, &x, &w.value, rule)?;
         let stand_in = self.constant(ls.value.clone());
-        let inputs = [ls, dense.map(|d| &d.loss).unwrap_or(&stand_in), w];
+        let ld = dense.map(|d| &d.loss).unwrap_or(&stand_in);
+        // Uncapped, the ratio term's gradient goes to ls and ld themselves.
+        let (cs, cd) = con.map(|(s, d)| (&s.loss, &d.loss)).unwrap_or((ls, ld));
+        let inputs = [ls, ld, w, cs, cd];
         Ok(self.record(y, &inputs, || Op::LossCombine {
             ls: ls.value.clone(),
             dense_stats: dense.map(|d| d.stats.clone()),
+            con_stats: con.map(|(s, d)| (s.stats.clone(), d.stats.clone())),
             w: w.value.clone(),
+            rule,
         }))
     }
 

@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use odgpu::gpu::Gpu;
-use odgpu::train::{train, DataSpec, LossKind, SilogForm, TrainConfig};
+use odgpu::train::{train, AugmentMode, DataSpec, LossKind, LossWeights, SilogForm, TrainConfig};
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -31,8 +31,17 @@ pub struct TrainArgs {
     /// (sqrt(mean d^2 - 0.5 mean(d)^2)).
     #[arg(long, default_value = "paper", value_parser = ["paper", "dav2"])]
     silog: String,
-    /// Keep alpha, beta, gamma fixed at 1.2, 1.2, 0.5 instead of learning them.
+    /// How the consistency loss weighs its terms: learned (the paper's: alpha, beta, gamma from
+    /// 1.2, 1.2, 0.5, clamped), fixed (kept at 1.2, 1.2, 0.5) or uncertainty (Kendall et al.'s
+    /// homoscedastic uncertainty: exp(-s_i) L_i + s_i with s_i learnt).
+    #[arg(long, default_value = "learned", value_parser = ["learned", "fixed", "uncertainty"])]
+    loss_weights: String,
+    /// Compute L_con from SiLog terms over labels up to this depth (m) only, the paper's
+    /// suggested range cap (default: every valid label, as the paper trains).
     #[arg(long)]
+    con_max_depth: Option<f32>,
+    /// The same as --loss-weights fixed.
+    #[arg(long, conflicts_with = "loss_weights")]
     fixed_weights: bool,
     /// Learning rate (default 1e-5 as the paper; 1e-3 for the default synthetic run, whose head
     /// starts random).
@@ -51,6 +60,11 @@ pub struct TrainArgs {
     /// Training crop HxW (multiples of 14).
     #[arg(long)]
     crop: Option<String>,
+    /// The augmentation: the paper's (random resize in [0.85, 1.15], random crop, random flip) or
+    /// none (the centre crop of each image as it is; an image smaller than the crop is skipped
+    /// with a message).
+    #[arg(long, default_value = "paper", value_parser = ["paper", "none"])]
+    augment: String,
     #[arg(long, default_value_t = 0)]
     unfreeze_last: usize,
     #[arg(long, default_value_t = 0)]
@@ -72,10 +86,11 @@ pub(crate) fn parse_crop(s: &str) -> Result<(usize, usize)> {
     Ok((h.trim().parse().context("--crop height")?, w.trim().parse().context("--crop width")?))
 }
 
-/// The default data: small synthetic train and validation sets, generated once.
+/// The default data: small synthetic train and validation sets in `root`/train and `root`/val,
+/// generated once.
 pub(crate) fn default_data(
     gpu: &Gpu,
-    out: &std::path::Path,
+    root: &std::path::Path,
     seed: u64,
     train_frames: usize,
     val_frames: usize,
@@ -84,7 +99,7 @@ pub(crate) fn default_data(
     for (name, street, orchard, frames, s) in
         [("train", 2, 2, train_frames, seed), ("val", 1, 1, val_frames, seed + 1000)]
     {
-        let dir = out.join("data").join(name);
+        let dir = root.join(name);
         let info = match odgpu::synth::read_info(&dir) {
             Ok(i) => i,
             Err(_) => {
@@ -117,9 +132,7 @@ pub(crate) fn default_data(
 
 /// `--resume` with nothing but --out (and what a resume may change): the saved config.json.
 fn resume_saved(gpu: &Gpu, a: &TrainArgs, config: &std::path::Path) -> Result<()> {
-    let text = std::fs::read_to_string(config).with_context(|| format!("cannot read {}", config.display()))?;
-    let mut cfg: TrainConfig =
-        serde_json::from_str(&text).with_context(|| format!("{}: not an odgpu run config", config.display()))?;
+    let mut cfg = TrainConfig::read(config)?;
     cfg.epochs = a.epochs.unwrap_or(cfg.epochs);
     cfg.lr = a.lr.unwrap_or(cfg.lr);
     cfg.t_max = a.t_max.unwrap_or(cfg.t_max);
@@ -150,7 +163,7 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
     }
     let synthetic = a.data.is_empty();
     let (train_specs, val_specs) = if synthetic {
-        default_data(gpu, &a.out, a.seed, 16, 8)?
+        default_data(gpu, &a.out.join("data"), a.seed, 16, 8)?
     } else {
         (
             a.data.iter().map(|s| DataSpec::parse(s)).collect::<Result<_>>()?,
@@ -184,7 +197,18 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
     cfg.t_max = a.t_max.unwrap_or(cfg.t_max);
     cfg.max_depth = a.max_depth;
     cfg.silog = if a.silog == "dav2" { SilogForm::Dav2 } else { SilogForm::Paper };
-    cfg.fixed_weights = a.fixed_weights;
+    cfg.augment = if a.augment == "none" { AugmentMode::None } else { AugmentMode::Paper };
+    cfg.con_max_depth = a.con_max_depth;
+    if let Some(c) = cfg.con_max_depth {
+        if !(c > 0.0 && c <= cfg.max_depth) || cfg.loss != LossKind::Consistency {
+            bail!("--con-max-depth {c}: needs --loss consistency and a depth in (0, --max-depth {}]", cfg.max_depth);
+        }
+    }
+    cfg.loss_weights = match (a.fixed_weights, a.loss_weights.as_str()) {
+        (true, _) | (_, "fixed") => LossWeights::Fixed,
+        (_, "uncertainty") => LossWeights::Uncertainty,
+        _ => LossWeights::Learned,
+    };
     cfg.batch = a.batch;
     cfg.micro_batch = a.micro_batch.unwrap_or(a.batch.min(4));
     cfg.unfreeze_last = a.unfreeze_last;
@@ -274,7 +298,8 @@ pub(crate) fn synthetic_config(
         max_depth: 80.0,
         loss,
         silog: SilogForm::Paper,
-        fixed_weights: false,
+        loss_weights: LossWeights::Learned,
+        con_max_depth: None,
         lr: 1e-3,
         weight_decay: 0.01,
         t_max: epochs as f64,
@@ -284,6 +309,7 @@ pub(crate) fn synthetic_config(
         micro_batch: 4,
         epochs,
         crop: (224, 294),
+        augment: AugmentMode::Paper,
         seed,
         unfreeze_last: 0,
         threads: 2,

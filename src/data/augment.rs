@@ -1,6 +1,7 @@
 //! Training augmentation: random resize by a scale in [0.85, 1.15] (image bilinear, depth nearest
 //! neighbour so no depth is invented between surfaces; the focal length scales with the image),
-//! a random crop, and a random horizontal flip.
+//! a random crop, and a random horizontal flip; or none of it (`Augment::none`): the centre crop
+//! of the image as it is, for a parity check against another implementation or pre-cropped data.
 
 use crate::io::depth_files::DepthMap;
 use crate::model::init::Rng;
@@ -14,11 +15,13 @@ pub struct Augment {
     pub crop: (usize, usize),
     pub flip: bool,
     pub patch: usize,
+    /// Where the crop lies: drawn at random, or in the centre (no draw).
+    pub random_crop: bool,
 }
 
 impl Default for Augment {
     fn default() -> Augment {
-        Augment { scale_min: 0.85, scale_max: 1.15, crop: (518, 518), flip: true, patch: 14 }
+        Augment { scale_min: 0.85, scale_max: 1.15, crop: (518, 518), flip: true, patch: 14, random_crop: true }
     }
 }
 
@@ -87,6 +90,17 @@ fn crop_flip_depth(d: &DepthMap, x0: usize, y0: usize, w: usize, h: usize, flip:
 }
 
 impl Augment {
+    /// The paper's augmentation with a crop of `crop` (height, width).
+    pub fn paper(crop: (usize, usize)) -> Augment {
+        Augment { crop, ..Default::default() }
+    }
+
+    /// No augmentation: no resize, no flip, the centre crop of `crop` (the whole image when the
+    /// crop is its size). An image smaller than the crop is refused, not resized.
+    pub fn none(crop: (usize, usize)) -> Augment {
+        Augment { scale_min: 1.0, scale_max: 1.0, crop, flip: false, patch: 14, random_crop: false }
+    }
+
     /// Augments one sample (image, sparse, dense of one size) with draws from `rng`.
     pub fn apply(
         &self,
@@ -95,7 +109,17 @@ impl Augment {
         sparse: &DepthMap,
         dense: Option<&DepthMap>,
         focal: f64,
-    ) -> Augmented {
+    ) -> anyhow::Result<Augmented> {
+        let fixed = self.scale_min == 1.0 && self.scale_max == 1.0 && !self.random_crop;
+        if fixed && (image.height < self.crop.0 || image.width < self.crop.1) {
+            anyhow::bail!(
+                "the image is {}x{}, smaller than the {}x{} crop (without augmentation it is not resized)",
+                image.height,
+                image.width,
+                self.crop.0,
+                self.crop.1
+            );
+        }
         let s = self.scale_min + (self.scale_max - self.scale_min) * rng.uniform();
         // Never smaller than the crop: every sample of a batch comes out at the crop's size.
         let s = s.max(self.crop.0 as f64 / image.height as f64).max(self.crop.1 as f64 / image.width as f64);
@@ -111,14 +135,17 @@ impl Augment {
         let ch = (self.crop.0.min(h) / self.patch).max(1) * self.patch;
         let cw = (self.crop.1.min(w) / self.patch).max(1) * self.patch;
         let (ch, cw) = (ch.min(h), cw.min(w));
-        let y0 = ((h - ch) as f64 * rng.uniform()) as usize;
-        let x0 = ((w - cw) as f64 * rng.uniform()) as usize;
+        let (y0, x0) = if self.random_crop {
+            (((h - ch) as f64 * rng.uniform()) as usize, ((w - cw) as f64 * rng.uniform()) as usize)
+        } else {
+            ((h - ch) / 2, (w - cw) / 2)
+        };
         let flip = self.flip && rng.uniform() < 0.5;
-        Augmented {
+        Ok(Augmented {
             image: crop_flip_image(&img, x0, y0, cw, ch, flip),
             sparse: crop_flip_depth(&sp, x0, y0, cw, ch, flip),
             dense: de.map(|d| crop_flip_depth(&d, x0, y0, cw, ch, flip)),
             focal,
-        }
+        })
     }
 }

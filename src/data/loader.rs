@@ -95,7 +95,13 @@ pub fn make_batch(datasets: &[Dataset], items: &[(usize, usize)], aug: &Augment,
                 }
             };
         let mut rng = Rng::new(seed ^ ((d as u64) << 40) ^ s as u64);
-        let a = aug.apply(&mut rng, &img, &sparse, dense.as_ref(), sample.focal);
+        let a = match aug.apply(&mut rng, &img, &sparse, dense.as_ref(), sample.focal) {
+            Ok(a) => a,
+            Err(e) => {
+                b.skipped.push(format!("sample {}: {e:#}", sample.image.display()));
+                continue;
+            }
+        };
         let to_canonical = (f_mean / a.focal) as f32;
         let plane = h * w;
         b.images.extend(normalise_chw(&a.image.data, plane));

@@ -5,7 +5,7 @@ use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::{ensure_numel, ensure_u32, flag, grid_1d};
-use crate::gpu::{Gpu, KernelKey, Tensor};
+use crate::gpu::{Bind, Gpu, KernelKey, Tensor};
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -117,11 +117,22 @@ pub fn silog_backward(
     )
 }
 
-fn combine_params(samples: usize, has_dense: bool) -> Result<Params> {
+/// How loss_combine weighs its three terms with the three numbers it is given.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum CombineRule {
+    /// The paper's: alpha L_s + beta L_d + gamma L_con.
+    #[default]
+    Weights,
+    /// Homoscedastic uncertainty (Kendall, Gal and Cipolla 2018): the numbers are s_i = log
+    /// sigma_i^2 and each term is exp(-s_i) L_i + s_i.
+    Uncertainty,
+}
+
+fn combine_params(samples: usize, has_dense: bool, rule: CombineRule, capped: bool) -> Result<Params> {
     Ok(Params {
         n: has_dense as u32,
-        variant: 0,
-        accumulate: 0,
+        variant: (rule == CombineRule::Uncertainty) as u32,
+        accumulate: capped as u32,
         samples: ensure_u32("loss_combine samples", samples)?,
         min_depth: 0.0,
         max_depth: 0.0,
@@ -130,50 +141,81 @@ fn combine_params(samples: usize, has_dense: bool) -> Result<Params> {
     })
 }
 
-fn check_combine(ls: &Tensor, dense_stats: Option<&Tensor>, w: &Tensor) -> Result<usize> {
-    let samples = ls.numel();
-    if samples == 0 {
-        bail!("loss_combine: no samples");
+/// What loss_combine adds up, beside the weights: the per-sample sparse losses `ls` [samples],
+/// the dense SiLog's stats [4, samples] (silog_forward's output: the losses and each sample's
+/// valid pixels) where the batch has dense depth, and, for a range-capped L_con, the stats of
+/// the capped sparse and dense SiLog terms it is computed from instead.
+#[derive(Clone, Copy)]
+pub struct CombineInputs<'a> {
+    pub ls: &'a Tensor,
+    pub dense_stats: Option<&'a Tensor>,
+    pub con_stats: Option<(&'a Tensor, &'a Tensor)>,
+}
+
+impl CombineInputs<'_> {
+    fn check(&self, w: &Tensor) -> Result<usize> {
+        let samples = self.ls.numel();
+        if samples == 0 {
+            bail!("loss_combine: no samples");
+        }
+        if let Some(d) = self.dense_stats {
+            ensure_numel("loss_combine dense stats", d, 4 * samples)?;
+        }
+        if let Some((cs, cd)) = self.con_stats {
+            if self.dense_stats.is_none() {
+                bail!("loss_combine: a capped L_con needs the dense losses");
+            }
+            ensure_numel("loss_combine capped sparse stats", cs, 4 * samples)?;
+            ensure_numel("loss_combine capped dense stats", cd, 4 * samples)?;
+        }
+        ensure_numel("loss_combine weights", w, 3)?;
+        Ok(samples)
     }
-    if let Some(d) = dense_stats {
-        ensure_numel("loss_combine dense stats", d, 4 * samples)?;
+    fn params(&self, rule: CombineRule) -> Result<Params> {
+        combine_params(self.ls.numel(), self.dense_stats.is_some(), rule, self.con_stats.is_some())
     }
-    ensure_numel("loss_combine weights", w, 3)?;
-    Ok(samples)
+    fn bindings(&self) -> [Bind<'_>; 4] {
+        let stand_in = self.ls;
+        let (cs, cd) = self.con_stats.unwrap_or((stand_in, stand_in));
+        [self.ls.ro(9), self.dense_stats.unwrap_or(stand_in).ro(10), cs.ro(15), cd.ro(16)]
+    }
 }
 
 /// The mean over samples of alpha ls + beta ld + gamma ((ls - ld) / (ls + ld + 1e-6))^2, or of
-/// alpha ls for samples without valid dense depth; `dense_stats` is the dense SiLog's stats
-/// [4, samples] (silog_forward's output: the losses and each sample's valid pixels), w = (alpha,
-/// beta, gamma). A one-element tensor.
-pub fn loss_combine_forward(gpu: &Gpu, ls: &Tensor, dense_stats: Option<&Tensor>, w: &Tensor) -> Result<Tensor> {
-    let samples = check_combine(ls, dense_stats, w)?;
+/// alpha ls for samples without valid dense depth, with w = (alpha, beta, gamma); under
+/// `CombineRule::Uncertainty` each present term is exp(-w_i) L_i + w_i. With `con_stats` the
+/// ratio is of the capped losses, and only where both have valid pixels. A one-element tensor.
+pub fn loss_combine_forward(gpu: &Gpu, x: &CombineInputs, w: &Tensor, rule: CombineRule) -> Result<Tensor> {
+    x.check(w)?;
     let out = gpu.empty(&[1])?;
+    let [a, b, c, d] = x.bindings();
     gpu.dispatch(
         &KernelKey::new("loss", "loss_combine_forward"),
-        bytemuck::bytes_of(&combine_params(samples, dense_stats.is_some())?),
-        &[ls.ro(9), dense_stats.unwrap_or(ls).ro(10), w.ro(11), out.rw(12)],
+        bytemuck::bytes_of(&x.params(rule)?),
+        &[a, b, c, d, w.ro(11), out.rw(12)],
         [1, 1, 1],
     )?;
     Ok(out)
 }
 
-/// [dL/dls (samples), dL/dld (samples), dL/dalpha, dL/dbeta, dL/dgamma] times the upstream dL
-/// (a new tensor of 2 samples + 3 elements).
+/// [dL/dls, dL/dld, dL/dcon_s, dL/dcon_d (samples each), dL/dw (3)] times the upstream dL (a new
+/// tensor of 4 samples + 3 elements). Without `con_stats`, dL/dcon_s and dL/dcon_d are the ratio
+/// term's parts of dL/dls and dL/dld (the caller adds them).
 pub fn loss_combine_backward(
     gpu: &Gpu,
-    ls: &Tensor,
-    dense_stats: Option<&Tensor>,
+    x: &CombineInputs,
     w: &Tensor,
+    rule: CombineRule,
     dloss: &Tensor,
 ) -> Result<Tensor> {
-    let samples = check_combine(ls, dense_stats, w)?;
+    let samples = x.check(w)?;
     ensure_numel("loss_combine dloss", dloss, 1)?;
-    let grads = gpu.empty(&[2 * samples + 3])?;
+    let grads = gpu.empty(&[4 * samples + 3])?;
+    let [a, b, c, d] = x.bindings();
     gpu.dispatch(
         &KernelKey::new("loss", "loss_combine_backward"),
-        bytemuck::bytes_of(&combine_params(samples, dense_stats.is_some())?),
-        &[dloss.ro(7), ls.ro(9), dense_stats.unwrap_or(ls).ro(10), w.ro(11), grads.rw(13)],
+        bytemuck::bytes_of(&x.params(rule)?),
+        &[dloss.ro(7), a, b, c, d, w.ro(11), grads.rw(13)],
         [1, 1, 1],
     )?;
     Ok(grads)
@@ -184,7 +226,7 @@ pub fn loss_weights_clamp(gpu: &Gpu, w: &Tensor) -> Result<()> {
     ensure_numel("loss_weights_clamp", w, 3)?;
     gpu.dispatch(
         &KernelKey::new("loss", "loss_weights_clamp"),
-        bytemuck::bytes_of(&combine_params(1, false)?),
+        bytemuck::bytes_of(&combine_params(1, false, CombineRule::Weights, false)?),
         &[w.rw(14)],
         [1, 1, 1],
     )

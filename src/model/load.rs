@@ -98,11 +98,17 @@ pub fn open(path: &Path, opts: &LoadOptions) -> Result<Checkpoint> {
     } else {
         bail!("{}: no such model file or folder", path.display());
     };
-    let sd = read_safetensors(&file)?;
+    from_state_dict(read_safetensors(&file)?, &file, hf_config.as_deref(), opts)
+}
+
+/// A checkpoint from tensors already read (`file` names them; `hf_config` is a config.json
+/// beside them).
+pub fn from_state_dict(sd: StateDict, file: &Path, hf_config: Option<&Path>, opts: &LoadOptions) -> Result<Checkpoint> {
+    let file = file.to_path_buf();
     let metadata = sd.metadata.clone();
     let names = sd.tensors.keys().map(|s| s.as_str()).collect();
     let layout = Layout::detect(&names, &file)?;
-    let (mut cfg, config_source) = resolve_config(&sd, layout, hf_config.as_deref(), &file, opts)?;
+    let (mut cfg, config_source) = resolve_config(&sd, layout, hf_config, &file, opts)?;
     if let Some(f) = opts.f_mean {
         cfg.f_mean = Some(f);
     }

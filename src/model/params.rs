@@ -115,6 +115,30 @@ impl ParamStore {
         }
         Ok(out)
     }
+
+    /// Reads back, in PyTorch layout under its canonical name, the gradient of every parameter
+    /// that has one (a parity check against PyTorch's `.grad`).
+    pub fn grad_dict(&self, gpu: &Gpu) -> Result<BTreeMap<String, HostTensor>> {
+        let mut out = BTreeMap::new();
+        for (p, _, _) in self.entries.borrow().iter() {
+            if let Some(g) = p.grad.borrow().as_ref() {
+                out.insert(p.name.clone(), self.to_torch(gpu, &p.name, g)?);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Reads back `t`, a tensor laid out as the parameter `name` is on the GPU (its gradient, its
+    /// optimiser moments), in that parameter's PyTorch layout.
+    pub fn to_torch(&self, gpu: &Gpu, name: &str, t: &crate::gpu::Tensor) -> Result<HostTensor> {
+        let entries = self.entries.borrow();
+        let (p, torch_shape, layout) =
+            entries.iter().find(|(p, _, _)| p.name == name).with_context(|| format!("no parameter {name}"))?;
+        if t.shape() != p.value.shape() {
+            bail!("{name}: a tensor of shape {:?} is not laid out as the parameter's {:?}", t.shape(), p.value.shape());
+        }
+        Ok(layout.to_torch(gpu.to_vec(t)?, t.shape(), torch_shape))
+    }
 }
 
 /// A view of the canonical tensors under a name prefix.

@@ -92,9 +92,14 @@ fn f16_to_f32(h: u16) -> f32 {
 /// Reads a `.safetensors` file, converting F32, F16, BF16 and F64 tensors to f32.
 pub fn read_safetensors(path: &Path) -> Result<StateDict> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let st = SafeTensors::deserialize(&bytes)
+    parse_safetensors(&bytes, path)
+}
+
+/// The tensors (as f32) and metadata of safetensors `bytes`; `path` names them in errors.
+pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<StateDict> {
+    let st = SafeTensors::deserialize(bytes)
         .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file ({e})", path.display()))?;
-    let (_, meta) = SafeTensors::read_metadata(&bytes)
+    let (_, meta) = SafeTensors::read_metadata(bytes)
         .map_err(|e| anyhow::anyhow!("{}: bad safetensors header ({e})", path.display()))?;
     let mut tensors = BTreeMap::new();
     for (name, view) in st.iter() {

@@ -1,6 +1,6 @@
 //! CPU twin of shaders/loss.wgsl.
 
-use crate::kernels::loss::{SilogConfig, SilogVariant};
+use crate::kernels::loss::{CombineRule, SilogConfig, SilogVariant};
 
 fn valid(cfg: &SilogConfig, g: f64, p: f64) -> bool {
     g.is_finite() && g >= cfg.min_depth as f64 && g <= cfg.max_depth as f64 && p > 0.0 && p.is_finite()
@@ -56,38 +56,89 @@ pub fn silog_backward(cfg: &SilogConfig, pred: &[f64], gt: &[f64], dloss: f64) -
         .collect()
 }
 
+/// The factor and offset of a term weighted by `w` under `rule`.
+fn term(rule: CombineRule, w: f64) -> (f64, f64) {
+    match rule {
+        CombineRule::Weights => (w, 0.0),
+        CombineRule::Uncertainty => ((-w).exp(), w),
+    }
+}
+
+/// The (sparse, dense) losses L_con compares for sample `b`, if it has the term: the capped pair
+/// where there is one, else ls and ld where the sample has dense depth.
+fn con_pair(b: usize, ls: &[f64], dense: Option<(&[f64], &[bool])>, con: Option<Capped>) -> Option<(f64, f64)> {
+    let has_dense = dense.is_some_and(|(_, m)| m[b]);
+    match con {
+        Some((cs, cd, present)) => (has_dense && present[b]).then(|| (cs[b], cd[b])),
+        None => has_dense.then(|| (ls[b], dense.unwrap().0[b])),
+    }
+}
+
+/// The range-capped sparse and dense losses L_con is computed from, and which samples have
+/// valid pixels in both.
+pub type Capped<'a> = (&'a [f64], &'a [f64], &'a [bool]);
+
 /// CPU twin of loss_combine_forward: the batch mean of each sample's total, where `dense` holds
-/// each sample's dense loss and whether it has dense depth.
-pub fn loss_combine_forward(ls: &[f64], dense: Option<(&[f64], &[bool])>, w: [f64; 3]) -> f64 {
+/// each sample's dense loss and whether it has dense depth, and `con` the capped pair.
+pub fn loss_combine_forward(
+    ls: &[f64],
+    dense: Option<(&[f64], &[bool])>,
+    con: Option<Capped>,
+    w: [f64; 3],
+    rule: CombineRule,
+) -> f64 {
+    let t = w.map(|x| term(rule, x));
     let total: f64 = (0..ls.len())
-        .map(|b| match dense {
-            Some((ld, mask)) if mask[b] => {
-                let r = (ls[b] - ld[b]) / (ls[b] + ld[b] + 1e-6);
-                w[0] * ls[b] + w[1] * ld[b] + w[2] * r * r
+        .map(|b| {
+            let mut l = t[0].0 * ls[b] + t[0].1;
+            if let Some((ld, mask)) = dense {
+                if mask[b] {
+                    l += t[1].0 * ld[b] + t[1].1;
+                }
             }
-            _ => w[0] * ls[b],
+            if let Some((cs, cd)) = con_pair(b, ls, dense, con) {
+                let r = (cs - cd) / (cs + cd + 1e-6);
+                l += t[2].0 * r * r + t[2].1;
+            }
+            l
         })
         .sum();
     total / ls.len() as f64
 }
 
-/// CPU twin of loss_combine_backward for dL = 1: [dls_b..., dld_b..., dalpha, dbeta, dgamma].
-pub fn loss_combine_backward(ls: &[f64], dense: Option<(&[f64], &[bool])>, w: [f64; 3]) -> Vec<f64> {
+/// CPU twin of loss_combine_backward for dL = 1: [dls_b..., dld_b..., dcon_s_b..., dcon_d_b...,
+/// dw0, dw1, dw2] (uncapped, the con slots hold the ratio term's parts of dls and dld).
+pub fn loss_combine_backward(
+    ls: &[f64],
+    dense: Option<(&[f64], &[bool])>,
+    con: Option<Capped>,
+    w: [f64; 3],
+    rule: CombineRule,
+) -> Vec<f64> {
     let s = ls.len();
     let k = 1.0 / s as f64;
-    let mut g = vec![0.0; 2 * s + 3];
+    let f = w.map(|x| term(rule, x).0);
+    // d(f_i L + offset_i)/dw_i.
+    let dw = |i: usize, l: f64| match rule {
+        CombineRule::Weights => l,
+        CombineRule::Uncertainty => 1.0 - f[i] * l,
+    };
+    let mut g = vec![0.0; 4 * s + 3];
     for b in 0..s {
-        g[2 * s] += k * ls[b];
-        match dense {
-            Some((ld, mask)) if mask[b] => {
-                let sum = ls[b] + ld[b] + 1e-6;
-                let r = (ls[b] - ld[b]) / sum;
-                g[b] = k * (w[0] + w[2] * 2.0 * r * (2.0 * ld[b] + 1e-6) / (sum * sum));
-                g[s + b] = k * (w[1] - w[2] * 2.0 * r * (2.0 * ls[b] + 1e-6) / (sum * sum));
-                g[2 * s + 1] += k * ld[b];
-                g[2 * s + 2] += k * r * r;
+        g[b] = k * f[0];
+        g[4 * s] += k * dw(0, ls[b]);
+        if let Some((ld, mask)) = dense {
+            if mask[b] {
+                g[s + b] = k * f[1];
+                g[4 * s + 1] += k * dw(1, ld[b]);
             }
-            _ => g[b] = k * w[0],
+        }
+        if let Some((cs, cd)) = con_pair(b, ls, dense, con) {
+            let sum = cs + cd + 1e-6;
+            let r = (cs - cd) / sum;
+            g[2 * s + b] = k * f[2] * 2.0 * r * (2.0 * cd + 1e-6) / (sum * sum);
+            g[3 * s + b] = -k * f[2] * 2.0 * r * (2.0 * cs + 1e-6) / (sum * sum);
+            g[4 * s + 2] += k * dw(2, r * r);
         }
     }
     g

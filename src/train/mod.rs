@@ -24,7 +24,7 @@ use crate::eval::{evaluate, Crop, Metrics};
 use crate::gpu::{Gpu, Tensor};
 use crate::io::depth_files::{read_png16, DepthMap};
 use crate::io::write_atomic;
-use crate::kernels::loss::{loss_weights_clamp, SilogConfig, SilogVariant};
+use crate::kernels::loss::{loss_weights_clamp, CombineRule, SilogConfig, SilogVariant};
 use crate::kernels::{optim, reduce};
 use crate::model::load::{open, Checkpoint, LoadOptions};
 use crate::model::preprocess::{load_rgb, normalise_chw};
@@ -58,6 +58,50 @@ impl SilogForm {
             SilogForm::Dav2 => (SilogVariant::Sqrt, 0.5),
         };
         SilogConfig { variant, lambda, min_depth: 1e-3, max_depth }
+    }
+}
+
+/// The training augmentation.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AugmentMode {
+    /// Random resize in [0.85, 1.15], random crop, random flip.
+    #[default]
+    Paper,
+    /// None: the centre crop of each image as it is (pre-cropped data, parity checks).
+    None,
+}
+
+impl AugmentMode {
+    pub fn augment(self, crop: (usize, usize)) -> Augment {
+        match self {
+            AugmentMode::Paper => Augment::paper(crop),
+            AugmentMode::None => Augment::none(crop),
+        }
+    }
+}
+
+/// How the consistency loss's three terms are weighted.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LossWeights {
+    /// The paper's: alpha, beta, gamma learnt from 1.2, 1.2, 0.5 and clamped to [0, 2] x [0, 2] x
+    /// [0, 1] after every step.
+    #[default]
+    Learned,
+    /// alpha, beta, gamma kept at 1.2, 1.2, 0.5.
+    Fixed,
+    /// Homoscedastic uncertainty (Kendall, Gal and Cipolla 2018): each term is exp(-s_i) L_i + s_i
+    /// with s_i = log sigma_i^2 learnt, from the values that give the paper's starting factors.
+    Uncertainty,
+}
+
+impl LossWeights {
+    fn rule(self) -> CombineRule {
+        match self {
+            LossWeights::Uncertainty => CombineRule::Uncertainty,
+            _ => CombineRule::Weights,
+        }
     }
 }
 
@@ -109,8 +153,13 @@ pub struct TrainConfig {
     /// The SiLog formula of every loss term.
     #[serde(default)]
     pub silog: SilogForm,
-    /// Keep alpha, beta, gamma at their starting values instead of learning them.
-    pub fixed_weights: bool,
+    /// How the three terms of the consistency loss are weighted.
+    #[serde(default)]
+    pub loss_weights: LossWeights,
+    /// L_con from SiLog terms over labels (in the canonical camera) up to this depth only: the
+    /// paper's suggested range cap (None: every valid label, as the paper trains).
+    #[serde(default)]
+    pub con_max_depth: Option<f32>,
     pub lr: f32,
     pub weight_decay: f32,
     pub t_max: f64,
@@ -121,12 +170,32 @@ pub struct TrainConfig {
     pub micro_batch: usize,
     pub epochs: usize,
     pub crop: (usize, usize),
+    /// The training augmentation (older configs read as the paper's).
+    #[serde(default)]
+    pub augment: AugmentMode,
     pub seed: u64,
     pub unfreeze_last: usize,
     pub threads: usize,
     /// Also save the run every this many optimiser steps (0: at the end of each epoch only).
     #[serde(default)]
     pub save_every: usize,
+}
+
+impl TrainConfig {
+    /// A run's config.json. One written before `loss_weights` existed says `fixed_weights`
+    /// instead, which is read as `fixed` or `learned`.
+    pub fn read(path: &Path) -> Result<TrainConfig> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let mut v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+        if let Some(obj) = v.as_object_mut() {
+            if let Some(fixed) = obj.remove("fixed_weights") {
+                let rule = if fixed.as_bool() == Some(true) { "fixed" } else { "learned" };
+                obj.entry("loss_weights").or_insert(rule.into());
+            }
+        }
+        serde_json::from_value(v).with_context(|| format!("{}: not an odgpu run config", path.display()))
+    }
 }
 
 /// One line of metrics.jsonl.
@@ -136,6 +205,8 @@ pub struct Record {
     pub epoch: usize,
     /// The epoch's mean training loss (null before the first step).
     pub loss: Option<f64>,
+    /// The factors of the three loss terms (alpha, beta, gamma; exp(-s_i) under the
+    /// uncertainty rule).
     pub alpha: f64,
     pub beta: f64,
     pub gamma: f64,
@@ -221,7 +292,9 @@ impl RunFiles {
     }
 }
 
-struct Trainer<'g> {
+/// One run's model, trainable parameters, loss weights and AdamW state: a micro-batch's forward
+/// and backward (`micro_step`), then `optimizer_step` once per batch.
+pub struct Trainer<'g> {
     gpu: &'g Gpu,
     cfg: TrainConfig,
     model: DepthAnything,
@@ -234,14 +307,19 @@ struct Trainer<'g> {
 impl<'g> Trainer<'g> {
     /// The model a config names (or, resuming, the saved checkpoint of it), its trainable
     /// parameters (and the loss weights where they learn) with zeroed AdamW moments, at step 0.
-    fn new(gpu: &'g Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpoint>) -> Result<Trainer<'g>> {
+    pub fn new(gpu: &'g Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpoint>) -> Result<Trainer<'g>> {
         let model = build_model(gpu, cfg, f_mean, saved)?;
-        let start = match cfg.loss {
-            LossKind::Consistency => [1.2, 1.2, 0.5],
-            LossKind::Silog => [1.0, 1.0, 0.0],
+        let start = match (cfg.loss, cfg.loss_weights) {
+            (LossKind::Silog, LossWeights::Learned | LossWeights::Fixed) => [1.0, 1.0, 0.0],
+            (LossKind::Silog, LossWeights::Uncertainty) => {
+                bail!("--loss silog has no loss weights to learn: --loss-weights uncertainty needs --loss consistency")
+            }
+            // s_i = -ln(w_i): exp(-s_i) starts at the paper's 1.2, 1.2, 0.5.
+            (LossKind::Consistency, LossWeights::Uncertainty) => [-(1.2f32.ln()), -(1.2f32.ln()), 2f32.ln()],
+            (LossKind::Consistency, _) => [1.2, 1.2, 0.5],
         };
         let weights = Param::new("loss_weights", gpu.upload(&[3], &start)?);
-        weights.trainable.set(cfg.loss == LossKind::Consistency && !cfg.fixed_weights);
+        weights.trainable.set(cfg.loss == LossKind::Consistency && cfg.loss_weights != LossWeights::Fixed);
         let mut trainable: Vec<Rc<Param>> = model.store.params().into_iter().filter(|p| p.trainable.get()).collect();
         if weights.trainable.get() {
             trainable.push(weights.clone());
@@ -254,7 +332,7 @@ impl<'g> Trainer<'g> {
     }
 
     /// Forward and backward of one micro-batch; returns the (scaled) loss value.
-    fn micro_step(&self, b: &crate::data::loader::Batch, scale: f32) -> Result<f64> {
+    pub fn micro_step(&self, b: &crate::data::loader::Batch, scale: f32) -> Result<f64> {
         let g = Graph::new(self.gpu);
         let total = self.loss(&g, b, scale)?;
         g.backward(&total)?;
@@ -272,7 +350,7 @@ impl<'g> Trainer<'g> {
     }
 
     /// The forward pass of one micro-batch recorded on `g`, to the scaled total loss.
-    fn loss(&self, g: &Graph, b: &crate::data::loader::Batch, scale: f32) -> Result<crate::autograd::Var> {
+    pub fn loss(&self, g: &Graph, b: &crate::data::loader::Batch, scale: f32) -> Result<crate::autograd::Var> {
         let x = g.constant(self.gpu.upload(&[b.size, 3, b.height, b.width], &b.images)?);
         let pred = self.model.forward(g, &x)?.depth;
         let cfg = self.cfg.silog.config(self.cfg.max_depth);
@@ -283,19 +361,31 @@ impl<'g> Trainer<'g> {
         let total = if b.has_dense.iter().any(|d| *d) {
             let dense = self.gpu.upload(&[b.size, b.height, b.width, 1], &b.dense)?;
             let ld = g.silog(&pred, &dense, &cfg)?;
-            g.loss_combine(&ls.loss, Some(&ld), &g.param(&self.weights))?
+            // The range-capped pair L_con is then computed from.
+            let con = match (self.cfg.loss, self.cfg.con_max_depth) {
+                (LossKind::Consistency, Some(cap)) => {
+                    let capped = SilogConfig { max_depth: cap, ..cfg };
+                    Some((g.silog(&pred, &sparse, &capped)?, g.silog(&pred, &dense, &capped)?))
+                }
+                _ => None,
+            };
+            let con = con.as_ref().map(|(s, d)| (s, d));
+            g.loss_combine(&ls.loss, Some(&ld), con, &g.param(&self.weights), self.cfg.loss_weights.rule())?
         } else {
-            g.loss_combine(&ls.loss, None, &g.param(&self.weights))?
+            g.loss_combine(&ls.loss, None, None, &g.param(&self.weights), self.cfg.loss_weights.rule())?
         };
         g.scale(&total, scale)
     }
 
-    fn optimizer_step(&mut self, lr: f32) -> Result<()> {
+    /// Scales every trainable gradient by min(1, clip / (norm + 1e-6)), as PyTorch's
+    /// clip_grad_norm_, where norm is their global L2 norm (the loss weights' gradient included);
+    /// returns the norm before clipping. A non-finite norm is an error, before anything changes.
+    pub fn clip_gradients(&self) -> Result<f32> {
         let norm_sq = self.gpu.empty(&[1])?;
-        let with_grad: Vec<usize> =
-            (0..self.trainable.len()).filter(|&i| self.trainable[i].grad.borrow().is_some()).collect();
-        for (k, &i) in with_grad.iter().enumerate() {
-            reduce::sum_squares_into(self.gpu, self.trainable[i].grad.borrow().as_ref().unwrap(), &norm_sq, k > 0)?;
+        let grads: Vec<std::cell::Ref<'_, Option<Tensor>>> =
+            self.trainable.iter().map(|p| p.grad.borrow()).filter(|g| g.is_some()).collect();
+        for (k, g) in grads.iter().enumerate() {
+            reduce::sum_squares_into(self.gpu, g.as_ref().unwrap(), &norm_sq, k > 0)?;
         }
         // A non-finite gradient would turn every weight into NaN: stop before the update.
         let norm = self.gpu.to_vec(&norm_sq)?[0].sqrt();
@@ -306,24 +396,72 @@ impl<'g> Trainer<'g> {
                 self.step + 1
             );
         }
+        for g in &grads {
+            optim::clip_grad(self.gpu, g.as_ref().unwrap(), &norm_sq, self.cfg.clip)?;
+        }
+        Ok(norm)
+    }
+
+    /// One AdamW step at `lr` from the accumulated gradients (no weight decay on the loss
+    /// weights, which are clamped after it), which are then cleared.
+    pub fn update(&mut self, lr: f32) -> Result<()> {
         self.step += 1;
         let adam = optim::AdamW { lr, weight_decay: self.cfg.weight_decay, ..Default::default() };
-        for &i in &with_grad {
-            let p = &self.trainable[i];
+        for (i, p) in self.trainable.iter().enumerate() {
             let g = p.grad.borrow();
-            optim::clip_grad(self.gpu, g.as_ref().unwrap(), &norm_sq, self.cfg.clip)?;
+            let Some(g) = g.as_ref() else { continue };
             // No weight decay on the loss weights: they are not model weights.
             let cfg = if Rc::ptr_eq(p, &self.weights) { optim::AdamW { weight_decay: 0.0, ..adam } } else { adam };
             let (m, v) = &self.moments[i];
-            optim::adamw_update(self.gpu, &cfg, self.step as u32, &p.value, g.as_ref().unwrap(), m, v)?;
+            optim::adamw_update(self.gpu, &cfg, self.step as u32, &p.value, g, m, v)?;
         }
         for p in &self.trainable {
             p.zero_grad();
         }
-        if self.weights.trainable.get() {
+        // The paper's clamp; log variances are not bounded.
+        if self.weights.trainable.get() && self.cfg.loss_weights == LossWeights::Learned {
             loss_weights_clamp(self.gpu, &self.weights.value)?;
         }
         Ok(())
+    }
+
+    /// Clipping and the AdamW step: what follows the backward passes of one batch.
+    pub fn optimizer_step(&mut self, lr: f32) -> Result<()> {
+        self.clip_gradients()?;
+        self.update(lr)
+    }
+
+    /// The model being trained.
+    pub fn model(&self) -> &DepthAnything {
+        &self.model
+    }
+
+    /// The loss weights (alpha, beta, gamma; or s_i under the uncertainty rule) as a parameter.
+    pub fn loss_weights(&self) -> &Rc<Param> {
+        &self.weights
+    }
+
+    /// The factors the three terms are multiplied by now: alpha, beta, gamma (exp(-s_i) under
+    /// the uncertainty rule).
+    pub fn term_factors(&self) -> Result<[f64; 3]> {
+        let w = self.gpu.to_vec(&self.weights.value)?;
+        let f = |x: f32| if self.cfg.loss_weights == LossWeights::Uncertainty { (-(x as f64)).exp() } else { x as f64 };
+        Ok([f(w[0]), f(w[1]), f(w[2])])
+    }
+
+    /// Every trainable parameter (the loss weights last, where they learn).
+    pub fn trainable(&self) -> &[Rc<Param>] {
+        &self.trainable
+    }
+
+    /// The AdamW moments (m, v) of the trainable parameter named `name`.
+    pub fn moments(&self, name: &str) -> Option<&(Tensor, Tensor)> {
+        self.trainable.iter().position(|p| p.name == name).map(|i| &self.moments[i])
+    }
+
+    /// Optimiser steps taken.
+    pub fn step(&self) -> u64 {
+        self.step
     }
 
     /// The checkpoint and the optimiser state, each through a temporary file and a rename, both
@@ -478,6 +616,16 @@ fn build_model(gpu: &Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpo
     Ok(model)
 }
 
+/// A validation's metrics per set and their mean, for the progress lines.
+fn per_set_line(r: &Record) -> String {
+    let one = |m: &Metrics| format!("AbsRel {:.4} d1 {:.4} RMSE {:.3}", m.abs_rel, m.d1, m.rmse);
+    let sets: Vec<String> = r.sets.iter().map(|(name, m)| format!("{name} {}", one(m))).collect();
+    if sets.len() == 1 {
+        return sets[0].clone();
+    }
+    format!("{}; mean AbsRel {:.4}", sets.join(", "), r.metrics.abs_rel)
+}
+
 fn append_line(path: &Path, line: &str) -> Result<()> {
     use std::io::Write;
     let mut f = std::fs::OpenOptions::new()
@@ -500,15 +648,17 @@ fn read_records(path: &Path) -> Result<Vec<Record>> {
 }
 
 /// The settings a resumed run must share with the saved one (config.json's keys).
-const FIXED_ON_RESUME: [&str; 11] = [
+const FIXED_ON_RESUME: [&str; 13] = [
     "train",
     "max_depth",
     "loss",
     "silog",
-    "fixed_weights",
+    "loss_weights",
+    "con_max_depth",
     "batch",
     "micro_batch",
     "crop",
+    "augment",
     "seed",
     "unfreeze_last",
     "weight_decay",
@@ -533,10 +683,7 @@ pub fn train(
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let config_path = out.join("config.json");
     if resume {
-        let saved: TrainConfig = serde_json::from_str(
-            &std::fs::read_to_string(&config_path).with_context(|| format!("cannot read {}", config_path.display()))?,
-        )
-        .with_context(|| format!("{}: not an odgpu run config", config_path.display()))?;
+        let saved = TrainConfig::read(&config_path)?;
         if saved.model != cfg.model {
             bail!("--resume: {} was trained with model {}, not {}", out.display(), saved.model, cfg.model);
         }
@@ -579,14 +726,14 @@ pub fn train(
     let begin = std::time::Instant::now();
     let record = |t: &Trainer, epoch: usize, loss: Option<f64>, lr: f64| -> Result<Record> {
         let (m, sets) = t.validate(&val_sets)?;
-        let w = gpu.to_vec(&t.weights.value)?;
+        let [alpha, beta, gamma] = t.term_factors()?;
         Ok(Record {
             step: t.step,
             epoch,
             loss,
-            alpha: w[0] as f64,
-            beta: w[1] as f64,
-            gamma: w[2] as f64,
+            alpha,
+            beta,
+            gamma,
             lr,
             metrics: m,
             sets,
@@ -603,16 +750,13 @@ pub fn train(
     if records.is_empty() {
         let r = record(&t, 0, None, cosine_lr(cfg.lr as f64, cfg.eta_min, cfg.t_max, 0))?;
         append_line(&files.metrics, &serde_json::to_string(&r)?)?;
-        report(&format!(
-            "before training: AbsRel {:.4}, d1 {:.4}, RMSE {:.3}",
-            r.metrics.abs_rel, r.metrics.d1, r.metrics.rmse
-        ));
+        report(&format!("before training: {}", per_set_line(&r)));
         records.push(r);
     }
     let per_epoch: usize = train_sets.iter().map(|d| d.samples.len()).sum();
     let train_sets = Arc::new(train_sets);
     let loader = LoaderConfig {
-        aug: Augment { crop: cfg.crop, ..Default::default() },
+        aug: cfg.augment.augment(cfg.crop),
         f_mean,
         batch: cfg.micro_batch,
         seed: cfg.seed,
@@ -676,16 +820,13 @@ pub fn train(
         append_line(&files.metrics, &serde_json::to_string(&r)?)?;
         let best = t.keep_best(&files, &records, &r)?;
         report(&format!(
-            "epoch {} done: loss {:.4}, AbsRel {:.4}{}, d1 {:.4}, RMSE {:.3}, weights {:.3} {:.3} {:.3}",
+            "epoch {} done: loss {mean_loss:.4}, weights {:.3} {:.3} {:.3}; {}{}",
             epoch + 1,
-            mean_loss,
-            r.metrics.abs_rel,
-            if best { " (best so far)" } else { "" },
-            r.metrics.d1,
-            r.metrics.rmse,
             r.alpha,
             r.beta,
-            r.gamma
+            r.gamma,
+            per_set_line(&r),
+            if best { " (best so far)" } else { "" },
         ));
         records.push(r);
         let curve = |f: fn(&Record) -> f64| records.iter().map(|r| (r.step as f64, f(r))).collect::<Vec<_>>();
