@@ -86,6 +86,10 @@ fn synth_round_trips_through_stereo_and_projection() {
             "the occlusion filter must remove most wrong points: {s:?}"
         );
         assert!(s.stereo_density > 70.0 && s.stereo_bad2 < 25.0 && s.stereo_abs_rel < 0.15, "stereo: {s:?}");
+        // Stereo depth error grows with depth (a disparity error of a fraction of a pixel is a
+        // larger share of a smaller disparity): the near bin beats the far one.
+        let [near, _, _, far] = s.stereo_abs_rel_by_range;
+        assert!(near < far, "stereo AbsRel by range: {:?}", s.stereo_abs_rel_by_range);
     });
 }
 

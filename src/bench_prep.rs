@@ -22,6 +22,8 @@ pub struct PrepScore {
     pub stereo_bad2: f64,
     pub stereo_density: f64,
     pub stereo_abs_rel: f64,
+    /// Stereo depth AbsRel over the truth depths of each `RANGES` bin (NaN for an empty one).
+    pub stereo_abs_rel_by_range: [f64; 4],
     /// LiDAR: projected pixels per frame, % of them off the truth by more than 5 %, before and
     /// after the occlusion filter, and how many the filter removed that were right.
     pub lidar_pixels: f64,
@@ -31,6 +33,9 @@ pub struct PrepScore {
     pub filter_removed_right: f64,
     pub lidar_abs_rel: f64,
 }
+
+/// The truth-depth bins (m) of `PrepScore::stereo_abs_rel_by_range`.
+pub const RANGES: [(f32, f32); 4] = [(0.0, 10.0), (10.0, 20.0), (20.0, 40.0), (40.0, 80.0)];
 
 fn abs_rel(est: &[f32], truth: &[f32]) -> (f64, usize) {
     let (mut s, mut n) = (0.0, 0);
@@ -48,6 +53,7 @@ pub fn bench_prep(gpu: &Gpu, dir: &Path, max_disp: usize, max_frames: usize) -> 
     let info = read_info(dir)?;
     let mut t = PrepScore::default();
     let (mut st_ar, mut st_n, mut li_ar, mut li_n) = (0.0, 0usize, 0.0, 0usize);
+    let mut by_range = [(0.0, 0usize); 4];
     let filter = OcclusionFilter::default();
     for seq in &info.sequences {
         let sd = dir.join(&seq.name);
@@ -76,6 +82,12 @@ pub fn bench_prep(gpu: &Gpu, dir: &Path, max_disp: usize, max_frames: usize) -> 
             let (a, n) = abs_rel(&depth, &masked);
             st_ar += a;
             st_n += n;
+            for (bin, &(lo, hi)) in by_range.iter_mut().zip(&RANGES) {
+                let inside: Vec<f32> = masked.iter().map(|&z| if z >= lo && z < hi { z } else { 0.0 }).collect();
+                let (a, n) = abs_rel(&depth, &inside);
+                bin.0 += a;
+                bin.1 += n;
+            }
             // LiDAR: the three scans through the rig.
             let (mut sparse, _) = project_rig_frame(&rig, &sd.join("velodyne"), &f, &ProjectOptions::default())?;
             let wrong = |d: &[f32]| {
@@ -116,6 +128,7 @@ pub fn bench_prep(gpu: &Gpu, dir: &Path, max_disp: usize, max_frames: usize) -> 
     t.filter_removed /= n;
     t.filter_removed_right /= n;
     t.stereo_abs_rel = st_ar / st_n.max(1) as f64;
+    t.stereo_abs_rel_by_range = by_range.map(|(a, n)| if n > 0 { a / n as f64 } else { f64::NAN });
     t.lidar_abs_rel = li_ar / li_n.max(1) as f64;
     Ok(t)
 }

@@ -218,6 +218,12 @@ pub fn run() -> Result<()> {
                 "stereo (SGM, {max_disp} disparities): bad-2 {:.2} % (missing counted), density {:.1} %, depth AbsRel {:.4}",
                 s.stereo_bad2, s.stereo_density, s.stereo_abs_rel
             );
+            let bins: Vec<String> = odgpu::bench_prep::RANGES
+                .iter()
+                .zip(s.stereo_abs_rel_by_range)
+                .map(|((lo, hi), a)| format!("{lo}-{hi} m {a:.4}"))
+                .collect();
+            println!("stereo depth AbsRel by true depth: {}", bins.join(", "));
             println!(
                 "LiDAR (3 units via the rig): {:.0} pixels per frame, AbsRel {:.4}, {:.2} % off the truth by > 5 %",
                 s.lidar_pixels, s.lidar_abs_rel, s.lidar_wrong
