@@ -22,7 +22,9 @@ pub struct TrainArgs {
     /// Validation data, as --data.
     #[arg(long = "val")]
     val: Vec<String>,
-    /// A preset (vits, vitb, vitl, tiny: random weights) or a checkpoint (DAv2, DINOv2 backbone, odgpu).
+    /// The model to fine-tune: tiny-synth (default: odgpu's embedded encoder, pretrained on
+    /// synthetic scenes, under a fresh head), a checkpoint (DAv2, DINOv2 backbone, odgpu) or a
+    /// preset with random weights (vits, vitb, vitl, tiny).
     #[arg(long)]
     model: Option<String>,
     #[arg(long, default_value = "consistency", value_parser = ["consistency", "silog"])]
@@ -178,8 +180,13 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
     let mut cfg = if synthetic {
         synthetic_config(train_specs, val_specs, loss, epochs, a.seed)
     } else {
+        if a.model.is_none() {
+            eprintln!(
+                "no --model: fine-tuning a head on odgpu's embedded tiny-synth encoder (pretrained on \
+                 synthetic scenes only); for real images give --model with DINOv2 or Depth Anything V2 weights"
+            );
+        }
         TrainConfig {
-            model: "vits".into(),
             lr: 1e-5,
             t_max: 35.0,
             crop: (518, 518),
@@ -294,7 +301,7 @@ pub(crate) fn synthetic_config(
     TrainConfig {
         train,
         val,
-        model: "tiny".into(),
+        model: odgpu::model::pretrained::TINY_SYNTH.into(),
         max_depth: 80.0,
         loss,
         silog: SilogForm::Paper,

@@ -6,6 +6,7 @@ pub mod init;
 pub mod load;
 pub mod params;
 pub mod preprocess;
+pub mod pretrained;
 pub mod vit;
 pub mod weights;
 

@@ -574,6 +574,16 @@ impl<'g> Trainer<'g> {
     }
 }
 
+/// The checkpoint a config's model names: the embedded encoder (`tiny-synth`) or a file, with a
+/// fresh head seeded by the run's seed where it has none.
+fn open_model(cfg: &TrainConfig, opts: &LoadOptions) -> Result<Checkpoint> {
+    let opts = LoadOptions { head_seed: cfg.seed, ..opts.clone() };
+    match crate::model::pretrained::open_embedded(&cfg.model, &opts)? {
+        Some(ck) => Ok(ck),
+        None => open(Path::new(&cfg.model), &opts),
+    }
+}
+
 /// Builds the model a config names, or with `saved` (a resume) that run's checkpoint of it, which
 /// must be of the same size; every encoder parameter frozen but the last `unfreeze_last` blocks.
 fn build_model(gpu: &Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpoint>) -> Result<DepthAnything> {
@@ -582,7 +592,7 @@ fn build_model(gpu: &Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpo
     let is_preset = crate::model::config::PRESETS.contains(&cfg.model.as_str());
     let mut model = match saved {
         Some(ck) => {
-            let named = if is_preset { preset()? } else { open(Path::new(&cfg.model), &opts)?.cfg };
+            let named = if is_preset { preset()? } else { open_model(cfg, &opts)?.cfg };
             if ck.cfg.encoder != named.encoder || ck.cfg.head != named.head {
                 bail!("--resume: {} holds a model of another size than this run's", ck.file.display());
             }
@@ -593,7 +603,7 @@ fn build_model(gpu: &Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpo
             mc.f_mean = Some(f_mean);
             DepthAnything::random(gpu, &mc, cfg.seed)?
         }
-        None => open(Path::new(&cfg.model), &opts)?.build(gpu)?,
+        None => open_model(cfg, &opts)?.build(gpu)?,
     };
     model.cfg.f_mean = Some(f_mean);
     let depth = model.pretrained.blocks.len();
