@@ -383,31 +383,56 @@ fn ctrl_c_saves_the_cli_run_and_resume_continues_it() {
 }
 
 #[test]
-fn demo_trains_both_losses_and_writes_the_table_and_predictions() {
+fn demo_trains_three_arms_per_seed_and_writes_mean_and_spread() {
     let out = std::env::temp_dir().join(format!("odgpu-demo-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
-        .args(["demo", "--out", out.to_str().unwrap(), "--epochs", "1", "--frames", "2", "--val-frames", "1"])
+        .args([
+            "demo",
+            "--out",
+            out.to_str().unwrap(),
+            "--seeds",
+            "2",
+            "--epochs",
+            "1",
+            "--frames",
+            "2",
+            "--val-frames",
+            "1",
+        ])
         .output()
         .unwrap();
     let (stdout, stderr) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
     assert!(o.status.success(), "{stderr}");
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
-    for row in [
-        "street (dense depth) | silog",
-        "street (dense depth) | consistency",
-        "orchard (sparse depth) | silog",
-        "orchard (sparse depth) | consistency",
-    ] {
+    for row in ["| consistency |", "| consistency-capped |", "| silog |", "orchard vs exact depth, near", " +- "] {
         assert!(table.contains(row), "{row} not in\n{table}");
     }
-    assert!(stdout.contains("AbsRel"), "{stdout}");
-    for f in ["00_street_rgb.png", "00_street_silog.png", "01_orchard_consistency.png"] {
+    assert!(stdout.contains("2 seed(s) (0, 1)"), "{stdout}");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("table.json")).unwrap()).unwrap();
+    assert_eq!(v["seeds"], serde_json::json!([0, 1]));
+    for arm in ["silog", "consistency", "consistency-capped"] {
+        for e in ["street_stereo", "orchard_lidar", "orchard_exact", "orchard_near"] {
+            let s = &v["arms"][arm][e]["abs_rel"];
+            let values = s["values"].as_array().unwrap_or_else(|| panic!("{arm} {e}: {v}"));
+            assert_eq!(values.len(), 2, "one value per seed: {s}");
+            let (a, b) = (values[0].as_f64().unwrap(), values[1].as_f64().unwrap());
+            assert!((s["mean"].as_f64().unwrap() - (a + b) / 2.0).abs() < 1e-12, "{s}");
+            assert!((s["std"].as_f64().unwrap() - (a - b).abs() / 2f64.sqrt()).abs() < 1e-12, "{s}");
+        }
+    }
+    // The seeds train on their own scenes.
+    let frame =
+        |s: u64| std::fs::read(out.join(format!("data/seed{s}/train/00_street/image_02/data/0000000000.png"))).unwrap();
+    assert_ne!(frame(0), frame(1));
+    for f in ["00_street_rgb.png", "00_street_silog.png", "01_orchard_consistency-capped.png"] {
         assert!(out.join("predictions").join(f).is_file(), "{f}");
     }
-    for run in ["silog", "consistency"] {
-        assert!(out.join("runs").join(run).join("metrics.jsonl").is_file());
-    }
+    let capped: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("runs/seed1/consistency-capped/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(capped["con_max_depth"], v["con_max_depth"]);
+    assert!(capped["model"] == "tiny-synth", "the demo fine-tunes heads on the embedded encoder: {capped}");
 }
 
 #[test]
@@ -434,5 +459,48 @@ fn bench_train_times_the_three_phases_of_a_step() {
             assert!(names.contains(&k), "{k} not in the profile {names:?}");
         }
         assert!(odgpu::train::bench::bench_train(gpu, "tiny", (30, 42), 2, 0, 1, false).is_err());
+    });
+}
+
+#[test]
+fn the_default_model_is_the_embedded_encoder_frozen_under_a_fresh_head() {
+    use odgpu::model::load::LoadOptions;
+    use odgpu::model::pretrained::{open_embedded, provenance, TINY_SYNTH};
+    with_gpu(|gpu| {
+        // It loads as a DINOv2-layout backbone of the tiny preset's size, with a seeded fresh head.
+        let opts = |seed| LoadOptions { head_seed: seed, ..Default::default() };
+        let ck = open_embedded(TINY_SYNTH, &opts(0)).unwrap().expect("embedded");
+        assert!(ck.fresh_head, "{}", ck.describe());
+        let tiny =
+            odgpu::model::ModelConfig::preset("tiny", odgpu::model::OutputKind::Metric { max_depth: 80.0 }).unwrap();
+        assert_eq!((ck.cfg.encoder.clone(), ck.cfg.head.clone()), (tiny.encoder, tiny.head));
+        let other = open_embedded(TINY_SYNTH, &opts(1)).unwrap().unwrap();
+        let head = "depth_head.scratch.output_conv1.weight";
+        assert_ne!(ck.tensors[head].data, other.tensors[head].data, "the head's seed is the run's");
+        assert_eq!(
+            ck.tensors["pretrained.blocks.3.mlp.fc2.weight"].data,
+            other.tensors["pretrained.blocks.3.mlp.fc2.weight"].data
+        );
+        assert!(open_embedded("tiny", &opts(0)).unwrap().is_none());
+        // Its provenance says what it is and how it was made.
+        let p = provenance().unwrap();
+        assert!(p["command"].as_str().unwrap().contains("odgpu train"), "{p}");
+        assert!(p["what"].as_str().unwrap().contains("not a real-world model"), "{p}");
+        assert!(p["validation"].as_object().is_some_and(|v| v.len() == 2), "{p}");
+        // odgpu train with it trains the head alone.
+        let root = std::env::temp_dir().join(format!("odgpu-embedded-{}", std::process::id()));
+        let (specs, f_mean) = tiny_data(gpu, &root);
+        let cfg = TrainConfig { model: TINY_SYNTH.into(), unfreeze_last: 0, ..tiny_config(specs) };
+        let t = odgpu::train::Trainer::new(gpu, &cfg, f_mean, None).unwrap();
+        let names: Vec<&str> = t.trainable().iter().map(|p| p.name.as_str()).collect();
+        assert!(names.iter().all(|n| n.starts_with("depth_head.") || *n == "loss_weights"), "{names:?}");
+        let run = root.join("run");
+        train(gpu, &cfg, &run, false, &no_stop(), &|_| {}).unwrap();
+        let trained = tensors(&run.join("checkpoint.safetensors"));
+        for (k, v) in &ck.tensors {
+            if k.starts_with("pretrained.") {
+                assert_eq!(&trained[k], &v.data, "frozen {k} changed");
+            }
+        }
     });
 }

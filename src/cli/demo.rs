@@ -1,99 +1,299 @@
-//! `odgpu demo`: the paper's ablation on the embedded synthetic data. The same data, model and
-//! budget trained with `--loss silog` and with the consistency loss, both evaluated on the
-//! sparse-only (orchard) and the dense (street) validation sets, the comparison written as the
-//! paper's Table 1, and colour-mapped predictions of both.
+//! `odgpu demo`: the paper's ablation on the embedded synthetic data, over several seeds. Per seed
+//! (its own generated scenes and head initialisation), the same data, model and budget trained as
+//! three arms: `--loss silog` (the paper's baseline), the consistency loss, and the consistency
+//! loss with L_con range-capped (the paper's suggested future work). Each arm is evaluated as the
+//! paper does (street frames against dense stereo depth, orchard frames against sparse LiDAR) and
+//! beyond it, against the exact depth synth renders for the orchard frames, overall and near the
+//! camera, where the LiDARs see little ground. `table.md` and `table.json` hold mean +- standard
+//! deviation over the seeds; `predictions/` colour-mapped depth of the first seed's models.
 
-use std::path::PathBuf;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
+use serde::Serialize;
 
-use odgpu::eval::{table, Metrics};
+use odgpu::data::dataset::{Dataset, Supervision};
+use odgpu::eval::{evaluate, Crop, Metrics};
 use odgpu::gpu::Gpu;
 use odgpu::infer::Predictor;
 use odgpu::io::colormap::{write_color_png, Colormap};
+use odgpu::io::depth_files::{read_png16, DepthMap};
 use odgpu::io::write_atomic;
 use odgpu::model::load::open;
 use odgpu::model::preprocess::load_rgb;
-use odgpu::train::LossKind;
+use odgpu::train::{DataSpec, LossKind, TrainConfig};
 
 use super::train::{default_data, run_config, synthetic_config};
 
 #[derive(Args)]
 pub struct DemoArgs {
-    /// Output folder: data/, runs/silog, runs/consistency, table.md, predictions/.
+    /// Output folder: data/seedN, runs/seedN/ARM, table.md, table.json, predictions/.
     #[arg(long)]
     out: PathBuf,
-    /// Epochs of each of the two runs.
-    #[arg(long, default_value_t = 2)]
-    epochs: usize,
+    /// How many seeds (each its own scenes and head initialisation); one seed is three default
+    /// training runs, about 25 minutes on two CPU cores with lavapipe.
+    #[arg(long, default_value_t = 1)]
+    seeds: usize,
+    /// The first seed (seeds are FIRST, FIRST + 1, ...).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Epochs of each run (default: as `odgpu train` on the synthetic data).
+    #[arg(long)]
+    epochs: Option<usize>,
     /// Frames per training sequence (2 street + 2 orchard sequences).
     #[arg(long, default_value_t = 16)]
     frames: usize,
     /// Frames per validation sequence (1 street + 1 orchard).
     #[arg(long, default_value_t = 8)]
     val_frames: usize,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
+    /// The range cap of the third arm's L_con (m): where the synthetic stereo's depth error starts
+    /// to grow (`odgpu bench prep` on the default data: AbsRel 0.048 at 10-20 m, 0.085 at 20-40 m,
+    /// 0.147 at 40-80 m).
+    #[arg(long, default_value_t = CON_CAP)]
+    con_max_depth: f32,
+    /// The near range of the exact-depth evaluation (m).
+    #[arg(long, default_value_t = 10.0)]
+    near: f64,
+}
+
+/// The default cap: past 20 m the default data's stereo depth error grows with depth (above).
+const CON_CAP: f32 = 20.0;
+
+/// The arms: a name and what it changes in the run's config.
+fn arms(cap: f32) -> Vec<(&'static str, Box<dyn Fn(&mut TrainConfig)>)> {
+    vec![
+        ("silog", Box::new(|c: &mut TrainConfig| c.loss = LossKind::Silog)),
+        ("consistency", Box::new(|c: &mut TrainConfig| c.loss = LossKind::Consistency)),
+        (
+            "consistency-capped",
+            Box::new(move |c: &mut TrainConfig| {
+                c.loss = LossKind::Consistency;
+                c.con_max_depth = Some(cap);
+            }),
+        ),
+    ]
+}
+
+/// The evaluations of each arm, as (key, what it is).
+const EVALS: [(&str, &str); 4] = [
+    ("street_stereo", "street vs dense stereo"),
+    ("orchard_lidar", "orchard vs sparse LiDAR"),
+    ("orchard_exact", "orchard vs exact depth"),
+    ("orchard_near", "orchard vs exact depth, near"),
+];
+
+/// One evaluation's figures for one model.
+#[derive(Clone, Copy, Serialize)]
+struct Figures {
+    abs_rel: f64,
+    d1: f64,
+    rmse: f64,
+}
+
+impl From<Metrics> for Figures {
+    fn from(m: Metrics) -> Figures {
+        Figures { abs_rel: m.abs_rel, d1: m.d1, rmse: m.rmse }
+    }
+}
+
+/// The ground truth of one evaluation for one sample, kept to `max` metres.
+fn truth(ds: &Dataset, s: &odgpu::data::dataset::Sample, exact: bool, max: Option<f64>) -> Result<DepthMap> {
+    let path = if exact {
+        exact_depth_path(&s.image).with_context(|| format!("{}: no exact depth beside it", s.image.display()))?
+    } else {
+        match ds.supervision {
+            Supervision::Dense => s.dense.clone().unwrap_or(s.sparse.clone()),
+            Supervision::Sparse => s.sparse.clone(),
+        }
+    };
+    let mut gt = read_png16(&path)?;
+    if let Some(m) = max {
+        gt.data.iter_mut().filter(|v| **v as f64 > m).for_each(|v| *v = 0.0);
+    }
+    Ok(gt)
+}
+
+/// synth's exact depth of a frame: SEQ/proj_depth/groundtruth/image_02/NAME beside SEQ/image_02/data/NAME.
+fn exact_depth_path(image: &Path) -> Option<PathBuf> {
+    let seq = image.parent()?.parent()?.parent()?;
+    let p = seq.join("proj_depth/groundtruth/image_02").join(image.file_name()?);
+    p.is_file().then_some(p)
+}
+
+/// Mean metrics of `p` over a dataset's frames against the chosen ground truth.
+fn score(p: &Predictor, ds: &Dataset, exact: bool, max: Option<f64>) -> Result<Metrics> {
+    let mut ms = Vec::new();
+    for s in &ds.samples {
+        let img = load_rgb(&s.image)?;
+        let pred = p.predict(&img, Some(s.focal))?;
+        ms.extend(evaluate(&pred.depth, &truth(ds, s, exact, max)?, 1e-3, 80.0, Crop::None));
+    }
+    if ms.is_empty() {
+        bail!("{}: no frame with valid ground truth", ds.name);
+    }
+    Ok(Metrics::mean(&ms))
+}
+
+/// mean +- sample standard deviation (0 with one value).
+#[derive(Serialize)]
+struct Spread {
+    mean: f64,
+    std: f64,
+    values: Vec<f64>,
+}
+
+fn spread(values: Vec<f64>) -> Spread {
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let var = if values.len() > 1 { values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    Spread { mean, std: var.sqrt(), values }
 }
 
 pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
+    if a.seeds == 0 {
+        bail!("--seeds must be at least 1");
+    }
     let t = std::time::Instant::now();
-    let (train, val) = default_data(gpu, &a.out, a.seed, a.frames, a.val_frames)?;
-    let mut rows: Vec<(String, Metrics)> = Vec::new();
-    let mut md = String::from("| validation set | loss | d1 | d2 | d3 | AbsRel | RMSE | RMSE_log | log10 |\n|---|---|---|---|---|---|---|---|---|\n");
-    let mut finals = Vec::new();
-    for (name, loss) in [("silog", LossKind::Silog), ("consistency", LossKind::Consistency)] {
-        eprintln!("training with the {name} loss ...");
-        let cfg = synthetic_config(train.clone(), val.clone(), loss, a.epochs, a.seed);
-        let records = run_config(gpu, &cfg, &a.out.join("runs").join(name), false)?;
-        finals.push((name, records.last().cloned().expect("at least one record")));
-    }
-    for set in finals[0].1.sets.keys() {
-        let kind = if set.contains("street") { "dense" } else { "sparse" };
-        for (name, r) in &finals {
-            let m = r.sets[set];
-            rows.push((format!("{set} ({kind}) {name}"), m));
-            md.push_str(&format!(
-                "| {set} ({kind} depth) | {name} | {:.4} | {:.4} | {:.4} | {:.4} | {:.3} | {:.4} | {:.4} |\n",
-                m.d1, m.d2, m.d3, m.abs_rel, m.rmse, m.rmse_log, m.log10
-            ));
+    let arms = arms(a.con_max_depth);
+    // figures[arm][eval] = one entry per seed.
+    let mut figures: BTreeMap<&str, BTreeMap<&str, Vec<Figures>>> = BTreeMap::new();
+    let mut epochs = 0;
+    for seed in a.seed..a.seed + a.seeds as u64 {
+        let (train, val) =
+            default_data(gpu, &a.out.join("data").join(format!("seed{seed}")), seed, a.frames, a.val_frames)?;
+        let sets: Vec<(DataSpec, Dataset)> =
+            val.iter().map(|v| Ok((v.clone(), v.load(&mut Vec::new())?))).collect::<Result<_>>()?;
+        for (name, change) in &arms {
+            eprintln!("seed {seed}: training the {name} arm ...");
+            let mut cfg = synthetic_config(train.clone(), val.clone(), LossKind::Consistency, 0, seed);
+            cfg.epochs = a.epochs.unwrap_or(cfg.epochs);
+            cfg.t_max = cfg.epochs as f64;
+            epochs = cfg.epochs;
+            change(&mut cfg);
+            let run = a.out.join("runs").join(format!("seed{seed}")).join(name);
+            run_config(gpu, &cfg, &run, false)?;
+            let ck = open(&run.join("checkpoint.safetensors"), &Default::default())?;
+            let p = Predictor::new(gpu, ck.build(gpu)?, EVAL_INPUT)?;
+            let by_eval = figures.entry(name).or_default();
+            for (spec, ds) in &sets {
+                let street = spec.supervision == "dense";
+                let runs: Vec<(&str, bool, Option<f64>)> = if street {
+                    vec![("street_stereo", false, None)]
+                } else {
+                    vec![
+                        ("orchard_lidar", false, None),
+                        ("orchard_exact", true, None),
+                        ("orchard_near", true, Some(a.near)),
+                    ]
+                };
+                for (key, exact, max) in runs {
+                    by_eval.entry(key).or_default().push(score(&p, ds, exact, max)?.into());
+                }
+                if seed == a.seed {
+                    write_prediction(&p, ds, &a.out.join("predictions"), name)?;
+                }
+            }
         }
     }
-    print!("{}", table(&rows));
+    let seeds: Vec<u64> = (a.seed..a.seed + a.seeds as u64).collect();
+    let md = render_table(&figures, &seeds, epochs, a);
+    print!("{md}");
     write_atomic(&a.out.join("table.md"), md.as_bytes())?;
-    // The first validation frame of each sequence, coloured, by both models.
-    let preds = a.out.join("predictions");
-    std::fs::create_dir_all(&preds)?;
-    for (name, _) in &finals {
-        let ck = open(&a.out.join("runs").join(name).join("checkpoint.safetensors"), &Default::default())?;
-        let p = Predictor::new(gpu, ck.build(gpu)?, 224)?;
-        for spec in &val {
-            let seq = spec.path.file_name().unwrap().to_string_lossy().to_string();
-            let first = spec
-                .load(&mut Vec::new())?
-                .samples
-                .into_iter()
-                .next()
-                .with_context(|| format!("{}: no validation frame", spec.path.display()))?;
-            let img_path = first.image;
-            let img = load_rgb(&img_path)?;
-            let d = p.predict(&img, Some(first.focal))?;
-            write_color_png(
-                &preds.join(format!("{seq}_{name}.png")),
-                &d.depth.data,
-                img.width,
-                img.height,
-                Colormap::Turbo,
-            )?;
-            std::fs::copy(&img_path, preds.join(format!("{seq}_rgb.png")))?;
+    let mut json = serde_json::Map::new();
+    json.insert("seeds".into(), serde_json::to_value(&seeds)?);
+    json.insert("epochs".into(), epochs.into());
+    json.insert("con_max_depth".into(), serde_json::to_value(a.con_max_depth)?);
+    json.insert("near".into(), a.near.into());
+    let mut arms_json = serde_json::Map::new();
+    for (arm, by_eval) in &figures {
+        let mut e = serde_json::Map::new();
+        for (key, fs) in by_eval {
+            let pick = |f: fn(&Figures) -> f64| spread(fs.iter().map(f).collect());
+            e.insert(
+                key.to_string(),
+                serde_json::json!({
+                    "abs_rel": pick(|f| f.abs_rel),
+                    "d1": pick(|f| f.d1),
+                    "rmse": pick(|f| f.rmse),
+                }),
+            );
         }
+        arms_json.insert(arm.to_string(), serde_json::Value::Object(e));
     }
+    json.insert("arms".into(), serde_json::Value::Object(arms_json));
+    write_atomic(&a.out.join("table.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
     println!(
-        "demo in {:.0} s: {} (table), {} (colour-mapped predictions)",
+        "demo in {:.0} s: {} and {} (tables), {} (colour-mapped predictions of seed {})",
         t.elapsed().as_secs_f64(),
         a.out.join("table.md").display(),
-        preds.display()
+        a.out.join("table.json").display(),
+        a.out.join("predictions").display(),
+        a.seed
     );
+    Ok(())
+}
+
+/// The evaluation's network input: the lower bound of 280 puts the 288-row synthetic frames in
+/// at 0.97 of their size, inside the training augmentation's scales.
+const EVAL_INPUT: usize = 280;
+
+fn render_table(
+    figures: &BTreeMap<&str, BTreeMap<&str, Vec<Figures>>>,
+    seeds: &[u64],
+    epochs: usize,
+    a: &DemoArgs,
+) -> String {
+    let mut md = format!(
+        "{} seed(s) ({}), {epochs} epochs per arm; mean +- std over seeds; L_con capped at {} m in the \
+         capped arm; near = exact depth up to {} m\n\n| arm |",
+        seeds.len(),
+        seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", "),
+        a.con_max_depth,
+        a.near
+    );
+    for (_, title) in EVALS {
+        md.push_str(&format!(" {title}: AbsRel | d1 | RMSE |"));
+    }
+    md.push_str("\n|---|");
+    md.push_str(&"---|---|---|".repeat(EVALS.len()));
+    md.push('\n');
+    let cell = |v: Vec<f64>, digits: usize| {
+        let s = spread(v);
+        if seeds.len() > 1 {
+            format!(" {:.d$} +- {:.d$} |", s.mean, s.std, d = digits)
+        } else {
+            format!(" {:.d$} |", s.mean, d = digits)
+        }
+    };
+    for (arm, by_eval) in figures {
+        md.push_str(&format!("| {arm} |"));
+        for (key, _) in EVALS {
+            let fs = &by_eval[key];
+            md.push_str(&cell(fs.iter().map(|f| f.abs_rel).collect(), 3));
+            md.push_str(&cell(fs.iter().map(|f| f.d1).collect(), 3));
+            md.push_str(&cell(fs.iter().map(|f| f.rmse).collect(), 2));
+        }
+        md.push('\n');
+    }
+    md
+}
+
+/// The first frame of `ds` by the model of `arm`, colour-mapped, beside its image.
+fn write_prediction(p: &Predictor, ds: &Dataset, dir: &Path, arm: &str) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let first = ds.samples.first().with_context(|| format!("{}: no validation frame", ds.name))?;
+    let img = load_rgb(&first.image)?;
+    let d = p.predict(&img, Some(first.focal))?;
+    write_color_png(
+        &dir.join(format!("{}_{arm}.png", ds.name)),
+        &d.depth.data,
+        img.width,
+        img.height,
+        Colormap::Turbo,
+    )?;
+    std::fs::copy(&first.image, dir.join(format!("{}_rgb.png", ds.name)))
+        .with_context(|| format!("cannot copy {}", first.image.display()))?;
     Ok(())
 }
