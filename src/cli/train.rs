@@ -54,8 +54,10 @@ pub struct TrainArgs {
     /// Cosine annealing period in epochs (default 35 as the paper; the epoch count for the default run).
     #[arg(long)]
     t_max: Option<f64>,
-    #[arg(long, default_value_t = 8)]
-    batch: usize,
+    /// Samples per optimiser step (default 8, as the paper; 4 for the default synthetic run, whose
+    /// fresh head needs more steps than its 64 frames give in batches of 8).
+    #[arg(long)]
+    batch: Option<usize>,
     /// Samples per forward pass (gradients accumulate over batch / micro-batch passes).
     #[arg(long)]
     micro_batch: Option<usize>,
@@ -176,7 +178,7 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
         bail!("give validation data with --val PATH:dense|sparse (metrics.jsonl records validation)");
     }
     let loss = if a.loss == "silog" { LossKind::Silog } else { LossKind::Consistency };
-    let epochs = a.epochs.unwrap_or(if synthetic { 3 } else { 35 });
+    let epochs = a.epochs.unwrap_or(if synthetic { 4 } else { 35 });
     let mut cfg = if synthetic {
         synthetic_config(train_specs, val_specs, loss, epochs, a.seed)
     } else {
@@ -188,6 +190,7 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
         }
         TrainConfig {
             lr: 1e-5,
+            batch: 8,
             t_max: 35.0,
             crop: (518, 518),
             ..synthetic_config(train_specs, val_specs, loss, epochs, a.seed)
@@ -216,8 +219,8 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
         (_, "uncertainty") => LossWeights::Uncertainty,
         _ => LossWeights::Learned,
     };
-    cfg.batch = a.batch;
-    cfg.micro_batch = a.micro_batch.unwrap_or(a.batch.min(4));
+    cfg.batch = a.batch.unwrap_or(cfg.batch);
+    cfg.micro_batch = a.micro_batch.unwrap_or(cfg.batch.min(4));
     cfg.unfreeze_last = a.unfreeze_last;
     cfg.save_every = a.save_every.unwrap_or(0);
     run_config(gpu, &cfg, &a.out, a.resume).map(|_| ())
@@ -312,7 +315,7 @@ pub(crate) fn synthetic_config(
         t_max: epochs as f64,
         eta_min: 1e-8,
         clip: 1.0,
-        batch: 8,
+        batch: 4,
         micro_batch: 4,
         epochs,
         crop: (224, 294),
