@@ -45,7 +45,9 @@ CASES = {"square": (74, 74), "wide": (60, 80), "odd": (53, 97)}
 SAMPLES = 1024
 
 
-def random_model(seed=0):
+def random_model(seed=0, spread=40.0, out_bias=None):
+    """The random model: `spread` scales the last convolution's weight (spreading the sigmoid
+    over a useful depth range) and `out_bias`, when given, sets its bias."""
     torch.manual_seed(seed)
     m = DepthAnythingV2(CFG)
     with torch.no_grad():
@@ -56,7 +58,9 @@ def random_model(seed=0):
             elif name.endswith("bias") or "token" in name or "pos_embed" in name:
                 p.copy_(torch.randn_like(p) * 0.1)
             if name == "depth_head.scratch.output_conv2.2.weight":
-                p.mul_(40.0)  # spread the sigmoid over a useful depth range
+                p.mul_(spread)
+            if name == "depth_head.scratch.output_conv2.2.bias" and out_bias is not None:
+                p.fill_(out_bias)
             p.copy_(p.half().float())
     return m.eval()
 

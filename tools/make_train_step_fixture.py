@@ -40,23 +40,8 @@ import torch
 from safetensors.torch import save_file
 
 sys.path.insert(0, os.path.dirname(__file__))
-from dav2_reference import DepthAnythingV2  # noqa: E402
+from make_model_fixtures import CFG, random_model  # noqa: E402  (the same tiny random DAv2)
 
-CFG = {
-    "encoder": {
-        "embed_dim": 64,
-        "depth": 4,
-        "heads": 2,
-        "mlp_hidden": 256,
-        "patch": 14,
-        "pos_grid": 37,
-        "layer_norm_eps": 1e-6,
-        "taps": [0, 1, 2, 3],
-    },
-    "head": {"features": 16, "out_channels": [8, 16, 32, 64], "head_hidden": 32},
-    "output": {"type": "metric", "max_depth": 80.0},
-    "f_mean": None,
-}
 H, W = 56, 70
 FOCALS = (300.0, 180.0)
 MAX_DEPTH, MIN_DEPTH, LAMBDA = 80.0, 1e-3, 0.3
@@ -83,24 +68,6 @@ def png(path, array):
         f.write(chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, depth, colour, 0, 0, 0)))
         f.write(chunk(b"IDAT", zlib.compress(raw, 9)))
         f.write(chunk(b"IEND", b""))
-
-
-def random_model(seed=0):
-    torch.manual_seed(seed)
-    m = DepthAnythingV2(CFG)
-    with torch.no_grad():
-        for name, p in m.named_parameters():
-            # Nothing left at 0 or 1, so that a swapped or skipped tensor changes the result.
-            if name.endswith("gamma") or ("norm" in name and name.endswith("weight")):
-                p.copy_(torch.empty_like(p).uniform_(0.5, 1.5))
-            elif name.endswith("bias") or "token" in name or "pos_embed" in name:
-                p.copy_(torch.randn_like(p) * 0.1)
-            if name == "depth_head.scratch.output_conv2.2.weight":
-                p.mul_(12.0)  # a spread of depths, with the sigmoid not saturated
-            if name == "depth_head.scratch.output_conv2.2.bias":
-                p.fill_(-1.5)  # about 15 m in the middle
-            p.copy_(p.half().float())  # float16 values: the fixture stores them exactly
-    return m
 
 
 def scene(seed):
@@ -133,7 +100,8 @@ def silog(pred, gt_m):
 
 def main(out_dir):
     os.makedirs(out_dir, exist_ok=True)
-    model = random_model()
+    # A spread of depths (about 12-18 m) with the sigmoid not saturated.
+    model = random_model(spread=12.0, out_bias=-1.5)
     sd = {k: v.half().contiguous() for k, v in model.state_dict().items()}
     save_file(sd, os.path.join(out_dir, "model.safetensors"), metadata={"odgpu_config": json.dumps(CFG)})
 
