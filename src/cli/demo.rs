@@ -122,18 +122,25 @@ fn exact_depth_path(image: &Path) -> Option<PathBuf> {
     p.is_file().then_some(p)
 }
 
-/// Mean metrics of `p` over a dataset's frames against the chosen ground truth.
-fn score(p: &Predictor, ds: &Dataset, exact: bool, max: Option<f64>) -> Result<Metrics> {
-    let mut ms = Vec::new();
+/// Mean metrics of `p` over a dataset's frames against each of `truths` (exact depth or not, a
+/// range cap): every frame is predicted once and scored against all of them.
+fn score(p: &Predictor, ds: &Dataset, truths: &[(bool, Option<f64>)]) -> Result<Vec<Metrics>> {
+    let mut ms = vec![Vec::new(); truths.len()];
     for s in &ds.samples {
         let img = load_rgb(&s.image)?;
         let pred = p.predict(&img, Some(s.focal))?;
-        ms.extend(evaluate(&pred.depth, &truth(ds, s, exact, max)?, 1e-3, 80.0, Crop::None));
+        for (m, &(exact, max)) in ms.iter_mut().zip(truths) {
+            m.extend(evaluate(&pred.depth, &truth(ds, s, exact, max)?, 1e-3, 80.0, Crop::None));
+        }
     }
-    if ms.is_empty() {
-        bail!("{}: no frame with valid ground truth", ds.name);
-    }
-    Ok(Metrics::mean(&ms))
+    ms.iter()
+        .map(|m| {
+            if m.is_empty() {
+                bail!("{}: no frame with valid ground truth", ds.name);
+            }
+            Ok(Metrics::mean(m))
+        })
+        .collect()
 }
 
 /// mean +- sample standard deviation (0 with one value).
@@ -188,8 +195,9 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
                         ("orchard_near", true, Some(a.near)),
                     ]
                 };
-                for (key, exact, max) in runs {
-                    by_eval.entry(key).or_default().push(score(&p, ds, exact, max)?.into());
+                let truths: Vec<(bool, Option<f64>)> = runs.iter().map(|&(_, e, m)| (e, m)).collect();
+                for ((key, _, _), m) in runs.iter().zip(score(&p, ds, &truths)?) {
+                    by_eval.entry(key).or_default().push(m.into());
                 }
                 if seed == a.seed {
                     write_prediction(&p, ds, &a.out.join("predictions"), name)?;
