@@ -5,6 +5,7 @@
 //! epoch, checkpoints written through temporary files, and an exact resume from any saved step.
 
 pub mod bench;
+pub mod head_init;
 pub mod plot;
 
 use std::collections::BTreeMap;
@@ -302,13 +303,15 @@ pub struct Trainer<'g> {
     trainable: Vec<Rc<Param>>,
     moments: Vec<(Tensor, Tensor)>,
     step: u64,
+    /// The head was initialised here (not read from a checkpoint).
+    fresh_head: bool,
 }
 
 impl<'g> Trainer<'g> {
     /// The model a config names (or, resuming, the saved checkpoint of it), its trainable
     /// parameters (and the loss weights where they learn) with zeroed AdamW moments, at step 0.
     pub fn new(gpu: &'g Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpoint>) -> Result<Trainer<'g>> {
-        let model = build_model(gpu, cfg, f_mean, saved)?;
+        let (model, fresh_head) = build_model(gpu, cfg, f_mean, saved)?;
         let start = match (cfg.loss, cfg.loss_weights) {
             (LossKind::Silog, LossWeights::Learned | LossWeights::Fixed) => [1.0, 1.0, 0.0],
             (LossKind::Silog, LossWeights::Uncertainty) => {
@@ -328,7 +331,26 @@ impl<'g> Trainer<'g> {
             .iter()
             .map(|p| Ok((gpu.zeros(p.value.shape())?, gpu.zeros(p.value.shape())?)))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Trainer { gpu, cfg: cfg.clone(), model, weights, trainable, moments, step: 0 })
+        Ok(Trainer { gpu, cfg: cfg.clone(), model, weights, trainable, moments, step: 0, fresh_head })
+    }
+
+    /// Whether the head was initialised for this run rather than read from a checkpoint.
+    pub fn fresh_head(&self) -> bool {
+        self.fresh_head
+    }
+
+    /// Starts the head's output at `depth` metres everywhere (for a zero input to its last conv):
+    /// see `head_init`.
+    pub fn init_output_depth(&self, depth: f64) -> Result<()> {
+        let p = self
+            .model
+            .store
+            .params()
+            .into_iter()
+            .find(|p| p.name == head_init::OUTPUT_BIAS)
+            .with_context(|| format!("the model has no {}", head_init::OUTPUT_BIAS))?;
+        let bias = head_init::output_bias(depth, self.cfg.max_depth as f64);
+        self.gpu.overwrite(&p.value, &vec![bias; p.value.numel()])
     }
 
     /// Forward and backward of one micro-batch; returns the (scaled) loss value.
@@ -586,24 +608,33 @@ fn open_model(cfg: &TrainConfig, opts: &LoadOptions) -> Result<Checkpoint> {
 
 /// Builds the model a config names, or with `saved` (a resume) that run's checkpoint of it, which
 /// must be of the same size; every encoder parameter frozen but the last `unfreeze_last` blocks.
-fn build_model(gpu: &Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpoint>) -> Result<DepthAnything> {
+/// Also says whether the head was initialised here.
+fn build_model(
+    gpu: &Gpu,
+    cfg: &TrainConfig,
+    f_mean: f64,
+    saved: Option<&Checkpoint>,
+) -> Result<(DepthAnything, bool)> {
     let opts = LoadOptions { max_depth: Some(cfg.max_depth), f_mean: Some(f_mean), ..Default::default() };
     let preset = || ModelConfig::preset(&cfg.model, OutputKind::Metric { max_depth: cfg.max_depth });
     let is_preset = crate::model::config::PRESETS.contains(&cfg.model.as_str());
-    let mut model = match saved {
+    let (mut model, fresh_head) = match saved {
         Some(ck) => {
             let named = if is_preset { preset()? } else { open_model(cfg, &opts)?.cfg };
             if ck.cfg.encoder != named.encoder || ck.cfg.head != named.head {
                 bail!("--resume: {} holds a model of another size than this run's", ck.file.display());
             }
-            ck.build(gpu)?
+            (ck.build(gpu)?, false)
         }
         None if is_preset => {
             let mut mc = preset()?;
             mc.f_mean = Some(f_mean);
-            DepthAnything::random(gpu, &mc, cfg.seed)?
+            (DepthAnything::random(gpu, &mc, cfg.seed)?, true)
         }
-        None => open_model(cfg, &opts)?.build(gpu)?,
+        None => {
+            let ck = open_model(cfg, &opts)?;
+            (ck.build(gpu)?, ck.fresh_head)
+        }
     };
     model.cfg.f_mean = Some(f_mean);
     let depth = model.pretrained.blocks.len();
@@ -623,7 +654,7 @@ fn build_model(gpu: &Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpo
         };
         p.trainable.set(train);
     }
-    Ok(model)
+    Ok((model, fresh_head))
 }
 
 /// A validation's metrics per set and their mean, for the progress lines.
@@ -646,7 +677,8 @@ fn append_line(path: &Path, line: &str) -> Result<()> {
     writeln!(f, "{line}").with_context(|| format!("cannot append to {}", path.display()))
 }
 
-fn read_records(path: &Path) -> Result<Vec<Record>> {
+/// The records of a run's metrics.jsonl (none when it has none yet).
+pub fn read_records(path: &Path) -> Result<Vec<Record>> {
     if !path.is_file() {
         return Ok(Vec::new());
     }
@@ -721,6 +753,12 @@ pub fn train(
     let opts = LoadOptions { max_depth: Some(cfg.max_depth), f_mean: Some(f_mean), ..Default::default() };
     let saved = if resume { Some(open(&files.checkpoint, &opts)?) } else { None };
     let mut t = Trainer::new(gpu, cfg, f_mean, saved.as_ref())?;
+    if saved.is_none() && t.fresh_head() {
+        if let Some(depth) = head_init::label_geometric_mean(&train_sets, f_mean, cfg.max_depth as f64)? {
+            t.init_output_depth(depth)?;
+            report(&format!("fresh head: its output starts at {depth:.2} m, the training labels' geometric mean"));
+        }
+    }
     let mut records = if resume { read_records(&files.metrics)? } else { Vec::new() };
     let mut at = Position::default();
     if let Some(ck) = &saved {
