@@ -284,8 +284,19 @@ fn training_from_a_dinov2_backbone_changes_the_head_and_the_unfrozen_blocks_only
         let file = root.join("dinov2_tiny.safetensors");
         odgpu::model::weights::write_safetensors(&file, &backbone, sd.metadata).unwrap();
         let cfg = TrainConfig { model: file.to_string_lossy().into(), ..tiny_config(specs) };
+        // Its fresh head starts at the training labels' geometric mean (in the canonical camera).
+        assert!(t.fresh_head());
+        t.init_output_depth(7.0).unwrap();
+        let bias = &t.model().store.state_dict(gpu).unwrap()[odgpu::train::head_init::OUTPUT_BIAS];
+        let want = (7.0f32 / 73.0).ln();
+        assert!(bias.data.iter().all(|b| (b - want).abs() < 1e-5), "{:?} against {want}", bias.data);
+        let sets: Vec<_> = cfg.train.iter().map(|d| d.load(&mut Vec::new()).unwrap()).collect();
+        let g = odgpu::train::head_init::label_geometric_mean(&sets, f_mean, 80.0).unwrap().unwrap();
         let run = root.join("run");
-        train(gpu, &cfg, &run, false, &no_stop(), &|_| {}).unwrap();
+        let said = std::cell::RefCell::new(Vec::new());
+        train(gpu, &cfg, &run, false, &no_stop(), &|m| said.borrow_mut().push(m.to_string())).unwrap();
+        let start = format!("fresh head: its output starts at {g:.2} m");
+        assert!(said.borrow().iter().any(|m| m.starts_with(&start)), "{start} not in {:?}", said.borrow());
         let trained = tensors(&run.join("checkpoint.safetensors"));
         let last = format!("blocks.{}.", mc.encoder.depth - 1);
         let (mut changed, mut kept) = (Vec::new(), Vec::new());
@@ -395,8 +406,12 @@ fn demo_trains_three_arms_per_seed_and_writes_mean_and_spread() {
             "2",
             "--epochs",
             "1",
+            "--sequences",
+            "1",
             "--frames",
             "2",
+            "--val-sequences",
+            "1",
             "--val-frames",
             "1",
         ])
@@ -422,10 +437,11 @@ fn demo_trains_three_arms_per_seed_and_writes_mean_and_spread() {
         }
     }
     // The seeds train on their own scenes.
-    let frame =
-        |s: u64| std::fs::read(out.join(format!("data/seed{s}/train/00_street/image_02/data/0000000000.png"))).unwrap();
+    let frame = |s: u64| {
+        std::fs::read(out.join(format!("data/seed{s}/train/street/00_street/image_02/data/0000000000.png"))).unwrap()
+    };
     assert_ne!(frame(0), frame(1));
-    for f in ["00_street_rgb.png", "00_street_silog.png", "01_orchard_consistency-capped.png"] {
+    for f in ["street_rgb.png", "street_silog.png", "orchard_consistency-capped.png"] {
         assert!(out.join("predictions").join(f).is_file(), "{f}");
     }
     let capped: serde_json::Value =
@@ -433,6 +449,30 @@ fn demo_trains_three_arms_per_seed_and_writes_mean_and_spread() {
             .unwrap();
     assert_eq!(capped["con_max_depth"], v["con_max_depth"]);
     assert!(capped["model"] == "tiny-synth", "the demo fine-tunes heads on the embedded encoder: {capped}");
+    // Run again into the same folder: the finished arms are reused, not retrained, and the table
+    // is the same; other epochs or another data layout are refused, naming the folder.
+    let demo = |extra: &[&str]| {
+        let mut args = vec!["demo", "--out", out.to_str().unwrap(), "--seeds", "2", "--sequences", "1"];
+        args.extend(["--frames", "2", "--val-sequences", "1", "--val-frames", "1"]);
+        args.extend(extra);
+        std::process::Command::new(env!("CARGO_BIN_EXE_odgpu")).args(&args).output().unwrap()
+    };
+    let o = demo(&["--epochs", "1"]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert_eq!(stderr.matches("finished run; reusing it").count(), 6, "{stderr}");
+    assert_eq!(std::fs::read_to_string(out.join("table.md")).unwrap(), table);
+    // Without --epochs, each arm trains as long as the default `odgpu train` (4 epochs).
+    let o = demo(&[]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && stderr.contains("seed0/silog") && stderr.contains("epochs 1 there, 4 here"), "{stderr}");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+        .args(["demo", "--out", out.to_str().unwrap(), "--sequences", "1", "--frames", "3", "--epochs", "1"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && stderr.contains("not 1 x 3") && stderr.contains("train/street"), "{stderr}");
+    std::fs::remove_dir_all(&out).ok();
 }
 
 #[test]
@@ -494,8 +534,19 @@ fn the_default_model_is_the_embedded_encoder_frozen_under_a_fresh_head() {
         let t = odgpu::train::Trainer::new(gpu, &cfg, f_mean, None).unwrap();
         let names: Vec<&str> = t.trainable().iter().map(|p| p.name.as_str()).collect();
         assert!(names.iter().all(|n| n.starts_with("depth_head.") || *n == "loss_weights"), "{names:?}");
+        // Its fresh head starts at the training labels' geometric mean (in the canonical camera).
+        assert!(t.fresh_head());
+        t.init_output_depth(7.0).unwrap();
+        let bias = &t.model().store.state_dict(gpu).unwrap()[odgpu::train::head_init::OUTPUT_BIAS];
+        let want = (7.0f32 / 73.0).ln();
+        assert!(bias.data.iter().all(|b| (b - want).abs() < 1e-5), "{:?} against {want}", bias.data);
+        let sets: Vec<_> = cfg.train.iter().map(|d| d.load(&mut Vec::new()).unwrap()).collect();
+        let g = odgpu::train::head_init::label_geometric_mean(&sets, f_mean, 80.0).unwrap().unwrap();
         let run = root.join("run");
-        train(gpu, &cfg, &run, false, &no_stop(), &|_| {}).unwrap();
+        let said = std::cell::RefCell::new(Vec::new());
+        train(gpu, &cfg, &run, false, &no_stop(), &|m| said.borrow_mut().push(m.to_string())).unwrap();
+        let start = format!("fresh head: its output starts at {g:.2} m");
+        assert!(said.borrow().iter().any(|m| m.starts_with(&start)), "{start} not in {:?}", said.borrow());
         let trained = tensors(&run.join("checkpoint.safetensors"));
         for (k, v) in &ck.tensors {
             if k.starts_with("pretrained.") {

@@ -23,9 +23,9 @@ use odgpu::io::depth_files::{read_png16, DepthMap};
 use odgpu::io::write_atomic;
 use odgpu::model::load::open;
 use odgpu::model::preprocess::load_rgb;
-use odgpu::train::{DataSpec, LossKind, TrainConfig};
+use odgpu::train::{read_records, DataSpec, LossKind, TrainConfig};
 
-use super::train::{default_data, run_config, synthetic_config};
+use super::train::{default_data, run_config, synthetic_config, DataLayout, DEFAULT_LAYOUT, SYNTHETIC_EPOCHS};
 
 #[derive(Args)]
 pub struct DemoArgs {
@@ -42,11 +42,17 @@ pub struct DemoArgs {
     /// Epochs of each run (default: as `odgpu train` on the synthetic data).
     #[arg(long)]
     epochs: Option<usize>,
-    /// Frames per training sequence (2 street + 2 orchard sequences).
-    #[arg(long, default_value_t = 16)]
+    /// Training sequences per domain (street and orchard), as `odgpu train`'s default data.
+    #[arg(long, default_value_t = DEFAULT_LAYOUT.train_sequences)]
+    sequences: usize,
+    /// Frames per training sequence.
+    #[arg(long, default_value_t = DEFAULT_LAYOUT.train_frames)]
     frames: usize,
-    /// Frames per validation sequence (1 street + 1 orchard).
-    #[arg(long, default_value_t = 8)]
+    /// Validation sequences per domain.
+    #[arg(long, default_value_t = DEFAULT_LAYOUT.val_sequences)]
+    val_sequences: usize,
+    /// Frames per validation sequence.
+    #[arg(long, default_value_t = DEFAULT_LAYOUT.val_frames)]
     val_frames: usize,
     /// The range cap of the third arm's L_con (m): where the synthetic stereo's depth error starts
     /// to grow (`odgpu bench prep` on the default data: AbsRel 0.048 at 10-20 m, 0.085 at 20-40 m,
@@ -143,6 +149,51 @@ fn score(p: &Predictor, ds: &Dataset, truths: &[(bool, Option<f64>)]) -> Result<
         .collect()
 }
 
+/// What an arm's run folder holds from an earlier demo into the same `--out`: a demo stopped
+/// after an hour of a three-seed table continues where it stopped instead of starting over.
+enum Earlier {
+    None,
+    Finished,
+    Resumable,
+}
+
+fn earlier_run(run: &Path, cfg: &TrainConfig) -> Result<Earlier> {
+    let config = run.join("config.json");
+    if !config.is_file() {
+        return Ok(Earlier::None);
+    }
+    let saved = TrainConfig::read(&config)?;
+    let (there, here) = (serde_json::to_value(&saved)?, serde_json::to_value(cfg)?);
+    let differ: Vec<String> = here
+        .as_object()
+        .into_iter()
+        .flatten()
+        .filter(|(k, v)| there.get(k.as_str()) != Some(v))
+        .map(|(k, v)| format!("{k} {} there, {v} here", there.get(k.as_str()).unwrap_or(&serde_json::Value::Null)))
+        .collect();
+    if !differ.is_empty() {
+        bail!(
+            "{} holds a run with another config than this demo's ({}): remove it or choose another --out",
+            run.display(),
+            differ.join("; ")
+        );
+    }
+    let metrics = run.join("metrics.jsonl");
+    let done = read_records(&metrics)?.last().is_some_and(|r| r.epoch >= cfg.epochs);
+    if done && run.join("checkpoint.safetensors").is_file() {
+        return Ok(Earlier::Finished);
+    }
+    if run.join("checkpoint.safetensors").is_file() {
+        return Ok(Earlier::Resumable);
+    }
+    // Stopped before its first save: nothing to continue, and a new run must not append to
+    // the old metrics.
+    if metrics.is_file() {
+        std::fs::remove_file(&metrics).with_context(|| format!("cannot remove {}", metrics.display()))?;
+    }
+    Ok(Earlier::None)
+}
+
 /// mean +- sample standard deviation (0 with one value).
 #[derive(Serialize)]
 struct Spread {
@@ -162,27 +213,56 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
     if a.seeds == 0 {
         bail!("--seeds must be at least 1");
     }
+    for (flag, n) in [("--sequences", a.sequences), ("--frames", a.frames), ("--val-sequences", a.val_sequences), ("--val-frames", a.val_frames)] {
+        if n == 0 {
+            bail!("{flag} must be at least 1");
+        }
+    }
     let t = std::time::Instant::now();
     let arms = arms(a.con_max_depth);
     // figures[arm][eval] = one entry per seed.
     let mut figures: BTreeMap<&str, BTreeMap<&str, Vec<Figures>>> = BTreeMap::new();
     let mut epochs = 0;
+    let layout = DataLayout {
+        train_sequences: a.sequences,
+        train_frames: a.frames,
+        val_sequences: a.val_sequences,
+        val_frames: a.val_frames,
+    };
     for seed in a.seed..a.seed + a.seeds as u64 {
         let (train, val) =
-            default_data(gpu, &a.out.join("data").join(format!("seed{seed}")), seed, a.frames, a.val_frames)?;
+            default_data(gpu, &a.out.join("data").join(format!("seed{seed}")), seed, layout)?;
         let sets: Vec<(DataSpec, Dataset)> =
             val.iter().map(|v| Ok((v.clone(), v.load(&mut Vec::new())?))).collect::<Result<_>>()?;
         for (name, change) in &arms {
             eprintln!("seed {seed}: training the {name} arm ...");
-            let mut cfg = synthetic_config(train.clone(), val.clone(), LossKind::Consistency, 0, seed);
-            cfg.epochs = a.epochs.unwrap_or(cfg.epochs);
-            cfg.t_max = cfg.epochs as f64;
+            let mut cfg = synthetic_config(
+                train.clone(),
+                val.clone(),
+                LossKind::Consistency,
+                a.epochs.unwrap_or(SYNTHETIC_EPOCHS),
+                seed,
+            );
             epochs = cfg.epochs;
             change(&mut cfg);
             let run = a.out.join("runs").join(format!("seed{seed}")).join(name);
-            run_config(gpu, &cfg, &run, false)?;
+            match earlier_run(&run, &cfg)? {
+                Earlier::Finished => eprintln!("seed {seed}: {} holds this arm's finished run; reusing it", run.display()),
+                Earlier::Resumable => {
+                    eprintln!("seed {seed}: continuing the interrupted run in {}", run.display());
+                    run_config(gpu, &cfg, &run, true)?;
+                }
+                Earlier::None => {
+                    run_config(gpu, &cfg, &run, false)?;
+                }
+            }
             let ck = open(&run.join("checkpoint.safetensors"), &Default::default())?;
-            let p = Predictor::new(gpu, ck.build(gpu)?, EVAL_INPUT)?;
+            // The network input's lower bound is the training crop's height: the 288x384 frames go in
+            // at 210x280, the token grid the head was trained on (and near the one the embedded
+            // encoder was pretrained on). A head trained on 224x294 crops scored AbsRel 0.34
+            // (orchard) and 0.31 (street) at an input of 280 (20x27 tokens), against 0.24 and 0.25
+            // at 224, its own grid: the tiny encoder has seen one resolution only.
+            let p = Predictor::new(gpu, ck.build(gpu)?, cfg.crop.0)?;
             let by_eval = figures.entry(name).or_default();
             for (spec, ds) in &sets {
                 let street = spec.supervision == "dense";
@@ -242,10 +322,6 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
     );
     Ok(())
 }
-
-/// The evaluation's network input: the lower bound of 280 puts the 288-row synthetic frames in
-/// at 0.97 of their size, inside the training augmentation's scales.
-const EVAL_INPUT: usize = 280;
 
 fn render_table(
     figures: &BTreeMap<&str, BTreeMap<&str, Vec<Figures>>>,

@@ -90,45 +90,73 @@ pub(crate) fn parse_crop(s: &str) -> Result<(usize, usize)> {
     Ok((h.trim().parse().context("--crop height")?, w.trim().parse().context("--crop width")?))
 }
 
-/// The default data: small synthetic train and validation sets in `root`/train and `root`/val,
-/// generated once.
+/// The shape of the default synthetic data: sequences per domain (street and orchard alike) and
+/// frames per sequence, for training and validation.
+#[derive(Clone, Copy)]
+pub(crate) struct DataLayout {
+    pub train_sequences: usize,
+    pub train_frames: usize,
+    pub val_sequences: usize,
+    pub val_frames: usize,
+}
+
+/// Many short sequences rather than few long ones: a sequence's frames are one scene seen from
+/// nearby poses, and with 2 scenes per domain the head learnt those scenes (training loss 0.12
+/// against validation AbsRel 0.39 on orchard). The validation frames are spread over 2 scenes
+/// per domain for the same reason, so one scene's quirks do not swing the figure.
+pub(crate) const DEFAULT_LAYOUT: DataLayout =
+    DataLayout { train_sequences: 4, train_frames: 8, val_sequences: 2, val_frames: 3 };
+
+/// The epochs of the default synthetic run (and of each demo arm).
+pub(crate) const SYNTHETIC_EPOCHS: usize = 4;
+
+/// The default data: small synthetic sets in `root`/{train,val}/{street,orchard}, generated once,
+/// each domain one dataset of several sequences (so each validation set's figure is over several
+/// scenes). Seeds: training street `seed`, orchard `seed` + 500, validation 1000 above those.
 pub(crate) fn default_data(
     gpu: &Gpu,
     root: &std::path::Path,
     seed: u64,
-    train_frames: usize,
-    val_frames: usize,
+    layout: DataLayout,
 ) -> Result<(Vec<DataSpec>, Vec<DataSpec>)> {
     let mut specs = (Vec::new(), Vec::new());
-    for (name, street, orchard, frames, s) in
-        [("train", 2, 2, train_frames, seed), ("val", 1, 1, val_frames, seed + 1000)]
-    {
-        let dir = root.join(name);
-        let info = match odgpu::synth::read_info(&dir) {
-            Ok(i) => i,
-            Err(_) => {
-                eprintln!("generating the synthetic {name} data in {} ...", dir.display());
+    for (split, sequences, frames, split_seed) in [
+        ("train", layout.train_sequences, layout.train_frames, seed),
+        ("val", layout.val_sequences, layout.val_frames, seed + 1000),
+    ] {
+        for (domain, offset, supervision) in [("street", 0, "dense"), ("orchard", 500, "sparse")] {
+            let dir = root.join(split).join(domain);
+            if let Ok(info) = odgpu::synth::read_info(&dir) {
+                let frames_of: Vec<usize> = info.sequences.iter().map(|q| q.frames).collect();
+                if frames_of != vec![frames; sequences] {
+                    bail!(
+                        "{} holds synthetic data of {} sequence(s) with {:?} frames, not {sequences} x {frames}: \
+                         remove it or choose another --out",
+                        dir.display(),
+                        frames_of.len(),
+                        frames_of
+                    );
+                }
+            } else {
+                eprintln!("generating the synthetic {split} {domain} data in {} ...", dir.display());
+                let street = domain == "street";
                 let cfg = odgpu::synth::SynthConfig {
                     out: dir.clone(),
-                    street_sequences: street,
-                    orchard_sequences: orchard,
+                    street_sequences: if street { sequences } else { 0 },
+                    orchard_sequences: if street { 0 } else { sequences },
                     frames,
                     width: 384,
                     height: 288,
-                    seed: s,
+                    seed: split_seed + offset,
                 };
                 let info = odgpu::synth::generate(&cfg, &|_, _| {})?;
                 for q in &info.sequences {
-                    let dense = (q.domain == odgpu::synth::Domain::Street).then_some((gpu, q.focal, q.baseline, 80.0));
+                    let dense = street.then_some((gpu, q.focal, q.baseline, 80.0));
                     odgpu::data::prepare::prepare_sequence(&dir.join(&q.name), q.frames, dense)?;
                 }
-                info
             }
-        };
-        let list = if name == "train" { &mut specs.0 } else { &mut specs.1 };
-        for q in &info.sequences {
-            let kind = if q.domain == odgpu::synth::Domain::Street { "dense" } else { "sparse" };
-            list.push(DataSpec { path: dir.join(&q.name), supervision: kind.into() });
+            let list = if split == "train" { &mut specs.0 } else { &mut specs.1 };
+            list.push(DataSpec { path: dir, supervision: supervision.into() });
         }
     }
     Ok(specs)
@@ -167,7 +195,7 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
     }
     let synthetic = a.data.is_empty();
     let (train_specs, val_specs) = if synthetic {
-        default_data(gpu, &a.out.join("data"), a.seed, 16, 8)?
+        default_data(gpu, &a.out.join("data"), a.seed, DEFAULT_LAYOUT)?
     } else {
         (
             a.data.iter().map(|s| DataSpec::parse(s)).collect::<Result<_>>()?,
@@ -178,7 +206,7 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
         bail!("give validation data with --val PATH:dense|sparse (metrics.jsonl records validation)");
     }
     let loss = if a.loss == "silog" { LossKind::Silog } else { LossKind::Consistency };
-    let epochs = a.epochs.unwrap_or(if synthetic { 4 } else { 35 });
+    let epochs = a.epochs.unwrap_or(if synthetic { SYNTHETIC_EPOCHS } else { 35 });
     let mut cfg = if synthetic {
         synthetic_config(train_specs, val_specs, loss, epochs, a.seed)
     } else {
@@ -318,7 +346,7 @@ pub(crate) fn synthetic_config(
         batch: 4,
         micro_batch: 4,
         epochs,
-        crop: (224, 294),
+        crop: (210, 280),
         augment: AugmentMode::Paper,
         seed,
         unfreeze_last: 0,
