@@ -284,19 +284,8 @@ fn training_from_a_dinov2_backbone_changes_the_head_and_the_unfrozen_blocks_only
         let file = root.join("dinov2_tiny.safetensors");
         odgpu::model::weights::write_safetensors(&file, &backbone, sd.metadata).unwrap();
         let cfg = TrainConfig { model: file.to_string_lossy().into(), ..tiny_config(specs) };
-        // Its fresh head starts at the training labels' geometric mean (in the canonical camera).
-        assert!(t.fresh_head());
-        t.init_output_depth(7.0).unwrap();
-        let bias = &t.model().store.state_dict(gpu).unwrap()[odgpu::train::head_init::OUTPUT_BIAS];
-        let want = (7.0f32 / 73.0).ln();
-        assert!(bias.data.iter().all(|b| (b - want).abs() < 1e-5), "{:?} against {want}", bias.data);
-        let sets: Vec<_> = cfg.train.iter().map(|d| d.load(&mut Vec::new()).unwrap()).collect();
-        let g = odgpu::train::head_init::label_geometric_mean(&sets, f_mean, 80.0).unwrap().unwrap();
         let run = root.join("run");
-        let said = std::cell::RefCell::new(Vec::new());
-        train(gpu, &cfg, &run, false, &no_stop(), &|m| said.borrow_mut().push(m.to_string())).unwrap();
-        let start = format!("fresh head: its output starts at {g:.2} m");
-        assert!(said.borrow().iter().any(|m| m.starts_with(&start)), "{start} not in {:?}", said.borrow());
+        train(gpu, &cfg, &run, false, &no_stop(), &|_| {}).unwrap();
         let trained = tensors(&run.join("checkpoint.safetensors"));
         let last = format!("blocks.{}.", mc.encoder.depth - 1);
         let (mut changed, mut kept) = (Vec::new(), Vec::new());
@@ -548,6 +537,8 @@ fn the_default_model_is_the_embedded_encoder_frozen_under_a_fresh_head() {
         let start = format!("fresh head: its output starts at {g:.2} m");
         assert!(said.borrow().iter().any(|m| m.starts_with(&start)), "{start} not in {:?}", said.borrow());
         let trained = tensors(&run.join("checkpoint.safetensors"));
+        let saved = odgpu::model::load::open(&run.join("checkpoint.safetensors"), &Default::default()).unwrap();
+        assert_eq!(saved.trained_input_size(), Some(cfg.crop.0.min(cfg.crop.1)), "infer's default input");
         for (k, v) in &ck.tensors {
             if k.starts_with("pretrained.") {
                 assert_eq!(&trained[k], &v.data, "frozen {k} changed");
