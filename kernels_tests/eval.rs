@@ -149,6 +149,17 @@ fn eval_runs_a_model_on_datasets() {
         );
         let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
         assert!(v["abs_rel"].is_f64() && v["datasets"]["01_orchard"]["d1"].is_f64(), "{v}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("network input lower bound 56 (--input-size)"), "{err}");
+        // Without --input-size, a checkpoint odgpu trained runs at its training crop's short side.
+        let trained = root.join("trained.safetensors");
+        DepthAnything::random(gpu, &cfg, 1).unwrap().save(gpu, &trained, &[("train_crop", "42x70".into())]).unwrap();
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+            .args(["eval", "--model", &s(&trained), "--data", &street])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success() && err.contains("lower bound 42 (the short side of the crop it was trained on)"), "{err}");
         let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
             .args(["eval", "--model", &s(&ck), "--data", "somewhere:maybe"])
             .output()

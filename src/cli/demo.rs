@@ -257,12 +257,12 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
                 }
             }
             let ck = open(&run.join("checkpoint.safetensors"), &Default::default())?;
-            // The network input's lower bound is the training crop's height: the 288x384 frames go in
-            // at 210x280, the token grid the head was trained on (and near the one the embedded
-            // encoder was pretrained on). A head trained on 224x294 crops scored AbsRel 0.34
-            // (orchard) and 0.31 (street) at an input of 280 (20x27 tokens), against 0.24 and 0.25
-            // at 224, its own grid: the tiny encoder has seen one resolution only.
-            let p = Predictor::new(gpu, ck.build(gpu)?, cfg.crop.0)?;
+            // At the checkpoint's own input (the short side of its training crop): the 288x384
+            // frames go in at 210x280, the token grid the head was trained on. A head trained on
+            // 224x294 crops scored AbsRel 0.34 (orchard) and 0.31 (street) at an input of 280
+            // (20x27 tokens), against 0.24 and 0.25 at 224, its own grid: the tiny encoder has
+            // seen one resolution only.
+            let p = Predictor::new(gpu, ck.build(gpu)?, ck.input_size(None).0)?;
             let by_eval = figures.entry(name).or_default();
             for (spec, ds) in &sets {
                 let street = spec.supervision == "dense";

@@ -25,9 +25,10 @@ pub struct EvalArgs {
     /// repeatable.
     #[arg(long)]
     data: Vec<String>,
-    /// With --model: the network input's lower bound, as `odgpu infer`.
-    #[arg(long, default_value_t = 518)]
-    input_size: usize,
+    /// With --model: the network input's lower bound, as `odgpu infer` (default: the short side
+    /// of the crop an odgpu checkpoint was trained on, else 518).
+    #[arg(long)]
+    input_size: Option<usize>,
     #[arg(long, default_value_t = 0.001)]
     min_depth: f64,
     /// The metrics' range (default 80 m); with --table gt-disparity, a cap on the --gt depth
@@ -75,7 +76,9 @@ fn run_model(gpu: &odgpu::gpu::Gpu, a: &EvalArgs, model: &Path, max_depth: f64) 
     use odgpu::data::dataset::Supervision;
     let ck = odgpu::model::load::open(model, &Default::default())?;
     eprintln!("model {}", ck.describe());
-    let p = odgpu::infer::Predictor::new(gpu, ck.build(gpu)?, a.input_size)?;
+    let (input_size, why) = ck.input_size(a.input_size);
+    eprintln!("network input lower bound {input_size} ({why})");
+    let p = odgpu::infer::Predictor::new(gpu, ck.build(gpu)?, input_size)?;
     let mut rows = Vec::new();
     let mut all = Vec::new();
     let mut json = serde_json::Map::new();

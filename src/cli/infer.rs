@@ -43,9 +43,10 @@ pub struct InferArgs {
     /// Output format for a folder input: npy, png, pfm or ply.
     #[arg(long, default_value = "png")]
     format: String,
-    /// Lower bound of the network input's sides (multiple of 14).
-    #[arg(long, default_value_t = 518)]
-    input_size: usize,
+    /// Lower bound of the network input's sides (multiple of 14; default: for a checkpoint odgpu
+    /// trained, the short side of its training crop, else 518 as Depth Anything V2).
+    #[arg(long)]
+    input_size: Option<usize>,
     /// Model size when the file cannot say (vits, vitb, vitl).
     #[arg(long)]
     preset: Option<String>,
@@ -140,7 +141,9 @@ pub fn run(gpu: &Gpu, args: &InferArgs) -> Result<()> {
     if ck.fresh_head {
         eprintln!("warning: the head is freshly initialised (a backbone-only checkpoint): the depth is meaningless until trained");
     }
-    let predictor = Predictor::new(gpu, ck.build(gpu)?, args.input_size)?;
+    let (input_size, why) = ck.input_size(args.input_size);
+    eprintln!("network input lower bound {input_size} ({why})");
+    let predictor = Predictor::new(gpu, ck.build(gpu)?, input_size)?;
     eprintln!("loaded in {:.2} s", t0.elapsed().as_secs_f64());
     let unit = if predictor.is_metric() { "m" } else { "(relative, not metres)" };
     let writer = Writer { args };

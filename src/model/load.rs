@@ -27,6 +27,9 @@ pub struct LoadOptions {
     pub head_seed: u64,
 }
 
+/// The metadata key of the training crop (HxW) in checkpoints odgpu trains.
+pub const TRAIN_CROP_KEY: &str = "train_crop";
+
 /// A checkpoint read, renamed and checked, ready to build.
 pub struct Checkpoint {
     pub cfg: ModelConfig,
@@ -45,6 +48,25 @@ impl Checkpoint {
     pub fn build(&self, gpu: &Gpu) -> Result<DepthAnything> {
         DepthAnything::from_tensors(gpu, &self.cfg, &self.tensors)
     }
+    /// The short side of the crop odgpu trained this checkpoint on (its `train_crop` metadata),
+    /// the network input it does best at: a ViT's features change with its token grid, and a
+    /// model whose encoder saw one resolution (tiny-synth) scores clearly worse at another.
+    /// `infer` and `eval --model` take it as their default input size.
+    pub fn trained_input_size(&self) -> Option<usize> {
+        let (h, w) = self.metadata.get(TRAIN_CROP_KEY)?.split_once('x')?;
+        Some(h.parse::<usize>().ok()?.min(w.parse().ok()?))
+    }
+
+    /// The network input to run this checkpoint at: `given`, else the trained one, else
+    /// Depth Anything V2's 518; with where it came from, for the terminal.
+    pub fn input_size(&self, given: Option<usize>) -> (usize, &'static str) {
+        match (given, self.trained_input_size()) {
+            (Some(s), _) => (s, "--input-size"),
+            (None, Some(s)) => (s, "the short side of the crop it was trained on"),
+            (None, None) => (518, "Depth Anything V2's default"),
+        }
+    }
+
     /// One line for the terminal.
     pub fn describe(&self) -> String {
         let out = match self.cfg.output {

@@ -499,7 +499,9 @@ impl<'g> Trainer<'g> {
         let w = self.gpu.to_vec(&self.weights.value)?;
         state.insert("loss_weights".into(), HostTensor { shape: vec![3], data: w });
         write_safetensors(&files.optimizer, &state, meta.iter().cloned().collect())?;
-        let extra: Vec<(&str, String)> = meta.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
+        let mut extra: Vec<(&str, String)> = meta.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
+        // infer's default network input for this model (see Checkpoint::trained_input_size).
+        extra.push((crate::model::load::TRAIN_CROP_KEY, format!("{}x{}", self.cfg.crop.0, self.cfg.crop.1)));
         self.model.save(self.gpu, &files.checkpoint, &extra)
     }
 
