@@ -370,6 +370,19 @@ fn ctrl_c_saves_the_cli_run_and_resume_continues_it() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success() && stdout.contains("has finished its"), "{stdout}");
+    // A new run into it is refused (it would append to the old metrics); --overwrite starts
+    // again, with a metrics.jsonl of its own run only.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu")).args(args("1")).output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && stderr.contains("already holds a run") && stderr.contains("--overwrite"), "{stderr}");
+    let before = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert_eq!(before.lines().count(), more.parse::<usize>().unwrap() + 1, "the refused run wrote nothing");
+    let mut again = args("1");
+    again.push("--overwrite".into());
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu")).args(&again).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 2, "before training and epoch 1: {lines}");
     // A folder that is not a run is refused at once (before any data is generated).
     let empty = root.join("empty");
     std::fs::create_dir_all(&empty).unwrap();

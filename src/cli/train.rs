@@ -78,8 +78,13 @@ pub struct TrainArgs {
     /// Continue the run in --out exactly where it stopped: at its last saved step (an epoch's end,
     /// a --save-every step, or the step where Ctrl-C stopped it). Without --data and --model the
     /// run's own config.json is used, with --epochs, --lr, --t-max and --save-every as given.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "overwrite")]
     resume: bool,
+    /// Start again in an --out that holds a run: its files (config.json, metrics.jsonl, the
+    /// checkpoints, curves.png) are removed first; its data/ is kept. Without it (or --resume)
+    /// such a folder is refused.
+    #[arg(long)]
+    overwrite: bool,
     /// Also save the run every N optimiser steps, not only at the end of each epoch.
     #[arg(long)]
     save_every: Option<usize>,
@@ -192,6 +197,12 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
     }
     if a.resume && a.data.is_empty() && a.model.is_none() {
         return resume_saved(gpu, a, &config);
+    }
+    // Refused or cleared before any data is generated.
+    if a.overwrite {
+        odgpu::train::remove_run(&a.out)?;
+    } else if !a.resume {
+        odgpu::train::check_new_run(&a.out)?;
     }
     let synthetic = a.data.is_empty();
     let (train_specs, val_specs) = if synthetic {

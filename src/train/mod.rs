@@ -282,6 +282,36 @@ struct RunFiles {
     best: PathBuf,
 }
 
+/// The files a run writes into its folder (its `data/`, where the default run generates its
+/// data, is not among them).
+pub const RUN_FILES: [&str; 6] =
+    ["config.json", "metrics.jsonl", "checkpoint.safetensors", "optimizer.safetensors", "best.safetensors", "curves.png"];
+
+/// A new run may not start in a folder that holds one: it would append its records to the old
+/// run's metrics.jsonl and replace its checkpoint half-way, and neither run would be whole.
+pub fn check_new_run(out: &Path) -> Result<()> {
+    let f = RunFiles::new(out);
+    if f.metrics.is_file() || f.checkpoint.is_file() {
+        bail!(
+            "{} already holds a run (metrics.jsonl, checkpoint.safetensors): continue it with --resume, \
+             or start it again with --overwrite (which removes the run's files and keeps its data/)",
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+/// Removes a run's own files from `out` (for `train --overwrite`), keeping everything else.
+pub fn remove_run(out: &Path) -> Result<()> {
+    for f in RUN_FILES {
+        let p = out.join(f);
+        if p.is_file() {
+            std::fs::remove_file(&p).with_context(|| format!("cannot remove {}", p.display()))?;
+        }
+    }
+    Ok(())
+}
+
 impl RunFiles {
     fn new(out: &Path) -> RunFiles {
         RunFiles {
@@ -724,6 +754,10 @@ pub fn train(
     if !cfg.crop.0.is_multiple_of(14) || !cfg.crop.1.is_multiple_of(14) || cfg.crop.0 == 0 || cfg.crop.1 == 0 {
         bail!("--crop {}x{} must be positive multiples of 14", cfg.crop.0, cfg.crop.1);
     }
+    let files = RunFiles::new(out);
+    if !resume {
+        check_new_run(out)?;
+    }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let config_path = out.join("config.json");
     if resume {
@@ -751,7 +785,6 @@ pub fn train(
         report(&format!("skipped {s}"));
     }
     let f_mean = mean_focal(&train_sets).context("no training samples")?;
-    let files = RunFiles::new(out);
     let opts = LoadOptions { max_depth: Some(cfg.max_depth), f_mean: Some(f_mean), ..Default::default() };
     let saved = if resume { Some(open(&files.checkpoint, &opts)?) } else { None };
     let mut t = Trainer::new(gpu, cfg, f_mean, saved.as_ref())?;
