@@ -33,7 +33,7 @@ pub struct DemoArgs {
     #[arg(long)]
     out: PathBuf,
     /// How many seeds (each its own scenes and head initialisation); one seed is three default
-    /// training runs, about 25 minutes on two CPU cores with lavapipe.
+    /// training runs, about 30 minutes on two CPU cores with lavapipe.
     #[arg(long, default_value_t = 1)]
     seeds: usize,
     /// The first seed (seeds are FIRST, FIRST + 1, ...).
@@ -235,7 +235,6 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
         let sets: Vec<(DataSpec, Dataset)> =
             val.iter().map(|v| Ok((v.clone(), v.load(&mut Vec::new())?))).collect::<Result<_>>()?;
         for (name, change) in &arms {
-            eprintln!("seed {seed}: training the {name} arm ...");
             let mut cfg = synthetic_config(
                 train.clone(),
                 val.clone(),
@@ -247,22 +246,26 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
             change(&mut cfg);
             let run = a.out.join("runs").join(format!("seed{seed}")).join(name);
             match earlier_run(&run, &cfg)? {
-                Earlier::Finished => eprintln!("seed {seed}: {} holds this arm's finished run; reusing it", run.display()),
+                Earlier::Finished => {
+                    eprintln!("seed {seed}: {} holds the {name} arm's finished run; reusing it", run.display())
+                }
                 Earlier::Resumable => {
-                    eprintln!("seed {seed}: continuing the interrupted run in {}", run.display());
+                    eprintln!("seed {seed}: continuing the {name} arm's interrupted run in {}", run.display());
                     run_config(gpu, &cfg, &run, true)?;
                 }
                 Earlier::None => {
+                    eprintln!("seed {seed}: training the {name} arm ...");
                     run_config(gpu, &cfg, &run, false)?;
                 }
             }
             let ck = open(&run.join("checkpoint.safetensors"), &Default::default())?;
-            // At the checkpoint's own input (the short side of its training crop): the 288x384
-            // frames go in at 210x280, the token grid the head was trained on. A head trained on
-            // 224x294 crops scored AbsRel 0.34 (orchard) and 0.31 (street) at an input of 280
-            // (20x27 tokens), against 0.24 and 0.25 at 224, its own grid: the tiny encoder has
-            // seen one resolution only.
-            let p = Predictor::new(gpu, ck.build(gpu)?, ck.input_size(None).0)?;
+            // At the input the arm was trained at (the short side of its crop; taken from its
+            // config, as runs reused from an earlier odgpu may lack the checkpoint's train_crop):
+            // the 288x384 frames go in at 210x280, the token grid the head was trained on. A head
+            // trained on 224x294 crops scored AbsRel 0.34 (orchard) and 0.31 (street) at an input
+            // of 280 (20x27 tokens), against 0.24 and 0.25 at 224, its own grid: the tiny encoder
+            // has seen one resolution only.
+            let p = Predictor::new(gpu, ck.build(gpu)?, cfg.crop.0.min(cfg.crop.1))?;
             let by_eval = figures.entry(name).or_default();
             for (spec, ds) in &sets {
                 let street = spec.supervision == "dense";
