@@ -159,7 +159,10 @@ fn eval_runs_a_model_on_datasets() {
             .output()
             .unwrap();
         let err = String::from_utf8_lossy(&o.stderr);
-        assert!(o.status.success() && err.contains("lower bound 42 (the short side of the crop it was trained on)"), "{err}");
+        assert!(
+            o.status.success() && err.contains("lower bound 42 (the short side of the crop it was trained on)"),
+            "{err}"
+        );
         let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
             .args(["eval", "--model", &s(&ck), "--data", "somewhere:maybe"])
             .output()

@@ -374,7 +374,10 @@ fn ctrl_c_saves_the_cli_run_and_resume_continues_it() {
     // again, with a metrics.jsonl of its own run only.
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu")).args(args("1")).output().unwrap();
     let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && stderr.contains("already holds a run") && stderr.contains("--overwrite"), "{stderr}");
+    assert!(
+        !o.status.success() && stderr.contains("already holds a run") && stderr.contains("--overwrite"),
+        "{stderr}"
+    );
     let before = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     assert_eq!(before.lines().count(), more.parse::<usize>().unwrap() + 1, "the refused run wrote nothing");
     let mut again = args("1");
@@ -467,7 +470,10 @@ fn demo_trains_three_arms_per_seed_and_writes_mean_and_spread() {
     // Without --epochs, each arm trains as long as the default `odgpu train` (4 epochs).
     let o = demo(&[]);
     let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && stderr.contains("seed0/silog") && stderr.contains("epochs 1 there, 4 here"), "{stderr}");
+    assert!(
+        !o.status.success() && stderr.contains("seed0/silog") && stderr.contains("epochs 1 there, 4 here"),
+        "{stderr}"
+    );
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
         .args(["demo", "--out", out.to_str().unwrap(), "--sequences", "1", "--frames", "3", "--epochs", "1"])
         .output()

@@ -213,7 +213,12 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
     if a.seeds == 0 {
         bail!("--seeds must be at least 1");
     }
-    for (flag, n) in [("--sequences", a.sequences), ("--frames", a.frames), ("--val-sequences", a.val_sequences), ("--val-frames", a.val_frames)] {
+    for (flag, n) in [
+        ("--sequences", a.sequences),
+        ("--frames", a.frames),
+        ("--val-sequences", a.val_sequences),
+        ("--val-frames", a.val_frames),
+    ] {
         if n == 0 {
             bail!("{flag} must be at least 1");
         }
@@ -230,8 +235,7 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
         val_frames: a.val_frames,
     };
     for seed in a.seed..a.seed + a.seeds as u64 {
-        let (train, val) =
-            default_data(gpu, &a.out.join("data").join(format!("seed{seed}")), seed, layout)?;
+        let (train, val) = default_data(gpu, &a.out.join("data").join(format!("seed{seed}")), seed, layout)?;
         let sets: Vec<(DataSpec, Dataset)> =
             val.iter().map(|v| Ok((v.clone(), v.load(&mut Vec::new())?))).collect::<Result<_>>()?;
         for (name, change) in &arms {

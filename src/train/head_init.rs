@@ -78,15 +78,27 @@ mod tests {
             focal,
         };
         let sets = [
-            Dataset { name: "a".into(), supervision: Supervision::Dense, samples: vec![sample(&sparse, Some(&dense), 100.0)] },
+            Dataset {
+                name: "a".into(),
+                supervision: Supervision::Dense,
+                samples: vec![sample(&sparse, Some(&dense), 100.0)],
+            },
             Dataset { name: "b".into(), supervision: Supervision::Sparse, samples: vec![sample(&sparse, None, 200.0)] },
         ];
         let g = label_geometric_mean(&sets, 150.0, 80.0).unwrap().unwrap();
         assert!((g - (15.0f64 * 1.5).sqrt()).abs() < 1e-3, "{g}");
-        let none = [Dataset { name: "c".into(), supervision: Supervision::Sparse, samples: vec![sample(&dir.join("zeros.png"), None, 100.0)] }];
+        let none = [Dataset {
+            name: "c".into(),
+            supervision: Supervision::Sparse,
+            samples: vec![sample(&dir.join("zeros.png"), None, 100.0)],
+        }];
         write_png16(&dir.join("zeros.png"), &map(vec![0.0; 3])).unwrap();
         assert_eq!(label_geometric_mean(&none, 150.0, 80.0).unwrap(), None);
-        let missing = [Dataset { name: "d".into(), supervision: Supervision::Sparse, samples: vec![sample(&dir.join("nope.png"), None, 100.0)] }];
+        let missing = [Dataset {
+            name: "d".into(),
+            supervision: Supervision::Sparse,
+            samples: vec![sample(&dir.join("nope.png"), None, 100.0)],
+        }];
         let err = format!("{:#}", label_geometric_mean(&missing, 150.0, 80.0).unwrap_err());
         assert!(err.contains("nope.png"), "{err}");
         std::fs::remove_dir_all(&dir).ok();

@@ -284,8 +284,14 @@ struct RunFiles {
 
 /// The files a run writes into its folder (its `data/`, where the default run generates its
 /// data, is not among them).
-pub const RUN_FILES: [&str; 6] =
-    ["config.json", "metrics.jsonl", "checkpoint.safetensors", "optimizer.safetensors", "best.safetensors", "curves.png"];
+pub const RUN_FILES: [&str; 6] = [
+    "config.json",
+    "metrics.jsonl",
+    "checkpoint.safetensors",
+    "optimizer.safetensors",
+    "best.safetensors",
+    "curves.png",
+];
 
 /// A new run may not start in a folder that holds one: it would append its records to the old
 /// run's metrics.jsonl and replace its checkpoint half-way, and neither run would be whole.
@@ -641,12 +647,7 @@ fn open_model(cfg: &TrainConfig, opts: &LoadOptions) -> Result<Checkpoint> {
 /// Builds the model a config names, or with `saved` (a resume) that run's checkpoint of it, which
 /// must be of the same size; every encoder parameter frozen but the last `unfreeze_last` blocks.
 /// Also says whether the head was initialised here.
-fn build_model(
-    gpu: &Gpu,
-    cfg: &TrainConfig,
-    f_mean: f64,
-    saved: Option<&Checkpoint>,
-) -> Result<(DepthAnything, bool)> {
+fn build_model(gpu: &Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpoint>) -> Result<(DepthAnything, bool)> {
     let opts = LoadOptions { max_depth: Some(cfg.max_depth), f_mean: Some(f_mean), ..Default::default() };
     let preset = || ModelConfig::preset(&cfg.model, OutputKind::Metric { max_depth: cfg.max_depth });
     let is_preset = crate::model::config::PRESETS.contains(&cfg.model.as_str());
