@@ -45,6 +45,23 @@ fn odgpu_info_reports_the_adapter_and_refuses_an_unknown_one() {
 }
 
 #[test]
+fn odgpu_on_a_headless_machine_prints_no_display_server_errors() {
+    // Mesa's device-select layer (installed with mesa-vulkan-drivers, as in CI) probes Wayland
+    // and libwayland complains about XDG_RUNTIME_DIR when there is no display.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+        .arg("info")
+        .env_remove("XDG_RUNTIME_DIR")
+        .env_remove("WAYLAND_DISPLAY")
+        .env_remove("NODEVICE_SELECT")
+        .env_remove("MESA_VK_DEVICE_SELECT")
+        .output()
+        .expect("run odgpu info");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "odgpu info failed: {err}");
+    assert!(!err.contains("XDG_RUNTIME_DIR"), "display-server noise on stderr:\n{err}");
+}
+
+#[test]
 fn a_device_error_comes_back_from_sync_as_an_error_not_a_panic() {
     // Its own device: the error must not reach the shared one the other tests use.
     let gpu = odgpu::gpu::Gpu::new().unwrap();

@@ -114,6 +114,21 @@ const UNIFORM_RING_BYTES: u64 = 1 << 20;
 /// Submit after this many recorded dispatches so the device starts while the host records.
 const DISPATCHES_PER_SUBMIT: u32 = 256;
 
+/// Switches off Mesa's implicit Vulkan layer `VK_LAYER_MESA_device_select` for this process.
+/// To choose a default GPU the layer connects to a Wayland display, and where there is none (a
+/// headless robot, CI, ssh) libwayland prints "error: XDG_RUNTIME_DIR is invalid or not set in
+/// the environment." twice per Vulkan instance, which looks like odgpu failing. odgpu picks its
+/// adapter itself (`--adapter`), so it sets the switch the layer's manifest declares,
+/// `NODEVICE_SELECT=1`; a user who set that switch, or asks the layer for a device with
+/// `MESA_VK_DEVICE_SELECT`, keeps the layer. Driver warnings are untouched.
+///
+/// It sets an environment variable, so call it first thing in `main`, before any thread starts.
+pub fn disable_device_select_layer() {
+    if std::env::var_os("NODEVICE_SELECT").is_none() && std::env::var_os("MESA_VK_DEVICE_SELECT").is_none() {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
+}
+
 fn instance() -> wgpu::Instance {
     // Vulkan first (every Linux GPU and lavapipe), Metal and DX12 where they are the native API.
     // GL is left out: on llvmpipe it shadows the Vulkan device and has no compute subgroups.
