@@ -2,7 +2,9 @@
 
 use odgpu::data::prepare::prepare_sequence;
 use odgpu::synth::{generate, Domain, SynthConfig};
-use odgpu::train::{cosine_lr, train, AugmentMode, DataSpec, LossKind, SilogForm, TrainConfig};
+use odgpu::train::{
+    cosine_lr, scheduled_lr, train, AugmentMode, DataSpec, LossKind, LrSchedule, SilogForm, TrainConfig,
+};
 
 use crate::common::with_gpu;
 
@@ -31,6 +33,29 @@ fn cosine_schedule_matches_pytorch() {
     let half = 1e-8 + (1e-5 - 1e-8) * 0.5;
     assert!((cosine_lr(1e-5, 1e-8, 35.0, 0) - cosine_lr(1e-5, 1e-8, 35.0, 1)) > 0.0);
     assert!((cosine_lr(1e-5, 1e-8, 34.0, 17) - half).abs() < 1e-15);
+}
+
+#[test]
+fn step_schedule_follows_the_cosine_in_fractional_epochs_after_its_warm_up() {
+    let per_epoch = TrainConfig { lr: 1e-3, eta_min: 0.0, t_max: 4.0, ..tiny_config(Vec::new()) };
+    let per_step = TrainConfig { lr_schedule: LrSchedule::Step, warmup_steps: 4, ..per_epoch.clone() };
+    // Per epoch the rate holds for the epoch's 16 steps; per step it falls within the epoch.
+    assert_eq!(scheduled_lr(&per_epoch, 1, 16, 16), scheduled_lr(&per_epoch, 1, 31, 16));
+    assert!(scheduled_lr(&per_step, 1, 31, 16) < scheduled_lr(&per_step, 1, 16, 16));
+    // Half-way through (step 32 of 64) the cosine is at half the rate, as at epoch 2 of 4.
+    assert!((scheduled_lr(&per_step, 2, 32, 16) - 5e-4).abs() < 1e-12);
+    assert!((scheduled_lr(&per_epoch, 2, 32, 16) - 5e-4).abs() < 1e-12);
+    // The warm-up ramps the first 4 steps from a quarter of the rate; step 4 is on the cosine.
+    let cos = |step: u64| 5e-4 * (1.0 + (std::f64::consts::PI * step as f64 / 64.0).cos());
+    assert!((scheduled_lr(&per_step, 0, 0, 16) - 0.25 * cos(0)).abs() < 1e-12);
+    assert!((scheduled_lr(&per_step, 0, 2, 16) - 0.75 * cos(2)).abs() < 1e-12);
+    assert!((scheduled_lr(&per_step, 0, 4, 16) - cos(4)).abs() < 1e-12);
+    // A config.json from before the options reads as the paper's schedule, without warm-up.
+    let mut v = serde_json::to_value(&per_step).unwrap();
+    v.as_object_mut().unwrap().remove("lr_schedule");
+    v.as_object_mut().unwrap().remove("warmup_steps");
+    let old: TrainConfig = serde_json::from_value(v).unwrap();
+    assert_eq!((old.lr_schedule, old.warmup_steps), (LrSchedule::Epoch, 0));
 }
 
 /// Two tiny synthetic sequences (street dense, orchard sparse) of two frames each, prepared, in
@@ -73,6 +98,8 @@ fn tiny_config(specs: Vec<DataSpec>) -> TrainConfig {
         weight_decay: 0.01,
         t_max: 2.0,
         eta_min: 1e-8,
+        lr_schedule: LrSchedule::Epoch,
+        warmup_steps: 0,
         clip: 1.0,
         batch: 2,
         micro_batch: 1,
@@ -480,6 +507,27 @@ fn demo_trains_three_arms_per_seed_and_writes_mean_and_spread() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && stderr.contains("not 1 x 3") && stderr.contains("train/street"), "{stderr}");
+    std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn train_refuses_a_synthetic_layout_with_real_data_or_an_empty_one() {
+    let out = std::env::temp_dir().join("odgpu_train_layout_flags");
+    std::fs::remove_dir_all(&out).ok();
+    let run = |extra: &[&str]| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+            .args(["train", "--out", out.to_str().unwrap()])
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let e = run(&["--data", "/nonexistent:dense", "--val", "/nonexistent:sparse", "--sequences", "8"]);
+    assert!(e.contains("--sequences") && e.contains("with --data they do nothing"), "{e}");
+    let e = run(&["--val-frames", "0"]);
+    assert!(e.contains("at least 1 sequence of 1 frame"), "{e}");
+    assert!(!out.join("data").exists(), "nothing generated before the refusal");
     std::fs::remove_dir_all(&out).ok();
 }
 

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use odgpu::data::dataset::mean_focal;
 use odgpu::data::loader::{make_batch, Batch};
 use odgpu::model::weights::read_safetensors;
-use odgpu::train::{AugmentMode, DataSpec, LossKind, SilogForm, TrainConfig, Trainer};
+use odgpu::train::{AugmentMode, DataSpec, LossKind, LrSchedule, SilogForm, TrainConfig, Trainer};
 
 use crate::common::with_gpu;
 
@@ -33,6 +33,8 @@ fn config(unfreeze_last: usize) -> TrainConfig {
         weight_decay: 0.01,
         t_max: 1.0,
         eta_min: 1e-8,
+        lr_schedule: LrSchedule::Epoch,
+        warmup_steps: 0,
         clip: 1.0,
         batch: 2,
         micro_batch: 2,

@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use odgpu::gpu::Gpu;
-use odgpu::train::{train, AugmentMode, DataSpec, LossKind, LossWeights, SilogForm, TrainConfig};
+use odgpu::train::{train, AugmentMode, DataSpec, LossKind, LossWeights, LrSchedule, SilogForm, TrainConfig};
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -54,6 +54,13 @@ pub struct TrainArgs {
     /// Cosine annealing period in epochs (default 35 as the paper; the epoch count for the default run).
     #[arg(long)]
     t_max: Option<f64>,
+    /// When the cosine rate moves: once per epoch (the paper's, default) or at every optimiser
+    /// step, along the same curve in fractional epochs.
+    #[arg(long, value_parser = ["epoch", "step"])]
+    lr_schedule: Option<String>,
+    /// Optimiser steps over which the rate ramps up linearly from lr / N (default 0: none).
+    #[arg(long)]
+    warmup: Option<usize>,
     /// Samples per optimiser step (default 8, as the paper; 4 for the default synthetic run, whose
     /// fresh head needs more steps than its 64 frames give in batches of 8).
     #[arg(long)]
@@ -88,6 +95,19 @@ pub struct TrainArgs {
     /// Also save the run every N optimiser steps, not only at the end of each epoch.
     #[arg(long)]
     save_every: Option<usize>,
+    /// Synthetic data only (no --data): training sequences per domain (street and orchard;
+    /// default 4, each of 8 frames; validation 2 sequences of 3 frames).
+    #[arg(long)]
+    sequences: Option<usize>,
+    /// Synthetic data only: frames per training sequence.
+    #[arg(long)]
+    frames: Option<usize>,
+    /// Synthetic data only: validation sequences per domain.
+    #[arg(long)]
+    val_sequences: Option<usize>,
+    /// Synthetic data only: frames per validation sequence.
+    #[arg(long)]
+    val_frames: Option<usize>,
 }
 
 pub(crate) fn parse_crop(s: &str) -> Result<(usize, usize)> {
@@ -124,6 +144,10 @@ pub(crate) fn default_data(
     seed: u64,
     layout: DataLayout,
 ) -> Result<(Vec<DataSpec>, Vec<DataSpec>)> {
+    let sizes = [layout.train_sequences, layout.train_frames, layout.val_sequences, layout.val_frames];
+    if sizes.contains(&0) {
+        bail!("the synthetic data needs at least 1 sequence of 1 frame for training and for validation");
+    }
     let mut specs = (Vec::new(), Vec::new());
     for (split, sequences, frames, split_seed) in [
         ("train", layout.train_sequences, layout.train_frames, seed),
@@ -167,12 +191,21 @@ pub(crate) fn default_data(
     Ok(specs)
 }
 
+/// --lr-schedule and --warmup over the config's.
+fn apply_schedule(a: &TrainArgs, cfg: &mut TrainConfig) {
+    if let Some(s) = &a.lr_schedule {
+        cfg.lr_schedule = if s == "step" { LrSchedule::Step } else { LrSchedule::Epoch };
+    }
+    cfg.warmup_steps = a.warmup.unwrap_or(cfg.warmup_steps);
+}
+
 /// `--resume` with nothing but --out (and what a resume may change): the saved config.json.
 fn resume_saved(gpu: &Gpu, a: &TrainArgs, config: &std::path::Path) -> Result<()> {
     let mut cfg = TrainConfig::read(config)?;
     cfg.epochs = a.epochs.unwrap_or(cfg.epochs);
     cfg.lr = a.lr.unwrap_or(cfg.lr);
     cfg.t_max = a.t_max.unwrap_or(cfg.t_max);
+    apply_schedule(a, &mut cfg);
     cfg.save_every = a.save_every.unwrap_or(cfg.save_every);
     let done = std::fs::read_to_string(a.out.join("metrics.jsonl"))
         .ok()
@@ -205,8 +238,17 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
         odgpu::train::check_new_run(&a.out)?;
     }
     let synthetic = a.data.is_empty();
+    if !synthetic && [a.sequences, a.frames, a.val_sequences, a.val_frames].iter().any(Option::is_some) {
+        bail!("--sequences, --frames, --val-sequences and --val-frames shape the synthetic data; with --data they do nothing");
+    }
     let (train_specs, val_specs) = if synthetic {
-        default_data(gpu, &a.out.join("data"), a.seed, DEFAULT_LAYOUT)?
+        let layout = DataLayout {
+            train_sequences: a.sequences.unwrap_or(DEFAULT_LAYOUT.train_sequences),
+            train_frames: a.frames.unwrap_or(DEFAULT_LAYOUT.train_frames),
+            val_sequences: a.val_sequences.unwrap_or(DEFAULT_LAYOUT.val_sequences),
+            val_frames: a.val_frames.unwrap_or(DEFAULT_LAYOUT.val_frames),
+        };
+        default_data(gpu, &a.out.join("data"), a.seed, layout)?
     } else {
         (
             a.data.iter().map(|s| DataSpec::parse(s)).collect::<Result<_>>()?,
@@ -231,6 +273,8 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
             lr: 1e-5,
             batch: 8,
             t_max: 35.0,
+            lr_schedule: LrSchedule::Epoch,
+            warmup_steps: 0,
             crop: (518, 518),
             ..synthetic_config(train_specs, val_specs, loss, epochs, a.seed)
         }
@@ -244,6 +288,7 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
     }
     cfg.lr = a.lr.unwrap_or(cfg.lr);
     cfg.t_max = a.t_max.unwrap_or(cfg.t_max);
+    apply_schedule(a, &mut cfg);
     cfg.max_depth = a.max_depth;
     cfg.silog = if a.silog == "dav2" { SilogForm::Dav2 } else { SilogForm::Paper };
     cfg.augment = if a.augment == "none" { AugmentMode::None } else { AugmentMode::Paper };
@@ -353,6 +398,8 @@ pub(crate) fn synthetic_config(
         weight_decay: 0.01,
         t_max: epochs as f64,
         eta_min: 1e-8,
+        lr_schedule: LrSchedule::Epoch,
+        warmup_steps: 0,
         clip: 1.0,
         batch: 4,
         micro_batch: 4,

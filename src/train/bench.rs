@@ -92,6 +92,8 @@ pub fn bench_train(
         weight_decay: 0.01,
         t_max: 35.0,
         eta_min: 1e-8,
+        lr_schedule: crate::train::LrSchedule::Epoch,
+        warmup_steps: 0,
         clip: 1.0,
         batch: micro_batch,
         micro_batch,

@@ -73,6 +73,18 @@ pub enum AugmentMode {
     None,
 }
 
+/// When the cosine learning rate moves.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// Once per epoch, as the paper (PyTorch's CosineAnnealingLR stepped each epoch).
+    #[default]
+    Epoch,
+    /// At every optimiser step, along the same curve in fractional epochs: a short run of few
+    /// epochs does not spend a quarter of its steps at the peak rate.
+    Step,
+}
+
 impl AugmentMode {
     pub fn augment(self, crop: (usize, usize)) -> Augment {
         match self {
@@ -165,6 +177,12 @@ pub struct TrainConfig {
     pub weight_decay: f32,
     pub t_max: f64,
     pub eta_min: f64,
+    /// Whether the cosine moves per epoch or per step (older configs: per epoch).
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
+    /// Optimiser steps over which the rate ramps linearly up to the cosine's value (0: none).
+    #[serde(default)]
+    pub warmup_steps: usize,
     pub clip: f32,
     pub batch: usize,
     /// Samples per forward pass; the batch is accumulated from batch / micro_batch passes.
@@ -222,6 +240,24 @@ pub struct Record {
 /// Cosine annealing per epoch: eta_min + (lr - eta_min) (1 + cos(pi e / T_max)) / 2.
 pub fn cosine_lr(lr: f64, eta_min: f64, t_max: f64, epoch: usize) -> f64 {
     eta_min + (lr - eta_min) * (1.0 + (std::f64::consts::PI * epoch as f64 / t_max).cos()) / 2.0
+}
+
+/// The learning rate of the optimiser step numbered `step` (from 0) in `epoch`, an epoch
+/// having `steps_per_epoch` steps: the cosine per epoch or per step, times the warm-up ramp.
+pub fn scheduled_lr(cfg: &TrainConfig, epoch: usize, step: u64, steps_per_epoch: usize) -> f64 {
+    let lr = cfg.lr as f64;
+    let cosine = match cfg.lr_schedule {
+        LrSchedule::Epoch => cosine_lr(lr, cfg.eta_min, cfg.t_max, epoch),
+        LrSchedule::Step => {
+            let e = step as f64 / steps_per_epoch.max(1) as f64;
+            cfg.eta_min + (lr - cfg.eta_min) * (1.0 + (std::f64::consts::PI * e / cfg.t_max).cos()) / 2.0
+        }
+    };
+    if cfg.warmup_steps > 0 {
+        cosine * ((step + 1) as f64 / cfg.warmup_steps as f64).min(1.0)
+    } else {
+        cosine
+    }
 }
 
 /// Where a run stands: the epoch in progress, the micro-batches of it already trained and their
@@ -807,6 +843,8 @@ pub fn train(
             t.step
         ));
     }
+    let per_epoch: usize = train_sets.iter().map(|d| d.samples.len()).sum();
+    let steps_per_epoch = per_epoch.div_ceil(cfg.batch);
     let begin = std::time::Instant::now();
     let record = |t: &Trainer, epoch: usize, loss: Option<f64>, lr: f64| -> Result<Record> {
         let (m, sets) = t.validate(&val_sets)?;
@@ -826,18 +864,18 @@ pub fn train(
     };
     if resume && at.batch == 0 && at.epoch > 0 && records.last().is_some_and(|r| r.epoch < at.epoch) {
         // Stopped between saving an epoch's end and recording its validation.
-        let r = record(&t, at.epoch, at.finished_loss, cosine_lr(cfg.lr as f64, cfg.eta_min, cfg.t_max, at.epoch - 1))?;
+        let lr = scheduled_lr(cfg, at.epoch - 1, t.step.saturating_sub(1), steps_per_epoch);
+        let r = record(&t, at.epoch, at.finished_loss, lr)?;
         append_line(&files.metrics, &serde_json::to_string(&r)?)?;
         t.keep_best(&files, &records, &r)?;
         records.push(r);
     }
     if records.is_empty() {
-        let r = record(&t, 0, None, cosine_lr(cfg.lr as f64, cfg.eta_min, cfg.t_max, 0))?;
+        let r = record(&t, 0, None, scheduled_lr(cfg, 0, 0, steps_per_epoch))?;
         append_line(&files.metrics, &serde_json::to_string(&r)?)?;
         report(&format!("before training: {}", per_set_line(&r)));
         records.push(r);
     }
-    let per_epoch: usize = train_sets.iter().map(|d| d.samples.len()).sum();
     let train_sets = Arc::new(train_sets);
     let loader = LoaderConfig {
         aug: cfg.augment.augment(cfg.crop),
@@ -851,7 +889,8 @@ pub fn train(
     let clock = std::time::Instant::now();
     while at.epoch < cfg.epochs {
         let epoch = at.epoch;
-        let lr = cosine_lr(cfg.lr as f64, cfg.eta_min, cfg.t_max, epoch);
+        // The rate of the step last taken, for the epoch's record.
+        let mut lr = scheduled_lr(cfg, epoch, t.step, steps_per_epoch);
         let mut pending = 0usize;
         for b in epoch_batches(train_sets.clone(), &loader, epoch as u64, at.batch) {
             for s in &b.skipped {
@@ -866,6 +905,7 @@ pub fn train(
                 pending += 1;
             }
             if pending == accum {
+                lr = scheduled_lr(cfg, epoch, t.step, steps_per_epoch);
                 t.optimizer_step(lr as f32)?;
                 pending = 0;
                 let speed = samples as f64 / clock.elapsed().as_secs_f64();
@@ -894,6 +934,7 @@ pub fn train(
             }
         }
         if pending > 0 {
+            lr = scheduled_lr(cfg, epoch, t.step, steps_per_epoch);
             t.optimizer_step(lr as f32)?;
         }
         let mean_loss = at.loss_sum / at.loss_n.max(1) as f64;
