@@ -73,8 +73,34 @@ fn infer_formats_agree_and_colour_preview_is_written() {
     assert_eq!((pfm.width, pfm.height), (97, 53));
     let want: Vec<f64> = pfm.data.iter().map(|&v| v as f64).collect();
     assert_close("png16 vs pfm", &png.data, &want, 0.5 / 256.0 + 1e-6, 0.0);
+    // The preview carries a colour bar (56 rows) under the depth; --side-by-side puts the input
+    // to its left (4 columns apart); --no-colour-bar leaves the depth alone.
     let prev = image::open(&color).unwrap();
-    assert_eq!((prev.width(), prev.height(), prev.color()), (97, 53, image::ColorType::Rgb8));
+    assert_eq!((prev.width(), prev.height(), prev.color()), (97, 53 + 56, image::ColorType::Rgb8));
+    run(&dir.join("d.npy"), &["--color", s(&color), "--side-by-side", "--range", "0.5:20"]);
+    let both = image::open(&color).unwrap().to_rgb8();
+    assert_eq!((both.width(), both.height()), (2 * 97 + 4, 53 + 56));
+    let input = image::open(&img).unwrap().to_rgb8();
+    assert_eq!(both.get_pixel(5, 7), input.get_pixel(5, 7), "the input on the left, as it is");
+    run(&dir.join("d.npy"), &["--color", s(&color), "--no-colour-bar"]);
+    assert_eq!(image::open(&color).unwrap().height(), 53);
+    for (range, says) in [("20:0.5", "MIN:MAX"), ("0:20", "above 0 m")] {
+        let o = odgpu(&[
+            "infer",
+            "--model",
+            s(&model),
+            "--input",
+            s(&img),
+            "--output",
+            s(&dir.join("x.npy")),
+            "--color",
+            s(&color),
+            "--range",
+            range,
+        ]);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains(says), "{range}: {e}");
+    }
     let ply = std::fs::read(dir.join("d.ply")).unwrap();
     let header_end = ply.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
     let header = String::from_utf8_lossy(&ply[..header_end]);

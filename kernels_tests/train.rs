@@ -126,6 +126,8 @@ fn train_writes_a_run_resumes_it_and_refuses_another_model() {
         for f in ["config.json", "metrics.jsonl", "checkpoint.safetensors", "optimizer.safetensors", "curves.png"] {
             assert!(run.join(f).is_file(), "{f}");
         }
+        let curves = image::open(run.join("curves.png")).unwrap();
+        assert_eq!((curves.width(), curves.height()), (960, 1180), "the four-panel chart of the run");
         let lines: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
             .unwrap()
             .lines()
@@ -476,6 +478,9 @@ fn demo_trains_three_arms_per_seed_and_writes_mean_and_spread() {
     for f in ["street_rgb.png", "street_silog.png", "orchard_consistency-capped.png"] {
         assert!(out.join("predictions").join(f).is_file(), "{f}");
     }
+    // The chart of the table: three panels of bars.
+    let chart = image::open(out.join("comparison.png")).expect("comparison.png");
+    assert_eq!((chart.width(), chart.height()), (1100, 3 * 360 + 50));
     let capped: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("runs/seed1/consistency-capped/config.json")).unwrap())
             .unwrap();

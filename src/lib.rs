@@ -19,6 +19,7 @@ pub mod io;
 pub mod kernels;
 pub mod lidar;
 pub mod model;
+pub mod plot;
 pub mod reference;
 pub mod stereo;
 pub mod synth;

@@ -18,7 +18,7 @@ use odgpu::data::dataset::{Dataset, Supervision};
 use odgpu::eval::{evaluate, Crop, Metrics};
 use odgpu::gpu::Gpu;
 use odgpu::infer::Predictor;
-use odgpu::io::colormap::{write_color_png, Colormap};
+use odgpu::io::colormap::{write_preview, Colormap, Preview, Values};
 use odgpu::io::depth_files::{read_png16, DepthMap};
 use odgpu::io::write_atomic;
 use odgpu::model::load::open;
@@ -29,7 +29,7 @@ use super::train::{default_data, run_config, synthetic_config, DataLayout, DEFAU
 
 #[derive(Args)]
 pub struct DemoArgs {
-    /// Output folder: data/seedN, runs/seedN/ARM, table.md, table.json, predictions/.
+    /// Output folder: data/seedN, runs/seedN/ARM, table.md, table.json, comparison.png (a chart of the table), predictions/.
     #[arg(long)]
     out: PathBuf,
     /// How many seeds (each its own scenes and head initialisation); one seed is three default
@@ -194,6 +194,49 @@ fn earlier_run(run: &Path, cfg: &TrainConfig) -> Result<Earlier> {
     Ok(Earlier::None)
 }
 
+/// `comparison.png`: per figure (AbsRel, d1, RMSE) one panel with a group of bars per evaluation,
+/// a bar per arm at its mean over seeds with a whisker of +- one standard deviation.
+fn comparison_chart(
+    path: &Path,
+    figures: &BTreeMap<&str, BTreeMap<&str, Vec<Figures>>>,
+    seeds: &[u64],
+    epochs: usize,
+) -> Result<()> {
+    let metrics: [(&str, fn(&Figures) -> f64); 3] = [
+        ("AbsRel (lower is better)", |f| f.abs_rel),
+        ("d1 (higher is better)", |f| f.d1),
+        ("RMSE, m (lower is better)", |f| f.rmse),
+    ];
+    let panels: Vec<odgpu::plot::Bars> = metrics
+        .iter()
+        .map(|&(metric, pick)| odgpu::plot::Bars {
+            metric: metric.into(),
+            groups: EVALS.iter().map(|e| e.1.to_string()).collect(),
+            series: figures
+                .iter()
+                .map(|(arm, by_eval)| {
+                    let values = EVALS
+                        .iter()
+                        .map(|(key, _)| match by_eval.get(key) {
+                            Some(fs) if !fs.is_empty() => {
+                                let s = spread(fs.iter().map(pick).collect());
+                                (s.mean, s.std)
+                            }
+                            _ => (f64::NAN, 0.0),
+                        })
+                        .collect();
+                    (arm.to_string(), values)
+                })
+                .collect(),
+        })
+        .collect();
+    let title = format!(
+        "odgpu demo: {} seed(s), {epochs} epochs per arm; bars: mean, whiskers: +- std over seeds",
+        seeds.len()
+    );
+    odgpu::plot::grouped_bars(path, &title, &panels)
+}
+
 /// mean +- sample standard deviation (0 with one value).
 #[derive(Serialize)]
 struct Spread {
@@ -319,11 +362,13 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
     }
     json.insert("arms".into(), serde_json::Value::Object(arms_json));
     write_atomic(&a.out.join("table.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
+    comparison_chart(&a.out.join("comparison.png"), &figures, &seeds, epochs)?;
     println!(
-        "demo in {:.0} s: {} and {} (tables), {} (colour-mapped predictions of seed {})",
+        "demo in {:.0} s: {} and {} (tables), {} (chart), {} (colour-mapped predictions of seed {})",
         t.elapsed().as_secs_f64(),
         a.out.join("table.md").display(),
         a.out.join("table.json").display(),
+        a.out.join("comparison.png").display(),
         a.out.join("predictions").display(),
         a.seed
     );
@@ -371,19 +416,22 @@ fn render_table(
     md
 }
 
-/// The first frame of `ds` by the model of `arm`, colour-mapped, beside its image.
+/// The first frame of `ds` by the model of `arm`, colour-mapped beside its image, with a colour
+/// bar over the range of the frame's labels.
 fn write_prediction(p: &Predictor, ds: &Dataset, dir: &Path, arm: &str) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let first = ds.samples.first().with_context(|| format!("{}: no validation frame", ds.name))?;
     let img = load_rgb(&first.image)?;
     let d = p.predict(&img, Some(first.focal))?;
-    write_color_png(
-        &dir.join(format!("{}_{arm}.png", ds.name)),
-        &d.depth.data,
-        img.width,
-        img.height,
-        Colormap::Turbo,
-    )?;
+    // One range for every arm's preview of a frame (from its labels), so colours compare.
+    let gt = truth(ds, first, false, None)?;
+    let mut valid: Vec<f32> = gt.data.iter().copied().filter(|v| *v > 0.0).collect();
+    valid.sort_by(|a, b| a.total_cmp(b));
+    let range = (!valid.is_empty())
+        .then(|| (valid[valid.len() * 2 / 100] as f64, valid[(valid.len() * 98 / 100).min(valid.len() - 1)] as f64))
+        .filter(|(a, b)| a < b);
+    let preview = Preview { map: Colormap::Turbo, values: Values::Metres, range, beside: Some(&img), colour_bar: true };
+    write_preview(&dir.join(format!("{}_{arm}.png", ds.name)), &d.depth.data, img.width, img.height, &preview)?;
     std::fs::copy(&first.image, dir.join(format!("{}_rgb.png", ds.name)))
         .with_context(|| format!("cannot copy {}", first.image.display()))?;
     Ok(())

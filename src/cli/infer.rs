@@ -8,7 +8,7 @@ use clap::Args;
 
 use odgpu::gpu::Gpu;
 use odgpu::infer::{Prediction, Predictor};
-use odgpu::io::colormap::{write_color_png, Colormap};
+use odgpu::io::colormap::{parse_range, write_preview, Colormap, Preview, Values};
 use odgpu::io::depth_files::{ply_bytes, write_npy, write_pfm, write_png16, DepthFormat, Intrinsics};
 use odgpu::io::write_atomic;
 use odgpu::model::load::{open, LoadOptions};
@@ -40,6 +40,17 @@ pub struct InferArgs {
     color: Option<PathBuf>,
     #[arg(long, default_value = "turbo")]
     colormap: Colormap,
+    /// The depth range of the --color preview, NEAR:FAR in metres (MIN:MAX values for a
+    /// relative model); default: the 2nd and 98th percentiles of each image, so two previews'
+    /// colours compare only with a --range.
+    #[arg(long)]
+    range: Option<String>,
+    /// Draw the --color preview beside the input image.
+    #[arg(long, requires = "color")]
+    side_by_side: bool,
+    /// Leave the colour bar (with its ticks in metres) off the --color preview.
+    #[arg(long, requires = "color")]
+    no_colour_bar: bool,
     /// Output format for a folder input: npy, png, pfm or ply.
     #[arg(long, default_value = "png")]
     format: String,
@@ -70,9 +81,23 @@ fn is_image(p: &Path) -> bool {
 
 struct Writer<'a> {
     args: &'a InferArgs,
+    values: Values,
+    range: Option<(f64, f64)>,
 }
 
 impl Writer<'_> {
+    /// The --color preview of one prediction.
+    fn preview(&self, pred: &Prediction, img: &RgbImage, path: &Path) -> Result<()> {
+        let p = Preview {
+            map: self.args.colormap,
+            values: self.values,
+            range: self.range,
+            beside: self.args.side_by_side.then_some(img),
+            colour_bar: !self.args.no_colour_bar,
+        };
+        write_preview(path, &pred.depth.data, img.width, img.height, &p)
+    }
+
     fn write(&self, pred: &Prediction, img: &RgbImage, out: &Path, format: DepthFormat) -> Result<Option<String>> {
         let d = &pred.depth;
         let note = match format {
@@ -146,7 +171,14 @@ pub fn run(gpu: &Gpu, args: &InferArgs) -> Result<()> {
     let predictor = Predictor::new(gpu, ck.build(gpu)?, input_size)?;
     eprintln!("loaded in {:.2} s", t0.elapsed().as_secs_f64());
     let unit = if predictor.is_metric() { "m" } else { "(relative, not metres)" };
-    let writer = Writer { args };
+    let values = if predictor.is_metric() { Values::Metres } else { Values::Relative };
+    let shown = args.range.as_deref().map(parse_range).transpose()?;
+    if let (Some((near, _)), Values::Metres) = (shown, values) {
+        if near <= 0.0 {
+            bail!("--range: the near depth must be above 0 m (the preview maps inverse depth)");
+        }
+    }
+    let writer = Writer { args, values, range: shown };
     if !folder {
         let img = load_rgb(&args.input)?;
         let t = Instant::now();
@@ -154,7 +186,7 @@ pub fn run(gpu: &Gpu, args: &InferArgs) -> Result<()> {
         let secs = t.elapsed().as_secs_f64();
         let note = writer.write(&pred, &img, &args.output, format)?;
         if let Some(c) = &args.color {
-            write_color_png(c, &pred.depth.data, img.width, img.height, args.colormap)?;
+            writer.preview(&pred, &img, c)?;
         }
         let (lo, hi) = range(&pred.depth.data);
         println!(
@@ -206,13 +238,7 @@ fn run_folder(predictor: &Predictor, args: &InferArgs, writer: &Writer, format: 
             let pred = predictor.predict(&img, args.focal)?;
             writer.write(&pred, &img, &out, format)?;
             if let Some(c) = &args.color {
-                write_color_png(
-                    &c.join(format!("{stem}.png")),
-                    &pred.depth.data,
-                    img.width,
-                    img.height,
-                    args.colormap,
-                )?;
+                writer.preview(&pred, &img, &c.join(format!("{stem}.png")))?;
             }
             last_scaling = Some(pred.scaling);
             Ok(())

@@ -6,7 +6,6 @@
 
 pub mod bench;
 pub mod head_init;
-pub mod plot;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -954,14 +953,8 @@ pub fn train(
             if best { " (best so far)" } else { "" },
         ));
         records.push(r);
-        let curve = |f: fn(&Record) -> f64| records.iter().map(|r| (r.step as f64, f(r))).collect::<Vec<_>>();
-        plot::write_plot(
-            &out.join("curves.png"),
-            &[
-                ("loss", [200, 60, 40], curve(|r| r.loss.unwrap_or(f64::NAN))),
-                ("abs_rel", [40, 90, 200], curve(|r| r.metrics.abs_rel)),
-            ],
-        )?;
+        let name = out.file_name().map_or_else(|| out.display().to_string(), |n| n.to_string_lossy().into_owned());
+        crate::plot::training_curves(&out.join("curves.png"), &name, &records)?;
     }
     if skipped_total > 0 {
         report(&format!("{skipped_total} sample reads failed and were skipped in all (listed above)"));

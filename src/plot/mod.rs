@@ -1,0 +1,395 @@
+//! The PNG charts a person reads: a run's training curves and the demo's comparison of arms,
+//! drawn with plotters in a font the binary carries (DejaVu Sans cut to Latin-1 by
+//! `tools/subset_font.sh`), so they have text on a machine without fonts.
+
+use std::path::Path;
+use std::sync::Once;
+
+use anyhow::{anyhow, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::train::Record;
+
+static FONT_BYTES: &[u8] = include_bytes!("DejaVuSans-subset.ttf");
+const FONT: &str = "sans-serif";
+
+fn register_font() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        // The bytes are ours and checked by a test; a failure would show as text-less charts.
+        let _ = plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES);
+    });
+}
+
+/// Colours of the series, in order (Tableau 10: tell apart on white and for most colour-blind
+/// readers).
+const PALETTE: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+];
+
+fn colour(i: usize) -> RGBColor {
+    PALETTE[i % PALETTE.len()]
+}
+
+/// Draws into an RGB buffer of `w` x `h` and writes it as a PNG (atomically).
+fn render(
+    path: &Path,
+    w: usize,
+    h: usize,
+    draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<()>,
+) -> Result<()> {
+    register_font();
+    let mut buf = vec![255u8; w * h * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w as u32, h as u32)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        draw(&root)?;
+        root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    }
+    crate::io::depth_files::write_png(path, w, h, image::ExtendedColorType::Rgb8, &buf)
+}
+
+fn err<E: std::fmt::Display>(what: &str) -> impl Fn(E) -> anyhow::Error + '_ {
+    move |e| anyhow!("drawing {what}: {e}")
+}
+
+/// The range of the finite values, widened a little (and made non-empty).
+fn span(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
+    let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::MAX, f64::MIN), |a, v| (a.0.min(v), a.1.max(v)));
+    if lo > hi {
+        return None;
+    }
+    let pad = if hi > lo { (hi - lo) * 0.08 } else { lo.abs().max(1e-3) * 0.1 };
+    Some((lo - pad, hi + pad))
+}
+
+/// One panel of lines against the optimiser step: each series a name and its points.
+struct Lines<'a> {
+    title: &'a str,
+    y_desc: &'a str,
+    series: Vec<(String, Vec<(f64, f64)>)>,
+}
+
+/// A run's curves as `metrics.jsonl` has them, one point per validation (the epoch ends):
+/// the training loss (the epoch's mean); per validation set AbsRel and RMSE; the factors of the
+/// loss terms (alpha, beta, gamma) with the learning rate on a second axis. Grey verticals mark
+/// the epochs. `name` titles it (the run folder's name).
+pub fn training_curves(path: &Path, name: &str, records: &[Record]) -> Result<()> {
+    let step = |r: &Record| r.step as f64;
+    let sets: Vec<String> = records.last().map(|r| r.sets.keys().cloned().collect()).unwrap_or_default();
+    let per_set = |f: fn(&crate::eval::Metrics) -> f64| -> Vec<(String, Vec<(f64, f64)>)> {
+        let mut out: Vec<(String, Vec<(f64, f64)>)> = sets
+            .iter()
+            .map(|s| (s.clone(), records.iter().filter_map(|r| r.sets.get(s).map(|m| (step(r), f(m)))).collect()))
+            .collect();
+        if sets.len() != 1 {
+            out.push(("mean".into(), records.iter().map(|r| (step(r), f(&r.metrics))).collect()));
+        }
+        out
+    };
+    let panels = [
+        Lines {
+            title: "training loss (mean of each epoch)",
+            y_desc: "loss",
+            series: vec![(
+                "training loss".into(),
+                records.iter().filter_map(|r| r.loss.map(|l| (step(r), l))).collect(),
+            )],
+        },
+        Lines { title: "validation AbsRel (lower is better)", y_desc: "AbsRel", series: per_set(|m| m.abs_rel) },
+        Lines { title: "validation RMSE", y_desc: "RMSE (m)", series: per_set(|m| m.rmse) },
+        Lines {
+            title: "loss-term factors (left) and learning rate (right, dashed)",
+            y_desc: "factor",
+            series: vec![
+                ("alpha (sparse SiLog)".into(), records.iter().map(|r| (step(r), r.alpha)).collect()),
+                ("beta (dense SiLog)".into(), records.iter().map(|r| (step(r), r.beta)).collect()),
+                ("gamma (L_con)".into(), records.iter().map(|r| (step(r), r.gamma)).collect()),
+            ],
+        },
+    ];
+    let last_step = records.last().map_or(1.0, step).max(1.0);
+    let epochs: Vec<(f64, usize)> = records.iter().filter(|r| r.epoch > 0).map(|r| (step(r), r.epoch)).collect();
+    let lr: Vec<(f64, f64)> = records.iter().map(|r| (step(r), r.lr)).collect();
+    render(path, 960, 1180, |root| {
+        let root = root.titled(&format!("odgpu train: {name}"), (FONT, 24)).map_err(err("the title"))?;
+        let areas = root.split_evenly((panels.len(), 1));
+        for (k, (panel, area)) in panels.iter().zip(&areas).enumerate() {
+            let Some((y0, y1)) = span(panel.series.iter().flat_map(|s| s.1.iter().map(|p| p.1))) else {
+                area.draw(&Text::new(format!("{}: nothing yet", panel.title), (60, 40), (FONT, 16)))
+                    .map_err(err(panel.title))?;
+                continue;
+            };
+            let mut chart = ChartBuilder::on(area)
+                .caption(panel.title, (FONT, 17))
+                .margin(10)
+                .x_label_area_size(38)
+                .y_label_area_size(70)
+                .right_y_label_area_size(if k == 3 { 80 } else { 0 })
+                .build_cartesian_2d(0.0..last_step * 1.06, y0..y1)
+                .map_err(err(panel.title))?
+                .set_secondary_coord(0.0..last_step * 1.06, 0.0..span(lr.iter().map(|p| p.1)).map_or(1.0, |s| s.1));
+            chart
+                .configure_mesh()
+                .x_desc("optimiser step (grey: end of each epoch)")
+                .y_desc(panel.y_desc)
+                .x_label_formatter(&|v| format!("{v:.0}"))
+                .label_style((FONT, 13))
+                .axis_desc_style((FONT, 14))
+                .light_line_style(RGBColor(235, 235, 235))
+                .draw()
+                .map_err(err(panel.title))?;
+            for &(x, e) in &epochs {
+                let grey = RGBColor(170, 170, 170);
+                chart.draw_series(LineSeries::new([(x, y0), (x, y1)], grey)).map_err(err(panel.title))?;
+                chart
+                    .draw_series([Text::new(
+                        format!(" epoch {e}"),
+                        (x, y1 - (y1 - y0) * 0.01),
+                        (FONT, 12).into_font().color(&grey),
+                    )])
+                    .map_err(err(panel.title))?;
+            }
+            for (i, (label, pts)) in panel.series.iter().enumerate() {
+                let c = colour(i);
+                chart
+                    .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))
+                    .map_err(err(panel.title))?
+                    .label(label)
+                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], c.stroke_width(2)));
+                chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled()))).map_err(err(panel.title))?;
+            }
+            if k == 3 {
+                chart
+                    .configure_secondary_axes()
+                    .y_desc("learning rate")
+                    .label_style((FONT, 13))
+                    .axis_desc_style((FONT, 14))
+                    .y_label_formatter(&|v| format!("{v:.1e}"))
+                    .draw()
+                    .map_err(err(panel.title))?;
+                let black = RGBColor(60, 60, 60);
+                chart
+                    .draw_secondary_series(DashedLineSeries::new(lr.iter().copied(), 6, 4, black.stroke_width(2)))
+                    .map_err(err(panel.title))?
+                    .label("learning rate")
+                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], black.stroke_width(2)));
+            }
+            // The factors start at 1.2, 1.2 and 0.5: their legend goes between them.
+            let corner = if k == 3 { SeriesLabelPosition::MiddleRight } else { SeriesLabelPosition::UpperRight };
+            chart
+                .configure_series_labels()
+                .position(corner)
+                .label_font((FONT, 13))
+                .background_style(WHITE.mix(0.85))
+                .border_style(RGBColor(180, 180, 180))
+                .draw()
+                .map_err(err(panel.title))?;
+        }
+        Ok(())
+    })
+}
+
+/// One panel of grouped bars: for each group (an evaluation), one bar per series (an arm) of
+/// height mean with a whisker of +- std.
+pub struct Bars {
+    pub metric: String,
+    pub groups: Vec<String>,
+    /// Series name and, per group, (mean, std); NaN where a series has no figure.
+    pub series: Vec<(String, Vec<(f64, f64)>)>,
+}
+
+/// Panels of grouped bars stacked vertically, under `title`.
+pub fn grouped_bars(path: &Path, title: &str, panels: &[Bars]) -> Result<()> {
+    render(path, 1100, 360 * panels.len().max(1) + 50, |root| {
+        let root = root.titled(title, (FONT, 22)).map_err(err("the title"))?;
+        let areas = root.split_evenly((panels.len().max(1), 1));
+        for (panel, area) in panels.iter().zip(&areas) {
+            let groups = panel.groups.len().max(1) as f64;
+            let top = panel
+                .series
+                .iter()
+                .flat_map(|s| s.1.iter().map(|&(m, sd)| m + sd.max(0.0)))
+                .filter(|v| v.is_finite())
+                .fold(0.0f64, f64::max)
+                * 1.15;
+            let mut chart = ChartBuilder::on(area)
+                .caption(&panel.metric, (FONT, 17))
+                .margin(10)
+                .x_label_area_size(34)
+                .y_label_area_size(70)
+                .build_cartesian_2d(0.0..groups, 0.0..top.max(1e-6))
+                .map_err(err(&panel.metric))?;
+            chart
+                .configure_mesh()
+                .disable_x_mesh()
+                .x_labels(0)
+                .y_desc(&panel.metric)
+                .label_style((FONT, 13))
+                .axis_desc_style((FONT, 14))
+                .light_line_style(RGBColor(235, 235, 235))
+                .draw()
+                .map_err(err(&panel.metric))?;
+            // The group names under their bars, in the x label area.
+            for (g, name) in panel.groups.iter().enumerate() {
+                let (px, py) = chart.backend_coord(&(g as f64 + 0.5, 0.0));
+                let style = TextStyle::from((FONT, 14).into_font()).pos(plotters::style::text_anchor::Pos::new(
+                    plotters::style::text_anchor::HPos::Center,
+                    plotters::style::text_anchor::VPos::Top,
+                ));
+                root.draw(&Text::new(name.clone(), (px, py + 8), style)).map_err(err(&panel.metric))?;
+            }
+            let n = panel.series.len().max(1) as f64;
+            let width = 0.8 / n;
+            for (i, (label, values)) in panel.series.iter().enumerate() {
+                let c = colour(i);
+                let x = |g: usize| g as f64 + 0.1 + i as f64 * width;
+                let bars = values.iter().enumerate().filter(|(_, v)| v.0.is_finite());
+                chart
+                    .draw_series(bars.clone().map(|(g, &(m, _))| {
+                        Rectangle::new([(x(g) + width * 0.05, 0.0), (x(g) + width * 0.95, m)], c.filled())
+                    }))
+                    .map_err(err(&panel.metric))?
+                    .label(label)
+                    .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 14, y + 6)], c.filled()));
+                chart
+                    .draw_series(bars.clone().filter(|(_, v)| v.1 > 0.0).map(|(g, &(m, sd))| {
+                        ErrorBar::new_vertical(x(g) + width / 2.0, m - sd, m, m + sd, BLACK.stroke_width(1), 8)
+                    }))
+                    .map_err(err(&panel.metric))?;
+                chart
+                    .draw_series(bars.map(|(g, &(m, _))| {
+                        Text::new(
+                            format!("{m:.3}"),
+                            (x(g) + width * 0.1, m),
+                            (FONT, 11).into_font().color(&RGBColor(40, 40, 40)),
+                        )
+                    }))
+                    .map_err(err(&panel.metric))?;
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .label_font((FONT, 13))
+                .background_style(WHITE.mix(0.85))
+                .border_style(RGBColor(180, 180, 180))
+                .draw()
+                .map_err(err(&panel.metric))?;
+        }
+        Ok(())
+    })
+}
+
+/// Where a label sits against its point.
+#[derive(Clone, Copy, Debug)]
+pub enum Anchor {
+    /// The point is the label's top centre.
+    Centre,
+    /// The point is the label's top left.
+    Left,
+}
+
+/// Writes text labels (dark grey, `size` px) into an RGB buffer of `w` x `h`.
+pub fn draw_labels(
+    buf: &mut [u8],
+    w: usize,
+    h: usize,
+    labels: &[(String, (i32, i32), Anchor)],
+    size: u32,
+) -> Result<()> {
+    use plotters::style::text_anchor::{HPos, Pos, VPos};
+    register_font();
+    let root = BitMapBackend::with_buffer(buf, (w as u32, h as u32)).into_drawing_area();
+    for (text, at, anchor) in labels {
+        let h = match anchor {
+            Anchor::Centre => HPos::Center,
+            Anchor::Left => HPos::Left,
+        };
+        let style = TextStyle::from((FONT, size).into_font()).color(&RGBColor(30, 30, 30)).pos(Pos::new(h, VPos::Top));
+        root.draw(&Text::new(text.clone(), *at, style)).map_err(err("a label"))?;
+    }
+    root.present().map_err(err("labels"))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Pixels of the image that are neither white nor light grey (text, lines, bars).
+    fn inked(path: &Path, rows: std::ops::Range<u32>) -> usize {
+        let img = image::open(path).unwrap().to_rgb8();
+        rows.flat_map(|y| (0..img.width()).map(move |x| (x, y)))
+            .filter(|&(x, y)| img.get_pixel(x, y).0.iter().any(|&c| c < 120))
+            .count()
+    }
+
+    fn record(step: u64, epoch: usize, loss: Option<f64>, abs_rel: f64) -> Record {
+        let m = crate::eval::Metrics { abs_rel, rmse: abs_rel * 20.0, ..Default::default() };
+        Record {
+            step,
+            epoch,
+            loss,
+            alpha: 1.2,
+            beta: 1.2,
+            gamma: 0.5,
+            lr: 1e-3 / (epoch + 1) as f64,
+            metrics: m,
+            sets: [("orchard".to_string(), m), ("street".to_string(), m)].into_iter().collect(),
+            seconds: 0.0,
+        }
+    }
+
+    #[test]
+    fn the_carried_font_parses() {
+        assert!(plotters::style::register_font("odgpu-test", FontStyle::Normal, FONT_BYTES).is_ok());
+    }
+
+    #[test]
+    fn training_curves_have_a_titled_panel_per_figure_with_text() {
+        let dir = std::env::temp_dir().join("odgpu_plot_curves");
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("curves.png");
+        let recs = [record(0, 0, None, 0.5), record(16, 1, Some(0.4), 0.35), record(32, 2, Some(0.2), 0.25)];
+        training_curves(&path, "run-x", &recs).unwrap();
+        let img = image::open(&path).unwrap();
+        assert_eq!((img.width(), img.height()), (960, 1180));
+        // The title band holds text (the font rendered), and every panel holds ink.
+        assert!(inked(&path, 0..30) > 200, "no title text");
+        for k in 0..4 {
+            let top = 40 + k * 280;
+            assert!(inked(&path, top..top + 30) > 100, "panel {k} has no caption");
+        }
+        // A run with only its first record (no loss yet) still draws.
+        training_curves(&path, "run-x", &recs[..1]).unwrap();
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn grouped_bars_draw_each_series_in_its_colour() {
+        let dir = std::env::temp_dir().join("odgpu_plot_bars");
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("bars.png");
+        let bars = Bars {
+            metric: "AbsRel".into(),
+            groups: vec!["street".into(), "orchard".into()],
+            series: vec![
+                ("a".into(), vec![(0.25, 0.02), (0.3, 0.05)]),
+                ("b".into(), vec![(0.2, 0.0), (f64::NAN, 0.0)]),
+            ],
+        };
+        grouped_bars(&path, "demo", &[bars]).unwrap();
+        let img = image::open(&path).unwrap().to_rgb8();
+        for c in [colour(0), colour(1)] {
+            assert!(img.pixels().filter(|p| p.0 == [c.0, c.1, c.2]).count() > 500, "no bar of {c:?}");
+        }
+        assert!(inked(&path, 0..30) > 100, "no title text");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
