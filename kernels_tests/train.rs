@@ -167,6 +167,18 @@ fn train_writes_a_run_resumes_it_and_refuses_another_model() {
         let recs = train(gpu, &dav2, &root.join("dav2"), false, &no_stop(), &|_| {}).unwrap();
         let (l_paper, l_dav2) = (lines[1]["loss"].as_f64().unwrap(), recs[1].loss.unwrap());
         assert!(l_dav2.is_finite() && l_dav2 != l_paper, "dav2 {l_dav2} against paper {l_paper}");
+        // A run killed before its first save (config.json and the first validation only):
+        // --resume says so and starts it afresh, without the old validation line.
+        let killed = root.join("killed");
+        std::fs::create_dir_all(&killed).unwrap();
+        std::fs::copy(run.join("config.json"), killed.join("config.json")).unwrap();
+        let first = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().next().unwrap().to_string();
+        std::fs::write(killed.join("metrics.jsonl"), format!("{first}\n")).unwrap();
+        let said = std::cell::RefCell::new(Vec::new());
+        let recs = train(gpu, &cfg, &killed, true, &no_stop(), &|m| said.borrow_mut().push(m.to_string())).unwrap();
+        assert!(said.borrow().iter().any(|m| m.contains("no saved step yet")), "{:?}", said.borrow());
+        assert_eq!(recs.len(), 2);
+        assert_eq!(std::fs::read_to_string(killed.join("metrics.jsonl")).unwrap().lines().count(), 2);
         // The baseline loss runs with fixed weights 1, 1, 0.
         let base = TrainConfig { loss: LossKind::Silog, ..cfg.clone() };
         let recs = train(gpu, &base, &root.join("baseline"), false, &no_stop(), &|_| {}).unwrap();

@@ -791,6 +791,18 @@ pub fn train(
         bail!("--crop {}x{} must be positive multiples of 14", cfg.crop.0, cfg.crop.1);
     }
     let files = RunFiles::new(out);
+    let resume = if resume && !files.checkpoint.is_file() && !files.optimizer.is_file() {
+        // Killed before its first save: there is nothing to continue, and its metrics (the
+        // validation before training) must not be mixed into the new start.
+        report(&format!(
+            "--resume: {} has no saved step yet (it stopped before its first save); starting it afresh",
+            out.display()
+        ));
+        remove_run(out)?;
+        false
+    } else {
+        resume
+    };
     if !resume {
         check_new_run(out)?;
     }
