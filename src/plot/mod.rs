@@ -150,9 +150,15 @@ pub fn training_curves(path: &Path, name: &str, records: &[Record]) -> Result<()
                 chart.draw_series(LineSeries::new([(x, y0), (x, y1)], grey)).map_err(err(panel.title))?;
                 chart
                     .draw_series([Text::new(
-                        format!(" epoch {e}"),
+                        format!("epoch {e} "),
                         (x, y1 - (y1 - y0) * 0.01),
-                        (FONT, 12).into_font().color(&grey),
+                        // Left of its line, so the last epoch's label stays inside the chart.
+                        TextStyle::from((FONT, 12).into_font()).color(&grey).pos(
+                            plotters::style::text_anchor::Pos::new(
+                                plotters::style::text_anchor::HPos::Right,
+                                plotters::style::text_anchor::VPos::Top,
+                            ),
+                        ),
                     )])
                     .map_err(err(panel.title))?;
             }
