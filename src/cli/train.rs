@@ -61,8 +61,8 @@ pub struct TrainArgs {
     /// Optimiser steps over which the rate ramps up linearly from lr / N (default 0: none).
     #[arg(long)]
     warmup: Option<usize>,
-    /// Samples per optimiser step (default 8, as the paper; 4 for the default synthetic run, whose
-    /// fresh head needs more steps than its 64 frames give in batches of 8).
+    /// Samples per optimiser step (default 8, as the paper; 2 for the default synthetic run, whose
+    /// fresh head needs more steps than its 64 frames give in batches of 8: 32 steps an epoch).
     #[arg(long)]
     batch: Option<usize>,
     /// Samples per forward pass (gradients accumulate over batch / micro-batch passes).
@@ -401,8 +401,12 @@ pub(crate) fn synthetic_config(
         lr_schedule: LrSchedule::Epoch,
         warmup_steps: 0,
         clip: 1.0,
-        batch: 4,
-        micro_batch: 4,
+        // Measured on seed 0 (final street / orchard AbsRel): batch 4 0.234 / 0.262, its orchard
+        // figure jumping to 0.596 after epoch 2; batch 2, the same samples in twice the steps,
+        // 0.196 / 0.192, improving every epoch on orchard. lr 5e-4 at batch 4 was worse (0.259 /
+        // 0.339), so it is the number of updates, not a gentler rate, that the fresh head needs.
+        batch: 2,
+        micro_batch: 2,
         epochs,
         crop: (210, 280),
         augment: AugmentMode::Paper,
