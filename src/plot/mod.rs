@@ -224,7 +224,8 @@ pub fn grouped_bars(path: &Path, title: &str, panels: &[Bars]) -> Result<()> {
                 .flat_map(|s| s.1.iter().map(|&(m, sd)| m + sd.max(0.0)))
                 .filter(|v| v.is_finite())
                 .fold(0.0f64, f64::max)
-                * 1.15;
+                // Room above the bars for their values and the legend.
+                * 1.45;
             let mut chart = ChartBuilder::on(area)
                 .caption(&panel.metric, (FONT, 17))
                 .margin(10)
@@ -269,13 +270,16 @@ pub fn grouped_bars(path: &Path, title: &str, panels: &[Bars]) -> Result<()> {
                         ErrorBar::new_vertical(x(g) + width / 2.0, m - sd, m, m + sd, BLACK.stroke_width(1), 8)
                     }))
                     .map_err(err(&panel.metric))?;
+                // Each bar's value above its whisker.
+                let above = TextStyle::from((FONT, 11).into_font()).color(&RGBColor(40, 40, 40)).pos(
+                    plotters::style::text_anchor::Pos::new(
+                        plotters::style::text_anchor::HPos::Center,
+                        plotters::style::text_anchor::VPos::Bottom,
+                    ),
+                );
                 chart
-                    .draw_series(bars.map(|(g, &(m, _))| {
-                        Text::new(
-                            format!("{m:.3}"),
-                            (x(g) + width * 0.1, m),
-                            (FONT, 11).into_font().color(&RGBColor(40, 40, 40)),
-                        )
+                    .draw_series(bars.map(|(g, &(m, sd))| {
+                        Text::new(format!("{m:.3}"), (x(g) + width / 2.0, m + sd.max(0.0) + top * 0.01), above.clone())
                     }))
                     .map_err(err(&panel.metric))?;
             }
