@@ -42,11 +42,13 @@ fn step_schedule_follows_the_cosine_in_fractional_epochs_after_its_warm_up() {
     // Per epoch the rate holds for the epoch's 16 steps; per step it falls within the epoch.
     assert_eq!(scheduled_lr(&per_epoch, 1, 16, 16), scheduled_lr(&per_epoch, 1, 31, 16));
     assert!(scheduled_lr(&per_step, 1, 31, 16) < scheduled_lr(&per_step, 1, 16, 16));
-    // Half-way through (step 32 of 64) the cosine is at half the rate, as at epoch 2 of 4.
-    assert!((scheduled_lr(&per_step, 2, 32, 16) - 5e-4).abs() < 1e-12);
-    assert!((scheduled_lr(&per_epoch, 2, 32, 16) - 5e-4).abs() < 1e-12);
+    // Half-way through (step 32 of 64) the cosine is at half the rate, as at epoch 2 of 4 (the
+    // config's rate is an f32: 1e-3 is 0.0010000000475).
+    let half = per_step.lr as f64 / 2.0;
+    assert!((scheduled_lr(&per_step, 2, 32, 16) - half).abs() < 1e-12);
+    assert!((scheduled_lr(&per_epoch, 2, 32, 16) - half).abs() < 1e-12);
     // The warm-up ramps the first 4 steps from a quarter of the rate; step 4 is on the cosine.
-    let cos = |step: u64| 5e-4 * (1.0 + (std::f64::consts::PI * step as f64 / 64.0).cos());
+    let cos = |step: u64| half * (1.0 + (std::f64::consts::PI * step as f64 / 64.0).cos());
     assert!((scheduled_lr(&per_step, 0, 0, 16) - 0.25 * cos(0)).abs() < 1e-12);
     assert!((scheduled_lr(&per_step, 0, 2, 16) - 0.75 * cos(2)).abs() < 1e-12);
     assert!((scheduled_lr(&per_step, 0, 4, 16) - cos(4)).abs() < 1e-12);
