@@ -47,7 +47,12 @@ fn odgpu_info_reports_the_adapter_and_refuses_an_unknown_one() {
 #[test]
 fn odgpu_on_a_headless_machine_prints_no_display_server_errors() {
     // Mesa's device-select layer (installed with mesa-vulkan-drivers, as in CI) probes Wayland
-    // and libwayland complains about XDG_RUNTIME_DIR when there is no display.
+    // and libwayland complains about XDG_RUNTIME_DIR when there is no display. In CI the layer
+    // must be there, or this test would pass without testing anything.
+    let layer = std::path::Path::new("/usr/share/vulkan/implicit_layer.d/VkLayer_MESA_device_select.json");
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        assert!(layer.is_file(), "{} is missing: the test has nothing to switch off", layer.display());
+    }
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
         .arg("info")
         .env_remove("XDG_RUNTIME_DIR")

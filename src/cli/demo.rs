@@ -18,7 +18,7 @@ use odgpu::data::dataset::{Dataset, Supervision};
 use odgpu::eval::{evaluate, Crop, Metrics};
 use odgpu::gpu::Gpu;
 use odgpu::infer::Predictor;
-use odgpu::io::colormap::{write_preview, Colormap, Preview, Values};
+use odgpu::io::colormap::{robust_range, write_preview, Colormap, Preview, Values};
 use odgpu::io::depth_files::{read_png16, DepthMap};
 use odgpu::io::write_atomic;
 use odgpu::model::load::open;
@@ -424,12 +424,7 @@ fn write_prediction(p: &Predictor, ds: &Dataset, dir: &Path, arm: &str) -> Resul
     let img = load_rgb(&first.image)?;
     let d = p.predict(&img, Some(first.focal))?;
     // One range for every arm's preview of a frame (from its labels), so colours compare.
-    let gt = truth(ds, first, false, None)?;
-    let mut valid: Vec<f32> = gt.data.iter().copied().filter(|v| *v > 0.0).collect();
-    valid.sort_by(|a, b| a.total_cmp(b));
-    let range = (!valid.is_empty())
-        .then(|| (valid[valid.len() * 2 / 100] as f64, valid[(valid.len() * 98 / 100).min(valid.len() - 1)] as f64))
-        .filter(|(a, b)| a < b);
+    let range = robust_range(&truth(ds, first, false, None)?.data, Values::Metres);
     let preview = Preview { map: Colormap::Turbo, values: Values::Metres, range, beside: Some(&img), colour_bar: true };
     write_preview(&dir.join(format!("{}_{arm}.png", ds.name)), &d.depth.data, img.width, img.height, &preview)?;
     std::fs::copy(&first.image, dir.join(format!("{}_rgb.png", ds.name)))

@@ -207,11 +207,8 @@ fn resume_saved(gpu: &Gpu, a: &TrainArgs, config: &std::path::Path) -> Result<()
     cfg.t_max = a.t_max.unwrap_or(cfg.t_max);
     apply_schedule(a, &mut cfg);
     cfg.save_every = a.save_every.unwrap_or(cfg.save_every);
-    let done = std::fs::read_to_string(a.out.join("metrics.jsonl"))
-        .ok()
-        .and_then(|m| m.lines().last().and_then(|l| serde_json::from_str::<serde_json::Value>(l).ok()))
-        .and_then(|r| r["epoch"].as_u64());
-    if done.is_some_and(|e| e as usize >= cfg.epochs) {
+    let done = odgpu::train::read_records(&a.out.join("metrics.jsonl")).ok().and_then(|r| r.last().map(|r| r.epoch));
+    if done.is_some_and(|e| e >= cfg.epochs) {
         println!(
             "{} has finished its {} epochs; give --epochs N (more than that) to train further",
             a.out.display(),

@@ -116,21 +116,29 @@ fn mapped(v: f32, values: Values) -> Option<f64> {
     }
 }
 
-/// The mapped range (lo, hi) of the preview: from `range`, or the 2nd and 98th percentiles.
-fn mapped_range(depth: &[f32], p: &Preview) -> Option<(f64, f64)> {
-    if let Some((a, b)) = p.range {
-        return Some(match p.values {
-            // Near (a) is the largest inverse depth; a near of 0 shows everything nearer as it.
-            Values::Metres => (1.0 / b, 1.0 / a.max(1e-6)),
-            Values::Relative => (a, b),
-        });
-    }
-    let mut m: Vec<f64> = depth.iter().filter_map(|&v| mapped(v, p.values)).collect();
+/// The range a preview shows by default, in `--range`'s units ((near, far) metres, or (min,
+/// max) relative values): the 2nd and 98th percentiles of the valid pixels; None when none is.
+pub fn robust_range(depth: &[f32], values: Values) -> Option<(f64, f64)> {
+    let mut m: Vec<f64> = depth.iter().filter_map(|&v| mapped(v, values)).collect();
     if m.is_empty() {
         return None;
     }
     m.sort_by(|a, b| a.total_cmp(b));
-    Some((m[m.len() * 2 / 100], m[(m.len() * 98 / 100).min(m.len() - 1)]))
+    let (lo, hi) = (m[m.len() * 2 / 100], m[(m.len() * 98 / 100).min(m.len() - 1)]);
+    Some(match values {
+        Values::Metres => (1.0 / hi, 1.0 / lo),
+        Values::Relative => (lo, hi),
+    })
+}
+
+/// The mapped range (lo, hi) of the preview: from `range`, or the robust range.
+fn mapped_range(depth: &[f32], p: &Preview) -> Option<(f64, f64)> {
+    let (a, b) = p.range.or_else(|| robust_range(depth, p.values))?;
+    Some(match p.values {
+        // Near (a) is the largest inverse depth (a near of 0 is refused by the CLI).
+        Values::Metres => (1.0 / b, 1.0 / a.max(1e-6)),
+        Values::Relative => (a, b),
+    })
 }
 
 /// Ticks of the bar as (position 0..1 along it, label), at most one per `min_gap` of its length:
@@ -309,7 +317,7 @@ mod tests {
         assert_eq!(at(3, 3), [128, 128, 128], "the input on the left");
         // The nearest pixel (2 m, the range's near end) is the map's warm end, the bar's right end too.
         assert_eq!(at(w + 4, 0), Colormap::Turbo.rgb(1.0));
-        assert_eq!(at(w + 4 + w - 1, 0), Colormap::Turbo.rgb((1.0 / 65.0 - 1.0 / 65.0) / (0.5 - 1.0 / 65.0)));
+        assert_eq!(at(w + 4 + w - 1, 0), Colormap::Turbo.rgb(0.0), "the farthest (65 m, the far end) is the cold end");
         // The bar's labels are drawn: dark pixels under it.
         let dark = (h + 20..ph).flat_map(|y| (0..pw).map(move |x| (x, y))).filter(|&(x, y)| at(x, y)[0] < 100).count();
         assert!(dark > 50, "no tick labels");

@@ -238,7 +238,12 @@ pub struct Record {
 
 /// Cosine annealing per epoch: eta_min + (lr - eta_min) (1 + cos(pi e / T_max)) / 2.
 pub fn cosine_lr(lr: f64, eta_min: f64, t_max: f64, epoch: usize) -> f64 {
-    eta_min + (lr - eta_min) * (1.0 + (std::f64::consts::PI * epoch as f64 / t_max).cos()) / 2.0
+    cosine_at(lr, eta_min, t_max, epoch as f64)
+}
+
+/// The cosine at `e` epochs, fractional ones included.
+fn cosine_at(lr: f64, eta_min: f64, t_max: f64, e: f64) -> f64 {
+    eta_min + (lr - eta_min) * (1.0 + (std::f64::consts::PI * e / t_max).cos()) / 2.0
 }
 
 /// The learning rate of the optimiser step numbered `step` (from 0) in `epoch`, an epoch
@@ -247,10 +252,7 @@ pub fn scheduled_lr(cfg: &TrainConfig, epoch: usize, step: u64, steps_per_epoch:
     let lr = cfg.lr as f64;
     let cosine = match cfg.lr_schedule {
         LrSchedule::Epoch => cosine_lr(lr, cfg.eta_min, cfg.t_max, epoch),
-        LrSchedule::Step => {
-            let e = step as f64 / steps_per_epoch.max(1) as f64;
-            cfg.eta_min + (lr - cfg.eta_min) * (1.0 + (std::f64::consts::PI * e / cfg.t_max).cos()) / 2.0
-        }
+        LrSchedule::Step => cosine_at(lr, cfg.eta_min, cfg.t_max, step as f64 / steps_per_epoch.max(1) as f64),
     };
     if cfg.warmup_steps > 0 {
         cosine * ((step + 1) as f64 / cfg.warmup_steps as f64).min(1.0)
