@@ -513,6 +513,27 @@ fn demo_trains_three_arms_per_seed_and_writes_mean_and_spread() {
     assert!(o.status.success(), "{stderr}");
     assert_eq!(stderr.matches("finished run; reusing it").count(), 6, "{stderr}");
     assert_eq!(std::fs::read_to_string(out.join("table.md")).unwrap(), table);
+    // The weighting rules as arms: silog is reused, the uncertainty arm trains with its rule, and
+    // the table holds the arms asked for.
+    let o = demo(&["--epochs", "1", "--arms", "silog,consistency-uncertainty"]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert_eq!(stderr.matches("finished run; reusing it").count(), 2, "{stderr}");
+    assert_eq!(stderr.matches("training the consistency-uncertainty arm").count(), 2, "{stderr}");
+    let rows = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(rows.contains("| consistency-uncertainty |") && !rows.contains("| consistency-capped |"), "{rows}");
+    let unc: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("runs/seed0/consistency-uncertainty/config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!((&unc["loss"], &unc["loss_weights"]), (&"consistency".into(), &"uncertainty".into()), "{unc}");
+    for (arms, says) in
+        [("silog,nope", "no arm \"nope\"; the arms are silog, consistency"), ("silog,silog", "names silog twice")]
+    {
+        let o = demo(&["--epochs", "1", "--arms", arms]);
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && stderr.contains(says), "{arms}: {stderr}");
+    }
     // Without --epochs, each arm trains as long as the default `odgpu train` (4 epochs).
     let o = demo(&[]);
     let stderr = String::from_utf8_lossy(&o.stderr);

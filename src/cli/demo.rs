@@ -5,7 +5,8 @@
 //! paper does (street frames against dense stereo depth, orchard frames against sparse LiDAR) and
 //! beyond it, against the exact depth synth renders for the orchard frames, overall and near the
 //! camera, where the LiDARs see little ground. `table.md` and `table.json` hold mean +- standard
-//! deviation over the seeds; `predictions/` colour-mapped depth of the first seed's models.
+//! deviation over the seeds; `predictions/` colour-mapped depth of the first seed's models. `--arms`
+//! adds the other loss weighting rules as arms (`consistency-fixed`, `consistency-uncertainty`).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -23,7 +24,7 @@ use odgpu::io::depth_files::{read_png16, DepthMap};
 use odgpu::io::write_atomic;
 use odgpu::model::load::open;
 use odgpu::model::preprocess::load_rgb;
-use odgpu::train::{read_records, DataSpec, LossKind, TrainConfig};
+use odgpu::train::{read_records, DataSpec, LossKind, LossWeights, TrainConfig};
 
 use super::train::{default_data, run_config, synthetic_config, DataLayout, DEFAULT_LAYOUT, SYNTHETIC_EPOCHS};
 
@@ -62,16 +63,33 @@ pub struct DemoArgs {
     /// The near range of the exact-depth evaluation (m).
     #[arg(long, default_value_t = 10.0)]
     near: f64,
+    /// The arms to train, comma-separated: the paper's three (default) and, to compare the loss
+    /// weighting rules, `consistency-fixed` and `consistency-uncertainty` (the consistency loss
+    /// with `--loss-weights fixed` or `uncertainty`; `consistency` is the paper's learned rule).
+    #[arg(long, value_delimiter = ',', default_values_t = PAPER_ARMS.map(String::from))]
+    arms: Vec<String>,
 }
+
+/// The arms of the paper's ablation, the default of `--arms`.
+const PAPER_ARMS: [&str; 3] = ["silog", "consistency", "consistency-capped"];
 
 /// The default cap: past 20 m the default data's stereo depth error grows with depth (above).
 const CON_CAP: f32 = 20.0;
 
-/// The arms: a name and what it changes in the run's config.
-fn arms(cap: f32) -> Vec<(&'static str, Box<dyn Fn(&mut TrainConfig)>)> {
+/// What an arm changes in the run's config.
+type ArmChange = Box<dyn Fn(&mut TrainConfig)>;
+
+/// Every arm the demo knows: a name and what it changes in the run's config.
+fn known_arms(cap: f32) -> Vec<(&'static str, ArmChange)> {
+    let consistency = |weights: LossWeights| -> ArmChange {
+        Box::new(move |c: &mut TrainConfig| {
+            c.loss = LossKind::Consistency;
+            c.loss_weights = weights;
+        })
+    };
     vec![
         ("silog", Box::new(|c: &mut TrainConfig| c.loss = LossKind::Silog)),
-        ("consistency", Box::new(|c: &mut TrainConfig| c.loss = LossKind::Consistency)),
+        ("consistency", consistency(LossWeights::Learned)),
         (
             "consistency-capped",
             Box::new(move |c: &mut TrainConfig| {
@@ -79,7 +97,29 @@ fn arms(cap: f32) -> Vec<(&'static str, Box<dyn Fn(&mut TrainConfig)>)> {
                 c.con_max_depth = Some(cap);
             }),
         ),
+        ("consistency-fixed", consistency(LossWeights::Fixed)),
+        ("consistency-uncertainty", consistency(LossWeights::Uncertainty)),
     ]
+}
+
+/// The arms named by `--arms`, in the order given; an unknown or repeated name is refused.
+fn chosen_arms(names: &[String], cap: f32) -> Result<Vec<(&'static str, ArmChange)>> {
+    let mut known = known_arms(cap);
+    let all: Vec<&str> = known.iter().map(|a| a.0).collect();
+    let mut chosen = Vec::new();
+    for name in names {
+        let Some(i) = known.iter().position(|a| a.0 == name) else {
+            if chosen.iter().any(|a: &(&str, ArmChange)| a.0 == name) {
+                bail!("--arms names {name} twice");
+            }
+            bail!("--arms: no arm {name:?}; the arms are {}", all.join(", "));
+        };
+        chosen.push(known.remove(i));
+    }
+    if chosen.is_empty() {
+        bail!("--arms names no arm; the arms are {}", all.join(", "));
+    }
+    Ok(chosen)
 }
 
 /// The evaluations of each arm, as (key, what it is).
@@ -267,7 +307,7 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
         }
     }
     let t = std::time::Instant::now();
-    let arms = arms(a.con_max_depth);
+    let arms = chosen_arms(&a.arms, a.con_max_depth)?;
     // figures[arm][eval] = one entry per seed.
     let mut figures: BTreeMap<&str, BTreeMap<&str, Vec<Figures>>> = BTreeMap::new();
     let mut epochs = 0;
