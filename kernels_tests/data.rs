@@ -5,8 +5,8 @@ use std::collections::HashSet;
 use odgpu::data::augment::Augment;
 use odgpu::data::dataset::{mean_focal, Dataset, Supervision, DENSE, IMAGES, SPARSE};
 use odgpu::io::depth_files::{write_png16, DepthMap};
-use odgpu::model::init::Rng;
-use odgpu::model::preprocess::RgbImage;
+use odgpu::io::image::RgbImage;
+use odgpu::rng::Rng;
 
 fn tree() -> std::path::PathBuf {
     let root = std::env::temp_dir().join(format!("odgpu-data-{}", std::process::id()));

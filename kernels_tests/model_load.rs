@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 
 use odgpu::autograd::Graph;
 use odgpu::infer::{FocalScaling, Predictor};
+use odgpu::io::image::load_rgb;
 use odgpu::model::load::{open, LoadOptions};
-use odgpu::model::preprocess::load_rgb;
 use odgpu::model::weights::{
     expected_tensors, parameter_count, read_safetensors, write_safetensors, HostTensor, Layout,
 };

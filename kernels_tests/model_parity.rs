@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 
 use odgpu::autograd::Graph;
 use odgpu::infer::Predictor;
+use odgpu::io::image::load_rgb;
 use odgpu::model::load::{open, LoadOptions};
-use odgpu::model::preprocess::{image_to_tensor, load_rgb};
+use odgpu::model::preprocess::image_to_tensor;
 use odgpu::model::weights::HostTensor;
 
 use crate::common::{assert_close, with_gpu};

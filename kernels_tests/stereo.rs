@@ -208,7 +208,7 @@ open(d + "/disp.npy.tmp", "wb").write(npz.read("arr_0.npy"))
 #[test]
 fn sgm_beats_opencv_on_middlebury_motorcycle() {
     use odgpu::io::depth_files::read_npy;
-    use odgpu::model::preprocess::load_rgb;
+    use odgpu::io::image::load_rgb;
     use odgpu::stereo::grey;
     let dir = middlebury();
     let (l, r) = (load_rgb(&dir.join("left.png")).unwrap(), load_rgb(&dir.join("right.png")).unwrap());

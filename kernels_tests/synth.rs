@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use odgpu::bench_prep::bench_prep;
+use odgpu::bench::prep::bench_prep;
 use odgpu::data::calib::{KittiCalib, Rig};
 use odgpu::io::depth_files::read_png16;
 use odgpu::lidar::velodyne::read_bin;
@@ -146,8 +146,8 @@ fn prepared_synth_sequences_load_as_training_datasets() {
 fn loader_mixes_datasets_in_order_with_canonical_labels() {
     use odgpu::data::augment::Augment;
     use odgpu::data::dataset::{mean_focal, Dataset, Supervision};
-    use odgpu::data::loader::{epoch_batches, epoch_order, LoaderConfig};
     use odgpu::data::prepare::prepare_sequence;
+    use odgpu::train::loader::{epoch_batches, epoch_order, LoaderConfig};
     with_gpu(|gpu| {
         let c = cfg("loader", 9);
         let info = generate(&c, &|_, _| {}).unwrap();

@@ -574,7 +574,7 @@ fn train_refuses_a_synthetic_layout_with_real_data_or_an_empty_one() {
 #[test]
 fn bench_train_times_the_three_phases_of_a_step() {
     with_gpu(|gpu| {
-        let b = odgpu::train::bench::bench_train(gpu, "tiny", (28, 42), 2, 1, 1, true).unwrap();
+        let b = odgpu::bench::train::bench_train(gpu, "tiny", (28, 42), 2, 1, 1, true).unwrap();
         assert!(b.forward_s > 0.0 && b.backward_s > 0.0 && b.optimizer_s > 0.0);
         assert!(b.peak > 0 && b.weights_bytes > 0);
         // The head, the last encoder block and the three loss weights train.
@@ -594,7 +594,7 @@ fn bench_train_times_the_three_phases_of_a_step() {
         for k in ["silog_backward", "loss_combine_backward", "adamw_update", "clip_grad"] {
             assert!(names.contains(&k), "{k} not in the profile {names:?}");
         }
-        assert!(odgpu::train::bench::bench_train(gpu, "tiny", (30, 42), 2, 0, 1, false).is_err());
+        assert!(odgpu::bench::train::bench_train(gpu, "tiny", (30, 42), 2, 0, 1, false).is_err());
     });
 }
 

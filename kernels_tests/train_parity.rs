@@ -5,8 +5,8 @@
 use std::path::{Path, PathBuf};
 
 use odgpu::data::dataset::mean_focal;
-use odgpu::data::loader::{make_batch, Batch};
 use odgpu::model::weights::read_safetensors;
+use odgpu::train::loader::{make_batch, Batch};
 use odgpu::train::{AugmentMode, DataSpec, LossKind, LrSchedule, SilogForm, TrainConfig, Trainer};
 
 use crate::common::with_gpu;

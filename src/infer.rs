@@ -5,8 +5,9 @@ use anyhow::{bail, Result};
 use crate::autograd::Graph;
 use crate::gpu::Gpu;
 use crate::io::depth_files::DepthMap;
+use crate::io::image::RgbImage;
 use crate::kernels::resample;
-use crate::model::preprocess::{image_to_tensor, RgbImage};
+use crate::model::preprocess::image_to_tensor;
 use crate::model::{DepthAnything, OutputKind};
 
 /// How the camera focal length was used.

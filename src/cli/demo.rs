@@ -21,9 +21,9 @@ use odgpu::gpu::Gpu;
 use odgpu::infer::Predictor;
 use odgpu::io::colormap::{robust_range, write_preview, Colormap, Preview, Values};
 use odgpu::io::depth_files::{read_png16, DepthMap};
+use odgpu::io::image::load_rgb;
 use odgpu::io::write_atomic;
 use odgpu::model::load::open;
-use odgpu::model::preprocess::load_rgb;
 use odgpu::train::{read_records, DataSpec, LossKind, LossWeights, TrainConfig};
 
 use super::train::{default_data, run_config, synthetic_config, DataLayout, DEFAULT_LAYOUT, SYNTHETIC_EPOCHS};

@@ -93,7 +93,7 @@ fn run_model(gpu: &odgpu::gpu::Gpu, a: &EvalArgs, model: &Path, max_depth: f64) 
         let mut ms = Vec::new();
         for s in &ds.samples {
             let result = (|| -> Result<Option<Metrics>> {
-                let img = odgpu::model::preprocess::load_rgb(&s.image)?;
+                let img = odgpu::io::image::load_rgb(&s.image)?;
                 let gt_path = if sup == Supervision::Dense { s.dense.as_ref().unwrap_or(&s.sparse) } else { &s.sparse };
                 let gt = read_png16(gt_path)?;
                 if (gt.width, gt.height) != (img.width, img.height) {

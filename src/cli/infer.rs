@@ -10,9 +10,9 @@ use odgpu::gpu::Gpu;
 use odgpu::infer::{Prediction, Predictor};
 use odgpu::io::colormap::{parse_range, write_preview, Colormap, Preview, Values};
 use odgpu::io::depth_files::{ply_bytes, write_npy, write_pfm, write_png16, DepthFormat, Intrinsics};
+use odgpu::io::image::{load_rgb, RgbImage};
 use odgpu::io::write_atomic;
 use odgpu::model::load::{open, LoadOptions};
-use odgpu::model::preprocess::{load_rgb, RgbImage};
 
 #[derive(Args)]
 pub struct InferArgs {

@@ -9,7 +9,7 @@ use clap::Args;
 use odgpu::data::calib::KeyValues;
 use odgpu::gpu::Gpu;
 use odgpu::io::depth_files::{read_depth_map, write_depth_map, write_png16, DepthFormat};
-use odgpu::model::preprocess::load_rgb;
+use odgpu::io::image::load_rgb;
 use odgpu::stereo::{disparity_to_depth, grey, score, sgm, SgmParams};
 
 #[derive(Args)]

@@ -4,8 +4,8 @@
 //! of the image as it is, for a parity check against another implementation or pre-cropped data.
 
 use crate::io::depth_files::DepthMap;
-use crate::model::init::Rng;
-use crate::model::preprocess::RgbImage;
+use crate::io::image::RgbImage;
+use crate::rng::Rng;
 
 #[derive(Clone, Copy, Debug)]
 pub struct Augment {

@@ -3,5 +3,4 @@
 pub mod augment;
 pub mod calib;
 pub mod dataset;
-pub mod loader;
 pub mod prepare;

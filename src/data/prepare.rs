@@ -10,9 +10,9 @@ use super::calib::Rig;
 use super::dataset::{DENSE, IMAGES, SPARSE};
 use crate::gpu::Gpu;
 use crate::io::depth_files::write_png16;
+use crate::io::image::load_rgb;
 use crate::lidar::occlusion::OcclusionFilter;
 use crate::lidar::project::{project_rig_frame, ProjectOptions};
-use crate::model::preprocess::load_rgb;
 use crate::stereo::{disparity_to_depth, grey, sgm, SgmParams};
 
 /// Writes `proj_depth/velodyne_raw/image_02` for every frame of `seq` (a folder with rig.txt and

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use anyhow::{bail, Result};
 
-use crate::model::preprocess::RgbImage;
+use crate::io::image::RgbImage;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Colormap {

@@ -1,8 +1,10 @@
-//! Files odgpu writes and reads: depth maps (`depth_files`), colour previews (`colormap`), and the
+//! Files odgpu writes and reads: images (`image`), depth maps (`depth_files`), colour previews
+//! (`colormap`), and the
 //! temporary-file-and-rename rule every writer follows.
 
 pub mod colormap;
 pub mod depth_files;
+pub mod image;
 
 use std::io::Write;
 use std::path::Path;

@@ -8,7 +8,7 @@ use bytemuck::{Pod, Zeroable};
 
 use crate::gpu::{Gpu, KernelKey, Tensor};
 use crate::io::depth_files::DepthMap;
-use crate::model::preprocess::RgbImage;
+use crate::io::image::RgbImage;
 
 #[derive(Clone, Copy, Debug)]
 pub struct SgmParams {

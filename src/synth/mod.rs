@@ -15,7 +15,7 @@ use crate::data::calib::{fmt3x4, RectCamera, Rig};
 use crate::io::depth_files::{write_png, write_png16, DepthMap};
 use crate::io::write_atomic;
 use crate::lidar::velodyne::write_bin;
-use crate::model::init::Rng;
+use crate::rng::Rng;
 use scene::{Group, Material, Prim, Scene, Shape};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

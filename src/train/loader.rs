@@ -8,11 +8,12 @@ use std::sync::mpsc;
 
 use anyhow::{Context, Result};
 
-use super::augment::Augment;
-use super::dataset::{Dataset, Sample, Supervision};
+use crate::data::augment::Augment;
+use crate::data::dataset::{Dataset, Sample, Supervision};
 use crate::io::depth_files::{read_png16, DepthMap};
-use crate::model::init::Rng;
-use crate::model::preprocess::{load_rgb, normalise_chw};
+use crate::io::image::load_rgb;
+use crate::model::preprocess::normalise_chw;
+use crate::rng::Rng;
 
 /// One batch, host side, in the layouts the graph takes.
 pub struct Batch {
@@ -44,10 +45,7 @@ pub fn epoch_order(datasets: &[Dataset], seed: u64, epoch: u64) -> Vec<(usize, u
     order
 }
 
-fn load_sample(
-    s: &Sample,
-    sup: Supervision,
-) -> Result<(crate::model::preprocess::RgbImage, DepthMap, Option<DepthMap>)> {
+fn load_sample(s: &Sample, sup: Supervision) -> Result<(crate::io::image::RgbImage, DepthMap, Option<DepthMap>)> {
     let img = load_rgb(&s.image)?;
     let sparse = read_png16(&s.sparse)?;
     let dense = match (&s.dense, sup) {

@@ -9,9 +9,9 @@ use anyhow::{Context, Result};
 use crate::data::calib::Rig;
 use crate::gpu::Gpu;
 use crate::io::depth_files::read_png16;
+use crate::io::image::load_rgb;
 use crate::lidar::occlusion::OcclusionFilter;
 use crate::lidar::project::{project_rig_frame, ProjectOptions};
-use crate::model::preprocess::load_rgb;
 use crate::stereo::{disparity_to_depth, grey, score, sgm, SgmParams};
 use crate::synth::read_info;
 

@@ -6,11 +6,11 @@ use std::time::Instant;
 
 use anyhow::{bail, Result};
 
-use super::{DataSpec, LossKind, TrainConfig, Trainer};
 use crate::autograd::Graph;
-use crate::data::loader::Batch;
 use crate::gpu::Gpu;
-use crate::model::init::Rng;
+use crate::rng::Rng;
+use crate::train::loader::Batch;
+use crate::train::{DataSpec, LossKind, TrainConfig, Trainer};
 
 pub struct TrainBench {
     pub preset: String,
@@ -158,7 +158,7 @@ pub fn bench_train(
         crop,
         micro_batch,
         unfreeze_last,
-        trainable: t.trainable.iter().map(|p| p.value.numel()).sum(),
+        trainable: t.trainable().iter().map(|p| p.value.numel()).sum(),
         forward_s: median(fwd),
         backward_s: median(bwd),
         optimizer_s: median(opt),

@@ -1,0 +1,532 @@
+//! A training run in its folder: `train` validates, steps through the epochs and saves, and a
+//! killed or interrupted run continues exactly with `--resume` from what it saved (config.json,
+//! metrics.jsonl, checkpoint.safetensors with optimizer.safetensors, best.safetensors, curves.png).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+
+use super::head_init;
+use super::loader::{epoch_batches, LoaderConfig};
+use super::{scheduled_lr, Record, TrainConfig, Trainer};
+use crate::data::dataset::{mean_focal, Dataset};
+use crate::eval::Metrics;
+use crate::gpu::Gpu;
+use crate::io::write_atomic;
+use crate::model::load::{open, Checkpoint, LoadOptions};
+use crate::model::weights::{read_safetensors, write_safetensors, HostTensor};
+
+/// Runs (or, with `resume`, continues) training into `out`, calling `report` with progress.
+/// When `stop` is set (Ctrl-C), the run saves itself at the next optimiser step and returns.
+pub fn train(
+    gpu: &Gpu,
+    cfg: &TrainConfig,
+    out: &Path,
+    resume: bool,
+    stop: &AtomicBool,
+    report: &dyn Fn(&str),
+) -> Result<Vec<Record>> {
+    check_shapes(cfg)?;
+    let files = RunFiles::new(out);
+    let resume = open_folder(cfg, out, &files, resume, report)?;
+    let (train_sets, val_sets, skipped) = load_sets(cfg, report)?;
+    let f_mean = mean_focal(&train_sets).context("no training samples")?;
+    let (mut t, mut at) = start(gpu, cfg, out, &files, resume, f_mean, &train_sets, report)?;
+    let per_epoch: usize = train_sets.iter().map(|d| d.samples.len()).sum();
+    let run = Run {
+        cfg,
+        out,
+        files,
+        val_sets,
+        per_epoch,
+        steps_per_epoch: per_epoch.div_ceil(cfg.batch),
+        begin: Instant::now(),
+        report,
+    };
+    let mut records = if resume { read_records(&run.files.metrics)? } else { Vec::new() };
+    run.catch_up(&t, &at, &mut records)?;
+    let loader = LoaderConfig {
+        aug: cfg.augment.augment(cfg.crop),
+        f_mean,
+        batch: cfg.micro_batch,
+        seed: cfg.seed,
+        threads: cfg.threads,
+    };
+    let train_sets = Arc::new(train_sets);
+    let mut progress = Progress { samples: 0, skipped, clock: Instant::now() };
+    while at.epoch < cfg.epochs {
+        let Some(lr) = run.epoch(&mut t, &mut at, &train_sets, &loader, stop, &mut progress)? else {
+            return Ok(records);
+        };
+        run.finish_epoch(&t, &mut at, lr, &mut records)?;
+    }
+    if progress.skipped > 0 {
+        report(&format!("{} sample reads failed and were skipped in all (listed above)", progress.skipped));
+    }
+    Ok(records)
+}
+
+fn check_shapes(cfg: &TrainConfig) -> Result<()> {
+    if cfg.batch == 0 || cfg.micro_batch == 0 || !cfg.batch.is_multiple_of(cfg.micro_batch) {
+        bail!("--batch {} must be a positive multiple of --micro-batch {}", cfg.batch, cfg.micro_batch);
+    }
+    if !cfg.crop.0.is_multiple_of(14) || !cfg.crop.1.is_multiple_of(14) || cfg.crop.0 == 0 || cfg.crop.1 == 0 {
+        bail!("--crop {}x{} must be positive multiples of 14", cfg.crop.0, cfg.crop.1);
+    }
+    Ok(())
+}
+
+/// Makes `out` ready for the run and writes its config.json: a new run refuses a folder holding
+/// another; a resumed one must keep the saved run's fixed settings. Returns whether it resumes
+/// (not when nothing was saved yet).
+fn open_folder(cfg: &TrainConfig, out: &Path, files: &RunFiles, resume: bool, report: &dyn Fn(&str)) -> Result<bool> {
+    let resume = if resume && !files.checkpoint.is_file() && !files.optimizer.is_file() {
+        // Killed before its first save: there is nothing to continue, and its metrics (the
+        // validation before training) must not be mixed into the new start.
+        report(&format!(
+            "--resume: {} has no saved step yet (it stopped before its first save); starting it afresh",
+            out.display()
+        ));
+        remove_run(out)?;
+        false
+    } else {
+        resume
+    };
+    if !resume {
+        check_new_run(out)?;
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let config_path = out.join("config.json");
+    if resume {
+        let saved = TrainConfig::read(&config_path)?;
+        if saved.model != cfg.model {
+            bail!("--resume: {} was trained with model {}, not {}", out.display(), saved.model, cfg.model);
+        }
+        // What the epochs, the schedule and the learning rate may change, these may not: the
+        // continuation would not be the same run.
+        let (old, new) = (serde_json::to_value(&saved)?, serde_json::to_value(cfg)?);
+        let changed: Vec<&str> = FIXED_ON_RESUME.iter().copied().filter(|k| old[*k] != new[*k]).collect();
+        if !changed.is_empty() {
+            bail!(
+                "--resume: {} was trained with other {} (see its config.json); a resumed run keeps them",
+                out.display(),
+                changed.join(", ")
+            );
+        }
+    }
+    write_atomic(&config_path, serde_json::to_string_pretty(cfg)?.as_bytes())?;
+    Ok(resume)
+}
+
+/// The training and validation sets, and how many samples could not be read (each reported).
+fn load_sets(cfg: &TrainConfig, report: &dyn Fn(&str)) -> Result<(Vec<Dataset>, Vec<Dataset>, usize)> {
+    let mut skipped = Vec::new();
+    let train_sets: Vec<Dataset> = cfg.train.iter().map(|d| d.load(&mut skipped)).collect::<Result<_>>()?;
+    let val_sets: Vec<Dataset> = cfg.val.iter().map(|d| d.load(&mut skipped)).collect::<Result<_>>()?;
+    for s in &skipped {
+        report(&format!("skipped {s}"));
+    }
+    Ok((train_sets, val_sets, skipped.len()))
+}
+
+/// The trainer of a new run (a fresh head's output set to the labels' geometric mean) or of a
+/// resumed one (its weights, moments and position restored), and where the run stands.
+fn start<'g>(
+    gpu: &'g Gpu,
+    cfg: &TrainConfig,
+    out: &Path,
+    files: &RunFiles,
+    resume: bool,
+    f_mean: f64,
+    train_sets: &[Dataset],
+    report: &dyn Fn(&str),
+) -> Result<(Trainer<'g>, Position)> {
+    let opts = LoadOptions { max_depth: Some(cfg.max_depth), f_mean: Some(f_mean), ..Default::default() };
+    let saved = if resume { Some(open(&files.checkpoint, &opts)?) } else { None };
+    let mut t = Trainer::new(gpu, cfg, f_mean, saved.as_ref())?;
+    let Some(ck) = &saved else {
+        if t.fresh_head() {
+            if let Some(depth) = head_init::label_geometric_mean(train_sets, f_mean, cfg.max_depth as f64)? {
+                t.init_output_depth(depth)?;
+                report(&format!("fresh head: its output starts at {depth:.2} m, the training labels' geometric mean"));
+            }
+        }
+        return Ok((t, Position::default()));
+    };
+    let at = t.restore(files, ck)?;
+    report(&format!(
+        "resuming {} at epoch {}{}, step {}",
+        out.display(),
+        at.epoch,
+        if at.batch > 0 { format!(" batch {}", at.batch) } else { String::new() },
+        t.step
+    ));
+    Ok((t, at))
+}
+
+/// What stays fixed through a run's epochs.
+struct Run<'a> {
+    cfg: &'a TrainConfig,
+    out: &'a Path,
+    files: RunFiles,
+    val_sets: Vec<Dataset>,
+    /// Training samples per epoch.
+    per_epoch: usize,
+    steps_per_epoch: usize,
+    begin: Instant,
+    report: &'a dyn Fn(&str),
+}
+
+/// The throughput so far and the sample reads that failed.
+struct Progress {
+    samples: usize,
+    skipped: usize,
+    clock: Instant,
+}
+
+impl Run<'_> {
+    /// The validation record of the model as it stands.
+    fn record(&self, t: &Trainer, epoch: usize, loss: Option<f64>, lr: f64) -> Result<Record> {
+        let (metrics, sets) = t.validate(&self.val_sets)?;
+        let [alpha, beta, gamma] = t.term_factors()?;
+        let seconds = self.begin.elapsed().as_secs_f64();
+        Ok(Record { step: t.step, epoch, loss, alpha, beta, gamma, lr, metrics, sets, seconds })
+    }
+
+    /// The records a (resumed) run lacks before its next step: the validation before training,
+    /// or that of an epoch whose end was saved but not yet recorded when the run was killed.
+    fn catch_up(&self, t: &Trainer, at: &Position, records: &mut Vec<Record>) -> Result<()> {
+        if at.batch == 0 && at.epoch > 0 && records.last().is_some_and(|r| r.epoch < at.epoch) {
+            let lr = scheduled_lr(self.cfg, at.epoch - 1, t.step.saturating_sub(1), self.steps_per_epoch);
+            let r = self.record(t, at.epoch, at.finished_loss, lr)?;
+            append_line(&self.files.metrics, &serde_json::to_string(&r)?)?;
+            t.keep_best(&self.files, records, &r)?;
+            records.push(r);
+        }
+        if records.is_empty() {
+            let r = self.record(t, 0, None, scheduled_lr(self.cfg, 0, 0, self.steps_per_epoch))?;
+            append_line(&self.files.metrics, &serde_json::to_string(&r)?)?;
+            (self.report)(&format!("before training: {}", per_set_line(&r)));
+            records.push(r);
+        }
+        Ok(())
+    }
+
+    /// Trains the rest of epoch `at.epoch` from micro-batch `at.batch`, saving every
+    /// `save_every` steps. Returns the rate of its last step, or None when `stop` ended it (saved).
+    fn epoch(
+        &self,
+        t: &mut Trainer,
+        at: &mut Position,
+        train_sets: &Arc<Vec<Dataset>>,
+        loader: &LoaderConfig,
+        stop: &AtomicBool,
+        progress: &mut Progress,
+    ) -> Result<Option<f64>> {
+        let (cfg, epoch) = (self.cfg, at.epoch);
+        let accum = cfg.batch / cfg.micro_batch;
+        // The rate of the step last taken, for the epoch's record.
+        let mut lr = scheduled_lr(cfg, epoch, t.step, self.steps_per_epoch);
+        let mut pending = 0usize;
+        for b in epoch_batches(train_sets.clone(), loader, epoch as u64, at.batch) {
+            for s in &b.skipped {
+                (self.report)(&format!("skipped {s}"));
+            }
+            progress.skipped += b.skipped.len();
+            at.batch += 1;
+            if b.size > 0 {
+                at.loss_sum += t.micro_step(&b, 1.0 / accum as f32)? * accum as f64;
+                at.loss_n += 1;
+                progress.samples += b.size;
+                pending += 1;
+            }
+            if pending < accum {
+                continue;
+            }
+            lr = scheduled_lr(cfg, epoch, t.step, self.steps_per_epoch);
+            t.optimizer_step(lr as f32)?;
+            pending = 0;
+            let speed = progress.samples as f64 / progress.clock.elapsed().as_secs_f64();
+            // Samples still to train (this epoch's rest and the epochs after), at this speed;
+            // validation time is not in it.
+            let left = (self.per_epoch * (cfg.epochs - epoch))
+                .saturating_sub((at.batch * cfg.micro_batch).min(self.per_epoch));
+            (self.report)(&format!(
+                "epoch {epoch} step {} loss {:.4}, {speed:.2} samples/s, about {:.0} min of training left",
+                t.step,
+                at.loss_sum / at.loss_n as f64,
+                left as f64 / speed / 60.0
+            ));
+            let every = cfg.save_every > 0 && t.step.is_multiple_of(cfg.save_every as u64);
+            if every || stop.load(Ordering::Relaxed) {
+                t.save(&self.files, at)?;
+            }
+            if stop.load(Ordering::Relaxed) {
+                (self.report)(&format!(
+                    "interrupted at epoch {epoch} step {}: saved; continue with --resume --out {}",
+                    t.step,
+                    self.out.display()
+                ));
+                return Ok(None);
+            }
+        }
+        if pending > 0 {
+            lr = scheduled_lr(cfg, epoch, t.step, self.steps_per_epoch);
+            t.optimizer_step(lr as f32)?;
+        }
+        Ok(Some(lr))
+    }
+
+    /// An epoch's end: the state saved, then validated and recorded (a run killed in between
+    /// re-validates on resume), best.safetensors and curves.png brought up to date.
+    fn finish_epoch(&self, t: &Trainer, at: &mut Position, lr: f64, records: &mut Vec<Record>) -> Result<()> {
+        let epoch = at.epoch;
+        let mean_loss = at.loss_sum / at.loss_n.max(1) as f64;
+        *at = Position { epoch: epoch + 1, finished_loss: Some(mean_loss), ..Default::default() };
+        t.save(&self.files, at)?;
+        let r = self.record(t, epoch + 1, Some(mean_loss), lr)?;
+        append_line(&self.files.metrics, &serde_json::to_string(&r)?)?;
+        let best = t.keep_best(&self.files, records, &r)?;
+        (self.report)(&format!(
+            "epoch {} done: loss {mean_loss:.4}, weights {:.3} {:.3} {:.3}; {}{}",
+            epoch + 1,
+            r.alpha,
+            r.beta,
+            r.gamma,
+            per_set_line(&r),
+            if best { " (best so far)" } else { "" },
+        ));
+        records.push(r);
+        let out = self.out;
+        let name = out.file_name().map_or_else(|| out.display().to_string(), |n| n.to_string_lossy().into_owned());
+        crate::plot::training_curves(&out.join("curves.png"), &name, records)
+    }
+}
+
+/// Where a run stands: the epoch in progress, the micro-batches of it already trained and their
+/// loss so far. Saved with the optimiser state, it is what lets `--resume` continue exactly.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub(super) struct Position {
+    epoch: usize,
+    batch: usize,
+    loss_sum: f64,
+    loss_n: usize,
+    /// The mean loss of the epoch just finished (saved at an epoch's end, for its record).
+    finished_loss: Option<f64>,
+}
+
+impl Position {
+    fn metadata(&self, step: u64) -> Vec<(String, String)> {
+        // f64's Display is the shortest string that parses back to the same value.
+        [
+            ("step", step.to_string()),
+            ("epoch", self.epoch.to_string()),
+            ("batch", self.batch.to_string()),
+            ("loss_sum", self.loss_sum.to_string()),
+            ("loss_n", self.loss_n.to_string()),
+        ]
+        .into_iter()
+        .chain(self.finished_loss.map(|l| ("finished_loss", l.to_string())))
+        .map(|(k, v)| (k.to_string(), v))
+        .collect()
+    }
+    fn from_metadata(meta: &std::collections::HashMap<String, String>, file: &Path) -> Result<(u64, Position)> {
+        fn get<T: std::str::FromStr>(
+            meta: &std::collections::HashMap<String, String>,
+            k: &str,
+            file: &Path,
+        ) -> Result<T> {
+            meta.get(k)
+                .and_then(|v| v.parse().ok())
+                .with_context(|| format!("{}: no run position ('{k}') in the metadata", file.display()))
+        }
+        Ok((
+            get(meta, "step", file)?,
+            Position {
+                epoch: get(meta, "epoch", file)?,
+                batch: get(meta, "batch", file)?,
+                loss_sum: get(meta, "loss_sum", file)?,
+                loss_n: get(meta, "loss_n", file)?,
+                finished_loss: meta.get("finished_loss").map(|_| get(meta, "finished_loss", file)).transpose()?,
+            },
+        ))
+    }
+}
+
+/// The files of a run folder.
+pub(super) struct RunFiles {
+    metrics: PathBuf,
+    checkpoint: PathBuf,
+    optimizer: PathBuf,
+    best: PathBuf,
+}
+
+/// The files a run writes into its folder (its `data/`, where the default run generates its
+/// data, is not among them).
+pub const RUN_FILES: [&str; 6] = [
+    "config.json",
+    "metrics.jsonl",
+    "checkpoint.safetensors",
+    "optimizer.safetensors",
+    "best.safetensors",
+    "curves.png",
+];
+
+/// A new run may not start in a folder that holds one: it would append its records to the old
+/// run's metrics.jsonl and replace its checkpoint half-way, and neither run would be whole.
+pub fn check_new_run(out: &Path) -> Result<()> {
+    let f = RunFiles::new(out);
+    if f.metrics.is_file() || f.checkpoint.is_file() {
+        bail!(
+            "{} already holds a run (metrics.jsonl, checkpoint.safetensors): continue it with --resume, \
+             or start it again with --overwrite (which removes the run's files and keeps its data/)",
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+/// Removes a run's own files from `out` (for `train --overwrite`), keeping everything else.
+pub fn remove_run(out: &Path) -> Result<()> {
+    for f in RUN_FILES {
+        let p = out.join(f);
+        if p.is_file() {
+            std::fs::remove_file(&p).with_context(|| format!("cannot remove {}", p.display()))?;
+        }
+    }
+    Ok(())
+}
+
+impl RunFiles {
+    fn new(out: &Path) -> RunFiles {
+        RunFiles {
+            metrics: out.join("metrics.jsonl"),
+            checkpoint: out.join("checkpoint.safetensors"),
+            optimizer: out.join("optimizer.safetensors"),
+            best: out.join("best.safetensors"),
+        }
+    }
+}
+
+/// A run's state in its folder.
+impl Trainer<'_> {
+    /// The checkpoint and the optimiser state, each through a temporary file and a rename, both
+    /// stamped with the step and position (a resume checks that they agree).
+    fn save(&self, files: &RunFiles, at: &Position) -> Result<()> {
+        let meta = at.metadata(self.step);
+        let mut state = BTreeMap::new();
+        for (i, p) in self.trainable.iter().enumerate() {
+            let (m, v) = &self.moments[i];
+            state.insert(format!("{}.m", p.name), HostTensor { shape: m.shape().to_vec(), data: self.gpu.to_vec(m)? });
+            state.insert(format!("{}.v", p.name), HostTensor { shape: v.shape().to_vec(), data: self.gpu.to_vec(v)? });
+        }
+        let w = self.gpu.to_vec(&self.weights.value)?;
+        state.insert("loss_weights".into(), HostTensor { shape: vec![3], data: w });
+        write_safetensors(&files.optimizer, &state, meta.iter().cloned().collect())?;
+        let mut extra: Vec<(&str, String)> = meta.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
+        // infer's default network input for this model (see Checkpoint::trained_input_size).
+        extra.push((crate::model::load::TRAIN_CROP_KEY, format!("{}x{}", self.cfg.crop.0, self.cfg.crop.1)));
+        self.model.save(self.gpu, &files.checkpoint, &extra)
+    }
+
+    /// Copies the checkpoint to best.safetensors when `r` (just validated) has the lowest mean
+    /// AbsRel of the run's trained epochs so far (`earlier` are the records before it).
+    fn keep_best(&self, files: &RunFiles, earlier: &[Record], r: &Record) -> Result<bool> {
+        let best_before =
+            earlier.iter().filter(|e| e.epoch > 0).map(|e| e.metrics.abs_rel).fold(f64::INFINITY, f64::min);
+        // A NaN AbsRel never improves.
+        let improves = r.metrics.abs_rel < best_before;
+        if r.epoch == 0 || !improves {
+            return Ok(false);
+        }
+        // The checkpoint was saved from these very weights just before this validation (with the
+        // step and epoch in its metadata): a copy, not a second readback of every parameter.
+        let bytes =
+            std::fs::read(&files.checkpoint).with_context(|| format!("cannot read {}", files.checkpoint.display()))?;
+        write_atomic(&files.best, &bytes)?;
+        Ok(true)
+    }
+
+    /// Loads a saved run's moments, loss weights and step (the weights came with the model from
+    /// the checkpoint `ck`); returns where the run stood.
+    fn restore(&mut self, files: &RunFiles, ck: &Checkpoint) -> Result<Position> {
+        let opt = read_safetensors(&files.optimizer)?;
+        let (step, at) = Position::from_metadata(&opt.metadata, &files.optimizer)?;
+        let (ck_step, ck_at) = Position::from_metadata(&ck.metadata, &files.checkpoint)?;
+        if (ck_step, ck_at.epoch, ck_at.batch) != (step, at.epoch, at.batch) {
+            bail!(
+                "--resume: {} is from step {ck_step} but {} from step {step} (the run was stopped while saving); \
+                 start a new run or restore the pair from a backup",
+                files.checkpoint.display(),
+                files.optimizer.display()
+            );
+        }
+        for (i, p) in self.trainable.iter().enumerate() {
+            let (m, v) = &self.moments[i];
+            for (suffix, dst) in [("m", m), ("v", v)] {
+                let k = format!("{}.{suffix}", p.name);
+                let h = opt.tensors.get(&k).with_context(|| {
+                    format!("{}: no {k} (was the run trained with other --unfreeze-last?)", files.optimizer.display())
+                })?;
+                self.gpu.overwrite(dst, &h.data)?;
+            }
+        }
+        let w = &opt.tensors.get("loss_weights").context("optimizer state without loss_weights")?.data;
+        self.gpu.overwrite(&self.weights.value, w)?;
+        self.step = step;
+        Ok(at)
+    }
+}
+
+/// A validation's metrics per set and their mean, for the progress lines.
+fn per_set_line(r: &Record) -> String {
+    let one = |m: &Metrics| format!("AbsRel {:.4} d1 {:.4} RMSE {:.3}", m.abs_rel, m.d1, m.rmse);
+    let sets: Vec<String> = r.sets.iter().map(|(name, m)| format!("{name} {}", one(m))).collect();
+    if sets.len() == 1 {
+        return sets[0].clone();
+    }
+    format!("{}; mean AbsRel {:.4}", sets.join(", "), r.metrics.abs_rel)
+}
+
+fn append_line(path: &Path, line: &str) -> Result<()> {
+    use std::io::Write;
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("cannot append to {}", path.display()))?;
+    writeln!(f, "{line}").with_context(|| format!("cannot append to {}", path.display()))
+}
+
+/// The records of a run's metrics.jsonl (none when it has none yet).
+pub fn read_records(path: &Path) -> Result<Vec<Record>> {
+    if !path.is_file() {
+        return Ok(Vec::new());
+    }
+    std::fs::read_to_string(path)?
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).with_context(|| format!("{}: a line is not a metrics record", path.display())))
+        .collect()
+}
+
+/// The settings a resumed run must share with the saved one (config.json's keys).
+const FIXED_ON_RESUME: [&str; 13] = [
+    "train",
+    "max_depth",
+    "loss",
+    "silog",
+    "loss_weights",
+    "con_max_depth",
+    "batch",
+    "micro_batch",
+    "crop",
+    "augment",
+    "seed",
+    "unfreeze_last",
+    "weight_decay",
+];
