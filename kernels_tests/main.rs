@@ -17,6 +17,7 @@ mod conv_transpose2d;
 mod data;
 mod elementwise;
 mod eval;
+mod fuzz_corpora;
 mod layernorm;
 mod loss;
 mod matmul;

@@ -18,6 +18,7 @@ pub mod infer;
 pub mod io;
 pub mod kernels;
 pub mod lidar;
+pub mod loaders;
 pub mod model;
 pub mod plot;
 pub mod reference;

@@ -76,7 +76,8 @@ pub fn read_npy(path: &Path) -> Result<DepthMap> {
     }
     let (hlen, start) = match bytes[6] {
         1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
-        2 | 3 => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
+        2 | 3 if bytes.len() >= 12 => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
+        2 | 3 => return Err(bad("truncated header")),
         _ => return Err(bad("unknown version")),
     };
     let header = std::str::from_utf8(bytes.get(start..start + hlen).ok_or_else(|| bad("truncated header"))?)
@@ -97,7 +98,8 @@ pub fn read_npy(path: &Path) -> Result<DepthMap> {
         _ => return Err(bad("the shape is not (H, W)")),
     };
     let body = &bytes[start + hlen..];
-    if body.len() != height * width * 4 {
+    // A shape whose byte count overflows cannot match any file.
+    if Some(body.len()) != height.checked_mul(width).and_then(|n| n.checked_mul(4)) {
         return Err(bad(&format!("{} data bytes for shape ({height}, {width})", body.len())));
     }
     let data = body.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
@@ -193,7 +195,7 @@ pub fn read_pfm(path: &Path) -> Result<DepthMap> {
     let h: usize = fields[2].parse().map_err(|_| bad("bad height"))?;
     let scale: f64 = fields[3].parse().map_err(|_| bad("bad scale"))?;
     let body = bytes.get(pos..).unwrap_or(&[]);
-    if body.len() != w * h * 4 {
+    if Some(body.len()) != w.checked_mul(h).and_then(|n| n.checked_mul(4)) {
         return Err(bad(&format!("{} data bytes for {w}x{h}", body.len())));
     }
     let read = |c: &[u8]| {
