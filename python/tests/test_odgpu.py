@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 FIXTURES = ROOT / "kernels_tests" / "fixtures" / "dav2_tiny"
 MODEL = FIXTURES / "original.safetensors"
 F_MEAN = 250.0  # the fixture has no mean canonical camera; one given, as the CLI's --f-mean
+SIZE = 154  # the network input's lower bound (518 by default): small, for lavapipe's speed
 
 # KITTI raw 2011_09_26's calibration (the values the KITTI devkit ships).
 CAM_TO_CAM = """calib_time: 09-Jan-2012 13:57:47
@@ -67,7 +68,7 @@ def rgb_uint8(path):
 
 @pytest.fixture(scope="module")
 def model():
-    return odgpu.Model(MODEL, f_mean=F_MEAN)
+    return odgpu.Model(MODEL, f_mean=F_MEAN, input_size=SIZE)
 
 
 def test_depth_equals_the_cli_with_and_without_a_focal_length(model, tmp_path):
@@ -75,7 +76,7 @@ def test_depth_equals_the_cli_with_and_without_a_focal_length(model, tmp_path):
     frame = rgb_uint8(image)
     for focal in (None, 300.0):
         out = tmp_path / f"cli-{focal}.npy"
-        args = ["infer", "--model", MODEL, "--f-mean", F_MEAN, "--input", image, "--output", out]
+        args = ["infer", "--model", MODEL, "--f-mean", F_MEAN, "--input-size", SIZE, "--input", image, "--output", out]
         if focal is not None:
             args += ["--focal", focal]
         cli_ok(*args)
@@ -84,13 +85,13 @@ def test_depth_equals_the_cli_with_and_without_a_focal_length(model, tmp_path):
         assert ours.dtype == np.float32 and ours.shape == frame.shape[:2] == theirs.shape
         np.testing.assert_array_equal(ours, theirs)
     # The focal length rescales: f / f_mean of the canonical depth.
-    assert model.is_metric and model.f_mean == F_MEAN
+    assert model.is_metric and model.f_mean == F_MEAN and model.input_size == SIZE
     # D = F_net / f_mean x the canonical depth: one factor for the whole image, linear in focal.
     ratio = model.infer(frame, focal=500.0) / model.infer(frame)
     np.testing.assert_allclose(ratio, ratio.flat[0], rtol=1e-5)
     np.testing.assert_allclose(model.infer(frame, focal=1000.0), 2 * model.infer(frame, focal=500.0), rtol=1e-6)
     # Without a mean camera in the model, a focal length changes nothing (the CLI says so).
-    plain = odgpu.Model(MODEL)
+    plain = odgpu.Model(MODEL, input_size=SIZE)
     assert plain.f_mean is None
     np.testing.assert_array_equal(plain.infer(frame, focal=500.0), plain.infer(frame))
 
