@@ -33,9 +33,11 @@ fn every_corpus_file_loads_or_is_refused_without_a_panic() {
 fn the_seed_files_load() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus");
     for name in LOADERS {
+        let mut seeds = 0;
         for e in std::fs::read_dir(root.join(name)).unwrap() {
             let f = e.unwrap().path();
             if f.file_name().unwrap().to_string_lossy().starts_with("seed_") {
+                seeds += 1;
                 let bytes = std::fs::read(&f).unwrap();
                 // safetensors seeds are partial checkpoints: refused by the model check, after
                 // the header has parsed (the message names what is missing, not a bad header).
@@ -46,5 +48,6 @@ fn the_seed_files_load() {
                 }
             }
         }
+        assert!(seeds > 0, "{name}: no seed_* file (tools/make_fuzz_seeds.py writes them)");
     }
 }
