@@ -18,27 +18,15 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
-/// KITTI raw 2011_09_26's calibration (the values the KITTI devkit ships).
-const CAM_TO_CAM: &str = "calib_time: 09-Jan-2012 13:57:47
-corner_dist: 9.950000e-02
-S_rect_00: 1.242000e+03 3.750000e+02
-R_rect_00: 9.999239e-01 9.837760e-03 -7.445048e-03 -9.869795e-03 9.999421e-01 -4.278459e-03 7.402527e-03 4.351614e-03 9.999631e-01
-P_rect_00: 7.215377e+02 0.000000e+00 6.095593e+02 0.000000e+00 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00
-S_rect_02: 1.242000e+03 3.750000e+02
-P_rect_02: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03
-S_rect_03: 1.242000e+03 3.750000e+02
-P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+02 1.728540e+02 2.199936e+00 0.000000e+00 0.000000e+00 1.000000e+00 2.729905e-03
-";
-const VELO_TO_CAM: &str = "calib_time: 15-Mar-2012 11:37:16
-R: 7.533745e-03 -9.999714e-01 -6.166020e-04 1.480249e-02 7.280733e-04 -9.998902e-01 9.998621e-01 7.523790e-03 1.480755e-02
-T: -4.069766e-03 -7.631618e-02 -2.717806e-01
-delta_f: 0.000000e+00 0.000000e+00
-";
+/// KITTI raw 2011_09_26's calibration (the values the KITTI devkit ships), shared with the
+/// Python tests and the fuzz seeds.
+const KITTI_CALIB: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/kernels_tests/fixtures/kitti_2011_09_26");
 
 fn kitti_dir(name: &str) -> PathBuf {
     let d = scratch(name);
-    std::fs::write(d.join("calib_cam_to_cam.txt"), CAM_TO_CAM).unwrap();
-    std::fs::write(d.join("calib_velo_to_cam.txt"), VELO_TO_CAM).unwrap();
+    for f in ["calib_cam_to_cam.txt", "calib_velo_to_cam.txt"] {
+        std::fs::copy(Path::new(KITTI_CALIB).join(f), d.join(f)).unwrap();
+    }
     d
 }
 
@@ -73,7 +61,7 @@ fn projection_follows_the_monodepth2_rule() {
     // Behind the Velodyne, and beyond --max-range.
     pts.push([-5.0, 0.0, 0.0, 0.0]);
     pts.push([100.0, 0.0, 0.0, 0.0]);
-    let proj = c.cam.p_rect * c.velo_to_rect;
+    let proj = c.velo_to_image();
     let opts = ProjectOptions { min_range: 0.0, max_range: 80.0 };
     let (d, s) = project(&[Cloud { points: &pts, proj, front_only: true }], 1242, 375, &opts);
     assert_eq!((s.points, s.behind, s.out_of_range, s.hidden_in_pixel, s.pixels), (6, 1, 1, 1, 3), "{s:?}");
@@ -234,14 +222,14 @@ fn project_cli_kitti_and_rig_modes_and_bad_input() {
     let trunc = dir.join("trunc.bin");
     std::fs::write(&trunc, vec![0u8; 17]).unwrap();
     bad(&["project", "--calib-dir", s(&dir), "--velo", s(&trunc), "--output", s(&out)], &["trunc.bin", "truncated"]);
-    let nocal = scratch("nocal");
-    std::fs::write(nocal.join("calib_cam_to_cam.txt"), CAM_TO_CAM.replace("P_rect_02", "P_rect_0x")).unwrap();
-    std::fs::write(nocal.join("calib_velo_to_cam.txt"), VELO_TO_CAM).unwrap();
+    let nocal = kitti_dir("nocal");
+    let cam_to_cam = std::fs::read_to_string(nocal.join("calib_cam_to_cam.txt")).unwrap();
+    std::fs::write(nocal.join("calib_cam_to_cam.txt"), cam_to_cam.replace("P_rect_02", "P_rect_0x")).unwrap();
     bad(
         &["project", "--calib-dir", s(&nocal), "--velo", s(&velo), "--output", s(&outd)],
         &["calib_cam_to_cam.txt", "P_rect_02"],
     );
-    std::fs::write(nocal.join("calib_cam_to_cam.txt"), CAM_TO_CAM).unwrap();
+    std::fs::write(nocal.join("calib_cam_to_cam.txt"), &cam_to_cam).unwrap();
     std::fs::write(nocal.join("calib_velo_to_cam.txt"), "R: 1 0 0 0 1 0 0 0 1\n").unwrap();
     bad(
         &["project", "--calib-dir", s(&nocal), "--velo", s(&velo), "--output", s(&outd)],

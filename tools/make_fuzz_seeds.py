@@ -43,14 +43,8 @@ open(f"{C}/depth_pfm/seed_small.pfm", "wb").write(b"Pf\n4 3\n-1.0\n" + d[::-1].a
 open(f"{C}/depth_pfm/seed_big_endian.pfm", "wb").write(b"Pf\n4 3\n1.0\n" + d[::-1].astype(">f4").tobytes())
 
 # KITTI raw calibration (2011_09_26), the two files split by a line "----".
-cam = """S_rect_02: 1.242000e+03 3.750000e+02
-R_rect_00: 9.999239e-01 9.837760e-03 -7.445048e-03 -9.869795e-03 9.999421e-01 -4.278459e-03 7.402527e-03 4.351614e-03 9.999631e-01
-P_rect_02: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03
-P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+02 1.728540e+02 2.199936e+00 0.000000e+00 0.000000e+00 1.000000e+00 2.729905e-03
-"""
-velo = """R: 7.533745e-03 -9.999714e-01 -6.166020e-04 1.480249e-02 7.280733e-04 -9.998902e-01 9.998621e-01 7.523790e-03 1.480755e-02
-T: -4.069766e-03 -7.631618e-02 -2.717806e-01
-"""
+cam = open("kernels_tests/fixtures/kitti_2011_09_26/calib_cam_to_cam.txt").read()
+velo = open("kernels_tests/fixtures/kitti_2011_09_26/calib_velo_to_cam.txt").read()
 open(f"{C}/kitti_calib/seed_2011_09_26.txt", "w").write(cam + "----\n" + velo)
 
 # A Velodyne scan, a rig file as odgpu synth writes it, a manifest.

@@ -271,7 +271,7 @@ fn project<'py>(
     let (matrix, w, h) = match (calib, proj) {
         (Some(dir), None) => {
             let c = odgpu::data::calib::KittiCalib::read(&dir, cam).map_err(engine_error)?;
-            (c.cam.p_rect * c.velo_to_rect, width.unwrap_or(c.cam.width), height.unwrap_or(c.cam.height))
+            (c.velo_to_image(), width.unwrap_or(c.cam.width), height.unwrap_or(c.cam.height))
         }
         (None, Some(m)) => {
             let (Some(w), Some(h)) = (width, height) else {
@@ -322,17 +322,7 @@ fn metrics<'py>(
     let m = evaluate(&p, &g, min_depth, max_depth, crop)
         .ok_or_else(|| PyValueError::new_err("gt has no valid pixel in the range and crop"))?;
     let d = PyDict::new(py);
-    for (k, v) in [
-        ("d1", m.d1),
-        ("d2", m.d2),
-        ("d3", m.d3),
-        ("abs_rel", m.abs_rel),
-        ("sq_rel", m.sq_rel),
-        ("rmse", m.rmse),
-        ("rmse_log", m.rmse_log),
-        ("log10", m.log10),
-        ("silog", m.silog),
-    ] {
+    for (k, v) in odgpu::eval::Metrics::NAMES.iter().zip(m.values()) {
         d.set_item(k, v)?;
     }
     Ok(d)

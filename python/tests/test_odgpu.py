@@ -24,20 +24,10 @@ MODEL = FIXTURES / "original.safetensors"
 F_MEAN = 250.0  # the fixture has no mean canonical camera; one given, as the CLI's --f-mean
 SIZE = 154  # the network input's lower bound (518 by default): small, for lavapipe's speed
 
-# KITTI raw 2011_09_26's calibration (the values the KITTI devkit ships).
-CAM_TO_CAM = """calib_time: 09-Jan-2012 13:57:47
-S_rect_00: 1.242000e+03 3.750000e+02
-R_rect_00: 9.999239e-01 9.837760e-03 -7.445048e-03 -9.869795e-03 9.999421e-01 -4.278459e-03 7.402527e-03 4.351614e-03 9.999631e-01
-P_rect_00: 7.215377e+02 0.000000e+00 6.095593e+02 0.000000e+00 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00
-S_rect_02: 1.242000e+03 3.750000e+02
-P_rect_02: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03
-S_rect_03: 1.242000e+03 3.750000e+02
-P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+02 1.728540e+02 2.199936e+00 0.000000e+00 0.000000e+00 1.000000e+00 2.729905e-03
-"""
-VELO_TO_CAM = """calib_time: 15-Mar-2012 11:37:16
-R: 7.533745e-03 -9.999714e-01 -6.166020e-04 1.480249e-02 7.280733e-04 -9.998902e-01 9.998621e-01 7.523790e-03 1.480755e-02
-T: -4.069766e-03 -7.631618e-02 -2.717806e-01
-"""
+# KITTI raw 2011_09_26's calibration (the values the KITTI devkit ships), shared with the Rust tests.
+KITTI_CALIB = ROOT / "kernels_tests" / "fixtures" / "kitti_2011_09_26"
+CAM_TO_CAM = (KITTI_CALIB / "calib_cam_to_cam.txt").read_text()
+VELO_TO_CAM = (KITTI_CALIB / "calib_velo_to_cam.txt").read_text()
 
 
 def cli_binary():
@@ -226,10 +216,7 @@ def test_stereo_equals_the_cli_and_finds_the_shift(tmp_path):
 
 
 def test_projection_equals_the_cli(tmp_path):
-    calib = tmp_path / "calib"
-    calib.mkdir()
-    (calib / "calib_cam_to_cam.txt").write_text(CAM_TO_CAM)
-    (calib / "calib_velo_to_cam.txt").write_text(VELO_TO_CAM)
+    calib = KITTI_CALIB
     rng = np.random.default_rng(11)
     n = 20000
     pts = np.stack([rng.uniform(-5, 60, n), rng.uniform(-20, 20, n), rng.uniform(-2, 2, n), rng.random(n)], 1)
@@ -247,10 +234,10 @@ def test_projection_equals_the_cli(tmp_path):
     p_rect = np.array(CAM_TO_CAM.split("P_rect_02: ")[1].split("\n")[0].split(), float).reshape(3, 4)
     r_rect = np.eye(4)
     r_rect[:3, :3] = np.array(CAM_TO_CAM.split("R_rect_00: ")[1].split("\n")[0].split(), float).reshape(3, 3)
-    v = VELO_TO_CAM.split("\n")
+    v = dict(line.split(":", 1) for line in VELO_TO_CAM.splitlines() if ":" in line)
     rt = np.eye(4)
-    rt[:3, :3] = np.array(v[1].split()[1:], float).reshape(3, 3)
-    rt[:3, 3] = np.array(v[2].split()[1:], float)
+    rt[:3, :3] = np.array(v["R"].split(), float).reshape(3, 3)
+    rt[:3, 3] = np.array(v["T"].split(), float)
     by_matrix = odgpu.project(pts[:, :3], proj=p_rect @ r_rect @ rt, width=1242, height=375)
     # One product in NumPy, one in glam: a point on a pixel's edge may round the other way.
     assert (by_matrix == full).mean() > 0.999

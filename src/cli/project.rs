@@ -77,7 +77,7 @@ pub fn run(args: &ProjectArgs) -> Result<()> {
     let (width, height, frames) = match (&args.calib_dir, &args.rig) {
         (Some(dir), None) => {
             let c = KittiCalib::read(dir, args.cam)?;
-            let proj = c.cam.p_rect * c.velo_to_rect;
+            let proj = c.velo_to_image();
             let files = if args.velo.is_dir() {
                 let f = bins_in(&args.velo)?;
                 if f.is_empty() {

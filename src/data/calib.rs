@@ -113,6 +113,11 @@ pub struct KittiCalib {
 }
 
 impl KittiCalib {
+    /// Velodyne points to the camera's image: P_rect x R_rect_00 x [R|T], what `project` takes.
+    pub fn velo_to_image(&self) -> DMat4 {
+        self.cam.p_rect * self.velo_to_rect
+    }
+
     /// Reads `calib_cam_to_cam.txt` and `calib_velo_to_cam.txt` from `dir` for camera `cam` (2 or 3).
     pub fn read(dir: &Path, cam: usize) -> Result<KittiCalib> {
         if !dir.is_dir() {
