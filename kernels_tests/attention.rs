@@ -7,8 +7,8 @@ use crate::common::*;
 
 #[test]
 fn attention_forward_and_backward_match_reference() {
-    // Both forward paths: the subgroup-broadcast kernel (head dims that split over the lanes)
-    // and the per-query kernel (the rest, and adapters without subgroups).
+    // Every forward path: the subgroup-broadcast kernel (head dims that split over the lanes),
+    // the per-query kernel (the rest) and, on the portable device, the tiled-GEMM one.
     with_each_gpu(|gpu| {
         // Token counts around the 64-wide workgroup, one token, batch > 1, head dims 4..64.
         for &(batch, tokens, heads, hd) in
@@ -34,8 +34,9 @@ fn attention_forward_and_backward_match_reference() {
 
 #[test]
 fn attention_memory_is_linear_in_tokens() {
-    // The forward allocates out and lse only: no buffer of tokens^2 entries.
-    with_gpu(|gpu| {
+    // The forward allocates out and lse, and on the portable path a bounded chunk of scores:
+    // no buffer of tokens^2 entries.
+    with_each_gpu(|gpu| {
         let (tokens, heads, hd) = (1369, 6, 64);
         let qkv = gpu.zeros(&[1, tokens, 3 * heads * hd]).unwrap();
         gpu.sync().unwrap();
@@ -47,7 +48,11 @@ fn attention_memory_is_linear_in_tokens() {
         // out, lse, and q, k and v staged as textures (padded to whole tiles): all linear in the
         // token count.
         let linear = out.bytes() + lse.bytes() + 3 * out.bytes();
-        assert!(grown <= linear * 9 / 8 + 4096, "attention allocated {grown} bytes; linear needs {linear}");
+        let chunk = if gpu.subgroup_size.is_none() { k::SCORE_CHUNK_BYTES as u64 } else { 0 };
+        assert!(
+            grown <= linear * 9 / 8 + chunk + 4096,
+            "attention allocated {grown} bytes; linear needs {linear}, plus {chunk} of scores"
+        );
         assert!(
             (grown as usize) < tokens * tokens * 4 * heads,
             "an N x N buffer per head would be {} bytes",

@@ -6,12 +6,19 @@ use odgpu::gpu::{Gpu, Tensor};
 thread_local! {
     // Leaked on purpose: wgpu's buffer drops touch thread-local state that is already gone when
     // a test thread's locals are destroyed.
-    static GPU: &'static Gpu = open(true);
-    static GPU_FALLBACK: &'static Gpu = open(false);
+    static GPU: &'static Gpu = open(None);
+    static GPU_PORTABLE: &'static Gpu = open(Some(false));
 }
 
-fn open(subgroups: bool) -> &'static Gpu {
-    match Gpu::with_options(std::env::var("ODGPU_ADAPTER").ok().as_deref(), subgroups) {
+/// The default device as `odgpu` opens it (`ODGPU_ADAPTER`, `ODGPU_KERNELS`), or with subgroups
+/// allowed or not.
+fn open(subgroups: Option<bool>) -> &'static Gpu {
+    let adapter = std::env::var("ODGPU_ADAPTER").ok();
+    let opened = match subgroups {
+        None => Gpu::with_adapter(adapter.as_deref()),
+        Some(allow) => Gpu::with_options(adapter.as_deref(), allow),
+    };
+    match opened {
         Ok(g) => Box::leak(Box::new(g)),
         // Never a skip: without an adapter every GPU test fails (CI installs lavapipe).
         Err(e) => panic!("kernel tests need a GPU adapter (CI={}): {e:#}", std::env::var("CI").unwrap_or_default()),
@@ -23,13 +30,19 @@ pub fn with_gpu<R>(f: impl FnOnce(&Gpu) -> R) -> R {
     GPU.with(|g| f(g))
 }
 
-/// Runs `f` once on the default device and once with the fallback (no-subgroup) kernels.
+/// Runs `f` on the default device and, where that runs the subgroup kernels, again with the
+/// portable ones.
 pub fn with_each_gpu(mut f: impl FnMut(&Gpu)) {
-    GPU.with(|g| f(g));
-    GPU_FALLBACK.with(|g| {
-        assert!(g.subgroup_size.is_none());
-        f(g)
+    let subgroups = GPU.with(|g| {
+        f(g);
+        g.subgroup_size.is_some()
     });
+    if subgroups {
+        GPU_PORTABLE.with(|g| {
+            assert!(g.subgroup_size.is_none());
+            f(g)
+        });
+    }
 }
 
 /// Deterministic values in [-1, 1).

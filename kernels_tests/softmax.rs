@@ -23,6 +23,30 @@ fn softmax_forward_and_backward_match_reference() {
 }
 
 #[test]
+fn softmax_lse_forward_matches_reference_and_places_each_row() {
+    // 2 heads x 3 query rows of 70 scores, in place; the log-sum-exps land in a [heads, 5]
+    // table from column 1 (a chunk of query rows 1..3 of 5 tokens).
+    with_each_gpu(|gpu| {
+        let (heads, rows, cols, tokens) = (2, 3, 70, 5);
+        let x: Vec<f64> = rounded(&rand_vec(heads * rows * cols, 5).iter().map(|v| v * 20.0).collect::<Vec<_>>());
+        let t = upload(gpu, &[heads * rows, cols], &x);
+        let lse = gpu.upload(&[heads, tokens], &[-1.0; 10]).unwrap();
+        let at = k::LsePlacement { base: 1, rows_per_head: rows, head_stride: tokens };
+        k::softmax_lse_forward(gpu, &t, heads * rows, cols, &lse, at).unwrap();
+        assert_close("softmax_lse_forward", &read(gpu, &t), &cpu::softmax_forward(&x, cols), 1e-7, 1e-5);
+        let mut want = vec![-1.0; heads * tokens];
+        for r in 0..heads * rows {
+            let row = &x[r * cols..(r + 1) * cols];
+            let m = row.iter().cloned().fold(f64::MIN, f64::max);
+            want[1 + (r / rows) * tokens + r % rows] = m + row.iter().map(|v| (v - m).exp()).sum::<f64>().ln();
+        }
+        assert_close("softmax_lse_forward lse", &read(gpu, &lse), &want, 1e-5, 1e-6);
+        let short = gpu.zeros(&[2]).unwrap();
+        assert!(k::softmax_lse_forward(gpu, &t, heads * rows, cols, &short, at).is_err(), "lse past its tensor");
+    });
+}
+
+#[test]
 fn softmax_cpu_backward_matches_finite_differences() {
     let x = rand_vec(15, 3);
     let r = rand_vec(15, 4);

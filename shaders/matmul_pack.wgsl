@@ -56,10 +56,6 @@ fn matmul_pack(@builtin(global_invocation_id) gid: vec3<u32>) {
 // output, with no GELU pass between them (inference; training keeps the pre-activation).
 //@INCLUDE erf
 
-fn gelu(x: f32) -> f32 {
-    return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752));
-}
-
 @compute @workgroup_size(16, 16)
 fn matmul_pack_gelu(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (gid.x >= p.tex_w || gid.y >= p.tex_h) { return; }

@@ -12,13 +12,35 @@ use anyhow::{anyhow, bail, Context, Result};
 use super::pool::BufferPool;
 use super::shaders::{KernelKey, ShaderSource};
 use super::texture::TexturePool;
+use crate::kernels::matmul_tiled::TiledTile;
 
 /// Environment variable naming the adapter to use (an index from `odgpu info` or a substring of
 /// the adapter's name, case-insensitive). `--adapter` on the command line sets the same thing.
 pub const ADAPTER_ENV: &str = "ODGPU_ADAPTER";
-/// Set to `1` to ignore subgroup operations even where the adapter has them (tests use it to
-/// exercise the fallback kernels).
-pub const NO_SUBGROUPS_ENV: &str = "ODGPU_NO_SUBGROUPS";
+/// Which kernel family runs: `auto` (the default: the subgroup kernels where the adapter has a
+/// fixed subgroup size, the portable ones elsewhere), `subgroup` (refuse an adapter without a
+/// fixed subgroup size) or `portable` (workgroup-memory tiles, no subgroups, on any adapter).
+pub const KERNELS_ENV: &str = "ODGPU_KERNELS";
+
+/// The kernel family asked for by `ODGPU_KERNELS`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KernelChoice {
+    Auto,
+    Subgroup,
+    Portable,
+}
+
+impl KernelChoice {
+    /// Reads `ODGPU_KERNELS` (unset or empty: auto).
+    pub fn from_env() -> Result<KernelChoice> {
+        match std::env::var(KERNELS_ENV).unwrap_or_default().trim() {
+            "" | "auto" => Ok(KernelChoice::Auto),
+            "subgroup" => Ok(KernelChoice::Subgroup),
+            "portable" => Ok(KernelChoice::Portable),
+            other => bail!("{KERNELS_ENV}='{other}' is not one of auto, subgroup, portable"),
+        }
+    }
+}
 
 /// How a resource is bound: a storage buffer read-only or read-write, or an rgba32float
 /// texture read with textureLoad or written as a storage texture.
@@ -84,8 +106,8 @@ pub struct Gpu {
     pub report: AdapterReport,
     pub limits: wgpu::Limits,
     pub features: FeaturesInUse,
-    /// Subgroup size the fast kernels are specialised for; `None` where subgroups are off or the
-    /// adapter's size is not fixed (then the fallback kernels run).
+    /// Subgroup size the subgroup kernels are specialised for; `None` where subgroups are off or
+    /// the adapter's size is not fixed (then the portable kernels run).
     pub subgroup_size: Option<u32>,
     pipelines: RefCell<HashMap<KernelKey, Rc<Pipeline>>>,
     layouts: RefCell<HashMap<Vec<(u32, Access)>, Rc<wgpu::BindGroupLayout>>>,
@@ -95,6 +117,7 @@ pub struct Gpu {
     uniform_align: u64,
     recorder: RefCell<Recorder>,
     gemm_tile: Cell<Option<(u32, u32)>>,
+    tiled_tile: Cell<Option<TiledTile>>,
     binding_limit: Cell<Option<u64>>,
     /// Host writes and readbacks so far (a steady training step makes none).
     transfers: Cell<u64>,
@@ -188,12 +211,23 @@ impl Gpu {
         Gpu::with_adapter(wanted.as_deref())
     }
 
+    /// Opens the adapter `wanted`, with the kernel family `ODGPU_KERNELS` asks for.
     pub fn with_adapter(wanted: Option<&str>) -> Result<Gpu> {
-        let no_subgroups = std::env::var(NO_SUBGROUPS_ENV).map(|v| v == "1").unwrap_or(false);
-        Gpu::with_options(wanted, !no_subgroups)
+        let choice = KernelChoice::from_env()?;
+        let gpu = Gpu::with_options(wanted, choice != KernelChoice::Portable)?;
+        if choice == KernelChoice::Subgroup && gpu.subgroup_size.is_none() {
+            bail!(
+                "{KERNELS_ENV}=subgroup, but adapter '{}' has no fixed subgroup size (it reports {}..{}); \
+                 use {KERNELS_ENV}=auto or portable",
+                gpu.report.name,
+                gpu.report.subgroup_min_size,
+                gpu.report.subgroup_max_size
+            );
+        }
+        Ok(gpu)
     }
 
-    /// `allow_subgroups` false runs the fallback kernels even where subgroups exist.
+    /// `allow_subgroups` false runs the portable kernels even where subgroups exist.
     pub fn with_options(wanted: Option<&str>, allow_subgroups: bool) -> Result<Gpu> {
         let inst = instance();
         let adapters = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
@@ -286,6 +320,7 @@ impl Gpu {
             uniform_align,
             recorder: RefCell::new(Recorder { encoder: None, pass: None, uniform_cursor: 0, dispatches: 0 }),
             gemm_tile: Cell::new(None),
+            tiled_tile: Cell::new(None),
             transfers: Cell::new(0),
             profile: RefCell::new(None),
             device_error,
@@ -308,6 +343,24 @@ impl Gpu {
 
     pub fn gemm_tile_override(&self) -> Option<(u32, u32)> {
         self.gemm_tile.get()
+    }
+
+    /// Overrides the portable GEMM's tile; `None` restores the adapter's default
+    /// (kernels::matmul_tiled::tiled_tile).
+    pub fn set_tiled_tile(&self, tile: Option<TiledTile>) {
+        self.tiled_tile.set(tile);
+    }
+
+    pub fn tiled_tile_override(&self) -> Option<TiledTile> {
+        self.tiled_tile.get()
+    }
+
+    /// The kernel family in use, as `odgpu info` and the benchmarks name it.
+    pub fn kernel_family(&self) -> String {
+        match self.subgroup_size {
+            Some(sg) => format!("subgroup ({sg} lanes)"),
+            None => "portable (workgroup-memory tiles)".to_string(),
+        }
     }
 
     /// Largest number of bytes one storage binding may cover on this device.

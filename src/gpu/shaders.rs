@@ -16,6 +16,7 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("matmul", include_str!("../../shaders/matmul.wgsl")),
     ("matmul_pack", include_str!("../../shaders/matmul_pack.wgsl")),
     ("matmul_subgroup", include_str!("../../shaders/matmul_subgroup.wgsl")),
+    ("matmul_tiled", include_str!("../../shaders/matmul_tiled.wgsl")),
     ("optim", include_str!("../../shaders/optim.wgsl")),
     ("reduce", include_str!("../../shaders/reduce.wgsl")),
     ("resample", include_str!("../../shaders/resample.wgsl")),

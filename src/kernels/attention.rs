@@ -1,4 +1,5 @@
-//! Launchers for shaders/attention.wgsl.
+//! Launchers for shaders/attention.wgsl and attention_subgroup.wgsl, and the portable
+//! attention forward built on the tiled GEMM (shaders/matmul_tiled.wgsl) and softmax.wgsl.
 
 use std::rc::Rc;
 
@@ -6,6 +7,8 @@ use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::matmul::{self, PackParams};
+use super::matmul_tiled::{matmul_tiled_into, BatchLayout, OperandA, TiledGemm};
+use super::softmax::{self, LsePlacement};
 use super::{ensure_shape, ensure_u32, flag};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
@@ -237,6 +240,56 @@ fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: 
     Ok(true)
 }
 
+/// Bytes of scores the portable forward holds at once: its memory beyond out and lse is this
+/// bound, not N^2 (at 518x518, 1369 tokens and 6 heads, three chunks of 510 query rows; more rows
+/// per chunk add memory, not speed, once the GEMMs fill the device).
+pub const SCORE_CHUNK_BYTES: usize = 16 << 20;
+
+/// The forward on the portable path, as three passes per chunk of query rows (all heads at
+/// once): S = scale * Q K^T with the tiled GEMM reading Q and K in place in qkv, a row softmax
+/// of S in place that also writes the log-sum-exp, and O = P V with the tiled GEMM writing each
+/// head's columns of out. The scores are materialised per chunk, so memory stays bounded at any
+/// token count.
+fn attention_portable_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: &Tensor, lse: &Tensor) -> Result<()> {
+    let (d, ld, t, hd, h) = (s.dim(), 3 * s.dim(), s.tokens, s.head_dim, s.heads);
+    let budget = SCORE_CHUNK_BYTES.min(gpu.max_binding_bytes() as usize) / 4;
+    let tq = (budget / (h * t).max(1)).clamp(1, t.max(1));
+    let scores = gpu.empty(&[h * tq * t])?;
+    let scale = 1.0 / (hd as f32).sqrt();
+    for b in 0..s.batch {
+        for q0 in (0..t).step_by(tq) {
+            let rows = tq.min(t - q0);
+            // S[h, q, key] = scale * Q[b, q0 + q, h] . K[b, key, h]: K read transposed in place.
+            let qk = TiledGemm {
+                op_a: OperandA::Matrix { trans: false, ld },
+                a_base: (b * t + q0) * ld,
+                b_base: b * t * ld + d,
+                trans_b: true,
+                ldb: ld,
+                ldc: t,
+                batch: BatchLayout { outer: 1, heads: h, a: (0, hd), b: (0, hd), c: (0, rows * t) },
+                alpha: scale,
+                ..TiledGemm::new(rows, t, hd, qkv, qkv, &scores)
+            };
+            matmul_tiled_into(gpu, &qk)?;
+            let at = LsePlacement { base: b * h * t + q0, rows_per_head: rows, head_stride: t };
+            softmax::softmax_lse_forward(gpu, &scores, h * rows, t, lse, at)?;
+            // O[b, q0 + q, h*hd + c] = sum over keys of P[h, q, key] V[b, key, h*hd + c].
+            let pv = TiledGemm {
+                op_a: OperandA::Matrix { trans: false, ld: t },
+                b_base: b * t * ld + 2 * d,
+                ldb: ld,
+                ldc: d,
+                c_base: (b * t + q0) * d,
+                batch: BatchLayout { outer: 1, heads: h, a: (0, rows * t), b: (0, hd), c: (0, hd) },
+                ..TiledGemm::new(rows, hd, t, &scores, qkv, out)
+            };
+            matmul_tiled_into(gpu, &pv)?;
+        }
+    }
+    Ok(())
+}
+
 /// Returns out [B, N, H*hd] and the log-sum-exp of each score row [B, H, N] (the backward's only
 /// saved statistic: memory stays linear in N).
 pub fn attention_forward(gpu: &Gpu, qkv: &Tensor, heads: usize) -> Result<(Tensor, Tensor)> {
@@ -244,6 +297,10 @@ pub fn attention_forward(gpu: &Gpu, qkv: &Tensor, heads: usize) -> Result<(Tenso
     let out = gpu.empty(&[s.batch, s.tokens, s.dim()])?;
     let lse = gpu.empty(&[s.batch, s.heads, s.tokens])?;
     if attention_subgroup_forward(gpu, &s, qkv, &out, &lse)? {
+        return Ok((out, lse));
+    }
+    if gpu.subgroup_size.is_none() {
+        attention_portable_forward(gpu, &s, qkv, &out, &lse)?;
         return Ok((out, lse));
     }
     let (d, ld) = (s.dim(), 3 * s.dim());

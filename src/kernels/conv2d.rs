@@ -6,6 +6,7 @@ use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::matmul::{self, Operands, PackParams};
+use super::matmul_tiled::{matmul_tiled_into, Geometry, OperandA, TiledGemm};
 use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
@@ -157,6 +158,10 @@ fn conv2d_gemm_into(
     y: &Tensor,
     accumulate: bool,
 ) -> Result<bool> {
+    if gpu.subgroup_size.is_none() {
+        conv2d_portable_into(gpu, s, x, weight, bias, y, accumulate, false, None)?;
+        return Ok(true);
+    }
     let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) else { return Ok(false) };
     if conv2d_implicit_into(gpu, sg, s, x, weight, bias, y, accumulate, false, None)? {
         return Ok(true);
@@ -192,6 +197,11 @@ pub fn conv2d_fused_forward(
     if let Some(r) = residual {
         ensure_shape("conv2d residual", r, &s.out_shape())?;
     }
+    if gpu.subgroup_size.is_none() {
+        let y = gpu.empty(&s.out_shape())?;
+        conv2d_portable_into(gpu, &s, x, weight, bias, &y, false, relu_input, residual)?;
+        return Ok(y);
+    }
     if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
         let y = gpu.empty(&s.out_shape())?;
         if conv2d_implicit_into(gpu, sg, &s, x, weight, bias, &y, false, relu_input, residual)? {
@@ -204,6 +214,50 @@ pub fn conv2d_fused_forward(
         Some(r) => super::elementwise::add_forward(gpu, &y, r),
         None => Ok(y),
     }
+}
+
+impl Conv2dShape {
+    /// The geometry the portable GEMM's implicit im2col reads.
+    fn tiled_geometry(&self) -> Geometry {
+        Geometry {
+            in_h: self.in_h as u32,
+            in_w: self.in_w as u32,
+            cin: self.cin as u32,
+            out_h: self.out_h() as u32,
+            out_w: self.out_w() as u32,
+            kw: self.kw as u32,
+            stride: self.stride as u32,
+            pad: self.pad as u32,
+        }
+    }
+}
+
+/// y (+)= conv2d(relu?(x), weight) + bias (+ residual, copied into y first) as the portable GEMM
+/// with an implicit-im2col A operand read straight from x (no staging, no im2col buffer).
+#[allow(clippy::too_many_arguments)]
+fn conv2d_portable_into(
+    gpu: &Gpu,
+    s: &Conv2dShape,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    y: &Tensor,
+    accumulate: bool,
+    relu_input: bool,
+    residual: Option<&Tensor>,
+) -> Result<()> {
+    if let Some(r) = residual {
+        gpu.copy(r.buffer(), y.buffer(), r.bytes());
+    }
+    let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
+    let g = TiledGemm {
+        op_a: OperandA::Im2col(s.tiled_geometry()),
+        bias,
+        accumulate: accumulate || residual.is_some(),
+        relu_a: relu_input,
+        ..TiledGemm::new(m, n, k, x, weight, y)
+    };
+    matmul_tiled_into(gpu, &g)
 }
 
 #[repr(C)]
@@ -458,12 +512,21 @@ fn conv2d_direct_into(
 /// dW (+)= the weight gradient: the implicit-im2col GEMM where it runs, else the GEMM over a
 /// packed transposed im2col (subgroups, Cin not a multiple of 4), else partial sums.
 fn conv2d_weight_grad_into(gpu: &Gpu, s: &Conv2dShape, x: &Tensor, dy: &Tensor, dw: &Tensor, acc: bool) -> Result<()> {
+    let npix = s.batch * s.out_h() * s.out_w();
+    if gpu.subgroup_size.is_none() {
+        // dW [(ky, kx, ci), co] = im2col(x)^T @ dy [pixels, co], the im2col read from x.
+        let g = TiledGemm {
+            op_a: OperandA::Im2colTransposed(s.tiled_geometry()),
+            accumulate: acc,
+            ..TiledGemm::new(s.kh * s.kw * s.cin, s.cout, npix, x, dy, dw)
+        };
+        return matmul_tiled_into(gpu, &g);
+    }
     if let Some(sg) = gpu.subgroup_size {
         if conv2d_weight_grad_implicit_into(gpu, sg, s, x, dy, dw, acc)? {
             return Ok(());
         }
     }
-    let npix = s.batch * s.out_h() * s.out_w();
     if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
         // dW [(ky, kx, ci), co] = im2col(x)^T [(ky, kx, ci), pixels] @ dy [pixels, co].
         let pack_a = |r: PackParams| matmul::pack(gpu, "matmul_pack_im2col_t", x, im2col_geometry(s, r));
@@ -513,8 +576,9 @@ pub fn conv2d_backward(
             // The flipped convolution reads dy (Cout channels) through the implicit im2col only
             // when Cout is a multiple of 4; otherwise it would pack a 9x im2col of dy, and the
             // direct kernel is faster.
-            && s.cout.is_multiple_of(4)
-            && matmul::subgroup_gemm_fits(gpu, s.cin).is_some()
+            && ((s.cout.is_multiple_of(4) && matmul::subgroup_gemm_fits(gpu, s.cin).is_some())
+                // The portable GEMM reads any im2col straight from dy.
+                || gpu.subgroup_size.is_none())
         {
             let p = s.params(weight.numel(), false, false, 0)?;
             let flipped = gpu.empty(&[s.kh, s.kw, s.cout, s.cin])?;

@@ -1,4 +1,4 @@
-//! Launchers for shaders/matmul.wgsl (general kernel, transpose), shaders/matmul_pack.wgsl and
+//! Launchers for shaders/matmul.wgsl (the naive general kernel, kept as the benchmark's baseline), shaders/matmul_pack.wgsl and
 //! shaders/matmul_subgroup.wgsl (the fast path: operands staged into textures, then a subgroup
 //! broadcast GEMM specialised for the adapter's subgroup size).
 
@@ -7,6 +7,7 @@ use std::rc::Rc;
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
+use super::matmul_tiled::{matmul_tiled_into, BatchLayout, OperandA, TiledGemm};
 use super::{ensure_u32, flag};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
@@ -254,7 +255,8 @@ fn check_operands(s: &MatmulShape, a: &Tensor, b: &Tensor, bias: Option<&Tensor>
 }
 
 /// `C (+)= alpha * op(A) @ op(B) (+ bias)`, batched. Uses the subgroup kernel where the adapter
-/// has a fixed subgroup size and the operands fit its textures, the general kernel otherwise.
+/// has a fixed subgroup size and the operands fit its textures, the portable tiled kernel
+/// otherwise.
 pub fn matmul_into(
     gpu: &Gpu,
     s: &MatmulShape,
@@ -268,8 +270,40 @@ pub fn matmul_into(
     check_operands(s, a, b, bias, c)?;
     match subgroup_gemm_fits(gpu, s.n) {
         Some(sg) => matmul_subgroup_into(gpu, sg, s, a, b, bias, c, alpha, accumulate),
-        None => matmul_general_into(gpu, s, a, b, bias, c, alpha, accumulate),
+        None => matmul_portable_into(gpu, s, a, b, bias, c, alpha, accumulate),
     }
+}
+
+/// The batched GEMM on the portable tiled kernel (one dispatch for the whole batch).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_portable_into(
+    gpu: &Gpu,
+    s: &MatmulShape,
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<&Tensor>,
+    c: &Tensor,
+    alpha: f32,
+    accumulate: bool,
+) -> Result<()> {
+    check_operands(s, a, b, bias, c)?;
+    let g = TiledGemm {
+        op_a: OperandA::Matrix { trans: s.trans_a, ld: if s.trans_a { s.m } else { s.k } },
+        trans_b: s.trans_b,
+        ldb: if s.trans_b { s.k } else { s.n },
+        batch: BatchLayout {
+            outer: s.batch,
+            heads: 1,
+            a: (if s.broadcast_a { 0 } else { s.m * s.k }, 0),
+            b: (if s.broadcast_b { 0 } else { s.k * s.n }, 0),
+            c: (s.m * s.n, 0),
+        },
+        bias,
+        alpha,
+        accumulate,
+        ..TiledGemm::new(s.m, s.n, s.k, a, b, c)
+    };
+    matmul_tiled_into(gpu, &g)
 }
 
 /// Packs `src` into a new texture with `entry` of matmul_pack.wgsl (entries ending in `_vec4`
@@ -508,6 +542,21 @@ pub fn linear_scaled_residual_forward(
             let pack_a = |r: PackParams| pack(gpu, entry, x, PackParams { ld: k as u32, ..r });
             let pack_b = |r: PackParams| pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r });
             gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), &out, 1.0, true, &pack_a, &pack_b, Some(gamma))?;
+            Ok(out)
+        }
+        None if gpu.subgroup_size.is_none() => {
+            let out = gpu.empty(residual.shape())?;
+            gpu.copy(residual.buffer(), out.buffer(), residual.bytes());
+            let g = TiledGemm {
+                trans_b: true,
+                ldb: k,
+                bias: Some(b),
+                col_scale: Some(gamma),
+                accumulate: true,
+                gelu_a: gelu_input,
+                ..TiledGemm::new(m, n, k, x, w, &out)
+            };
+            matmul_tiled_into(gpu, &g)?;
             Ok(out)
         }
         None => {

@@ -10,6 +10,7 @@ pub mod elementwise;
 pub mod layernorm;
 pub mod loss;
 pub mod matmul;
+pub mod matmul_tiled;
 pub mod optim;
 pub mod reduce;
 pub mod resample;
