@@ -1,6 +1,7 @@
 //! Shared test helpers: the per-thread GPU, seeded random data, tolerance checks that print the
 //! first mismatches, and central finite differences.
 
+use odgpu::gpu::context::KernelChoice;
 use odgpu::gpu::{Gpu, Tensor};
 
 thread_local! {
@@ -31,13 +32,15 @@ pub fn with_gpu<R>(f: impl FnOnce(&Gpu) -> R) -> R {
 }
 
 /// Runs `f` on the default device and, where that runs the subgroup kernels, again with the
-/// portable ones.
+/// portable ones; only on the default device when `ODGPU_KERNELS` names a family (CI runs the
+/// kernel tests once per family and subgroup width).
 pub fn with_each_gpu(mut f: impl FnMut(&Gpu)) {
     let subgroups = GPU.with(|g| {
         f(g);
         g.subgroup_size.is_some()
     });
-    if subgroups {
+    let auto = KernelChoice::from_env().expect("ODGPU_KERNELS") == KernelChoice::Auto;
+    if subgroups && auto {
         GPU_PORTABLE.with(|g| {
             assert!(g.subgroup_size.is_none());
             f(g)

@@ -79,3 +79,46 @@ fn a_device_error_comes_back_from_sync_as_an_error_not_a_panic() {
     let t = gpu.upload(&[3], &[1.0, 2.0, 3.0]).unwrap();
     assert_eq!(gpu.to_vec(&t).unwrap(), vec![1.0, 2.0, 3.0]);
 }
+
+#[test]
+fn odgpu_kernels_picks_the_family_and_refuses_what_the_adapter_cannot_run() {
+    let bin = env!("CARGO_BIN_EXE_odgpu");
+    let info = |value: &str| std::process::Command::new(bin).arg("info").env("ODGPU_KERNELS", value).output().unwrap();
+    let out = info("portable");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("kernels: portable"), "ODGPU_KERNELS=portable, but:\n{text}");
+    let out = info("auto");
+    let text = String::from_utf8_lossy(&out.stdout);
+    let fixed = with_gpu(|g| g.report.subgroup_min_size == g.report.subgroup_max_size && g.features.subgroups);
+    let family = if fixed { "kernels: subgroup" } else { "kernels: portable" };
+    assert!(text.contains(family), "this adapter should run {family}:\n{text}");
+    let out = info("subgroup");
+    assert_eq!(out.status.success(), fixed, "ODGPU_KERNELS=subgroup on an adapter with fixed subgroups: {fixed}");
+    let out = info("fastest");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("ODGPU_KERNELS='fastest'") && err.contains("portable"), "{err}");
+}
+
+#[test]
+fn a_forward_pass_waits_for_the_device_once() {
+    // On a GPU a forward takes milliseconds, so the host must record it all and wait only for
+    // the depth's readback: no write, no wait and no readback inside.
+    use odgpu::autograd::Graph;
+    use odgpu::model::{DepthAnything, ModelConfig, OutputKind};
+    with_each_gpu(|gpu| {
+        let cfg = ModelConfig::preset("tiny", OutputKind::Metric { max_depth: 80.0 }).unwrap();
+        let model = DepthAnything::random(gpu, &cfg, 1).unwrap();
+        let x = gpu.zeros(&[1, 3, 56, 70]).unwrap();
+        gpu.sync().unwrap();
+        let before = gpu.host_counts();
+        let g = Graph::no_grad(gpu);
+        let out = model.forward(&g, &g.constant(x.clone())).unwrap();
+        gpu.to_vec(&out.depth.value).unwrap();
+        let c = gpu.host_counts().since(&before);
+        assert_eq!((c.writes, c.readbacks, c.waits), (0, 1, 1), "{c:?}");
+        assert!(c.dispatches > 50, "{c:?}: a forward of the tiny preset is some 90 kernels");
+        assert!(c.submits <= c.dispatches.div_ceil(256) + 1, "{c:?}: the dispatches go in large submits");
+    });
+}

@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::Result;
 
 use crate::autograd::Graph;
-use crate::gpu::Gpu;
+use crate::gpu::{Gpu, HostCounts};
 use crate::model::{DepthAnything, ModelConfig, OutputKind};
 
 pub struct InferBench {
@@ -26,6 +26,9 @@ pub struct InferBench {
     pub first_s: f64,
     /// With `profile`: (kernel, dispatches, seconds) of one more run, each dispatch waited for.
     pub kernels: Vec<(&'static str, u32, f64)>,
+    /// What one whole forward pass and the depth's readback asked of the host (no timing syncs
+    /// in between, as `odgpu infer` runs it).
+    pub host: HostCounts,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -84,6 +87,13 @@ pub fn bench_infer(
             head.push((t2 - t1).as_secs_f64());
         }
     }
+    let before = gpu.host_counts();
+    {
+        let g = Graph::no_grad(gpu);
+        let out = model.forward(&g, &g.constant(x.clone()))?;
+        gpu.to_vec(&out.depth.value)?;
+    }
+    let host = gpu.host_counts().since(&before);
     let mut kernels = Vec::new();
     if profile {
         gpu.set_profiling(true);
@@ -106,5 +116,6 @@ pub fn bench_infer(
         texture_bytes: gpu.texture_bytes(),
         first_s,
         kernels,
+        host,
     })
 }

@@ -85,7 +85,15 @@ pub fn bench_kernels(gpu: &Gpu, reps: usize, filter: Option<&str>) -> Result<Vec
         let b = random(gpu, &[384, 1536], 2)?;
         let c = gpu.empty(&[1369, 1536])?;
         let t = time_it(gpu, reps, || matmul::matmul_general_into(gpu, &s, &a, &b, None, &c, 1.0, false))?;
-        push("matmul_general", "1369x384 @ 384x1536 (fallback kernel)".into(), t, Some(s.flops()), None);
+        push("matmul_general", "1369x384 @ 384x1536 (naive kernel)".into(), t, Some(s.flops()), None);
+    }
+    if want("matmul_portable") {
+        let s = MatmulShape { trans_b: true, ..MatmulShape::new(1369, 1536, 384) };
+        let a = random(gpu, &[1369, 384], 1)?;
+        let b = random(gpu, &[1536, 384], 2)?;
+        let c = gpu.empty(&[1369, 1536])?;
+        let t = time_it(gpu, reps, || matmul::matmul_portable_into(gpu, &s, &a, &b, None, &c, 1.0, false))?;
+        push("matmul_portable", "ViT-S fc1, B = W^T (tiled kernel)".into(), t, Some(s.flops()), None);
     }
     if want("matmul_backward") {
         // Linear backward of fc1: dx = dy @ W and dW = dy^T @ x (transposed A).

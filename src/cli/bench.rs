@@ -6,6 +6,7 @@ use anyhow::Result;
 use clap::{Args, Subcommand};
 
 use odgpu::gpu::Gpu;
+use odgpu::kernels::matmul_tiled::TiledTile;
 
 #[derive(Args)]
 pub struct BenchArgs {
@@ -75,7 +76,15 @@ enum BenchWhat {
         /// instead of the adapter's default; for tuning on a new adapter.
         #[arg(long, value_parser = parse_tile)]
         gemm_tile: Option<(u32, u32)>,
+        /// Portable (tiled) GEMM tile as WGxRMxCNxBK (invocations per workgroup side, vec4 row
+        /// groups and vec4 column groups per invocation, K step), instead of the adapter's default.
+        #[arg(long, value_parser = parse_tiled_tile)]
+        tiled_tile: Option<TiledTile>,
     },
+}
+
+fn parse_tiled_tile(s: &str) -> std::result::Result<TiledTile, String> {
+    odgpu::kernels::matmul_tiled::parse_tiled_tile(s).map_err(|e| e.to_string())
 }
 
 fn parse_tile(s: &str) -> std::result::Result<(u32, u32), String> {
@@ -135,6 +144,11 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
                 mib(b.texture_bytes),
                 b.first_s
             );
+            let h = b.host;
+            println!(
+                "  host per forward: {} dispatches in {} submits, {} writes, {} readbacks, {} waits for the device",
+                h.dispatches, h.submits, h.writes, h.readbacks, h.waits
+            );
             print_kernel_profile(&b.kernels);
             Ok(())
         }
@@ -167,8 +181,9 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
             print_kernel_profile(&b.kernels);
             Ok(())
         }
-        BenchWhat::Kernels { reps, filter, gemm_tile } => {
+        BenchWhat::Kernels { reps, filter, gemm_tile, tiled_tile } => {
             gpu.set_gemm_tile(gemm_tile);
+            gpu.set_tiled_tile(tiled_tile);
             print_adapter_line(gpu);
             let rows = odgpu::bench::kernels::bench_kernels(gpu, reps.max(1), filter.as_deref())?;
             println!("{:<20} {:<44} {:>10} {:>10} {:>15}", "kernel", "shape", "wall ms", "gpu ms", "rate (wall)");
@@ -196,13 +211,13 @@ fn print_kernel_profile(kernels: &[(&'static str, u32, f64)]) {
 
 fn print_adapter_line(gpu: &Gpu) {
     let r = &gpu.report;
-    let subgroups = match gpu.subgroup_size {
-        Some(s) => format!("on (size {s})"),
-        None => "off".into(),
-    };
     let stamps = if gpu.features.timestamps { "yes" } else { "no" };
     println!(
-        "adapter [{}] {} ({}, {}), subgroup kernels {subgroups}, GPU timestamps {stamps}",
-        r.index, r.name, r.backend, r.device_type
+        "adapter [{}] {} ({}, {}), kernels {}, GPU timestamps {stamps}",
+        r.index,
+        r.name,
+        r.backend,
+        r.device_type,
+        gpu.kernel_family()
     );
 }

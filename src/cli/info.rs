@@ -31,9 +31,12 @@ pub fn run(open_gpu: impl FnOnce() -> Result<Gpu>) -> Result<()> {
     println!(
         "  subgroups        {}",
         match gpu.subgroup_size {
-            Some(s) => format!("yes (fast matmul specialised for {s} lanes)"),
-            None if gpu.features.subgroups => "available, size not fixed: fallback kernels".into(),
-            None => "no: fallback kernels".into(),
+            Some(s) => format!("yes, fixed at {s} lanes"),
+            None if gpu.features.subgroups => "available, size not fixed".into(),
+            None if r.subgroup_min_size == r.subgroup_max_size && r.subgroup_min_size >= 4 => {
+                "off (ODGPU_KERNELS=portable)".into()
+            }
+            None => "no".into(),
         }
     );
     println!(
@@ -43,6 +46,16 @@ pub fn run(open_gpu: impl FnOnce() -> Result<Gpu>) -> Result<()> {
     println!(
         "  shader f16       {}",
         if gpu.features.f16_available { "available, not used (all kernels are f32)" } else { "not available" }
+    );
+    let tile = odgpu::kernels::matmul_tiled::tiled_tile(&gpu);
+    println!(
+        "kernels: {}{} (ODGPU_KERNELS=auto|subgroup|portable)",
+        gpu.kernel_family(),
+        if gpu.subgroup_size.is_none() {
+            format!(", GEMM tile {}x{} from {}x{} invocations", tile.rows(), tile.cols(), tile.wg, tile.wg)
+        } else {
+            String::new()
+        }
     );
     Ok(())
 }

@@ -42,6 +42,30 @@ impl KernelChoice {
     }
 }
 
+/// What the host has asked of the device: kernel dispatches, queue submits, host-to-device
+/// writes, device-to-host readbacks, and blocking waits for the device (each readback is one).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct HostCounts {
+    pub dispatches: u64,
+    pub submits: u64,
+    pub writes: u64,
+    pub readbacks: u64,
+    pub waits: u64,
+}
+
+impl HostCounts {
+    /// The counts accrued since `earlier`.
+    pub fn since(&self, earlier: &HostCounts) -> HostCounts {
+        HostCounts {
+            dispatches: self.dispatches - earlier.dispatches,
+            submits: self.submits - earlier.submits,
+            writes: self.writes - earlier.writes,
+            readbacks: self.readbacks - earlier.readbacks,
+            waits: self.waits - earlier.waits,
+        }
+    }
+}
+
 /// How a resource is bound: a storage buffer read-only or read-write, or an rgba32float
 /// texture read with textureLoad or written as a storage texture.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -119,8 +143,8 @@ pub struct Gpu {
     gemm_tile: Cell<Option<(u32, u32)>>,
     tiled_tile: Cell<Option<TiledTile>>,
     binding_limit: Cell<Option<u64>>,
-    /// Host writes and readbacks so far (a steady training step makes none).
-    transfers: Cell<u64>,
+    /// What the host has asked of the device so far.
+    counts: Cell<HostCounts>,
     /// Per-entry-point (count, seconds) while profiling: every dispatch waited for on its own.
     profile: RefCell<Option<HashMap<&'static str, (u32, f64)>>>,
     /// The first error the device reported (out of memory, validation), returned by the next
@@ -321,7 +345,7 @@ impl Gpu {
             recorder: RefCell::new(Recorder { encoder: None, pass: None, uniform_cursor: 0, dispatches: 0 }),
             gemm_tile: Cell::new(None),
             tiled_tile: Cell::new(None),
-            transfers: Cell::new(0),
+            counts: Cell::new(HostCounts::default()),
             profile: RefCell::new(None),
             device_error,
             binding_limit: Cell::new(None),
@@ -338,7 +362,20 @@ impl Gpu {
 
     /// Host-to-device writes plus device-to-host readbacks so far.
     pub fn host_transfers(&self) -> u64 {
-        self.transfers.get()
+        let c = self.counts.get();
+        c.writes + c.readbacks
+    }
+
+    /// Dispatches, submits, writes, readbacks and waits so far (`bench infer` prints what one
+    /// forward pass costs the host).
+    pub fn host_counts(&self) -> HostCounts {
+        self.counts.get()
+    }
+
+    fn count(&self, f: impl FnOnce(&mut HostCounts)) {
+        let mut c = self.counts.get();
+        f(&mut c);
+        self.counts.set(c);
     }
 
     pub fn gemm_tile_override(&self) -> Option<(u32, u32)> {
@@ -565,6 +602,7 @@ impl Gpu {
         pass.set_bind_group(0, &bind_group, &[]);
         pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
         rec.dispatches += 1;
+        self.count(|c| c.dispatches += 1);
         let full = rec.dispatches >= DISPATCHES_PER_SUBMIT;
         drop(rec);
         if full {
@@ -602,6 +640,7 @@ impl Gpu {
         rec.pass = None;
         if let Some(enc) = rec.encoder.take() {
             self.queue.submit([enc.finish()]);
+            self.count(|c| c.submits += 1);
         }
         rec.uniform_cursor = 0;
         rec.dispatches = 0;
@@ -610,6 +649,7 @@ impl Gpu {
     /// Blocks until the device has finished all submitted work.
     pub fn sync(&self) -> Result<()> {
         self.flush();
+        self.count(|c| c.waits += 1);
         self.device
             .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
             .map_err(|e| anyhow!("waiting for the GPU: {e}"))?;
@@ -636,7 +676,7 @@ impl Gpu {
         // queue.write_buffer lands before the commands of the next submission: flush what is
         // recorded so that earlier readers of a recycled buffer see its old contents.
         self.flush();
-        self.transfers.set(self.transfers.get() + 1);
+        self.count(|c| c.writes += 1);
         self.queue.write_buffer(buffer, 0, data);
     }
 
@@ -671,7 +711,7 @@ impl Gpu {
 
     /// Reads `bytes` bytes from the start of `buffer` (waits for all recorded work).
     pub(crate) fn read(&self, buffer: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
-        self.transfers.set(self.transfers.get() + 1);
+        self.count(|c| c.readbacks += 1);
         let size = bytes.next_multiple_of(4).max(4);
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),

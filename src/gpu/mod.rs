@@ -6,7 +6,7 @@ pub mod shaders;
 pub mod tensor;
 pub mod texture;
 
-pub use context::{disable_device_select_layer, list_adapters, Access, AdapterReport, Bind, Gpu};
+pub use context::{disable_device_select_layer, list_adapters, Access, AdapterReport, Bind, Gpu, HostCounts};
 pub use shaders::KernelKey;
 pub use tensor::Tensor;
 pub use texture::Texture;

@@ -1,0 +1,80 @@
+"""PyTorch's time per image for the same architecture `odgpu bench infer` times (Depth Anything V2,
+random weights, no grad, float32 on the CPU), so benchmark figures can be quoted beside PyTorch's
+on the same machine in the same run.
+
+    python tools/bench_pytorch.py --preset vits --size 518 [--width 686] [--reps 3] [--threads 2]
+
+Prints the median wall time of --reps forward passes after one warm-up, and the peak resident
+memory of the process.
+"""
+import argparse
+import os
+import resource
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.dirname(__file__))
+from dav2_reference import DepthAnythingV2  # noqa: E402
+
+# The presets of src/model/config.rs: embed_dim, depth, heads, taps, features, out_channels.
+PRESETS = {
+    "vits": (384, 12, 6, [2, 5, 8, 11], 64, [48, 96, 192, 384]),
+    "vitb": (768, 12, 12, [2, 5, 8, 11], 128, [96, 192, 384, 768]),
+    "vitl": (1024, 24, 16, [4, 11, 17, 23], 256, [256, 512, 1024, 1024]),
+    "tiny": (64, 4, 1, [0, 1, 2, 3], 32, [16, 32, 64, 64]),
+}
+
+
+def config(name):
+    d, depth, heads, taps, f, oc = PRESETS[name]
+    return {
+        "encoder": {
+            "embed_dim": d,
+            "depth": depth,
+            "heads": heads,
+            "mlp_hidden": 4 * d,
+            "patch": 14,
+            "pos_grid": 37,
+            "layer_norm_eps": 1e-6,
+            "taps": taps,
+        },
+        "head": {"features": f, "out_channels": oc, "head_hidden": 32},
+        "output": {"type": "metric", "max_depth": 80.0},
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="vits", choices=sorted(PRESETS))
+    ap.add_argument("--size", type=int, default=518)
+    ap.add_argument("--width", type=int, default=None)
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: PyTorch's choice)")
+    a = ap.parse_args()
+    width = a.width or a.size
+    if a.size % 14 or width % 14:
+        sys.exit(f"--size and --width must be multiples of 14, got {a.size}x{width}")
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    model = DepthAnythingV2(config(a.preset)).eval()
+    x = torch.rand(1, 3, a.size, width)
+    times = []
+    with torch.no_grad():
+        model(x)
+        for _ in range(max(a.reps, 1)):
+            t = time.perf_counter()
+            model(x)
+            times.append(time.perf_counter() - t)
+    times.sort()
+    rss_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(
+        f"PyTorch {torch.__version__} CPU, {torch.get_num_threads()} threads: {a.preset} at {a.size}x{width}, "
+        f"median of {len(times)}: {times[len(times) // 2]:.3f} s per image, peak RSS {rss_mib:.0f} MiB"
+    )
+
+
+if __name__ == "__main__":
+    main()
