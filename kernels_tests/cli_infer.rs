@@ -152,6 +152,52 @@ fn infer_a_folder_with_a_broken_image_reports_it_and_keeps_the_rest() {
 }
 
 #[test]
+fn infer_a_folder_in_batches_gives_what_one_image_at_a_time_gives() {
+    // Five images: three of one size (a batch of 2, then one left over when the size changes),
+    // two of another, one broken in the middle. Each depth must equal the image's own
+    // single-image run (the batch shares the forward pass, not the numbers).
+    let dir = scratch("batch");
+    let input = dir.join("in");
+    std::fs::create_dir_all(&input).unwrap();
+    for (n, from) in [("a.png", "square.png"), ("b.png", "wide.png"), ("c.png", "wide.png"), ("e.png", "wide.png")] {
+        std::fs::copy(fixtures().join(from), input.join(n)).unwrap();
+    }
+    std::fs::copy(fixtures().join("odd.png"), input.join("f.png")).unwrap();
+    std::fs::write(input.join("d.png"), b"not a png").unwrap();
+    let model = fixtures().join("hf");
+    let run = |name: &str, batch: &str| {
+        let out = dir.join(name);
+        let o = odgpu(&[
+            "infer",
+            "--model",
+            s(&model),
+            "--input",
+            s(&input),
+            "--output",
+            s(&out),
+            "--format",
+            "npy",
+            "--input-size",
+            "140",
+            "--batch",
+            batch,
+        ]);
+        fails(&o, &["d.png", "1 of 6 images failed"]);
+        out
+    };
+    let (one, three) = (run("one", "1"), run("three", "3"));
+    for n in ["a", "b", "c", "e", "f"] {
+        let want: Vec<f64> = read_npy(&one.join(format!("{n}.npy"))).unwrap().data.iter().map(|&v| v as f64).collect();
+        let got = read_npy(&three.join(format!("{n}.npy"))).unwrap();
+        assert_close(&format!("{n}.npy in a batch of 3"), &got.data, &want, 1e-5, 1e-5);
+    }
+    assert!(!three.join("d.npy").exists());
+    let o =
+        odgpu(&["infer", "--model", s(&model), "--input", s(&input), "--output", s(&dir.join("x")), "--batch", "0"]);
+    fails(&o, &["--batch"]);
+}
+
+#[test]
 fn infer_rejects_bad_arguments_with_clear_errors() {
     let dir = scratch("bad");
     let model = fixtures().join("hf");

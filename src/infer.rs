@@ -70,33 +70,76 @@ impl<'g> Predictor<'g> {
 
     /// Depth for one image. `focal` is the camera's focal length in pixels at the image's resolution.
     pub fn predict(&self, img: &RgbImage, focal: Option<f64>) -> Result<Prediction> {
+        let prepared = prepare_input(img, self.input_size, self.model.cfg.encoder.patch);
+        let mut preds = self.predict_batch(&[(img, &prepared)], focal)?;
+        Ok(preds.remove(0))
+    }
+
+    /// Depth for several images in one forward pass (a batch on the GPU). Every image must have
+    /// the same size (so the same network input size); `prepare_input` made their inputs, on
+    /// any thread.
+    pub fn predict_batch(&self, items: &[(&RgbImage, &Prepared)], focal: Option<f64>) -> Result<Vec<Prediction>> {
         if let Some(f) = focal {
             if !(f > 0.0 && f.is_finite()) {
                 bail!("--focal {f} must be a positive focal length in pixels");
             }
         }
-        let p = self.model.cfg.encoder.patch;
-        let (input, h, w) = image_to_tensor(img, self.input_size, p);
-        let x = self.gpu.upload(&[1, 3, h, w], &input)?;
+        let Some(&(first, first_in)) = items.first() else { return Ok(Vec::new()) };
+        let (height, width, h, w) = (first.height, first.width, first_in.h, first_in.w);
+        if let Some((img, _)) = items.iter().find(|(i, p)| (i.height, i.width, p.h, p.w) != (height, width, h, w)) {
+            bail!("a batch holds images of one size: {}x{} and {}x{}", width, height, img.width, img.height);
+        }
+        let n = items.len();
+        let mut input = Vec::with_capacity(n * 3 * h * w);
+        for (_, p) in items {
+            input.extend_from_slice(&p.input);
+        }
+        let x = self.gpu.upload(&[n, 3, h, w], &input)?;
         let g = Graph::no_grad(self.gpu);
         let out = self.model.forward(&g, &g.constant(x))?;
         let net = out.depth.value;
         drop(out.taps);
         drop(out.paths);
-        let back = resample::resize_bilinear_forward(self.gpu, &net, img.height, img.width, true)?;
-        let mut data = self.gpu.to_vec(&back)?;
+        let back = resample::resize_bilinear_forward(self.gpu, &net, height, width, true)?;
+        let all = self.gpu.to_vec(&back)?;
         let scaling = match (focal, self.model.cfg.f_mean) {
             (Some(focal), Some(f_mean)) => {
                 // The horizontal scale of the resize to the network, as augmentation scales the
                 // focal length in training.
-                let net_focal = focal * w as f64 / img.width as f64;
-                let s = (net_focal / f_mean) as f32;
-                data.iter_mut().for_each(|v| *v *= s);
+                let net_focal = focal * w as f64 / width as f64;
                 FocalScaling::Rescaled { focal, net_focal, f_mean }
             }
             (Some(_), None) => FocalScaling::ModelHasNoFMean,
             (None, _) => FocalScaling::NoFocalGiven,
         };
-        Ok(Prediction { depth: DepthMap { width: img.width, height: img.height, data }, net_size: (h, w), scaling })
+        let factor = match scaling {
+            FocalScaling::Rescaled { net_focal, f_mean, .. } => Some((net_focal / f_mean) as f32),
+            _ => None,
+        };
+        let per = height * width;
+        Ok((0..n)
+            .map(|i| {
+                let mut data = all[i * per..(i + 1) * per].to_vec();
+                if let Some(s) = factor {
+                    data.iter_mut().for_each(|v| *v *= s);
+                }
+                Prediction { depth: DepthMap { width, height, data }, net_size: (h, w), scaling }
+            })
+            .collect())
     }
+}
+
+/// One image's network input: resized (bicubic, sides multiples of the patch, the short side at
+/// least `input_size`) and normalised, CHW.
+pub struct Prepared {
+    pub input: Vec<f32>,
+    pub h: usize,
+    pub w: usize,
+}
+
+/// The CPU half of a prediction, for any thread: folder inference prepares the next images
+/// while the GPU runs.
+pub fn prepare_input(img: &RgbImage, input_size: usize, patch: usize) -> Prepared {
+    let (input, h, w) = image_to_tensor(img, input_size, patch);
+    Prepared { input, h, w }
 }

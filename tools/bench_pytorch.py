@@ -3,9 +3,11 @@ random weights, no grad, float32 on the CPU), so benchmark figures can be quoted
 on the same machine in the same run.
 
     python tools/bench_pytorch.py --preset vits --size 518 [--width 686] [--reps 3] [--threads 2]
+        [--save vits_random.safetensors]
 
 Prints the median wall time of --reps forward passes after one warm-up, and the peak resident
-memory of the process.
+memory of the process. --save writes the random weights in Depth Anything V2's own key layout,
+so `odgpu infer --model` runs the very same network (for folder throughput beside PyTorch).
 """
 import argparse
 import os
@@ -52,6 +54,7 @@ def main():
     ap.add_argument("--width", type=int, default=None)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: PyTorch's choice)")
+    ap.add_argument("--save", default=None, help="also write the random weights here (.safetensors)")
     a = ap.parse_args()
     width = a.width or a.size
     if a.size % 14 or width % 14:
@@ -60,6 +63,10 @@ def main():
         torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     model = DepthAnythingV2(config(a.preset)).eval()
+    if a.save:
+        from safetensors.torch import save_file
+
+        save_file({k: v.contiguous() for k, v in model.state_dict().items()}, a.save)
     x = torch.rand(1, 3, a.size, width)
     times = []
     with torch.no_grad():

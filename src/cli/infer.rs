@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use odgpu::gpu::Gpu;
-use odgpu::infer::{Prediction, Predictor};
+use odgpu::infer::{prepare_input, Prediction, Predictor, Prepared};
 use odgpu::io::colormap::{parse_range, write_preview, Colormap, Preview, Values};
 use odgpu::io::depth_files::{ply_bytes, write_npy, write_pfm, write_png16, DepthFormat, Intrinsics};
 use odgpu::io::image::{load_rgb, RgbImage};
@@ -70,6 +70,10 @@ pub struct InferArgs {
     /// Mean focal length of the model's canonical camera (overrides the model's).
     #[arg(long)]
     f_mean: Option<f64>,
+    /// For a folder: images per forward pass. Consecutive images of one size share a pass, which
+    /// keeps a GPU busier; on a CPU device 1 is as fast.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    batch: u32,
 }
 
 fn is_image(p: &Path) -> bool {
@@ -206,6 +210,9 @@ pub fn run(gpu: &Gpu, args: &InferArgs) -> Result<()> {
     run_folder(&predictor, args, &writer, format)
 }
 
+/// A folder, as a pipeline: a thread decodes and prepares the next images while the GPU runs
+/// the current batch on this thread, and another writes the finished depth maps and previews,
+/// so per image the folder costs about what the network does.
 fn run_folder(predictor: &Predictor, args: &InferArgs, writer: &Writer, format: DepthFormat) -> Result<()> {
     let mut images: Vec<PathBuf> = std::fs::read_dir(&args.input)
         .with_context(|| format!("cannot list {}", args.input.display()))?
@@ -227,31 +234,91 @@ fn run_folder(predictor: &Predictor, args: &InferArgs, writer: &Writer, format: 
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}")
             .expect("template"),
     );
+    let batch = args.batch as usize;
+    let (input_size, patch) = (predictor.input_size, predictor.model.cfg.encoder.patch);
     let t0 = Instant::now();
-    let mut failed = Vec::new();
-    let mut last_scaling = None;
-    for path in &images {
-        let stem = path.file_stem().unwrap_or_default().to_string_lossy().to_string();
-        let out = args.output.join(format!("{stem}.{}", format.extension()));
-        let result = (|| -> Result<()> {
-            let img = load_rgb(path)?;
-            let pred = predictor.predict(&img, args.focal)?;
-            writer.write(&pred, &img, &out, format)?;
-            if let Some(c) = &args.color {
-                writer.preview(&pred, &img, &c.join(format!("{stem}.png")))?;
-            }
-            last_scaling = Some(pred.scaling);
-            Ok(())
-        })();
-        if let Err(e) = result {
-            bar.suspend(|| eprintln!("skipped {}: {e:#}", path.display()));
-            failed.push(path.clone());
-        }
+    let failed = std::sync::Mutex::new(Vec::<PathBuf>::new());
+    let fail = |path: &Path, e: &anyhow::Error| {
+        bar.suspend(|| eprintln!("skipped {}: {e:#}", path.display()));
+        failed.lock().expect("failed list").push(path.to_path_buf());
         bar.inc(1);
-        let done = bar.position() as f64;
-        bar.set_message(format!("{:.2} s/image", t0.elapsed().as_secs_f64() / done));
-    }
+    };
+    let mut last_scaling = None;
+    std::thread::scope(|scope| {
+        // Decoded images wait here for the GPU, finished ones for the writer: two batches each.
+        let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<(usize, Result<(RgbImage, Prepared)>)>(2 * batch);
+        let (done_tx, done_rx) = std::sync::mpsc::sync_channel::<(usize, RgbImage, Prediction)>(2 * batch);
+        let images = &images;
+        scope.spawn(move || {
+            for (i, path) in images.iter().enumerate() {
+                let item = load_rgb(path).map(|img| {
+                    let prepared = prepare_input(&img, input_size, patch);
+                    (img, prepared)
+                });
+                if ready_tx.send((i, item)).is_err() {
+                    break;
+                }
+            }
+        });
+        scope.spawn(|| {
+            for (i, img, pred) in done_rx {
+                let path = &images[i];
+                let stem = path.file_stem().unwrap_or_default().to_string_lossy().to_string();
+                let out = args.output.join(format!("{stem}.{}", format.extension()));
+                let written = writer.write(&pred, &img, &out, format).and_then(|_| match &args.color {
+                    Some(c) => writer.preview(&pred, &img, &c.join(format!("{stem}.png"))),
+                    None => Ok(()),
+                });
+                match written {
+                    Ok(()) => {
+                        bar.inc(1);
+                        bar.set_message(format!("{:.2} s/image", t0.elapsed().as_secs_f64() / bar.position() as f64));
+                    }
+                    Err(e) => fail(path, &e),
+                }
+            }
+        });
+        // The GPU, on this thread (the device is not shared between threads).
+        let mut pending: Vec<(usize, RgbImage, Prepared)> = Vec::with_capacity(batch);
+        let mut run = |pending: &mut Vec<(usize, RgbImage, Prepared)>| {
+            let items: Vec<(&RgbImage, &Prepared)> = pending.iter().map(|(_, img, p)| (img, p)).collect();
+            match predictor.predict_batch(&items, args.focal) {
+                Ok(preds) => {
+                    for ((i, img, _), pred) in pending.drain(..).zip(preds) {
+                        last_scaling = Some(pred.scaling);
+                        // The writer only stops early if it panicked; the scope reports that.
+                        let _ = done_tx.send((i, img, pred));
+                    }
+                }
+                Err(e) => {
+                    for (i, _, _) in pending.drain(..) {
+                        fail(&images[i], &e);
+                    }
+                }
+            }
+        };
+        for (i, item) in ready_rx {
+            match item {
+                Err(e) => fail(&images[i], &e),
+                Ok((img, prepared)) => {
+                    let same = |(_, a, p): &(usize, RgbImage, Prepared)| {
+                        (a.height, a.width, p.h, p.w) == (img.height, img.width, prepared.h, prepared.w)
+                    };
+                    if pending.first().is_some_and(|first| !same(first)) {
+                        run(&mut pending);
+                    }
+                    pending.push((i, img, prepared));
+                    if pending.len() == batch {
+                        run(&mut pending);
+                    }
+                }
+            }
+        }
+        run(&mut pending);
+        drop(done_tx);
+    });
     bar.finish_and_clear();
+    let failed = failed.into_inner().expect("failed list");
     let secs = t0.elapsed().as_secs_f64();
     let ok = images.len() - failed.len();
     println!(
