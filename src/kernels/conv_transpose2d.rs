@@ -7,6 +7,7 @@ use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::matmul::{self, PackParams};
+use super::matmul_tiled::{matmul_tiled_into, OperandA, TiledGemm};
 use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
@@ -70,15 +71,35 @@ impl ConvTransposeShape {
 
 /// y = conv_transpose2d(x, weight) + bias. Where the adapter takes the subgroup GEMM: one GEMM
 /// per kernel tap, x [pixels, Cin] @ weight[ky, kx] [Cin, Cout], scattered into the interleaved
-/// output; elsewhere a direct kernel.
+/// output; on the portable path the same per tap with the tiled GEMM; elsewhere a direct kernel.
 pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let s = ConvTransposeShape::of(x, weight)?;
     if let Some(b) = bias {
         ensure_numel("conv_transpose2d bias", b, s.cout)?;
     }
     let y = gpu.empty(&s.out_shape())?;
+    let pixels = s.batch * s.in_h * s.in_w;
+    // Adds one tap's GEMM output [pixels, Cout] (and the bias, once) into its places in y.
+    let scatter = |t: usize, tap: &Tensor| -> Result<()> {
+        let p = Params { chunk: t as u32, ..s.params(tap.numel(), bias.is_some(), false, 0)? };
+        gpu.dispatch(
+            &KernelKey::new("conv_transpose2d", "conv_transpose2d_scatter_tap"),
+            bytemuck::bytes_of(&p),
+            &[bias.unwrap_or(weight).ro(3), y.rw(4), tap.rw(7)],
+            grid_1d(tap.numel(), 64),
+        )
+    };
+    if gpu.subgroup_size.is_none() {
+        // The portable GEMM per tap: x [pixels, Cin] @ weight[ky, kx] [Cin, Cout], read in place.
+        let tap = gpu.empty(&[pixels, s.cout])?;
+        for t in 0..s.k * s.k {
+            let g = TiledGemm { b_base: t * s.cin * s.cout, ..TiledGemm::new(pixels, s.cout, s.cin, x, weight, &tap) };
+            matmul_tiled_into(gpu, &g)?;
+            scatter(t, &tap)?;
+        }
+        return Ok(y);
+    }
     if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
-        let pixels = s.batch * s.in_h * s.in_w;
         let tap = gpu.empty(&[pixels, s.cout])?;
         // x is the A operand of every tap: staged once here (not in the tensor's staging slot,
         // which would keep an activation's texture alive as long as the activation).
@@ -97,13 +118,7 @@ pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Op
         for t in 0..s.k * s.k {
             let pack_b = |r: PackParams| matmul::pack_matrix(gpu, weight, s.tap_block(t, false, r));
             matmul::gemm_tiles(gpu, sg, (pixels, s.cout, s.cin), 0, None, &tap, 1.0, false, &pack_a, &pack_b, None)?;
-            let p = Params { chunk: t as u32, ..s.params(tap.numel(), bias.is_some(), false, 0)? };
-            gpu.dispatch(
-                &KernelKey::new("conv_transpose2d", "conv_transpose2d_scatter_tap"),
-                bytemuck::bytes_of(&p),
-                &[bias.unwrap_or(weight).ro(3), y.rw(4), tap.rw(7)],
-                grid_1d(tap.numel(), 64),
-            )?;
+            scatter(t, &tap)?;
         }
         return Ok(y);
     }
@@ -125,11 +140,12 @@ impl ConvTransposeShape {
     }
 }
 
-/// Backward on the GEMM path: per tap, gather dy's block [pixels, Cout]; dx (+)= block @ w^T,
-/// dw[tap] (+)= x^T @ block.
+/// Backward on a GEMM path (the subgroup one with `Some(sg)`, else the portable one): per tap,
+/// gather dy's block [pixels, Cout]; dx (+)= block @ w^T, dw[tap] (+)= x^T @ block.
+#[allow(clippy::too_many_arguments)]
 fn conv_transpose2d_backward_gemm(
     gpu: &Gpu,
-    sg: u32,
+    sg: Option<u32>,
     s: &ConvTransposeShape,
     x: &Tensor,
     weight: &Tensor,
@@ -147,6 +163,31 @@ fn conv_transpose2d_backward_gemm(
             &[dy.ro(5), tap.rw(7)],
             grid_1d(tap.numel(), 64),
         )?;
+        let Some(sg) = sg else {
+            let w_base = t * s.cin * s.cout;
+            if let Some((dx, acc)) = dx {
+                // dx [pixels, Cin] (+)= block @ w_tap^T, w_tap [Cin, Cout] read transposed.
+                let g = TiledGemm {
+                    b_base: w_base,
+                    trans_b: true,
+                    ldb: s.cout,
+                    accumulate: acc || t > 0,
+                    ..TiledGemm::new(pixels, s.cin, s.cout, &tap, weight, dx)
+                };
+                matmul_tiled_into(gpu, &g)?;
+            }
+            if let Some((dw, acc)) = dweight {
+                // dw_tap [Cin, Cout] (+)= x^T @ block: x [pixels, Cin] read transposed.
+                let g = TiledGemm {
+                    op_a: OperandA::Matrix { trans: true, ld: s.cin },
+                    c_base: w_base,
+                    accumulate: acc,
+                    ..TiledGemm::new(s.cin, s.cout, pixels, x, &tap, dw)
+                };
+                matmul_tiled_into(gpu, &g)?;
+            }
+            continue;
+        };
         let pack_tap = |r: PackParams| matmul::pack_matrix(gpu, &tap, PackParams { ld: s.cout as u32, ..r });
         if let Some((dx, acc)) = dx {
             let pack_w = |r: PackParams| matmul::pack_matrix(gpu, weight, s.tap_block(t, true, r));
@@ -195,7 +236,12 @@ pub fn conv_transpose2d_backward(
     if let Some((dw, _)) = dweight {
         ensure_shape("conv_transpose2d_backward dweight", dw, weight.shape())?;
     }
-    let gemm = matmul::subgroup_gemm_fits(gpu, s.cin.max(s.cout));
+    // Some(None): the portable GEMM; Some(Some(sg)): the subgroup one; None: direct kernels.
+    let gemm = if gpu.subgroup_size.is_none() {
+        Some(None)
+    } else {
+        matmul::subgroup_gemm_fits(gpu, s.cin.max(s.cout)).map(Some)
+    };
     if let Some(sg) = gemm {
         conv_transpose2d_backward_gemm(gpu, sg, &s, x, weight, dy, dx, dweight)?;
     }
