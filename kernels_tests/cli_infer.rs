@@ -183,9 +183,12 @@ fn infer_a_folder_in_batches_gives_what_one_image_at_a_time_gives() {
             batch,
         ]);
         fails(&o, &["d.png", "1 of 6 images failed"]);
-        out
+        (out, String::from_utf8_lossy(&o.stdout).to_string())
     };
-    let (one, three) = (run("one", "1"), run("three", "3"));
+    let ((one, one_log), (three, three_log)) = (run("one", "1"), run("three", "3"));
+    // a alone (the size changes at b), b c e together (d is skipped), f alone; one at a time, 5.
+    assert!(three_log.contains("; 3 forward passes)"), "{three_log}");
+    assert!(one_log.contains("; 5 forward passes)"), "{one_log}");
     for n in ["a", "b", "c", "e", "f"] {
         let want: Vec<f64> = read_npy(&one.join(format!("{n}.npy"))).unwrap().data.iter().map(|&v| v as f64).collect();
         let got = read_npy(&three.join(format!("{n}.npy"))).unwrap();

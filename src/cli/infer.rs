@@ -244,6 +244,7 @@ fn run_folder(predictor: &Predictor, args: &InferArgs, writer: &Writer, format: 
         bar.inc(1);
     };
     let mut last_scaling = None;
+    let mut passes = 0usize;
     std::thread::scope(|scope| {
         // Decoded images wait here for the GPU, finished ones for the writer: two batches each.
         let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<(usize, Result<(RgbImage, Prepared)>)>(2 * batch);
@@ -281,6 +282,10 @@ fn run_folder(predictor: &Predictor, args: &InferArgs, writer: &Writer, format: 
         // The GPU, on this thread (the device is not shared between threads).
         let mut pending: Vec<(usize, RgbImage, Prepared)> = Vec::with_capacity(batch);
         let mut run = |pending: &mut Vec<(usize, RgbImage, Prepared)>| {
+            if pending.is_empty() {
+                return;
+            }
+            passes += 1;
             let items: Vec<(&RgbImage, &Prepared)> = pending.iter().map(|(_, img, p)| (img, p)).collect();
             match predictor.predict_batch(&items, args.focal) {
                 Ok(preds) => {
@@ -322,7 +327,7 @@ fn run_folder(predictor: &Predictor, args: &InferArgs, writer: &Writer, format: 
     let secs = t0.elapsed().as_secs_f64();
     let ok = images.len() - failed.len();
     println!(
-        "{ok} of {} images -> {} in {secs:.1} s ({:.2} s/image, {:.2} images/s)",
+        "{ok} of {} images -> {} in {secs:.1} s ({:.2} s/image, {:.2} images/s; {passes} forward passes)",
         images.len(),
         args.output.display(),
         secs / images.len() as f64,
