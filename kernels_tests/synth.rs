@@ -147,7 +147,7 @@ fn loader_mixes_datasets_in_order_with_canonical_labels() {
     use odgpu::data::augment::Augment;
     use odgpu::data::dataset::{mean_focal, Dataset, Supervision};
     use odgpu::data::prepare::prepare_sequence;
-    use odgpu::train::loader::{epoch_batches, epoch_order, LoaderConfig};
+    use odgpu::train::loader::{epoch_batches, epoch_order, micro_batches_per_epoch, LoaderConfig};
     with_gpu(|gpu| {
         let c = cfg("loader", 9);
         let info = generate(&c, &|_, _| {}).unwrap();
@@ -168,7 +168,9 @@ fn loader_mixes_datasets_in_order_with_canonical_labels() {
         let sets = std::sync::Arc::new(sets);
         let aug = Augment::none((84, 112));
         let lc = LoaderConfig { aug, f_mean, batch: 3, seed: 1, threads: 2 };
-        let batches: Vec<_> = epoch_batches(sets.clone(), &lc, 0, 0).collect();
+        let all = micro_batches_per_epoch(&sets, 3);
+        assert_eq!(all, 2);
+        let batches: Vec<_> = epoch_batches(sets.clone(), &lc, 0, (0..all).collect()).map(|(_, b)| b).collect();
         assert_eq!(batches.len(), 2);
         assert_eq!(batches.iter().map(|b| b.size).sum::<usize>(), 4);
         let skipped: Vec<&String> = batches.iter().flat_map(|b| &b.skipped).collect();
@@ -197,12 +199,13 @@ fn loader_mixes_datasets_in_order_with_canonical_labels() {
             }
         }
         // The same seed and epoch give the same batches; another epoch another order.
-        let again: Vec<_> = epoch_batches(sets.clone(), &LoaderConfig { threads: 1, ..lc }, 0, 0).collect();
-        assert_eq!(batches[0].images, again[0].images);
-        // Skipping the first batch (a resumed run) gives the same second batch.
-        let rest: Vec<_> = epoch_batches(sets.clone(), &lc, 0, 1).collect();
+        let again: Vec<_> = epoch_batches(sets.clone(), &LoaderConfig { threads: 1, ..lc }, 0, vec![0, 1]).collect();
+        assert_eq!(batches[0].images, again[0].1.images);
+        // The second batch alone (a resumed run, or a rank of two) is the same second batch.
+        let rest: Vec<_> = epoch_batches(sets.clone(), &lc, 0, vec![1]).collect();
         assert_eq!(rest.len(), 1);
-        assert_eq!((&rest[0].images, &rest[0].sparse), (&batches[1].images, &batches[1].sparse));
+        assert_eq!(rest[0].0, 1);
+        assert_eq!((&rest[0].1.images, &rest[0].1.sparse), (&batches[1].images, &batches[1].sparse));
         assert_ne!(epoch_order(&sets, 1, 0), epoch_order(&sets, 1, 1));
     });
 }

@@ -1,6 +1,7 @@
 //! `odgpu train` on a tiny synthetic set: the run folder, metrics.jsonl, resume, and refusals.
 
 use odgpu::data::prepare::prepare_sequence;
+use odgpu::dist::Comm;
 use odgpu::synth::{generate, Domain, SynthConfig};
 use odgpu::train::{
     cosine_lr, scheduled_lr, train, AugmentMode, DataSpec, LossKind, LrSchedule, SilogForm, TrainConfig,
@@ -122,7 +123,7 @@ fn train_writes_a_run_resumes_it_and_refuses_another_model() {
         let (specs, f_mean) = tiny_data(gpu, &root);
         let cfg = tiny_config(specs);
         let run = root.join("run");
-        let recs = train(gpu, &cfg, &run, false, &no_stop(), &|_| {}).unwrap();
+        let recs = train(gpu, &Comm::solo(), &cfg, &run, false, &no_stop(), &|_| {}).unwrap();
         assert_eq!(recs.len(), 2, "one validation before training, one per epoch");
         assert_eq!((recs[0].step, recs[1].step), (0, 2), "4 samples in batches of 2");
         for f in ["config.json", "metrics.jsonl", "checkpoint.safetensors", "optimizer.safetensors", "curves.png"] {
@@ -149,24 +150,24 @@ fn train_writes_a_run_resumes_it_and_refuses_another_model() {
         assert_eq!(ck.cfg.f_mean, Some(f_mean));
         // Resume: one more epoch, continuing the step count and the metrics file.
         let more = TrainConfig { epochs: 2, ..cfg.clone() };
-        let recs = train(gpu, &more, &run, true, &no_stop(), &|_| {}).unwrap();
+        let recs = train(gpu, &Comm::solo(), &more, &run, true, &no_stop(), &|_| {}).unwrap();
         assert_eq!(recs.len(), 3);
         assert_eq!(recs[2].step, 4);
         assert_eq!(std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().count(), 3);
         // Resuming with another model is refused.
         let other = TrainConfig { model: "vits".into(), epochs: 3, ..cfg.clone() };
-        let e = train(gpu, &other, &run, true, &no_stop(), &|_| {}).err().unwrap().to_string();
+        let e = train(gpu, &Comm::solo(), &other, &run, true, &no_stop(), &|_| {}).err().unwrap().to_string();
         assert!(e.contains("--resume") && e.contains("tiny"), "{e}");
         // Resuming with another batch or seed is refused (the rest of the epoch would not be the same).
         let other = TrainConfig { micro_batch: 2, seed: 3, epochs: 3, ..cfg.clone() };
-        let e = train(gpu, &other, &run, true, &no_stop(), &|_| {}).err().unwrap().to_string();
+        let e = train(gpu, &Comm::solo(), &other, &run, true, &no_stop(), &|_| {}).err().unwrap().to_string();
         assert!(e.contains("micro_batch, seed"), "{e}");
         let other = TrainConfig { silog: SilogForm::Dav2, epochs: 3, ..cfg.clone() };
-        let e = train(gpu, &other, &run, true, &no_stop(), &|_| {}).err().unwrap().to_string();
+        let e = train(gpu, &Comm::solo(), &other, &run, true, &no_stop(), &|_| {}).err().unwrap().to_string();
         assert!(e.contains("other silog"), "{e}");
         // Depth Anything V2's SiLog is another loss: the same seed and data give another value.
         let dav2 = TrainConfig { silog: SilogForm::Dav2, ..cfg.clone() };
-        let recs = train(gpu, &dav2, &root.join("dav2"), false, &no_stop(), &|_| {}).unwrap();
+        let recs = train(gpu, &Comm::solo(), &dav2, &root.join("dav2"), false, &no_stop(), &|_| {}).unwrap();
         let (l_paper, l_dav2) = (lines[1]["loss"].as_f64().unwrap(), recs[1].loss.unwrap());
         assert!(l_dav2.is_finite() && l_dav2 != l_paper, "dav2 {l_dav2} against paper {l_paper}");
         // A run killed before its first save (config.json and the first validation only):
@@ -177,23 +178,25 @@ fn train_writes_a_run_resumes_it_and_refuses_another_model() {
         let first = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().next().unwrap().to_string();
         std::fs::write(killed.join("metrics.jsonl"), format!("{first}\n")).unwrap();
         let said = std::cell::RefCell::new(Vec::new());
-        let recs = train(gpu, &cfg, &killed, true, &no_stop(), &|m| said.borrow_mut().push(m.to_string())).unwrap();
+        let recs =
+            train(gpu, &Comm::solo(), &cfg, &killed, true, &no_stop(), &|m| said.borrow_mut().push(m.to_string()))
+                .unwrap();
         assert!(said.borrow().iter().any(|m| m.contains("no saved step yet")), "{:?}", said.borrow());
         assert_eq!(recs.len(), 2);
         assert_eq!(std::fs::read_to_string(killed.join("metrics.jsonl")).unwrap().lines().count(), 2);
         // The baseline loss runs with fixed weights 1, 1, 0.
         let base = TrainConfig { loss: LossKind::Silog, ..cfg.clone() };
-        let recs = train(gpu, &base, &root.join("baseline"), false, &no_stop(), &|_| {}).unwrap();
+        let recs = train(gpu, &Comm::solo(), &base, &root.join("baseline"), false, &no_stop(), &|_| {}).unwrap();
         assert_eq!((recs[1].alpha, recs[1].beta, recs[1].gamma), (1.0, 1.0, 0.0));
         // Bad settings.
         let bad = TrainConfig { crop: (80, 112), ..cfg.clone() };
-        assert!(train(gpu, &bad, &root.join("bad"), false, &no_stop(), &|_| {})
+        assert!(train(gpu, &Comm::solo(), &bad, &root.join("bad"), false, &no_stop(), &|_| {})
             .err()
             .unwrap()
             .to_string()
             .contains("multiples of 14"));
         let bad = TrainConfig { batch: 3, micro_batch: 2, ..cfg };
-        assert!(train(gpu, &bad, &root.join("bad"), false, &no_stop(), &|_| {})
+        assert!(train(gpu, &Comm::solo(), &bad, &root.join("bad"), false, &no_stop(), &|_| {})
             .err()
             .unwrap()
             .to_string()
@@ -215,7 +218,7 @@ fn an_interrupted_run_resumes_exactly_and_a_diverging_run_stops_with_its_checkpo
         // Two epochs of two steps (four samples, batches of two, micro-batches of one).
         let cfg = TrainConfig { epochs: 2, ..tiny_config(specs) };
         let straight = root.join("straight");
-        let a = train(gpu, &cfg, &straight, false, &no_stop(), &|_| {}).unwrap();
+        let a = train(gpu, &Comm::solo(), &cfg, &straight, false, &no_stop(), &|_| {}).unwrap();
         // The same run, stopped (as by Ctrl-C) in the middle of the second epoch, then resumed.
         let cut = root.join("cut");
         let stop = AtomicBool::new(false);
@@ -224,12 +227,12 @@ fn an_interrupted_run_resumes_exactly_and_a_diverging_run_stops_with_its_checkpo
                 stop.store(true, Ordering::SeqCst);
             }
         };
-        let first = train(gpu, &cfg, &cut, false, &stop, &report).unwrap();
+        let first = train(gpu, &Comm::solo(), &cfg, &cut, false, &stop, &report).unwrap();
         assert_eq!(first.len(), 2, "stopped before the second epoch's validation");
         let opt = odgpu::model::weights::read_safetensors(&cut.join("optimizer.safetensors")).unwrap();
         let at: Vec<&str> = ["step", "epoch", "batch"].iter().map(|k| opt.metadata[*k].as_str()).collect();
         assert_eq!(at, ["3", "1", "2"], "saved at step 3, two micro-batches into epoch 1");
-        let b = train(gpu, &cfg, &cut, true, &no_stop(), &|_| {}).unwrap();
+        let b = train(gpu, &Comm::solo(), &cfg, &cut, true, &no_stop(), &|_| {}).unwrap();
         assert_eq!(b.len(), a.len());
         for (ra, rb) in a.iter().zip(&b) {
             assert_eq!(
@@ -271,15 +274,15 @@ fn an_interrupted_run_resumes_exactly_and_a_diverging_run_stops_with_its_checkpo
             .unwrap()
             .save(gpu, &swapped.join("checkpoint.safetensors"), &extra)
             .unwrap();
-        let e = train(gpu, &cfg, &swapped, true, &no_stop(), &|_| {}).err().unwrap().to_string();
+        let e = train(gpu, &Comm::solo(), &cfg, &swapped, true, &no_stop(), &|_| {}).err().unwrap().to_string();
         assert!(e.contains("another size"), "{e}");
         // A checkpoint and optimiser state from different steps are refused.
         std::fs::copy(straight.join("optimizer.safetensors"), root.join("opt_step4.safetensors")).unwrap();
         let stop = AtomicBool::new(true);
         let mid = root.join("mid");
-        train(gpu, &cfg, &mid, false, &stop, &|_| {}).unwrap();
+        train(gpu, &Comm::solo(), &cfg, &mid, false, &stop, &|_| {}).unwrap();
         std::fs::copy(root.join("opt_step4.safetensors"), mid.join("optimizer.safetensors")).unwrap();
-        let e = train(gpu, &cfg, &mid, true, &no_stop(), &|_| {}).err().unwrap().to_string();
+        let e = train(gpu, &Comm::solo(), &cfg, &mid, true, &no_stop(), &|_| {}).err().unwrap().to_string();
         assert!(e.contains("from step 1") && e.contains("from step 4"), "{e}");
         // A learning rate far too high diverges in the third epoch: the run stops with a message and
         // leaves the checkpoint of epoch 2 and the metrics as they were.
@@ -288,7 +291,7 @@ fn an_interrupted_run_resumes_exactly_and_a_diverging_run_stops_with_its_checkpo
             std::fs::read_to_string(straight.join("metrics.jsonl")).unwrap(),
         );
         let wild = TrainConfig { epochs: 3, lr: 1e4, t_max: 1e9, ..cfg.clone() };
-        let e = train(gpu, &wild, &straight, true, &no_stop(), &|_| {}).err().unwrap().to_string();
+        let e = train(gpu, &Comm::solo(), &wild, &straight, true, &no_stop(), &|_| {}).err().unwrap().to_string();
         assert!(e.contains("gradient norm is NaN") && e.contains("checkpoint is intact"), "{e}");
         let after = (
             std::fs::read(straight.join("checkpoint.safetensors")).unwrap(),
@@ -303,7 +306,8 @@ fn an_interrupted_run_resumes_exactly_and_a_diverging_run_stops_with_its_checkpo
         let poisoned = root.join("poisoned.safetensors");
         odgpu::model::weights::write_safetensors(&poisoned, &sd.tensors, sd.metadata).unwrap();
         let nan = TrainConfig { model: poisoned.to_string_lossy().into(), ..cfg.clone() };
-        let e = train(gpu, &nan, &root.join("nan"), false, &no_stop(), &|_| {}).err().unwrap().to_string();
+        let e =
+            train(gpu, &Comm::solo(), &nan, &root.join("nan"), false, &no_stop(), &|_| {}).err().unwrap().to_string();
         assert!(e.contains("the loss is NaN at step 1") && e.contains("not finite"), "{e}");
     });
 }
@@ -328,7 +332,7 @@ fn training_from_a_dinov2_backbone_changes_the_head_and_the_unfrozen_blocks_only
         odgpu::model::weights::write_safetensors(&file, &backbone, sd.metadata).unwrap();
         let cfg = TrainConfig { model: file.to_string_lossy().into(), ..tiny_config(specs) };
         let run = root.join("run");
-        train(gpu, &cfg, &run, false, &no_stop(), &|_| {}).unwrap();
+        train(gpu, &Comm::solo(), &cfg, &run, false, &no_stop(), &|_| {}).unwrap();
         let trained = tensors(&run.join("checkpoint.safetensors"));
         let last = format!("blocks.{}.", mc.encoder.depth - 1);
         let (mut changed, mut kept) = (Vec::new(), Vec::new());
@@ -640,7 +644,7 @@ fn the_default_model_is_the_embedded_encoder_frozen_under_a_fresh_head() {
         let g = odgpu::train::head_init::label_geometric_mean(&sets, f_mean, 80.0).unwrap().unwrap();
         let run = root.join("run");
         let said = std::cell::RefCell::new(Vec::new());
-        train(gpu, &cfg, &run, false, &no_stop(), &|m| said.borrow_mut().push(m.to_string())).unwrap();
+        train(gpu, &Comm::solo(), &cfg, &run, false, &no_stop(), &|m| said.borrow_mut().push(m.to_string())).unwrap();
         let start = format!("fresh head: its output starts at {g:.2} m");
         assert!(said.borrow().iter().any(|m| m.starts_with(&start)), "{start} not in {:?}", said.borrow());
         let trained = tensors(&run.join("checkpoint.safetensors"));

@@ -12,6 +12,7 @@
 pub mod autograd;
 pub mod bench;
 pub mod data;
+pub mod dist;
 pub mod eval;
 pub mod gpu;
 pub mod infer;

@@ -2,10 +2,16 @@ use std::process::ExitCode;
 
 fn main() -> ExitCode {
     odgpu::gpu::disable_device_select_layer();
-    match odgpu_cli::run() {
+    // Before any thread starts: MPI is initialised here under a launcher (the `mpi` feature).
+    let comm = odgpu::dist::Comm::init();
+    match odgpu_cli::run(&comm) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}{e:#}", comm.prefix());
+            if comm.is_distributed() {
+                // The other ranks may be waiting for this one in a collective: end them all.
+                comm.abort(1);
+            }
             ExitCode::FAILURE
         }
     }

@@ -16,6 +16,7 @@ use clap::Args;
 use serde::Serialize;
 
 use odgpu::data::dataset::{Dataset, Supervision};
+use odgpu::dist::Comm;
 use odgpu::eval::{evaluate, Crop, Metrics};
 use odgpu::gpu::Gpu;
 use odgpu::infer::Predictor;
@@ -338,11 +339,11 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
                 }
                 Earlier::Resumable => {
                     eprintln!("seed {seed}: continuing the {name} arm's interrupted run in {}", run.display());
-                    run_config(gpu, &cfg, &run, true)?;
+                    run_config(gpu, &Comm::solo(), &cfg, &run, true)?;
                 }
                 Earlier::None => {
                     eprintln!("seed {seed}: training the {name} arm ...");
-                    run_config(gpu, &cfg, &run, false)?;
+                    run_config(gpu, &Comm::solo(), &cfg, &run, false)?;
                 }
             }
             let ck = open(&run.join("checkpoint.safetensors"), &Default::default())?;

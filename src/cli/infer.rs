@@ -6,6 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
+use odgpu::dist::Comm;
 use odgpu::gpu::Gpu;
 use odgpu::infer::{prepare_input, Prediction, Predictor, Prepared};
 use odgpu::io::colormap::{parse_range, write_preview, Colormap, Preview, Values};
@@ -133,10 +134,17 @@ impl Writer<'_> {
     }
 }
 
-pub fn run(gpu: &Gpu, args: &InferArgs) -> Result<()> {
+pub fn run(gpu: &Gpu, comm: &Comm, args: &InferArgs) -> Result<()> {
     let folder = args.input.is_dir();
     if !folder && !args.input.is_file() {
         bail!("--input {}: no such image or folder", args.input.display());
+    }
+    if !folder && comm.is_distributed() {
+        bail!(
+            "--input {}: one image does not split over {} ranks; run it as one process",
+            args.input.display(),
+            comm.size()
+        );
     }
     let format = if folder {
         DepthFormat::from_name(&args.format).with_context(|| format!("--format {}", args.format))?
@@ -166,14 +174,21 @@ pub fn run(gpu: &Gpu, args: &InferArgs) -> Result<()> {
     };
     let t0 = Instant::now();
     let ck = open(&args.model, &opts)?;
-    eprintln!("model {}", ck.describe());
-    if ck.fresh_head {
+    let root = comm.is_root();
+    if root {
+        eprintln!("model {}", ck.describe());
+    }
+    if ck.fresh_head && root {
         eprintln!("warning: the head is freshly initialised (a backbone-only checkpoint): the depth is meaningless until trained");
     }
     let (input_size, why) = ck.input_size(args.input_size);
-    eprintln!("network input lower bound {input_size} ({why})");
+    if root {
+        eprintln!("network input lower bound {input_size} ({why})");
+    }
     let predictor = Predictor::new(gpu, ck.build(gpu)?, input_size)?;
-    eprintln!("loaded in {:.2} s", t0.elapsed().as_secs_f64());
+    if root {
+        eprintln!("loaded in {:.2} s", t0.elapsed().as_secs_f64());
+    }
     let unit = if predictor.is_metric() { "m" } else { "(relative, not metres)" };
     let values = if predictor.is_metric() { Values::Metres } else { Values::Relative };
     let shown = args.range.as_deref().map(parse_range).transpose()?;
@@ -207,13 +222,20 @@ pub fn run(gpu: &Gpu, args: &InferArgs) -> Result<()> {
         }
         return Ok(());
     }
-    run_folder(&predictor, args, &writer, format)
+    run_folder(&predictor, comm, args, &writer, format)
 }
 
 /// A folder, as a pipeline: a thread decodes and prepares the next images while the GPU runs
 /// the current batch on this thread, and another writes the finished depth maps and previews,
-/// so per image the folder costs about what the network does.
-fn run_folder(predictor: &Predictor, args: &InferArgs, writer: &Writer, format: DepthFormat) -> Result<()> {
+/// so per image the folder costs about what the network does. Under a job of several ranks each
+/// takes every size-th image of the sorted folder, and rank 0 prints the job's totals.
+fn run_folder(
+    predictor: &Predictor,
+    comm: &Comm,
+    args: &InferArgs,
+    writer: &Writer,
+    format: DepthFormat,
+) -> Result<()> {
     let mut images: Vec<PathBuf> = std::fs::read_dir(&args.input)
         .with_context(|| format!("cannot list {}", args.input.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -223,6 +245,8 @@ fn run_folder(predictor: &Predictor, args: &InferArgs, writer: &Writer, format: 
     if images.is_empty() {
         bail!("{}: no .png, .jpg or .jpeg images in the folder", args.input.display());
     }
+    let in_folder = images.len();
+    let images = comm.shard(images);
     for dir in std::iter::once(&args.output).chain(args.color.as_ref()) {
         if dir.exists() && !dir.is_dir() {
             bail!("{} exists and is not a folder (a folder input writes into a folder)", dir.display());
@@ -238,8 +262,10 @@ fn run_folder(predictor: &Predictor, args: &InferArgs, writer: &Writer, format: 
     let (input_size, patch) = (predictor.input_size, predictor.model.cfg.encoder.patch);
     let t0 = Instant::now();
     let failed = std::sync::Mutex::new(Vec::<PathBuf>::new());
+    // (Comm stays on this thread: the writer thread reports failures too.)
+    let prefix = comm.prefix();
     let fail = |path: &Path, e: &anyhow::Error| {
-        bar.suspend(|| eprintln!("skipped {}: {e:#}", path.display()));
+        bar.suspend(|| eprintln!("{prefix}skipped {}: {e:#}", path.display()));
         failed.lock().expect("failed list").push(path.to_path_buf());
         bar.inc(1);
     };
@@ -324,20 +350,27 @@ fn run_folder(predictor: &Predictor, args: &InferArgs, writer: &Writer, format: 
     });
     bar.finish_and_clear();
     let failed = failed.into_inner().expect("failed list");
-    let secs = t0.elapsed().as_secs_f64();
-    let ok = images.len() - failed.len();
+    // The job's totals: images done and failed and forward passes summed, the slowest rank's time.
+    let mut counts = [(images.len() - failed.len()) as f64, failed.len() as f64, passes as f64];
+    comm.sum_f64(&mut counts);
+    let mut secs = [t0.elapsed().as_secs_f64()];
+    comm.max_f64(&mut secs);
+    let ([ok, failed, passes], secs) = (counts.map(|c| c as usize), secs[0]);
+    if !comm.is_root() {
+        return Ok(());
+    }
+    let ranks = if comm.is_distributed() { format!(" over {} ranks", comm.size()) } else { String::new() };
     println!(
-        "{ok} of {} images -> {} in {secs:.1} s ({:.2} s/image, {:.2} images/s; {passes} forward passes)",
-        images.len(),
+        "{ok} of {in_folder} images -> {} in {secs:.1} s ({:.2} s/image, {:.2} images/s{ranks}; {passes} forward passes)",
         args.output.display(),
-        secs / images.len() as f64,
-        images.len() as f64 / secs
+        secs / in_folder as f64,
+        in_folder as f64 / secs
     );
     if let Some(s) = last_scaling {
         println!("{}", s.describe());
     }
-    if !failed.is_empty() {
-        bail!("{} of {} images failed (listed above)", failed.len(), images.len());
+    if failed > 0 {
+        bail!("{failed} of {in_folder} images failed (listed above)");
     }
     Ok(())
 }

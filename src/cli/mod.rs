@@ -10,9 +10,10 @@ mod stereo;
 mod synth;
 mod train;
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 use clap::{Parser, Subcommand};
 
+use odgpu::dist::Comm;
 use odgpu::gpu::Gpu;
 
 #[derive(Parser)]
@@ -47,24 +48,50 @@ enum Command {
     Bench(bench::BenchArgs),
 }
 
-fn open_gpu(adapter: &Option<String>) -> Result<Gpu> {
+/// The adapter: --adapter (or ODGPU_ADAPTER) when given; one of several ranks of a job on a
+/// machine takes the machine's adapters round-robin by its local rank, and says which.
+fn open_gpu(adapter: &Option<String>, comm: &Comm) -> Result<Gpu> {
+    if comm.is_distributed() {
+        let gpu = Gpu::for_rank(adapter.as_deref(), comm.local_rank())?;
+        let r = &gpu.report;
+        eprintln!(
+            "{}adapter [{}] {} (local rank {} of {})",
+            comm.prefix(),
+            r.index,
+            r.name,
+            comm.local_rank(),
+            comm.local_size()
+        );
+        return Ok(gpu);
+    }
     match adapter {
         Some(a) => Gpu::with_adapter(Some(a)),
         None => Gpu::new(),
     }
 }
 
-pub fn run() -> Result<()> {
+/// The commands that do not split their work over ranks refuse to run as several.
+fn alone(comm: &Comm, what: &str) -> Result<()> {
+    if comm.is_distributed() {
+        bail!(
+            "odgpu {what} runs as one process; under mpirun only train, infer (a folder), stereo --drive and \
+             project (a folder) split their work over the ranks"
+        );
+    }
+    Ok(())
+}
+
+pub fn run(comm: &Comm) -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Info => info::run(|| open_gpu(&cli.adapter)),
-        Command::Infer(args) => infer::run(&open_gpu(&cli.adapter)?, &args),
-        Command::Project(args) => project::run(&args),
-        Command::Eval(args) => eval::run(|| open_gpu(&cli.adapter), &args),
-        Command::Train(args) => train::run(&open_gpu(&cli.adapter)?, &args),
-        Command::Demo(args) => demo::run(&open_gpu(&cli.adapter)?, &args),
-        Command::Stereo(args) => stereo::run(&open_gpu(&cli.adapter)?, &args),
-        Command::Synth(args) => synth::run(|| open_gpu(&cli.adapter), &args),
-        Command::Bench(args) => bench::run(&open_gpu(&cli.adapter)?, args),
+        Command::Info => info::run(|| open_gpu(&cli.adapter, comm)),
+        Command::Infer(args) => infer::run(&open_gpu(&cli.adapter, comm)?, comm, &args),
+        Command::Project(args) => project::run(comm, &args),
+        Command::Eval(args) => alone(comm, "eval").and_then(|_| eval::run(|| open_gpu(&cli.adapter, comm), &args)),
+        Command::Train(args) => train::run(&open_gpu(&cli.adapter, comm)?, comm, &args),
+        Command::Demo(args) => alone(comm, "demo").and_then(|_| demo::run(&open_gpu(&cli.adapter, comm)?, &args)),
+        Command::Stereo(args) => stereo::run(&open_gpu(&cli.adapter, comm)?, comm, &args),
+        Command::Synth(args) => alone(comm, "synth").and_then(|_| synth::run(|| open_gpu(&cli.adapter, comm), &args)),
+        Command::Bench(args) => alone(comm, "bench").and_then(|_| bench::run(&open_gpu(&cli.adapter, comm)?, args)),
     }
 }

@@ -7,6 +7,7 @@ use clap::Args;
 use glam::DMat4;
 
 use odgpu::data::calib::{KittiCalib, Rig};
+use odgpu::dist::Comm;
 use odgpu::io::depth_files::{write_depth_map, DepthFormat};
 use odgpu::lidar::occlusion::OcclusionFilter;
 use odgpu::lidar::project::{project, Cloud, ProjectOptions, ProjectStats};
@@ -66,7 +67,7 @@ struct Frame {
     scans: Vec<(PathBuf, DMat4, bool)>,
 }
 
-pub fn run(args: &ProjectArgs) -> Result<()> {
+pub fn run(comm: &Comm, args: &ProjectArgs) -> Result<()> {
     let opts = ProjectOptions { min_range: args.min_range, max_range: args.max_range.unwrap_or(f64::INFINITY) };
     if opts.min_range < 0.0 || opts.max_range <= opts.min_range {
         bail!("--min-range {} / --max-range {:?}: need 0 <= min < max", args.min_range, args.max_range);
@@ -132,6 +133,9 @@ pub fn run(args: &ProjectArgs) -> Result<()> {
         _ => bail!("give the calibration: --calib-dir (KITTI raw) or --rig (several LiDARs)"),
     };
     let single = frames.len() == 1 && args.output.extension().is_some();
+    if single && comm.is_distributed() {
+        bail!("one scan does not split over {} ranks; run it as one process", comm.size());
+    }
     let format = if single {
         DepthFormat::from_path(&args.output)?
     } else {
@@ -141,6 +145,9 @@ pub fn run(args: &ProjectArgs) -> Result<()> {
         std::fs::create_dir_all(&args.output).with_context(|| format!("cannot create {}", args.output.display()))?;
         DepthFormat::from_name(&args.format).with_context(|| format!("--format {}", args.format))?
     };
+    // Under a job of several ranks each projects every size-th frame; rank 0 prints the totals.
+    let in_folder = frames.len();
+    let frames = comm.shard(frames);
     let bar = indicatif::ProgressBar::new(frames.len() as u64);
     let mut total = ProjectStats::default();
     let mut removed = 0;
@@ -162,10 +169,19 @@ pub fn run(args: &ProjectArgs) -> Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
+    let mut sums =
+        [total.points, total.behind, total.out_of_range, total.outside_image, total.hidden_in_pixel, removed]
+            .map(|v| v as f64);
+    comm.sum_f64(&mut sums);
+    let [points, behind, out_of_range, outside_image, hidden_in_pixel, removed] = sums.map(|v| v as usize);
+    let total = ProjectStats { points, behind, out_of_range, outside_image, hidden_in_pixel, ..total };
+    if !comm.is_root() {
+        return Ok(());
+    }
     println!(
         "{} frames -> {}: {} points, {} behind, {} out of range, {} outside the image, {} lost the per-pixel \
          z-buffer{}",
-        frames.len(),
+        in_folder,
         args.output.display(),
         total.points,
         total.behind,

@@ -7,6 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use odgpu::data::calib::KeyValues;
+use odgpu::dist::Comm;
 use odgpu::gpu::Gpu;
 use odgpu::io::depth_files::{read_depth_map, write_depth_map, write_png16, DepthFormat};
 use odgpu::io::image::load_rgb;
@@ -83,10 +84,13 @@ fn load_grey(path: &Path) -> Result<(Vec<f32>, usize, usize)> {
 }
 
 /// (focal, baseline) from a KITTI calib_cam_to_cam.txt.
-pub fn run(gpu: &Gpu, a: &StereoArgs) -> Result<()> {
+pub fn run(gpu: &Gpu, comm: &Comm, a: &StereoArgs) -> Result<()> {
     let p = params(a);
     if let Some(drive) = &a.drive {
-        return run_drive(gpu, a, drive, &p);
+        return run_drive(gpu, comm, a, drive, &p);
+    }
+    if comm.is_distributed() {
+        bail!("one stereo pair does not split over {} ranks; run it as one process (or give --drive)", comm.size());
     }
     let (left, right) = (a.left.as_ref().unwrap(), a.right.as_ref().unwrap());
     let format = DepthFormat::from_path(&a.output)?;
@@ -140,7 +144,9 @@ pub fn run(gpu: &Gpu, a: &StereoArgs) -> Result<()> {
     Ok(())
 }
 
-fn run_drive(gpu: &Gpu, a: &StereoArgs, drive: &Path, p: &SgmParams) -> Result<()> {
+/// Every frame of a drive; under a job of several ranks each takes every size-th frame and rank 0
+/// prints the totals.
+fn run_drive(gpu: &Gpu, comm: &Comm, a: &StereoArgs, drive: &Path, p: &SgmParams) -> Result<()> {
     let calib_dir = a.calib_dir.as_ref().context("--drive needs --calib-dir")?;
     // Only calib_cam_to_cam.txt is needed (focal length and baseline).
     let (focal, baseline) = KeyValues::read(&calib_dir.join("calib_cam_to_cam.txt"))?.focal_baseline()?;
@@ -160,6 +166,8 @@ fn run_drive(gpu: &Gpu, a: &StereoArgs, drive: &Path, p: &SgmParams) -> Result<(
         bail!("{}: no .png frames", d2.display());
     }
     std::fs::create_dir_all(&a.output).with_context(|| format!("cannot create {}", a.output.display()))?;
+    let in_drive = frames.len();
+    let frames = comm.shard(frames);
     let bar = indicatif::ProgressBar::new(frames.len() as u64);
     let t = Instant::now();
     for f in &frames {
@@ -179,11 +187,10 @@ fn run_drive(gpu: &Gpu, a: &StereoArgs, drive: &Path, p: &SgmParams) -> Result<(
         bar.inc(1);
     }
     bar.finish_and_clear();
-    println!(
-        "{} frames -> {} (depth PNGs, m x 256) in {:.1} s",
-        frames.len(),
-        a.output.display(),
-        t.elapsed().as_secs_f64()
-    );
+    let mut secs = [t.elapsed().as_secs_f64()];
+    comm.max_f64(&mut secs);
+    if comm.is_root() {
+        println!("{in_drive} frames -> {} (depth PNGs, m x 256) in {:.1} s", a.output.display(), secs[0]);
+    }
     Ok(())
 }

@@ -6,6 +6,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
+use odgpu::dist::Comm;
 use odgpu::gpu::Gpu;
 use odgpu::train::{train, AugmentMode, DataSpec, LossKind, LossWeights, LrSchedule, SilogForm, TrainConfig};
 
@@ -200,7 +201,7 @@ fn apply_schedule(a: &TrainArgs, cfg: &mut TrainConfig) {
 }
 
 /// `--resume` with nothing but --out (and what a resume may change): the saved config.json.
-fn resume_saved(gpu: &Gpu, a: &TrainArgs, config: &std::path::Path) -> Result<()> {
+fn resume_saved(gpu: &Gpu, comm: &Comm, a: &TrainArgs, config: &std::path::Path) -> Result<()> {
     let mut cfg = TrainConfig::read(config)?;
     cfg.epochs = a.epochs.unwrap_or(cfg.epochs);
     cfg.lr = a.lr.unwrap_or(cfg.lr);
@@ -209,6 +210,9 @@ fn resume_saved(gpu: &Gpu, a: &TrainArgs, config: &std::path::Path) -> Result<()
     cfg.save_every = a.save_every.unwrap_or(cfg.save_every);
     let done = odgpu::train::read_records(&a.out.join("metrics.jsonl")).ok().and_then(|r| r.last().map(|r| r.epoch));
     if done.is_some_and(|e| e >= cfg.epochs) {
+        if !comm.is_root() {
+            return Ok(());
+        }
         println!(
             "{} has finished its {} epochs; give --epochs N (more than that) to train further",
             a.out.display(),
@@ -216,23 +220,35 @@ fn resume_saved(gpu: &Gpu, a: &TrainArgs, config: &std::path::Path) -> Result<()
         );
         return Ok(());
     }
-    eprintln!("resuming with {} (data, model, batch and crop as saved)", config.display());
-    run_config(gpu, &cfg, &a.out, true).map(|_| ())
+    if comm.is_root() {
+        eprintln!("resuming with {} (data, model, batch and crop as saved)", config.display());
+    }
+    run_config(gpu, comm, &cfg, &a.out, true).map(|_| ())
 }
 
-pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
+/// The default micro-batch: at most 4 samples per forward pass, and under `ranks` processes the
+/// largest that splits each batch's passes evenly over them (batch 8 on 2 ranks: 4, one pass
+/// each; batch 2 on 2 ranks: 1).
+fn default_micro_batch(batch: usize, ranks: usize) -> usize {
+    (1..=batch.clamp(1, 4)).rev().find(|m| batch.is_multiple_of(m * ranks)).unwrap_or(batch.clamp(1, 4))
+}
+
+pub fn run(gpu: &Gpu, comm: &Comm, a: &TrainArgs) -> Result<()> {
     let config = a.out.join("config.json");
     if a.resume && !config.is_file() {
         bail!("--resume: {} is not an odgpu run (it has no config.json)", a.out.display());
     }
     if a.resume && a.data.is_empty() && a.model.is_none() {
-        return resume_saved(gpu, a, &config);
+        return resume_saved(gpu, comm, a, &config);
     }
-    // Refused or cleared before any data is generated.
-    if a.overwrite {
-        odgpu::train::remove_run(&a.out)?;
-    } else if !a.resume {
-        odgpu::train::check_new_run(&a.out)?;
+    // Refused or cleared before any data is generated, by rank 0 alone (the others would race
+    // it to the folder).
+    if comm.is_root() {
+        if a.overwrite {
+            odgpu::train::remove_run(&a.out)?;
+        } else if !a.resume {
+            odgpu::train::check_new_run(&a.out)?;
+        }
     }
     let synthetic = a.data.is_empty();
     if !synthetic && [a.sequences, a.frames, a.val_sequences, a.val_frames].iter().any(Option::is_some) {
@@ -245,7 +261,13 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
             val_sequences: a.val_sequences.unwrap_or(DEFAULT_LAYOUT.val_sequences),
             val_frames: a.val_frames.unwrap_or(DEFAULT_LAYOUT.val_frames),
         };
-        default_data(gpu, &a.out.join("data"), a.seed, layout)?
+        // Generated once, by rank 0; the others then find it.
+        let made = if comm.is_root() { Some(default_data(gpu, &a.out.join("data"), a.seed, layout)?) } else { None };
+        comm.barrier();
+        match made {
+            Some(specs) => specs,
+            None => default_data(gpu, &a.out.join("data"), a.seed, layout)?,
+        }
     } else {
         (
             a.data.iter().map(|s| DataSpec::parse(s)).collect::<Result<_>>()?,
@@ -260,7 +282,7 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
     let mut cfg = if synthetic {
         synthetic_config(train_specs, val_specs, loss, epochs, a.seed)
     } else {
-        if a.model.is_none() {
+        if a.model.is_none() && comm.is_root() {
             eprintln!(
                 "no --model: fine-tuning a head on odgpu's embedded tiny-synth encoder (pretrained on \
                  synthetic scenes only); for real images give --model with DINOv2 or Depth Anything V2 weights"
@@ -301,10 +323,10 @@ pub fn run(gpu: &Gpu, a: &TrainArgs) -> Result<()> {
         _ => LossWeights::Learned,
     };
     cfg.batch = a.batch.unwrap_or(cfg.batch);
-    cfg.micro_batch = a.micro_batch.unwrap_or(cfg.batch.min(4));
+    cfg.micro_batch = a.micro_batch.unwrap_or(default_micro_batch(cfg.batch, comm.size()));
     cfg.unfreeze_last = a.unfreeze_last;
     cfg.save_every = a.save_every.unwrap_or(0);
-    run_config(gpu, &cfg, &a.out, a.resume).map(|_| ())
+    run_config(gpu, comm, &cfg, &a.out, a.resume).map(|_| ())
 }
 
 /// Set by Ctrl-C: the run saves itself at the next optimiser step and stops.
@@ -331,6 +353,7 @@ fn install_interrupt_handler() {
 /// Ctrl-C stopped it (the run is saved and resumable).
 pub(crate) fn run_config(
     gpu: &Gpu,
+    comm: &Comm,
     cfg: &TrainConfig,
     out: &std::path::Path,
     resume: bool,
@@ -341,7 +364,7 @@ pub(crate) fn run_config(
     let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let last_line = std::cell::Cell::new(0u64);
     install_interrupt_handler();
-    let records = train(gpu, cfg, out, resume, &STOP, &|msg| {
+    let records = train(gpu, comm, cfg, out, resume, &STOP, &|msg| {
         if msg.starts_with("epoch") && msg.contains("step") && !msg.contains("done") {
             let secs = t.elapsed().as_secs();
             if terminal {
@@ -359,7 +382,7 @@ pub(crate) fn run_config(
     if STOP.load(Ordering::SeqCst) {
         bail!("interrupted: the run in {} is saved; continue it with --resume", out.display());
     }
-    if let (Some(first), Some(last)) = (records.first(), records.last()) {
+    if let (Some(first), Some(last), true) = (records.first(), records.last(), comm.is_root()) {
         println!(
             "{} epochs in {:.0} s: AbsRel {:.4} -> {:.4} ({:.2} x), run in {}",
             last.epoch,

@@ -65,6 +65,23 @@ impl Metrics {
         [self.d1, self.d2, self.d3, self.abs_rel, self.sq_rel, self.rmse, self.rmse_log, self.log10, self.silog]
     }
 
+    /// The mean of `n` images from the sums of their values (in `NAMES` order); all zeros for
+    /// none, as `mean`.
+    pub fn from_sums(sums: &[f64], n: f64) -> Metrics {
+        let v: Vec<f64> = sums.iter().map(|s| s / n.max(1.0)).collect();
+        Metrics {
+            d1: v[0],
+            d2: v[1],
+            d3: v[2],
+            abs_rel: v[3],
+            sq_rel: v[4],
+            rmse: v[5],
+            rmse_log: v[6],
+            log10: v[7],
+            silog: v[8],
+        }
+    }
+
     /// The mean over images.
     pub fn mean(all: &[Metrics]) -> Metrics {
         let n = all.len().max(1) as f64;

@@ -227,7 +227,45 @@ fn no_adapter_message(found: &[AdapterReport], wanted: Option<&str>) -> String {
     msg
 }
 
+/// The adapters of the best kind found (discrete GPUs, else integrated ones, else virtual, else
+/// CPU devices; never OpenGL), in index order.
+fn best_of(infos: &[wgpu::AdapterInfo]) -> Vec<usize> {
+    let kind = |t: wgpu::DeviceType| match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Cpu => 3,
+        wgpu::DeviceType::Other => 4,
+    };
+    let usable: Vec<usize> = (0..infos.len()).filter(|&i| infos[i].backend != wgpu::Backend::Gl).collect();
+    let Some(best) = usable.iter().map(|&i| kind(infos[i].device_type)).min() else {
+        return Vec::new();
+    };
+    usable.into_iter().filter(|&i| kind(infos[i].device_type) == best).collect()
+}
+
 impl Gpu {
+    /// The adapter of the process with node-local rank `local_rank` among several on one machine
+    /// (MPI): `wanted` (--adapter or `ODGPU_ADAPTER`, which a launcher may set per rank) when
+    /// given, else the `local_rank`-th of the best adapters, round-robin, so ranks spread over a
+    /// machine's GPUs (several ranks share a GPU, or lavapipe, when there are fewer).
+    pub fn for_rank(wanted: Option<&str>, local_rank: usize) -> Result<Gpu> {
+        let wanted =
+            wanted.map(str::to_string).or_else(|| std::env::var(ADAPTER_ENV).ok()).filter(|s| !s.trim().is_empty());
+        if wanted.is_some() {
+            return Gpu::with_adapter(wanted.as_deref());
+        }
+        let infos: Vec<wgpu::AdapterInfo> = pollster::block_on(instance().enumerate_adapters(wgpu::Backends::all()))
+            .iter()
+            .map(|a| a.get_info())
+            .collect();
+        let best = best_of(&infos);
+        match best.get(local_rank % best.len().max(1)) {
+            Some(i) => Gpu::with_adapter(Some(&i.to_string())),
+            None => Gpu::with_adapter(None),
+        }
+    }
+
     /// Opens the adapter named by `ODGPU_ADAPTER`, or the best one found (a discrete GPU before an
     /// integrated one before a CPU device).
     pub fn new() -> Result<Gpu> {
@@ -257,13 +295,6 @@ impl Gpu {
         let adapters = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
         let reports: Vec<AdapterReport> =
             adapters.iter().enumerate().map(|(i, a)| describe(i, &a.get_info())).collect();
-        let rank = |t: wgpu::DeviceType| match t {
-            wgpu::DeviceType::DiscreteGpu => 0,
-            wgpu::DeviceType::IntegratedGpu => 1,
-            wgpu::DeviceType::VirtualGpu => 2,
-            wgpu::DeviceType::Cpu => 3,
-            wgpu::DeviceType::Other => 4,
-        };
         let chosen = match wanted {
             Some(w) => {
                 let w = w.trim();
@@ -273,9 +304,7 @@ impl Gpu {
                     reports.iter().position(|r| r.name.to_lowercase().contains(&lw))
                 })
             }
-            None => (0..adapters.len())
-                .filter(|&i| adapters[i].get_info().backend != wgpu::Backend::Gl)
-                .min_by_key(|&i| rank(adapters[i].get_info().device_type)),
+            None => best_of(&adapters.iter().map(|a| a.get_info()).collect::<Vec<_>>()).first().copied(),
         };
         let Some(index) = chosen else {
             bail!(no_adapter_message(&reports, wanted));

@@ -126,28 +126,38 @@ pub struct LoaderConfig {
     pub threads: usize,
 }
 
-/// Batches of one epoch from batch `skip` on (a resumed run skips what it trained; each batch's
-/// augmentation is seeded by its index, so the rest are the same batches), built by `threads`
-/// workers ahead of the consumer (at most two per worker in flight) and handed out in order.
+/// The number of micro-batches of `batch` samples in one epoch of `datasets` (the last may be
+/// smaller).
+pub fn micro_batches_per_epoch(datasets: &[Dataset], batch: usize) -> usize {
+    datasets.iter().map(|d| d.samples.len()).sum::<usize>().div_ceil(batch.max(1))
+}
+
+/// The micro-batches `which` (indices into the epoch's, in increasing order) of one epoch, with
+/// their indices. A resumed run skips what it trained and a rank of several builds only its own
+/// share: each micro-batch's samples and augmentation follow from its index alone, so they are
+/// the batches one process would make. Built by `threads` workers ahead of the consumer (at most
+/// two per worker in flight) and handed out in order.
 pub fn epoch_batches(
     datasets: std::sync::Arc<Vec<Dataset>>,
     lc: &LoaderConfig,
     epoch: u64,
-    skip: usize,
-) -> impl Iterator<Item = Batch> {
+    which: Vec<usize>,
+) -> impl Iterator<Item = (usize, Batch)> {
     let LoaderConfig { aug, f_mean, batch, seed, threads } = *lc;
     let order = epoch_order(&datasets, seed, epoch);
     let chunks: Vec<Vec<(usize, usize)>> = order.chunks(batch.max(1)).map(|c| c.to_vec()).collect();
-    let n = chunks.len();
+    let which: Vec<usize> = which.into_iter().filter(|&k| k < chunks.len()).collect();
+    let n = which.len();
     let threads = threads.clamp(1, n.max(1));
     let (tx, rx) = mpsc::sync_channel::<(usize, Batch)>(2 * threads);
-    let chunks = std::sync::Arc::new(chunks);
+    let (chunks, which) = (std::sync::Arc::new(chunks), std::sync::Arc::new(which));
     for t in 0..threads {
-        let (tx, datasets, chunks) = (tx.clone(), datasets.clone(), chunks.clone());
+        let (tx, datasets, chunks, which) = (tx.clone(), datasets.clone(), chunks.clone(), which.clone());
         std::thread::spawn(move || {
-            for k in (skip + t..chunks.len()).step_by(threads) {
+            for j in (t..which.len()).step_by(threads) {
+                let k = which[j];
                 let b = make_batch(&datasets, &chunks[k], &aug, f_mean, seed ^ (epoch << 20) ^ k as u64);
-                if tx.send((k, b)).is_err() {
+                if tx.send((j, b)).is_err() {
                     return;
                 }
             }
@@ -155,16 +165,16 @@ pub fn epoch_batches(
     }
     drop(tx);
     let mut pending: BTreeMap<usize, Batch> = BTreeMap::new();
-    let mut next = skip;
+    let mut next = 0;
     std::iter::from_fn(move || {
         while next < n {
             if let Some(b) = pending.remove(&next) {
                 next += 1;
-                return Some(b);
+                return Some((which[next - 1], b));
             }
             match rx.recv() {
-                Ok((k, b)) => {
-                    pending.insert(k, b);
+                Ok((j, b)) => {
+                    pending.insert(j, b);
                 }
                 Err(_) => return None,
             }

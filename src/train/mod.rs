@@ -4,10 +4,12 @@
 //! with cosine annealing and gradient clipping, validation before the first step and after every
 //! epoch, checkpoints written through temporary files, and an exact resume from any saved step.
 
+mod exchange;
 pub mod head_init;
 pub mod loader;
 mod run;
 
+pub use exchange::{ExchangeCost, StepTally};
 pub use run::{check_new_run, read_records, remove_run, train, RUN_FILES};
 
 use std::collections::BTreeMap;
@@ -20,6 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::autograd::{Graph, Param};
 use crate::data::augment::Augment;
 use crate::data::dataset::{Dataset, Supervision};
+use crate::dist::Comm;
 use crate::eval::{evaluate, Crop, Metrics};
 use crate::gpu::{Gpu, Tensor};
 use crate::io::depth_files::{read_png16, DepthMap};
@@ -272,6 +275,8 @@ pub struct Trainer<'g> {
     step: u64,
     /// The head was initialised here (not read from a checkpoint).
     fresh_head: bool,
+    /// What the data-parallel gradient exchanges have cost (none for one process).
+    exchange_cost: std::cell::Cell<ExchangeCost>,
 }
 
 impl<'g> Trainer<'g> {
@@ -298,7 +303,17 @@ impl<'g> Trainer<'g> {
             .iter()
             .map(|p| Ok((gpu.zeros(p.value.shape())?, gpu.zeros(p.value.shape())?)))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Trainer { gpu, cfg: cfg.clone(), model, weights, trainable, moments, step: 0, fresh_head })
+        Ok(Trainer {
+            gpu,
+            cfg: cfg.clone(),
+            model,
+            weights,
+            trainable,
+            moments,
+            step: 0,
+            fresh_head,
+            exchange_cost: Default::default(),
+        })
     }
 
     /// Whether the head was initialised for this run rather than read from a checkpoint.
@@ -455,46 +470,65 @@ impl<'g> Trainer<'g> {
 
     /// Metrics on every validation set: centre crop, prediction mapped back to the camera
     /// (D = f / f_mean x D_mc), against sparse depth (sparse sets) or dense depth (dense sets).
-    fn validate(&self, sets: &[Dataset]) -> Result<(Metrics, BTreeMap<String, Metrics>)> {
+    /// Each set's figure is the mean over its images; the ranks of a job each score their share
+    /// of every set and add up the sums.
+    fn validate(&self, comm: &Comm, sets: &[Dataset]) -> Result<(Metrics, BTreeMap<String, Metrics>)> {
         let f_mean = self.model.cfg.f_mean.context("the model has no mean focal length")?;
+        const FIELDS: usize = Metrics::NAMES.len();
+        // Per set: the sum of each metric over its images, and the image count.
+        let mut sums = vec![0.0f64; sets.len() * (FIELDS + 1)];
+        for (ds, sum) in sets.iter().zip(sums.chunks_mut(FIELDS + 1)) {
+            for (i, s) in ds.samples.iter().enumerate() {
+                if !comm.owns(i) {
+                    continue;
+                }
+                if let Some(m) = self.score(ds, s, f_mean)? {
+                    for (a, b) in sum.iter_mut().zip(m.values()) {
+                        *a += b;
+                    }
+                    sum[FIELDS] += 1.0;
+                }
+            }
+        }
+        comm.sum_f64(&mut sums);
         let mut per_set = BTreeMap::new();
         let mut all = Vec::new();
-        for ds in sets {
-            let mut ms = Vec::new();
-            for s in &ds.samples {
-                let img = load_rgb(&s.image)?;
-                let gt_path = match ds.supervision {
-                    Supervision::Dense => s.dense.as_ref().unwrap_or(&s.sparse),
-                    Supervision::Sparse => &s.sparse,
-                };
-                let gt = read_png16(gt_path)?;
-                let (h, w) = (self.cfg.crop.0.min(img.height / 14 * 14), self.cfg.crop.1.min(img.width / 14 * 14));
-                let (y0, x0) = ((img.height - h) / 2, (img.width - w) / 2);
-                let mut rgb = Vec::with_capacity(3 * h * w);
-                let mut gtc = Vec::with_capacity(h * w);
-                for y in y0..y0 + h {
-                    rgb.extend_from_slice(&img.data[(y * img.width + x0) * 3..(y * img.width + x0 + w) * 3]);
-                    gtc.extend_from_slice(&gt.data[y * img.width + x0..y * img.width + x0 + w]);
-                }
-                let x = normalise_chw(&rgb, h * w);
-                let g = Graph::no_grad(self.gpu);
-                let out = self.model.forward(&g, &g.constant(self.gpu.upload(&[1, 3, h, w], &x)?))?;
-                let to_camera = (s.focal / f_mean) as f32;
-                let pred: Vec<f32> = self.gpu.to_vec(&out.depth.value)?.iter().map(|v| v * to_camera).collect();
-                let m = evaluate(
-                    &DepthMap { width: w, height: h, data: pred },
-                    &DepthMap { width: w, height: h, data: gtc },
-                    1e-3,
-                    self.cfg.max_depth as f64,
-                    Crop::None,
-                );
-                ms.extend(m);
-            }
-            let mean = Metrics::mean(&ms);
+        for (ds, sum) in sets.iter().zip(sums.chunks(FIELDS + 1)) {
+            let mean = Metrics::from_sums(&sum[..FIELDS], sum[FIELDS]);
             all.push(mean);
             per_set.insert(ds.name.clone(), mean);
         }
         Ok((Metrics::mean(&all), per_set))
+    }
+
+    /// One validation image's metrics (None when it has no valid label).
+    fn score(&self, ds: &Dataset, s: &crate::data::dataset::Sample, f_mean: f64) -> Result<Option<Metrics>> {
+        let img = load_rgb(&s.image)?;
+        let gt_path = match ds.supervision {
+            Supervision::Dense => s.dense.as_ref().unwrap_or(&s.sparse),
+            Supervision::Sparse => &s.sparse,
+        };
+        let gt = read_png16(gt_path)?;
+        let (h, w) = (self.cfg.crop.0.min(img.height / 14 * 14), self.cfg.crop.1.min(img.width / 14 * 14));
+        let (y0, x0) = ((img.height - h) / 2, (img.width - w) / 2);
+        let mut rgb = Vec::with_capacity(3 * h * w);
+        let mut gtc = Vec::with_capacity(h * w);
+        for y in y0..y0 + h {
+            rgb.extend_from_slice(&img.data[(y * img.width + x0) * 3..(y * img.width + x0 + w) * 3]);
+            gtc.extend_from_slice(&gt.data[y * img.width + x0..y * img.width + x0 + w]);
+        }
+        let x = normalise_chw(&rgb, h * w);
+        let g = Graph::no_grad(self.gpu);
+        let out = self.model.forward(&g, &g.constant(self.gpu.upload(&[1, 3, h, w], &x)?))?;
+        let to_camera = (s.focal / f_mean) as f32;
+        let pred: Vec<f32> = self.gpu.to_vec(&out.depth.value)?.iter().map(|v| v * to_camera).collect();
+        Ok(evaluate(
+            &DepthMap { width: w, height: h, data: pred },
+            &DepthMap { width: w, height: h, data: gtc },
+            1e-3,
+            self.cfg.max_depth as f64,
+            Crop::None,
+        ))
     }
 }
 

@@ -11,9 +11,10 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 
 use super::head_init;
-use super::loader::{epoch_batches, LoaderConfig};
-use super::{scheduled_lr, Record, TrainConfig, Trainer};
+use super::loader::{epoch_batches, micro_batches_per_epoch, LoaderConfig};
+use super::{scheduled_lr, Record, StepTally, TrainConfig, Trainer};
 use crate::data::dataset::{mean_focal, Dataset};
+use crate::dist::Comm;
 use crate::eval::Metrics;
 use crate::gpu::Gpu;
 use crate::io::write_atomic;
@@ -22,8 +23,15 @@ use crate::model::weights::{read_safetensors, write_safetensors, HostTensor};
 
 /// Runs (or, with `resume`, continues) training into `out`, calling `report` with progress.
 /// When `stop` is set (Ctrl-C), the run saves itself at the next optimiser step and returns.
+///
+/// Under a job of several ranks (`comm`) every rank calls this alike: each trains its share of
+/// every batch's micro-batches, the gradients are summed before each step (`exchange`), and
+/// rank 0 alone reports and writes the run's files. The run folder and the data must be at the
+/// same paths on every machine (a shared file system), since a resumed run reads its checkpoint
+/// on every rank.
 pub fn train(
     gpu: &Gpu,
+    comm: &Comm,
     cfg: &TrainConfig,
     out: &Path,
     resume: bool,
@@ -31,14 +39,41 @@ pub fn train(
     report: &dyn Fn(&str),
 ) -> Result<Vec<Record>> {
     check_shapes(cfg)?;
+    check_split(cfg, comm.size())?;
+    let report = &|msg: &str| {
+        if comm.is_root() {
+            report(msg)
+        }
+    };
     let files = RunFiles::new(out);
-    let resume = open_folder(cfg, out, &files, resume, report)?;
+    // Rank 0 alone prepares the folder; the others follow its decision whether to resume.
+    let resume = if comm.is_root() { open_folder(cfg, out, &files, resume, report)? } else { resume };
+    let resume = comm.broadcast_bool(resume);
     let (train_sets, val_sets, skipped) = load_sets(cfg, report)?;
     let f_mean = mean_focal(&train_sets).context("no training samples")?;
     let (mut t, mut at) = start(gpu, cfg, out, &files, resume, f_mean, &train_sets, report)?;
+    if comm.is_distributed() {
+        if !comm.all_equal(t.fingerprint()?) {
+            bail!(
+                "the ranks start from different weights: a resumed run reads {} on every rank, so the run \
+                 folder must be the same on every machine (a shared file system)",
+                files.checkpoint.display()
+            );
+        }
+        let values = t.exchange_values();
+        report(&format!(
+            "data-parallel over {} ranks: {} micro-batch(es) of {} per step on each; one all-reduce of {values} \
+             values ({:.1} MB) per step",
+            comm.size(),
+            cfg.batch / cfg.micro_batch / comm.size(),
+            cfg.micro_batch,
+            values as f64 * 4.0 / 1e6
+        ));
+    }
     let per_epoch: usize = train_sets.iter().map(|d| d.samples.len()).sum();
     let run = Run {
         cfg,
+        comm,
         out,
         files,
         val_sets,
@@ -67,7 +102,32 @@ pub fn train(
     if progress.skipped > 0 {
         report(&format!("{} sample reads failed and were skipped in all (listed above)", progress.skipped));
     }
+    let cost = t.exchange_cost();
+    if cost.steps > 0 {
+        report(&format!(
+            "gradient exchange: {:.1} ms per step, {:.1} ms of it in the all-reduce ({} steps, {} values each)",
+            1e3 * cost.total_seconds / cost.steps as f64,
+            1e3 * cost.reduce_seconds / cost.steps as f64,
+            cost.steps,
+            cost.values
+        ));
+    }
     Ok(records)
+}
+
+/// Each optimiser step's micro-batches must split evenly over the ranks.
+fn check_split(cfg: &TrainConfig, ranks: usize) -> Result<()> {
+    let passes = cfg.batch / cfg.micro_batch;
+    if !passes.is_multiple_of(ranks) {
+        bail!(
+            "--batch {} in micro-batches of {} is {passes} forward pass(es) per step, which do not split evenly \
+             over {ranks} ranks: give --batch a multiple of {ranks} x --micro-batch (a resumed run keeps its \
+             saved batch and micro-batch, so it runs on a number of ranks that divides {passes})",
+            cfg.batch,
+            cfg.micro_batch
+        );
+    }
+    Ok(())
 }
 
 fn check_shapes(cfg: &TrainConfig) -> Result<()> {
@@ -171,6 +231,7 @@ fn start<'g>(
 /// What stays fixed through a run's epochs.
 struct Run<'a> {
     cfg: &'a TrainConfig,
+    comm: &'a Comm,
     out: &'a Path,
     files: RunFiles,
     val_sets: Vec<Dataset>,
@@ -189,27 +250,44 @@ struct Progress {
 }
 
 impl Run<'_> {
-    /// The validation record of the model as it stands.
+    /// The validation record of the model as it stands (every rank validates its share).
     fn record(&self, t: &Trainer, epoch: usize, loss: Option<f64>, lr: f64) -> Result<Record> {
-        let (metrics, sets) = t.validate(&self.val_sets)?;
+        let (metrics, sets) = t.validate(self.comm, &self.val_sets)?;
         let [alpha, beta, gamma] = t.term_factors()?;
         let seconds = self.begin.elapsed().as_secs_f64();
         Ok(Record { step: t.step, epoch, loss, alpha, beta, gamma, lr, metrics, sets, seconds })
     }
 
+    /// A message of this rank's own (a sample it could not read): rank 0's through `report`, the
+    /// others' straight to stderr with their rank.
+    fn warn(&self, msg: &str) {
+        if self.comm.is_root() {
+            (self.report)(msg)
+        } else {
+            eprintln!("{}{msg}", self.comm.prefix());
+        }
+    }
+
     /// The records a (resumed) run lacks before its next step: the validation before training,
     /// or that of an epoch whose end was saved but not yet recorded when the run was killed.
+    /// Rank 0's records decide, for every rank (validation is a collective).
     fn catch_up(&self, t: &Trainer, at: &Position, records: &mut Vec<Record>) -> Result<()> {
-        if at.batch == 0 && at.epoch > 0 && records.last().is_some_and(|r| r.epoch < at.epoch) {
+        let root = self.comm.is_root();
+        let unrecorded = at.batch == 0 && at.epoch > 0 && records.last().is_some_and(|r| r.epoch < at.epoch);
+        if self.comm.broadcast_bool(unrecorded) {
             let lr = scheduled_lr(self.cfg, at.epoch - 1, t.step.saturating_sub(1), self.steps_per_epoch);
             let r = self.record(t, at.epoch, at.finished_loss, lr)?;
-            append_line(&self.files.metrics, &serde_json::to_string(&r)?)?;
-            t.keep_best(&self.files, records, &r)?;
+            if root {
+                append_line(&self.files.metrics, &serde_json::to_string(&r)?)?;
+                t.keep_best(&self.files, records, &r)?;
+            }
             records.push(r);
         }
-        if records.is_empty() {
+        if self.comm.broadcast_bool(records.is_empty()) {
             let r = self.record(t, 0, None, scheduled_lr(self.cfg, 0, 0, self.steps_per_epoch))?;
-            append_line(&self.files.metrics, &serde_json::to_string(&r)?)?;
+            if root {
+                append_line(&self.files.metrics, &serde_json::to_string(&r)?)?;
+            }
             (self.report)(&format!("before training: {}", per_set_line(&r)));
             records.push(r);
         }
@@ -218,6 +296,10 @@ impl Run<'_> {
 
     /// Trains the rest of epoch `at.epoch` from micro-batch `at.batch`, saving every
     /// `save_every` steps. Returns the rate of its last step, or None when `stop` ended it (saved).
+    ///
+    /// Each optimiser step takes the next batch / micro-batch micro-batches (the epoch's last
+    /// step may take fewer); of those, rank r of n trains the r-th, (r + n)-th, ... A step whose
+    /// micro-batches all failed to load is no step.
     fn epoch(
         &self,
         t: &mut Trainer,
@@ -227,45 +309,62 @@ impl Run<'_> {
         stop: &AtomicBool,
         progress: &mut Progress,
     ) -> Result<Option<f64>> {
-        let (cfg, epoch) = (self.cfg, at.epoch);
+        let (cfg, epoch, comm) = (self.cfg, at.epoch, self.comm);
         let accum = cfg.batch / cfg.micro_batch;
+        let total = micro_batches_per_epoch(train_sets, cfg.micro_batch);
+        let steps: Vec<std::ops::Range<usize>> =
+            (at.batch..total).step_by(accum).map(|s| s..(s + accum).min(total)).collect();
+        let mine = |r: &std::ops::Range<usize>| r.clone().filter(|k| comm.owns(k - r.start)).collect::<Vec<_>>();
+        let mut batches =
+            epoch_batches(train_sets.clone(), loader, epoch as u64, steps.iter().flat_map(mine).collect());
         // The rate of the step last taken, for the epoch's record.
         let mut lr = scheduled_lr(cfg, epoch, t.step, self.steps_per_epoch);
-        let mut pending = 0usize;
-        for b in epoch_batches(train_sets.clone(), loader, epoch as u64, at.batch) {
-            for s in &b.skipped {
-                (self.report)(&format!("skipped {s}"));
+        for range in &steps {
+            let mut tally = StepTally::default();
+            for k in mine(range) {
+                let (got, b) =
+                    batches.next().with_context(|| format!("the batch loader ended before micro-batch {k}"))?;
+                debug_assert_eq!(got, k);
+                for s in &b.skipped {
+                    self.warn(&format!("skipped {s}"));
+                }
+                progress.skipped += b.skipped.len();
+                if b.size > 0 {
+                    tally.loss_sum += t.micro_step(&b, 1.0 / accum as f32)? * accum as f64;
+                    tally.batches += 1;
+                    tally.samples += b.size;
+                }
             }
-            progress.skipped += b.skipped.len();
-            at.batch += 1;
-            if b.size > 0 {
-                at.loss_sum += t.micro_step(&b, 1.0 / accum as f32)? * accum as f64;
-                at.loss_n += 1;
-                progress.samples += b.size;
-                pending += 1;
+            tally.stop = stop.load(Ordering::Relaxed) as usize;
+            // The job's gradients and tallies, the same on every rank from here on.
+            let job = t.exchange(comm, tally)?;
+            at.batch = range.end;
+            at.loss_sum += job.loss_sum;
+            at.loss_n += job.batches;
+            progress.samples += job.samples;
+            if job.samples > 0 {
+                lr = scheduled_lr(cfg, epoch, t.step, self.steps_per_epoch);
+                t.optimizer_step(lr as f32)?;
+                let speed = progress.samples as f64 / progress.clock.elapsed().as_secs_f64();
+                // Samples still to train (this epoch's rest and the epochs after), at this speed;
+                // validation time is not in it.
+                let left = (self.per_epoch * (cfg.epochs - epoch))
+                    .saturating_sub((at.batch * cfg.micro_batch).min(self.per_epoch));
+                (self.report)(&format!(
+                    "epoch {epoch} step {} loss {:.4}, {speed:.2} samples/s, about {:.0} min of training left",
+                    t.step,
+                    at.loss_sum / at.loss_n as f64,
+                    left as f64 / speed / 60.0
+                ));
             }
-            if pending < accum {
-                continue;
+            // A process alone stops right after the step that saw Ctrl-C; the ranks of a job
+            // stop together, at the step whose exchange carried a rank's request.
+            let stopping = job.stop > 0 || (!comm.is_distributed() && stop.load(Ordering::Relaxed));
+            let every = cfg.save_every > 0 && t.step.is_multiple_of(cfg.save_every as u64) && job.samples > 0;
+            if every || stopping {
+                self.save(t, at)?;
             }
-            lr = scheduled_lr(cfg, epoch, t.step, self.steps_per_epoch);
-            t.optimizer_step(lr as f32)?;
-            pending = 0;
-            let speed = progress.samples as f64 / progress.clock.elapsed().as_secs_f64();
-            // Samples still to train (this epoch's rest and the epochs after), at this speed;
-            // validation time is not in it.
-            let left = (self.per_epoch * (cfg.epochs - epoch))
-                .saturating_sub((at.batch * cfg.micro_batch).min(self.per_epoch));
-            (self.report)(&format!(
-                "epoch {epoch} step {} loss {:.4}, {speed:.2} samples/s, about {:.0} min of training left",
-                t.step,
-                at.loss_sum / at.loss_n as f64,
-                left as f64 / speed / 60.0
-            ));
-            let every = cfg.save_every > 0 && t.step.is_multiple_of(cfg.save_every as u64);
-            if every || stop.load(Ordering::Relaxed) {
-                t.save(&self.files, at)?;
-            }
-            if stop.load(Ordering::Relaxed) {
+            if stopping {
                 (self.report)(&format!(
                     "interrupted at epoch {epoch} step {}: saved; continue with --resume --out {}",
                     t.step,
@@ -274,11 +373,15 @@ impl Run<'_> {
                 return Ok(None);
             }
         }
-        if pending > 0 {
-            lr = scheduled_lr(cfg, epoch, t.step, self.steps_per_epoch);
-            t.optimizer_step(lr as f32)?;
-        }
         Ok(Some(lr))
+    }
+
+    /// The run's state saved (by rank 0).
+    fn save(&self, t: &Trainer, at: &Position) -> Result<()> {
+        if self.comm.is_root() {
+            t.save(&self.files, at)?;
+        }
+        Ok(())
     }
 
     /// An epoch's end: the state saved, then validated and recorded (a run killed in between
@@ -287,8 +390,12 @@ impl Run<'_> {
         let epoch = at.epoch;
         let mean_loss = at.loss_sum / at.loss_n.max(1) as f64;
         *at = Position { epoch: epoch + 1, finished_loss: Some(mean_loss), ..Default::default() };
-        t.save(&self.files, at)?;
+        self.save(t, at)?;
         let r = self.record(t, epoch + 1, Some(mean_loss), lr)?;
+        if !self.comm.is_root() {
+            records.push(r);
+            return Ok(());
+        }
         append_line(&self.files.metrics, &serde_json::to_string(&r)?)?;
         let best = t.keep_best(&self.files, records, &r)?;
         (self.report)(&format!(
