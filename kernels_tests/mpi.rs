@@ -280,3 +280,36 @@ fn a_rank_that_fails_or_is_killed_ends_the_job() {
     failed(mpirun(&[(1, odgpu_argv(&args)), (1, killed)]), &[]);
     assert!(begin.elapsed() < Duration::from_secs(300), "the job took {:?} to end", begin.elapsed());
 }
+
+#[test]
+fn sharded_lidar_projection_writes_what_one_process_writes() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let calib = Path::new(env!("CARGO_MANIFEST_DIR")).join("kernels_tests/fixtures/kitti_2011_09_26");
+    let dir = scratch("project");
+    let velo = dir.join("velo");
+    std::fs::create_dir_all(&velo).unwrap();
+    // Three scans of a grid of points ahead of the car, each shifted: rank 0 takes two, rank 1 one.
+    for f in 0..3 {
+        let pts: Vec<[f32; 4]> = (0..2000)
+            .map(|i| [5.0 + (i % 50) as f32 * 0.6 + f as f32, -8.0 + (i / 50) as f32 * 0.4, -1.0, 0.5])
+            .collect();
+        odgpu::lidar::velodyne::write_bin(&velo.join(format!("{f:010}.bin")), &pts).unwrap();
+    }
+    let args = |out: &Path| {
+        ["project", "--calib-dir", s(&calib), "--velo", s(&velo), "--output", s(out), "--format", "npy"]
+            .map(String::from)
+            .to_vec()
+    };
+    let (out1, out2) = (dir.join("one"), dir.join("two"));
+    let one = ok(single(&args(&out1).iter().map(String::as_str).collect::<Vec<_>>()));
+    let two = ok(mpirun(&[(2, std::iter::once(bin().to_string()).chain(args(&out2)).collect())]));
+    // The same totals, printed once.
+    let total = |t: &str| t.lines().find(|l| l.starts_with("3 frames")).map(str::to_string);
+    assert!(total(&one).is_some(), "{one}");
+    assert_eq!(total(&one).map(|l| l.replace(s(&out1), "OUT")), total(&two).map(|l| l.replace(s(&out2), "OUT")));
+    assert_eq!(two.matches("3 frames").count(), 1, "{two}");
+    for f in 0..3 {
+        let name = format!("{f:010}.npy");
+        assert!(std::fs::read(out1.join(&name)).unwrap() == std::fs::read(out2.join(&name)).unwrap(), "{name} differs");
+    }
+}

@@ -38,7 +38,9 @@ pub struct ExchangeCost {
     pub steps: usize,
     /// Values (f32) per exchange.
     pub values: usize,
-    /// Seconds in the all-reduce itself, and in it with the copies to and from the device.
+    /// Seconds waiting for the slowest rank to finish its share, in the all-reduce itself, and
+    /// in all of the exchange (with the copies to and from the device).
+    pub wait_seconds: f64,
     pub reduce_seconds: f64,
     pub total_seconds: f64,
 }
@@ -75,6 +77,12 @@ impl Trainer<'_> {
         // skips it, as one process would), not a zero gradient that weight decay would act on.
         host.extend(self.trainable.iter().map(|p| p.grad.borrow().is_some() as u8 as f32));
         host.extend_from_slice(&tally.pack());
+        // The wait for the slowest rank apart from the transfer itself: the first is load
+        // imbalance (or a slower device), only the second is what more ranks or a slower network
+        // would cost.
+        let wait = Instant::now();
+        comm.barrier();
+        let wait_seconds = wait.elapsed().as_secs_f64();
         let reduce = Instant::now();
         comm.sum_f32(&mut host);
         let reduce_seconds = reduce.elapsed().as_secs_f64();
@@ -97,6 +105,7 @@ impl Trainer<'_> {
         let mut cost = self.exchange_cost.get();
         cost.steps += 1;
         cost.values = self.exchange_values();
+        cost.wait_seconds += wait_seconds;
         cost.reduce_seconds += reduce_seconds;
         cost.total_seconds += begin.elapsed().as_secs_f64();
         self.exchange_cost.set(cost);

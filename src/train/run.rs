@@ -92,24 +92,27 @@ pub fn train(
         threads: cfg.threads,
     };
     let train_sets = Arc::new(train_sets);
-    let mut progress = Progress { samples: 0, skipped, clock: Instant::now() };
+    let mut progress = Progress { samples: 0, skipped, clock: Instant::now(), epoch_samples: 0, epoch_seconds: 0.0 };
     while at.epoch < cfg.epochs {
         let Some(lr) = run.epoch(&mut t, &mut at, &train_sets, &loader, stop, &mut progress)? else {
             return Ok(records);
         };
-        run.finish_epoch(&t, &mut at, lr, &mut records)?;
+        run.finish_epoch(&t, &mut at, lr, &progress, &mut records)?;
     }
     if progress.skipped > 0 {
         report(&format!("{} sample reads failed and were skipped in all (listed above)", progress.skipped));
     }
     let cost = t.exchange_cost();
     if cost.steps > 0 {
+        let ms = |s: f64| 1e3 * s / cost.steps as f64;
         report(&format!(
-            "gradient exchange: {:.1} ms per step, {:.1} ms of it in the all-reduce ({} steps, {} values each)",
-            1e3 * cost.total_seconds / cost.steps as f64,
-            1e3 * cost.reduce_seconds / cost.steps as f64,
-            cost.steps,
-            cost.values
+            "gradient exchange per step: {:.1} ms, of which {:.1} ms waiting for the slowest rank and {:.1} ms in \
+             the all-reduce of {} values ({} steps)",
+            ms(cost.total_seconds),
+            ms(cost.wait_seconds),
+            ms(cost.reduce_seconds),
+            cost.values,
+            cost.steps
         ));
     }
     Ok(records)
@@ -247,6 +250,9 @@ struct Progress {
     samples: usize,
     skipped: usize,
     clock: Instant,
+    /// The last epoch's training alone (no validation): samples and seconds.
+    epoch_samples: usize,
+    epoch_seconds: f64,
 }
 
 impl Run<'_> {
@@ -319,6 +325,7 @@ impl Run<'_> {
             epoch_batches(train_sets.clone(), loader, epoch as u64, steps.iter().flat_map(mine).collect());
         // The rate of the step last taken, for the epoch's record.
         let mut lr = scheduled_lr(cfg, epoch, t.step, self.steps_per_epoch);
+        let (began, samples_before) = (Instant::now(), progress.samples);
         for range in &steps {
             let mut tally = StepTally::default();
             for k in mine(range) {
@@ -373,6 +380,8 @@ impl Run<'_> {
                 return Ok(None);
             }
         }
+        progress.epoch_samples = progress.samples - samples_before;
+        progress.epoch_seconds = began.elapsed().as_secs_f64();
         Ok(Some(lr))
     }
 
@@ -386,7 +395,14 @@ impl Run<'_> {
 
     /// An epoch's end: the state saved, then validated and recorded (a run killed in between
     /// re-validates on resume), best.safetensors and curves.png brought up to date.
-    fn finish_epoch(&self, t: &Trainer, at: &mut Position, lr: f64, records: &mut Vec<Record>) -> Result<()> {
+    fn finish_epoch(
+        &self,
+        t: &Trainer,
+        at: &mut Position,
+        lr: f64,
+        progress: &Progress,
+        records: &mut Vec<Record>,
+    ) -> Result<()> {
         let epoch = at.epoch;
         let mean_loss = at.loss_sum / at.loss_n.max(1) as f64;
         *at = Position { epoch: epoch + 1, finished_loss: Some(mean_loss), ..Default::default() };
@@ -399,8 +415,11 @@ impl Run<'_> {
         append_line(&self.files.metrics, &serde_json::to_string(&r)?)?;
         let best = t.keep_best(&self.files, records, &r)?;
         (self.report)(&format!(
-            "epoch {} done: loss {mean_loss:.4}, weights {:.3} {:.3} {:.3}; {}{}",
+            "epoch {} done ({} samples in {:.1} s, {:.2} samples/s): loss {mean_loss:.4}, weights {:.3} {:.3} {:.3}; {}{}",
             epoch + 1,
+            progress.epoch_samples,
+            progress.epoch_seconds,
+            progress.epoch_samples as f64 / progress.epoch_seconds.max(1e-9),
             r.alpha,
             r.beta,
             r.gamma,
