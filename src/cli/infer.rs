@@ -185,7 +185,10 @@ pub fn run(gpu: &Gpu, comm: &Comm, args: &InferArgs) -> Result<()> {
     if root {
         eprintln!("network input lower bound {input_size} ({why})");
     }
-    let predictor = Predictor::new(gpu, ck.build(gpu)?, input_size)?;
+    let model = ck.build(gpu)?;
+    // The host copy of the weights is not needed once they are on the device (vits: 99 MB).
+    drop(ck);
+    let predictor = Predictor::new(gpu, model, input_size)?;
     if root {
         eprintln!("loaded in {:.2} s", t0.elapsed().as_secs_f64());
     }
