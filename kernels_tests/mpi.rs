@@ -226,10 +226,13 @@ fn two_ranks_train_as_one_process_with_the_same_global_batch() {
     };
     assert_eq!(names(&run1), names(&run2));
     // A resume on 3 ranks cannot split 4 passes per step: every rank stops, with the reason.
-    failed(
+    let refused = failed(
         mpirun(&[(3, odgpu_argv(&train_args(&run2, "4", true)))]),
         &["4 forward pass(es) per step, which do not split evenly over 3 ranks"],
     );
+    // Every rank finds this alike, so they exit together and rank 0 alone says it: no MPI_Abort.
+    assert_eq!(refused.matches("do not split evenly").count(), 1, "said once, by rank 0:\n{refused}");
+    assert!(!refused.contains("MPI_ABORT"), "a refusal every rank reaches needs no abort:\n{refused}");
     assert_eq!(read_records(&run2.join("metrics.jsonl")).unwrap().len(), 4, "the refused resume wrote nothing");
 }
 

@@ -7,10 +7,15 @@ fn main() -> ExitCode {
     match odgpu_cli::run(&comm) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {}{e:#}", comm.prefix());
-            if comm.is_distributed() {
-                // The other ranks may be waiting for this one in a collective: end them all.
-                comm.abort(1);
+            let together = e.downcast_ref::<odgpu::dist::EveryRank>().is_some();
+            if !together {
+                eprintln!("error: {}{e:#}", comm.prefix());
+                if comm.is_distributed() {
+                    // The other ranks may be waiting for this one in a collective: end them all.
+                    comm.abort(1);
+                }
+            } else if comm.is_root() {
+                eprintln!("error: {e:#}");
             }
             ExitCode::FAILURE
         }

@@ -359,8 +359,9 @@ fn run_folder(
     let mut secs = [t0.elapsed().as_secs_f64()];
     comm.max_f64(&mut secs);
     let ([ok, failed, passes], secs) = (counts.map(|c| c as usize), secs[0]);
+    let failures = || odgpu::dist::EveryRank(format!("{failed} of {in_folder} images failed (listed above)"));
     if !comm.is_root() {
-        return Ok(());
+        return if failed > 0 { Err(failures().into()) } else { Ok(()) };
     }
     let ranks = if comm.is_distributed() { format!(" over {} ranks", comm.size()) } else { String::new() };
     println!(
@@ -373,7 +374,7 @@ fn run_folder(
         println!("{}", s.describe());
     }
     if failed > 0 {
-        bail!("{failed} of {in_folder} images failed (listed above)");
+        return Err(failures().into());
     }
     Ok(())
 }

@@ -380,7 +380,12 @@ pub(crate) fn run_config(
     })?;
     bar.finish_and_clear();
     if STOP.load(Ordering::SeqCst) {
-        bail!("interrupted: the run in {} is saved; continue it with --resume", out.display());
+        // (train sets STOP on every rank of a job when any rank's request stopped it.)
+        return Err(odgpu::dist::EveryRank(format!(
+            "interrupted: the run in {} is saved; continue it with --resume",
+            out.display()
+        ))
+        .into());
     }
     if let (Some(first), Some(last), true) = (records.first(), records.last(), comm.is_root()) {
         println!(

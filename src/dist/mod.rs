@@ -162,6 +162,21 @@ impl Comm {
     }
 }
 
+/// An error that every rank of a job reaches together, at the same point (a setting that does not
+/// split, a stop every rank agreed on): the ranks then exit in order with it, printed once by rank
+/// 0, rather than one of them ending the others with MPI_Abort. Any other error on any rank aborts
+/// the job.
+#[derive(Debug)]
+pub struct EveryRank(pub String);
+
+impl std::fmt::Display for EveryRank {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for EveryRank {}
+
 /// A fingerprint of f32 values, their bits in order (FNV-1a): equal on two ranks exactly when
 /// they hold the same values.
 pub fn fingerprint(values: &[f32]) -> u64 {

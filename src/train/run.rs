@@ -22,7 +22,8 @@ use crate::model::load::{open, Checkpoint, LoadOptions};
 use crate::model::weights::{read_safetensors, write_safetensors, HostTensor};
 
 /// Runs (or, with `resume`, continues) training into `out`, calling `report` with progress.
-/// When `stop` is set (Ctrl-C), the run saves itself at the next optimiser step and returns.
+/// When `stop` is set (Ctrl-C), the run saves itself at the next optimiser step and returns
+/// (with `stop` set on every rank of a job, whichever rank was asked).
 ///
 /// Under a job of several ranks (`comm`) every rank calls this alike: each trains its share of
 /// every batch's micro-batches, the gradients are summed before each step (`exchange`), and
@@ -54,11 +55,12 @@ pub fn train(
     let (mut t, mut at) = start(gpu, cfg, out, &files, resume, f_mean, &train_sets, report)?;
     if comm.is_distributed() {
         if !comm.all_equal(t.fingerprint()?) {
-            bail!(
+            return Err(crate::dist::EveryRank(format!(
                 "the ranks start from different weights: a resumed run reads {} on every rank, so the run \
                  folder must be the same on every machine (a shared file system)",
                 files.checkpoint.display()
-            );
+            ))
+            .into());
         }
         let values = t.exchange_values();
         report(&format!(
@@ -122,13 +124,14 @@ pub fn train(
 fn check_split(cfg: &TrainConfig, ranks: usize) -> Result<()> {
     let passes = cfg.batch / cfg.micro_batch;
     if !passes.is_multiple_of(ranks) {
-        bail!(
+        // Every rank finds this alike, before any collective.
+        return Err(crate::dist::EveryRank(format!(
             "--batch {} in micro-batches of {} is {passes} forward pass(es) per step, which do not split evenly \
              over {ranks} ranks: give --batch a multiple of {ranks} x --micro-batch (a resumed run keeps its \
              saved batch and micro-batch, so it runs on a number of ranks that divides {passes})",
-            cfg.batch,
-            cfg.micro_batch
-        );
+            cfg.batch, cfg.micro_batch
+        ))
+        .into());
     }
     Ok(())
 }
@@ -372,6 +375,8 @@ impl Run<'_> {
                 self.save(t, at)?;
             }
             if stopping {
+                // Every rank says it stopped, whichever rank was asked.
+                stop.store(true, Ordering::Relaxed);
                 (self.report)(&format!(
                     "interrupted at epoch {epoch} step {}: saved; continue with --resume --out {}",
                     t.step,
@@ -414,12 +419,18 @@ impl Run<'_> {
         }
         append_line(&self.files.metrics, &serde_json::to_string(&r)?)?;
         let best = t.keep_best(&self.files, records, &r)?;
+        // (A run resumed at an epoch's very end trained none of it here.)
+        let pace = match progress.epoch_samples {
+            0 => String::new(),
+            n => format!(
+                " ({n} samples in {:.1} s, {:.2} samples/s)",
+                progress.epoch_seconds,
+                n as f64 / progress.epoch_seconds
+            ),
+        };
         (self.report)(&format!(
-            "epoch {} done ({} samples in {:.1} s, {:.2} samples/s): loss {mean_loss:.4}, weights {:.3} {:.3} {:.3}; {}{}",
+            "epoch {} done{pace}: loss {mean_loss:.4}, weights {:.3} {:.3} {:.3}; {}{}",
             epoch + 1,
-            progress.epoch_samples,
-            progress.epoch_seconds,
-            progress.epoch_samples as f64 / progress.epoch_seconds.max(1e-9),
             r.alpha,
             r.beta,
             r.gamma,
