@@ -27,6 +27,16 @@ fn tensors_round_trip_and_buffers_are_reused() {
         let again = gpu.empty(&[10, 100]).unwrap();
         assert_eq!(gpu.buffers_created(), before, "a dropped buffer of the same class is reused");
         drop(again);
+        // A larger free buffer (up to twice the size) serves a smaller tensor, which binds and
+        // reads back only its own bytes.
+        let big = gpu.upload(&[3_000_017], &vec![7.0; 3_000_017]).unwrap();
+        drop(big);
+        let before = gpu.buffers_created();
+        let small: Vec<f32> = (0..2_000_003).map(|i| (i % 977) as f32).collect();
+        let t = gpu.upload(&[2_000_003], &small).unwrap();
+        assert_eq!(gpu.buffers_created(), before, "a free buffer 1.5x the size was not reused");
+        assert!(gpu.to_vec(&t).unwrap() == small);
+        assert!(gpu.to_vec(&gpu.duplicate(&t).unwrap()).unwrap() == small, "a device copy from the reused buffer");
     });
 }
 

@@ -22,6 +22,13 @@ pub struct InferBench {
     pub head_peak: u64,
     pub weights_bytes: u64,
     pub texture_bytes: u64,
+    /// Of those, bytes in textures alive after the runs (the weights' staged operands).
+    pub texture_weight_bytes: u64,
+    /// Bytes the buffer pool holds after the runs, in use or free.
+    pub buffer_bytes: u64,
+    /// Peak resident memory of the process before the model was built and after the runs.
+    pub rss_before: Option<u64>,
+    pub rss_peak: Option<u64>,
     /// The first (compiling) run's total.
     pub first_s: f64,
     /// With `profile`: (kernel, dispatches, seconds) of one more run, each dispatch waited for.
@@ -49,6 +56,7 @@ pub fn bench_infer(
     if !height.is_multiple_of(p) || !width.is_multiple_of(p) || height == 0 || width == 0 {
         anyhow::bail!("--size/--width must be positive multiples of {p}, got {height}x{width}");
     }
+    let rss_before = super::peak_rss_bytes();
     let model = DepthAnything::random(gpu, &cfg, 1)?;
     gpu.sync()?;
     let weights_bytes = gpu.memory().1;
@@ -114,6 +122,10 @@ pub fn bench_infer(
         head_peak,
         weights_bytes,
         texture_bytes: gpu.texture_bytes(),
+        texture_weight_bytes: gpu.texture_live_bytes(),
+        buffer_bytes: gpu.memory().0,
+        rss_before,
+        rss_peak: super::peak_rss_bytes(),
         first_s,
         kernels,
         host,

@@ -116,14 +116,14 @@ impl Gpu {
                 self.limits.max_buffer_size >> 20
             );
         }
-        let class = size_class(bytes);
-        let taken = self.pool.borrow_mut().take(class);
-        let buffer = match taken {
-            Some(b) => b,
+        let wanted = size_class(bytes);
+        let taken = self.pool.borrow_mut().take(wanted);
+        let (class, buffer) = match taken {
+            Some(found) => found,
             None => {
-                let b = self.create_storage_buffer(class);
-                self.pool.borrow_mut().note_created(class);
-                b
+                let b = self.create_storage_buffer(wanted);
+                self.pool.borrow_mut().note_created(wanted);
+                (wanted, b)
             }
         };
         Ok(Tensor {

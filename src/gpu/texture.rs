@@ -15,6 +15,8 @@ pub(crate) struct TexturePool {
     free: HashMap<(u32, u32), Vec<(wgpu::Texture, wgpu::TextureView)>>,
     /// Bytes of every texture created (textures are kept for reuse, never released).
     pub held_bytes: u64,
+    /// Bytes of the textures in use now (staged operands, weights' textures).
+    pub live_bytes: u64,
 }
 
 struct TextureStorage {
@@ -26,7 +28,9 @@ struct TextureStorage {
 impl Drop for TextureStorage {
     fn drop(&mut self) {
         if let Some(t) = self.inner.take() {
-            self.pool.borrow_mut().free.entry(self.size).or_default().push(t);
+            let mut pool = self.pool.borrow_mut();
+            pool.live_bytes -= self.size.0 as u64 * self.size.1 as u64 * 16;
+            pool.free.entry(self.size).or_default().push(t);
         }
     }
 }
@@ -58,6 +62,10 @@ impl Gpu {
     pub fn texture_bytes(&self) -> u64 {
         self.textures.borrow().held_bytes
     }
+    /// Bytes in textures in use now.
+    pub fn texture_live_bytes(&self) -> u64 {
+        self.textures.borrow().live_bytes
+    }
 
     /// A texture of width x height texels with undefined contents, from the pool.
     pub fn texture(&self, width: u32, height: u32) -> Result<Texture> {
@@ -66,13 +74,15 @@ impl Gpu {
             bail!("a {width}x{height} texture is outside this device's 1..{max} texture size");
         }
         let reused = self.textures.borrow_mut().free.get_mut(&(width, height)).and_then(|v| v.pop());
+        let bytes = width as u64 * height as u64 * 16;
         let inner = match reused {
             Some(t) => t,
             None => {
-                self.textures.borrow_mut().held_bytes += width as u64 * height as u64 * 16;
+                self.textures.borrow_mut().held_bytes += bytes;
                 self.create_texture(width, height)
             }
         };
+        self.textures.borrow_mut().live_bytes += bytes;
         Ok(Texture {
             storage: TextureStorage { inner: Some(inner), size: (width, height), pool: self.textures.clone() },
         })
