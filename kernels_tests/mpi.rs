@@ -263,6 +263,13 @@ fn sharded_folder_inference_writes_what_one_process_writes() {
         let (a, b) = (std::fs::read(out1.join(name)).unwrap(), std::fs::read(out2.join(name)).unwrap());
         assert!(a == b, "{name} differs between one process and two ranks");
     }
+    // One image does not split: both ranks refuse alike, rank 0 alone says so, nobody aborts.
+    let one_image = input.join("odd.png");
+    let argv =
+        odgpu_argv(&["infer", "--model", s(&model), "--input", s(&one_image), "--output", s(&dir.join("x.npy"))]);
+    let refused = failed(mpirun(&[(2, argv)]), &["one image does not split over 2 ranks"]);
+    assert_eq!(refused.matches("does not split").count(), 1, "said once, by rank 0:\n{refused}");
+    assert!(!refused.contains("MPI_ABORT"), "a refusal every rank reaches needs no abort:\n{refused}");
 }
 
 #[test]

@@ -140,11 +140,11 @@ pub fn run(gpu: &Gpu, comm: &Comm, args: &InferArgs) -> Result<()> {
         bail!("--input {}: no such image or folder", args.input.display());
     }
     if !folder && comm.is_distributed() {
-        bail!(
+        return Err(odgpu::dist::every_rank(format!(
             "--input {}: one image does not split over {} ranks; run it as one process",
             args.input.display(),
             comm.size()
-        );
+        )));
     }
     let format = if folder {
         DepthFormat::from_name(&args.format).with_context(|| format!("--format {}", args.format))?
@@ -359,9 +359,9 @@ fn run_folder(
     let mut secs = [t0.elapsed().as_secs_f64()];
     comm.max_f64(&mut secs);
     let ([ok, failed, passes], secs) = (counts.map(|c| c as usize), secs[0]);
-    let failures = || odgpu::dist::EveryRank(format!("{failed} of {in_folder} images failed (listed above)"));
+    let failures = || odgpu::dist::every_rank(format!("{failed} of {in_folder} images failed (listed above)"));
     if !comm.is_root() {
-        return if failed > 0 { Err(failures().into()) } else { Ok(()) };
+        return if failed > 0 { Err(failures()) } else { Ok(()) };
     }
     let ranks = if comm.is_distributed() { format!(" over {} ranks", comm.size()) } else { String::new() };
     println!(
@@ -374,7 +374,7 @@ fn run_folder(
         println!("{}", s.describe());
     }
     if failed > 0 {
-        return Err(failures().into());
+        return Err(failures());
     }
     Ok(())
 }

@@ -10,7 +10,7 @@ mod stereo;
 mod synth;
 mod train;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 use odgpu::dist::Comm;
@@ -73,10 +73,11 @@ fn open_gpu(adapter: &Option<String>, comm: &Comm) -> Result<Gpu> {
 /// The commands that do not split their work over ranks refuse to run as several.
 fn alone(comm: &Comm, what: &str) -> Result<()> {
     if comm.is_distributed() {
-        bail!(
+        // Every rank refuses alike, so rank 0 alone says it (no abort).
+        return Err(odgpu::dist::every_rank(format!(
             "odgpu {what} runs as one process; under mpirun only train, infer (a folder), stereo --drive and \
              project (a folder) split their work over the ranks"
-        );
+        )));
     }
     Ok(())
 }

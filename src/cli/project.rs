@@ -134,7 +134,10 @@ pub fn run(comm: &Comm, args: &ProjectArgs) -> Result<()> {
     };
     let single = frames.len() == 1 && args.output.extension().is_some();
     if single && comm.is_distributed() {
-        bail!("one scan does not split over {} ranks; run it as one process", comm.size());
+        return Err(odgpu::dist::every_rank(format!(
+            "one scan does not split over {} ranks; run it as one process",
+            comm.size()
+        )));
     }
     let format = if single {
         DepthFormat::from_path(&args.output)?

@@ -90,7 +90,10 @@ pub fn run(gpu: &Gpu, comm: &Comm, a: &StereoArgs) -> Result<()> {
         return run_drive(gpu, comm, a, drive, &p);
     }
     if comm.is_distributed() {
-        bail!("one stereo pair does not split over {} ranks; run it as one process (or give --drive)", comm.size());
+        return Err(odgpu::dist::every_rank(format!(
+            "one stereo pair does not split over {} ranks; run it as one process (or give --drive)",
+            comm.size()
+        )));
     }
     let (left, right) = (a.left.as_ref().unwrap(), a.right.as_ref().unwrap());
     let format = DepthFormat::from_path(&a.output)?;

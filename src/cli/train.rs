@@ -381,11 +381,10 @@ pub(crate) fn run_config(
     bar.finish_and_clear();
     if STOP.load(Ordering::SeqCst) {
         // (train sets STOP on every rank of a job when any rank's request stopped it.)
-        return Err(odgpu::dist::EveryRank(format!(
+        return Err(odgpu::dist::every_rank(format!(
             "interrupted: the run in {} is saved; continue it with --resume",
             out.display()
-        ))
-        .into());
+        )));
     }
     if let (Some(first), Some(last), true) = (records.first(), records.last(), comm.is_root()) {
         println!(

@@ -177,6 +177,11 @@ impl std::fmt::Display for EveryRank {
 
 impl std::error::Error for EveryRank {}
 
+/// `message` as an error every rank of the job reaches together (see [`EveryRank`]).
+pub fn every_rank(message: impl Into<String>) -> anyhow::Error {
+    EveryRank(message.into()).into()
+}
+
 /// A fingerprint of f32 values, their bits in order (FNV-1a): equal on two ranks exactly when
 /// they hold the same values.
 pub fn fingerprint(values: &[f32]) -> u64 {

@@ -55,12 +55,11 @@ pub fn train(
     let (mut t, mut at) = start(gpu, cfg, out, &files, resume, f_mean, &train_sets, report)?;
     if comm.is_distributed() {
         if !comm.all_equal(t.fingerprint()?) {
-            return Err(crate::dist::EveryRank(format!(
+            return Err(crate::dist::every_rank(format!(
                 "the ranks start from different weights: a resumed run reads {} on every rank, so the run \
                  folder must be the same on every machine (a shared file system)",
                 files.checkpoint.display()
-            ))
-            .into());
+            )));
         }
         let values = t.exchange_values();
         report(&format!(
@@ -125,13 +124,12 @@ fn check_split(cfg: &TrainConfig, ranks: usize) -> Result<()> {
     let passes = cfg.batch / cfg.micro_batch;
     if !passes.is_multiple_of(ranks) {
         // Every rank finds this alike, before any collective.
-        return Err(crate::dist::EveryRank(format!(
+        return Err(crate::dist::every_rank(format!(
             "--batch {} in micro-batches of {} is {passes} forward pass(es) per step, which do not split evenly \
              over {ranks} ranks: give --batch a multiple of {ranks} x --micro-batch (a resumed run keeps its \
              saved batch and micro-batch, so it runs on a number of ranks that divides {passes})",
             cfg.batch, cfg.micro_batch
-        ))
-        .into());
+        )));
     }
     Ok(())
 }
