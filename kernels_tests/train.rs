@@ -381,8 +381,10 @@ fn ctrl_c_saves_the_cli_run_and_resume_continues_it() {
         assert!(t.elapsed().as_secs() < 300, "no checkpoint after 300 s");
         std::thread::sleep(std::time::Duration::from_millis(200));
     }
-    let kill = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
-    assert!(kill.success());
+    // Ctrl-C, as a terminal sends it (signalled directly: a minimal system has no `kill` program).
+    let pid = libc::pid_t::try_from(child.id()).unwrap();
+    // SAFETY: kill(2) reads no memory; the pid is the live child this test started.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGINT) }, 0, "kill -INT {pid}: {}", std::io::Error::last_os_error());
     let o = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "an interrupted run exits with an error: {stderr}");
