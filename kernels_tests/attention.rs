@@ -33,6 +33,36 @@ fn attention_forward_and_backward_match_reference() {
 }
 
 #[test]
+fn attention_in_chunks_of_query_rows_matches_reference_and_accumulates() {
+    // The portable path computes the scores a chunk of query rows at a time: chunks that do
+    // not divide the tokens (the forward 12 rows of 65, the backward 4), keys and values
+    // gathered over the chunks, into a dqkv written over or added to. The other paths
+    // ignore the chunk and must agree all the same.
+    with_each_gpu(|gpu| {
+        let (batch, tokens, heads, hd) = (2, 65, 3, 8);
+        let d = Dims { batch, tokens, heads, head_dim: hd };
+        let width = 3 * heads * hd;
+        let chunk = 4 * heads * tokens * 12;
+        let qkv = rounded(&rand_vec(batch * tokens * width, 7).iter().map(|v| v * 2.0).collect::<Vec<_>>());
+        let t = upload(gpu, &[batch, tokens, width], &qkv);
+        let (out, lse) = k::attention_forward_in_chunks(gpu, &t, heads, chunk).unwrap();
+        assert_close("attention_forward in chunks", &read(gpu, &out), &cpu::attention_forward(&d, &qkv), 1e-5, 1e-4);
+        let dout = rounded(&rand_vec(batch * tokens * heads * hd, 8));
+        let held = rounded(&rand_vec(batch * tokens * width, 9));
+        let g = upload(gpu, out.shape(), &dout);
+        let grad = cpu::attention_backward(&d, &qkv, &dout);
+        for accumulate in [false, true] {
+            // dqkv holds something either way: written over, or added to.
+            let dqkv = upload(gpu, &[batch, tokens, width], &held);
+            k::attention_backward_in_chunks(gpu, &t, &out, &lse, &g, heads, &dqkv, accumulate, chunk).unwrap();
+            let want: Vec<f64> = grad.iter().zip(&held).map(|(g, h)| if accumulate { g + h } else { *g }).collect();
+            let what = format!("attention_backward in chunks, accumulate {accumulate}");
+            assert_close(&what, &read(gpu, &dqkv), &want, 1e-4, 1e-3);
+        }
+    });
+}
+
+#[test]
 fn attention_memory_is_linear_in_tokens() {
     // The forward allocates out and lse, and on the portable path a bounded chunk of scores:
     // no buffer of tokens^2 entries.
@@ -58,6 +88,20 @@ fn attention_memory_is_linear_in_tokens() {
             "an N x N buffer per head would be {} bytes",
             tokens * tokens * 4 * heads
         );
+        // The backward: dqkv (the caller's), the row statistics and, staged or not, q, k, v
+        // and dout (linear), plus on the portable path its three score buffers of one chunk.
+        let (dout, dqkv) = (gpu.zeros(out.shape()).unwrap(), gpu.zeros(qkv.shape()).unwrap());
+        gpu.sync().unwrap();
+        gpu.reset_peak_memory();
+        let (before, tex_before) = (gpu.memory().1, gpu.texture_bytes());
+        k::attention_backward(gpu, &qkv, &out, &lse, &dout, heads, &dqkv, false).unwrap();
+        gpu.sync().unwrap();
+        let grown = gpu.memory().1 - before + gpu.texture_bytes() - tex_before;
+        let linear = 2 * lse.bytes() + 4 * out.bytes();
+        // The pool may hand out a free buffer of up to twice the size asked.
+        let allowed = 2 * (linear * 9 / 8 + chunk) + 4096;
+        assert!(grown <= allowed, "attention_backward allocated {grown} bytes, more than {allowed}");
+        assert!((grown as usize) < tokens * tokens * 4 * heads, "the backward allocated {grown} bytes: N x N per head");
     });
 }
 

@@ -1,5 +1,6 @@
 //! Launchers for shaders/attention.wgsl and attention_subgroup.wgsl, and the portable
-//! attention forward built on the tiled GEMM (shaders/matmul_tiled.wgsl) and softmax.wgsl.
+//! attention forward and backward built on the tiled GEMM (shaders/matmul_tiled.wgsl) and
+//! softmax.wgsl.
 
 use std::rc::Rc;
 
@@ -98,6 +99,12 @@ impl AttentionShape {
             ..Default::default()
         };
         matmul::pack_matrix(gpu, src, p)
+    }
+    /// Query rows per chunk of the portable path, so that `buffers` score buffers of
+    /// [heads, rows, tokens] hold at most `chunk_bytes` together (and each fits a binding).
+    fn chunk_rows(&self, gpu: &Gpu, chunk_bytes: usize, buffers: usize) -> usize {
+        let budget = (chunk_bytes / buffers).min(gpu.max_binding_bytes() as usize) / 4;
+        (budget / (self.heads * self.tokens).max(1)).clamp(1, self.tokens.max(1))
     }
     pub fn flops(&self) -> f64 {
         4.0 * (self.batch * self.heads * self.tokens * self.tokens * self.head_dim) as f64
@@ -250,10 +257,16 @@ pub const SCORE_CHUNK_BYTES: usize = 16 << 20;
 /// of S in place that also writes the log-sum-exp, and O = P V with the tiled GEMM writing each
 /// head's columns of out. The scores are materialised per chunk, so memory stays bounded at any
 /// token count.
-fn attention_portable_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: &Tensor, lse: &Tensor) -> Result<()> {
+fn attention_portable_forward(
+    gpu: &Gpu,
+    s: &AttentionShape,
+    qkv: &Tensor,
+    out: &Tensor,
+    lse: &Tensor,
+    chunk_bytes: usize,
+) -> Result<()> {
     let (d, ld, t, hd, h) = (s.dim(), 3 * s.dim(), s.tokens, s.head_dim, s.heads);
-    let budget = SCORE_CHUNK_BYTES.min(gpu.max_binding_bytes() as usize) / 4;
-    let tq = (budget / (h * t).max(1)).clamp(1, t.max(1));
+    let tq = s.chunk_rows(gpu, chunk_bytes, 1);
     let scores = gpu.empty(&[h * tq * t])?;
     let scale = 1.0 / (hd as f32).sqrt();
     for b in 0..s.batch {
@@ -293,6 +306,18 @@ fn attention_portable_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: 
 /// Returns out [B, N, H*hd] and the log-sum-exp of each score row [B, H, N] (the backward's only
 /// saved statistic: memory stays linear in N).
 pub fn attention_forward(gpu: &Gpu, qkv: &Tensor, heads: usize) -> Result<(Tensor, Tensor)> {
+    attention_forward_in_chunks(gpu, qkv, heads, SCORE_CHUNK_BYTES)
+}
+
+/// [`attention_forward`] with the portable path's scores held in chunks of at most
+/// `score_chunk_bytes` (the other paths hold no scores and ignore it): tests make it small, so
+/// that a few tokens cross chunk boundaries.
+pub fn attention_forward_in_chunks(
+    gpu: &Gpu,
+    qkv: &Tensor,
+    heads: usize,
+    score_chunk_bytes: usize,
+) -> Result<(Tensor, Tensor)> {
     let s = AttentionShape::of(qkv, heads)?;
     let out = gpu.empty(&[s.batch, s.tokens, s.dim()])?;
     let lse = gpu.empty(&[s.batch, s.heads, s.tokens])?;
@@ -300,7 +325,7 @@ pub fn attention_forward(gpu: &Gpu, qkv: &Tensor, heads: usize) -> Result<(Tenso
         return Ok((out, lse));
     }
     if gpu.subgroup_size.is_none() {
-        attention_portable_forward(gpu, &s, qkv, &out, &lse)?;
+        attention_portable_forward(gpu, &s, qkv, &out, &lse, score_chunk_bytes)?;
         return Ok((out, lse));
     }
     let (d, ld) = (s.dim(), 3 * s.dim());
@@ -318,6 +343,109 @@ pub fn attention_forward(gpu: &Gpu, qkv: &Tensor, heads: usize) -> Result<(Tenso
     Ok((out, lse))
 }
 
+/// The backward on the portable path, per chunk of query rows (all heads at once), on the tiled
+/// GEMM and the softmax kernels, with the scores recomputed rather than saved:
+/// S = scale * Q K^T, P = softmax(S) (the forward's very GEMM and softmax, so the forward's P);
+/// dP = dO V^T; dS = P * (dP - rowsum(dP * P)) (softmax_backward: that row sum is dO . O);
+/// dV += P^T dO, dQ = scale * dS K, dK += scale * dS^T Q. Three score buffers of one chunk are
+/// held at once, at most `chunk_bytes` together.
+#[allow(clippy::too_many_arguments)]
+fn attention_portable_backward(
+    gpu: &Gpu,
+    s: &AttentionShape,
+    qkv: &Tensor,
+    dout: &Tensor,
+    dqkv: &Tensor,
+    accumulate: bool,
+    chunk_bytes: usize,
+) -> Result<()> {
+    let (d, ld, t, hd, h) = (s.dim(), 3 * s.dim(), s.tokens, s.head_dim, s.heads);
+    let tq = s.chunk_rows(gpu, chunk_bytes, 3);
+    let (p_buf, dp_buf, ds_buf) = (gpu.empty(&[h * tq * t])?, gpu.empty(&[h * tq * t])?, gpu.empty(&[h * tq * t])?);
+    // The softmax's log-sum-exp, recomputed with P (the forward's lse is the same numbers).
+    let lse_chunk = gpu.empty(&[h * tq])?;
+    let scale = 1.0 / (hd as f32).sqrt();
+    for b in 0..s.batch {
+        for q0 in (0..t).step_by(tq) {
+            let rows = tq.min(t - q0);
+            let n = h * rows * t;
+            let (p, dp, ds) = (p_buf.prefix(n)?, dp_buf.prefix(n)?, ds_buf.prefix(n)?);
+            // Entry (h, q, key) of a score chunk is at h * rows * t + q * t + key.
+            let scores = (0, rows * t);
+            let qk = TiledGemm {
+                op_a: OperandA::Matrix { trans: false, ld },
+                a_base: (b * t + q0) * ld,
+                b_base: b * t * ld + d,
+                trans_b: true,
+                ldb: ld,
+                ldc: t,
+                batch: BatchLayout { outer: 1, heads: h, a: (0, hd), b: (0, hd), c: scores },
+                alpha: scale,
+                ..TiledGemm::new(rows, t, hd, qkv, qkv, &p)
+            };
+            matmul_tiled_into(gpu, &qk)?;
+            let at = LsePlacement { base: 0, rows_per_head: rows, head_stride: rows };
+            softmax::softmax_lse_forward(gpu, &p, h * rows, t, &lse_chunk, at)?;
+            // dP[h, q, key] = dO[b, q0 + q, h] . V[b, key, h]: V read transposed in place.
+            let dov = TiledGemm {
+                op_a: OperandA::Matrix { trans: false, ld: d },
+                a_base: (b * t + q0) * d,
+                b_base: b * t * ld + 2 * d,
+                trans_b: true,
+                ldb: ld,
+                ldc: t,
+                batch: BatchLayout { outer: 1, heads: h, a: (0, hd), b: (0, hd), c: scores },
+                ..TiledGemm::new(rows, t, hd, dout, qkv, &dp)
+            };
+            matmul_tiled_into(gpu, &dov)?;
+            let rows_of = |x: &Tensor| x.reshape(&[h * rows, t]);
+            softmax::softmax_backward(gpu, &rows_of(&p)?, &rows_of(&dp)?, &rows_of(&ds)?, false)?;
+            // Keys and values gather over every chunk of queries: the first chunk writes them
+            // (unless the caller accumulates), the later ones add.
+            let add_kv = accumulate || q0 > 0;
+            // dV[b, key, h] (+)= sum over q of P[h, q, key] dO[b, q0 + q, h].
+            let dv = TiledGemm {
+                op_a: OperandA::Matrix { trans: true, ld: t },
+                b_base: (b * t + q0) * d,
+                ldb: d,
+                ldc: ld,
+                c_base: b * t * ld + 2 * d,
+                batch: BatchLayout { outer: 1, heads: h, a: scores, b: (0, hd), c: (0, hd) },
+                accumulate: add_kv,
+                ..TiledGemm::new(t, hd, rows, &p, dout, dqkv)
+            };
+            matmul_tiled_into(gpu, &dv)?;
+            // dQ[b, q0 + q, h] = scale * sum over keys of dS[h, q, key] K[b, key, h].
+            let dq = TiledGemm {
+                op_a: OperandA::Matrix { trans: false, ld: t },
+                b_base: b * t * ld + d,
+                ldb: ld,
+                ldc: ld,
+                c_base: (b * t + q0) * ld,
+                batch: BatchLayout { outer: 1, heads: h, a: scores, b: (0, hd), c: (0, hd) },
+                alpha: scale,
+                accumulate,
+                ..TiledGemm::new(rows, hd, t, &ds, qkv, dqkv)
+            };
+            matmul_tiled_into(gpu, &dq)?;
+            // dK[b, key, h] (+)= scale * sum over q of dS[h, q, key] Q[b, q0 + q, h].
+            let dk = TiledGemm {
+                op_a: OperandA::Matrix { trans: true, ld: t },
+                b_base: (b * t + q0) * ld,
+                ldb: ld,
+                ldc: ld,
+                c_base: b * t * ld + d,
+                batch: BatchLayout { outer: 1, heads: h, a: scores, b: (0, hd), c: (0, hd) },
+                alpha: scale,
+                accumulate: add_kv,
+                ..TiledGemm::new(t, hd, rows, &ds, qkv, dqkv)
+            };
+            matmul_tiled_into(gpu, &dk)?;
+        }
+    }
+    Ok(())
+}
+
 /// Writes (or adds) dqkv from dout, given the forward's qkv, out and lse.
 #[allow(clippy::too_many_arguments)]
 pub fn attention_backward(
@@ -330,11 +458,31 @@ pub fn attention_backward(
     dqkv: &Tensor,
     accumulate: bool,
 ) -> Result<()> {
+    attention_backward_in_chunks(gpu, qkv, out, lse, dout, heads, dqkv, accumulate, SCORE_CHUNK_BYTES)
+}
+
+/// [`attention_backward`] with the portable path's scores held in chunks of at most
+/// `score_chunk_bytes` (see [`attention_forward_in_chunks`]).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward_in_chunks(
+    gpu: &Gpu,
+    qkv: &Tensor,
+    out: &Tensor,
+    lse: &Tensor,
+    dout: &Tensor,
+    heads: usize,
+    dqkv: &Tensor,
+    accumulate: bool,
+    score_chunk_bytes: usize,
+) -> Result<()> {
     let s = AttentionShape::of(qkv, heads)?;
     ensure_shape("attention_backward out", out, &[s.batch, s.tokens, s.dim()])?;
     ensure_shape("attention_backward dout", dout, &[s.batch, s.tokens, s.dim()])?;
     ensure_shape("attention_backward lse", lse, &[s.batch, s.heads, s.tokens])?;
     ensure_shape("attention_backward dqkv", dqkv, qkv.shape())?;
+    if gpu.subgroup_size.is_none() {
+        return attention_portable_backward(gpu, &s, qkv, dout, dqkv, accumulate, score_chunk_bytes);
+    }
     let delta = gpu.empty(&[s.batch, s.heads, s.tokens])?;
     let (d, ld) = (s.dim(), 3 * s.dim());
     for b in 0..s.batch {
