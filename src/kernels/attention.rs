@@ -252,6 +252,38 @@ fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: 
 /// per chunk add memory, not speed, once the GEMMs fill the device).
 pub const SCORE_CHUNK_BYTES: usize = 16 << 20;
 
+/// P = softmax(scale * Q K^T) for query rows [q0, q0 + rows) of batch entry `b`, all heads, into
+/// `p` ([heads, rows, tokens]), each row's log-sum-exp placed in `lse` by `at`. The forward and
+/// the backward (which recomputes P rather than saving it) both call this, so they agree exactly.
+#[allow(clippy::too_many_arguments)]
+fn chunk_probabilities(
+    gpu: &Gpu,
+    s: &AttentionShape,
+    qkv: &Tensor,
+    b: usize,
+    q0: usize,
+    rows: usize,
+    p: &Tensor,
+    lse: &Tensor,
+    at: LsePlacement,
+) -> Result<()> {
+    let (d, ld, t, hd, h) = (s.dim(), 3 * s.dim(), s.tokens, s.head_dim, s.heads);
+    // S[h, q, key] = scale * Q[b, q0 + q, h] . K[b, key, h]: K read transposed in place.
+    let qk = TiledGemm {
+        op_a: OperandA::Matrix { trans: false, ld },
+        a_base: (b * t + q0) * ld,
+        b_base: b * t * ld + d,
+        trans_b: true,
+        ldb: ld,
+        ldc: t,
+        batch: BatchLayout { outer: 1, heads: h, a: (0, hd), b: (0, hd), c: (0, rows * t) },
+        alpha: 1.0 / (hd as f32).sqrt(),
+        ..TiledGemm::new(rows, t, hd, qkv, qkv, p)
+    };
+    matmul_tiled_into(gpu, &qk)?;
+    softmax::softmax_lse_forward(gpu, p, h * rows, t, lse, at)
+}
+
 /// The forward on the portable path, as three passes per chunk of query rows (all heads at
 /// once): S = scale * Q K^T with the tiled GEMM reading Q and K in place in qkv, a row softmax
 /// of S in place that also writes the log-sum-exp, and O = P V with the tiled GEMM writing each
@@ -268,25 +300,11 @@ fn attention_portable_forward(
     let (d, ld, t, hd, h) = (s.dim(), 3 * s.dim(), s.tokens, s.head_dim, s.heads);
     let tq = s.chunk_rows(gpu, chunk_bytes, 1);
     let scores = gpu.empty(&[h * tq * t])?;
-    let scale = 1.0 / (hd as f32).sqrt();
     for b in 0..s.batch {
         for q0 in (0..t).step_by(tq) {
             let rows = tq.min(t - q0);
-            // S[h, q, key] = scale * Q[b, q0 + q, h] . K[b, key, h]: K read transposed in place.
-            let qk = TiledGemm {
-                op_a: OperandA::Matrix { trans: false, ld },
-                a_base: (b * t + q0) * ld,
-                b_base: b * t * ld + d,
-                trans_b: true,
-                ldb: ld,
-                ldc: t,
-                batch: BatchLayout { outer: 1, heads: h, a: (0, hd), b: (0, hd), c: (0, rows * t) },
-                alpha: scale,
-                ..TiledGemm::new(rows, t, hd, qkv, qkv, &scores)
-            };
-            matmul_tiled_into(gpu, &qk)?;
             let at = LsePlacement { base: b * h * t + q0, rows_per_head: rows, head_stride: t };
-            softmax::softmax_lse_forward(gpu, &scores, h * rows, t, lse, at)?;
+            chunk_probabilities(gpu, s, qkv, b, q0, rows, &scores, lse, at)?;
             // O[b, q0 + q, h*hd + c] = sum over keys of P[h, q, key] V[b, key, h*hd + c].
             let pv = TiledGemm {
                 op_a: OperandA::Matrix { trans: false, ld: t },
@@ -372,20 +390,8 @@ fn attention_portable_backward(
             let (p, dp, ds) = (p_buf.prefix(n)?, dp_buf.prefix(n)?, ds_buf.prefix(n)?);
             // Entry (h, q, key) of a score chunk is at h * rows * t + q * t + key.
             let scores = (0, rows * t);
-            let qk = TiledGemm {
-                op_a: OperandA::Matrix { trans: false, ld },
-                a_base: (b * t + q0) * ld,
-                b_base: b * t * ld + d,
-                trans_b: true,
-                ldb: ld,
-                ldc: t,
-                batch: BatchLayout { outer: 1, heads: h, a: (0, hd), b: (0, hd), c: scores },
-                alpha: scale,
-                ..TiledGemm::new(rows, t, hd, qkv, qkv, &p)
-            };
-            matmul_tiled_into(gpu, &qk)?;
             let at = LsePlacement { base: 0, rows_per_head: rows, head_stride: rows };
-            softmax::softmax_lse_forward(gpu, &p, h * rows, t, &lse_chunk, at)?;
+            chunk_probabilities(gpu, s, qkv, b, q0, rows, &p, &lse_chunk, at)?;
             // dP[h, q, key] = dO[b, q0 + q, h] . V[b, key, h]: V read transposed in place.
             let dov = TiledGemm {
                 op_a: OperandA::Matrix { trans: false, ld: d },
