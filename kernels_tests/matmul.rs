@@ -128,6 +128,62 @@ fn a_staged_weight_is_restaged_after_it_changes() {
 }
 
 #[test]
+fn mlp_scaled_residual_matches_reference() {
+    // residual + gamma * fc2(gelu(fc1(x))) against the composite of reference ops. Hidden widths
+    // that are and are not whole broadcast chunks (the texture's K padding must hold zeros, not
+    // anything else), rows that are not whole tiles, and a pooled texture of the hidden layer's
+    // size left full of NaNs (the padding must be written, not assumed).
+    use odgpu::reference::elementwise as ew;
+    with_each_gpu(|gpu| {
+        for (i, &(m, k, hidden, n)) in [(1, 4, 4, 4), (37, 20, 44, 12), (70, 64, 256, 40)].iter().enumerate() {
+            let seed = 950 + 10 * i as u64;
+            let x = rounded(&rand_vec(m * k, seed));
+            let w1 = rounded(&rand_vec(hidden * k, seed + 1));
+            let b1 = rounded(&rand_vec(hidden, seed + 2));
+            let w2 = rounded(&rand_vec(n * hidden, seed + 3));
+            let b2 = rounded(&rand_vec(n, seed + 4));
+            let gamma = rounded(&rand_vec(n, seed + 5));
+            let res = rounded(&rand_vec(m * n, seed + 6));
+            let s1 = MatmulShape { trans_b: true, ..MatmulShape::new(m, hidden, k) };
+            let h = ew::gelu_forward(&cpu::matmul_forward(&s1, &x, &w1, Some(&b1)));
+            let s2 = MatmulShape { trans_b: true, ..MatmulShape::new(m, n, hidden) };
+            let y = cpu::matmul_forward(&s2, &h, &w2, Some(&b2));
+            let want: Vec<f64> = y.iter().enumerate().map(|(j, v)| res[j] + gamma[j % n] * v).collect();
+            // A GEMM whose A operand is m x kpad packs a texture of the hidden layer's size full
+            // of NaNs and returns it to the pool, where the MLP's fc1 then takes it from. (fc2's
+            // B operand is zero past K, which would hide any finite value left in the padding.)
+            let kpad = hidden.next_multiple_of(4 * gpu.subgroup_size.unwrap_or(1) as usize);
+            let dirty = |gpu: &odgpu::gpu::Gpu| {
+                let s = MatmulShape::new(m, 4, kpad);
+                let (a, b, c) = (
+                    upload(gpu, &[m, kpad], &vec![f64::NAN; m * kpad]),
+                    upload(gpu, &[kpad, 4], &vec![1.0; kpad * 4]),
+                    upload(gpu, &[m, 4], &vec![0.0; m * 4]),
+                );
+                matmul::matmul_into(gpu, &s, &a, &b, None, &c, 1.0, false).unwrap();
+            };
+            for run in 0..2 {
+                dirty(gpu);
+                let got = matmul::mlp_scaled_residual_forward(
+                    gpu,
+                    &upload(gpu, &[m, k], &x),
+                    &upload(gpu, &[hidden, k], &w1),
+                    &upload(gpu, &[hidden], &b1),
+                    &upload(gpu, &[n, hidden], &w2),
+                    &upload(gpu, &[n], &b2),
+                    &upload(gpu, &[n], &gamma),
+                    &upload(gpu, &[m, n], &res),
+                )
+                .unwrap();
+                assert_eq!(got.shape(), &[m, n]);
+                let what = format!("mlp_scaled_residual {m}x{k} -> {hidden} -> {n}, run {run}");
+                assert_close(&what, &read(gpu, &got), &want, 1e-5 * (hidden as f64).sqrt(), 1e-5);
+            }
+        }
+    });
+}
+
+#[test]
 fn linear_scaled_residual_matches_reference() {
     // residual + gamma * (act(x) @ w^T + b) against the composite of reference ops, on the
     // fused GEMM and on the fallback's separate kernels.

@@ -70,6 +70,14 @@ fn subgroup_matmul_validates_for_every_subgroup_size() {
             let text = subgroup_key(sg, rows, cols).source().text;
             let m = validate(&format!("matmul_subgroup sg={sg} tile={rows}x{cols}"), &text, true);
             assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
+            for gelu in [false, true] {
+                let text = odgpu::kernels::matmul::texture_out_subgroup_key(sg, rows, cols, gelu).source().text;
+                validate(
+                    &format!("matmul_subgroup into a texture sg={sg} tile={rows}x{cols} gelu={gelu}"),
+                    &text,
+                    true,
+                );
+            }
         }
     }
 }

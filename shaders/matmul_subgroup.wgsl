@@ -10,7 +10,7 @@
 // buffers: on llvmpipe a texture load is vectorised, while a storage-buffer load whose address
 // differs between lanes is a per-lane scalar loop (measured 5x slower for this kernel).
 //
-// Prepended by src/kernels/matmul.rs: const SG, ROWS, SCALE_COLS. The body marked GENERATED is written out
+// Prepended by src/kernels/matmul.rs: const SG, ROWS, SCALE_COLS, GELU_OUT. The body marked GENERATED is written out
 // there, unrolled over rows and lanes: subgroupBroadcast needs a constant lane, and llvmpipe
 // keeps private arrays indexed in loops in memory.
 
@@ -46,6 +46,29 @@ fn store4(row: u32, col0: u32, v: vec4<f32>) {
         if (p.accumulate == 1u) { x = x + c[o]; }
         c[o] = x;
     }
+}
+
+// The kernels with a texture output store C as the next GEMM's packed A operand instead of in c:
+// texel (col/4, c_row0 + row) holds four columns of a row, zero past n (the next GEMM's K
+// padding), with GELU applied when GELU_OUT. So fc1's output becomes fc2's operand with no
+// hidden-layer buffer and no pack pass between them. The store is one texel per lane, where
+// store4 is four scalar stores.
+@group(0) @binding(8) var out_tex: texture_storage_2d<rgba32float, write>;
+
+//@INCLUDE erf
+
+fn out_elem(col: u32, v: f32) -> f32 {
+    if (col >= p.n) { return 0.0; }
+    var x = p.alpha * v;
+    if (p.has_bias == 1u) { x = x + bias[col]; }
+    if (GELU_OUT) { x = gelu(x); }
+    return x;
+}
+
+fn store_texel(row: u32, col0: u32, v: vec4<f32>) {
+    if (row >= p.m || col0 / 4u >= textureDimensions(out_tex).x) { return; }
+    let o = vec4<f32>(out_elem(col0, v.x), out_elem(col0 + 1u, v.y), out_elem(col0 + 2u, v.z), out_elem(col0 + 3u, v.w));
+    textureStore(out_tex, vec2<u32>(col0 / 4u, p.c_row0 + row), o);
 }
 
 @compute @workgroup_size(SG)

@@ -35,6 +35,28 @@ impl Graph<'_> {
         Ok(self.constant(y))
     }
 
+    /// residual + gamma * fc2(gelu(fc1(x))): a ViT block's MLP, LayerScale and residual add
+    /// (fc1 = (w1, b1), fc2 = (w2, b2), PyTorch Linears).
+    #[allow(clippy::too_many_arguments)]
+    pub fn mlp_scaled_residual(
+        &self,
+        x: &Var,
+        w1: &Var,
+        b1: &Var,
+        w2: &Var,
+        b2: &Var,
+        gamma: &Var,
+        residual: &Var,
+    ) -> Result<Var> {
+        if self.records(&[x, w1, b1, w2, b2, gamma, residual]) {
+            let pre = self.linear(x, w1, Some(b1))?;
+            return self.linear_scaled_residual(&pre, w2, b2, gamma, residual, true);
+        }
+        let (w1, b1, w2, b2) = (&w1.value, &b1.value, &w2.value, &b2.value);
+        let y = matmul::mlp_scaled_residual_forward(self.gpu, &x.value, w1, b1, w2, b2, &gamma.value, &residual.value)?;
+        Ok(self.constant(y))
+    }
+
     /// conv2d(relu?(x), w) + b (+ residual): a DPT residual conv unit's convolutions.
     pub fn conv2d_fused(
         &self,

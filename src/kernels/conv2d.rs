@@ -172,7 +172,8 @@ fn conv2d_gemm_into(
         matmul::pack(gpu, entry, x, im2col_geometry(s, r))
     };
     let pack_b = |r: PackParams| matmul::pack_matrix_cached(gpu, weight, PackParams { ld: n as u32, ..r });
-    matmul::gemm_tiles(gpu, sg, (m, n, k), 0, bias, y, 1.0, accumulate, &pack_a, &pack_b, None)?;
+    let out = matmul::GemmOut::Buffer(y);
+    matmul::gemm_tiles(gpu, sg, (m, n, k), 0, bias, out, 1.0, accumulate, &pack_a, &pack_b, None)?;
     Ok(true)
 }
 
@@ -333,7 +334,7 @@ pub fn implicit_key(sg: u32, rows: u32, cols: u32, relu_input: bool) -> KernelKe
             "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst RELU_INPUT: bool = {relu_input};\n"
         ))
         .with_generated(
-            |a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitA),
+            |a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitA, "store4"),
             [sg, rows, cols, relu_input as u32],
         )
 }
@@ -342,7 +343,7 @@ pub fn implicit_key(sg: u32, rows: u32, cols: u32, relu_input: bool) -> KernelKe
 pub fn weight_grad_key(sg: u32, rows: u32, cols: u32) -> KernelKey {
     KernelKey::new("conv2d_subgroup_weight", "conv2d_subgroup_backward_weight")
         .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\n"))
-        .with_generated(|a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitB), [sg, rows, cols, 0])
+        .with_generated(|a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitB, "store4"), [sg, rows, cols, 0])
 }
 
 #[repr(C)]
@@ -532,7 +533,8 @@ fn conv2d_weight_grad_into(gpu: &Gpu, s: &Conv2dShape, x: &Tensor, dy: &Tensor, 
         let pack_a = |r: PackParams| matmul::pack(gpu, "matmul_pack_im2col_t", x, im2col_geometry(s, r));
         let pack_b = |r: PackParams| matmul::pack_matrix(gpu, dy, PackParams { ld: s.cout as u32, ..r });
         let mnk = (s.kh * s.kw * s.cin, s.cout, npix);
-        return matmul::gemm_tiles(gpu, sg, mnk, 0, None, dw, 1.0, acc, &pack_a, &pack_b, None);
+        let out = matmul::GemmOut::Buffer(dw);
+        return matmul::gemm_tiles(gpu, sg, mnk, 0, None, out, 1.0, acc, &pack_a, &pack_b, None);
     }
     let chunks = npix.div_ceil(WEIGHT_CHUNK).max(1);
     let partials = gpu.empty(&[chunks, s.weight_len()])?;

@@ -6,7 +6,7 @@ use std::rc::Rc;
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
-use super::matmul::{self, PackParams};
+use super::matmul::{self, GemmOut, PackParams};
 use super::matmul_tiled::{matmul_tiled_into, OperandA, TiledGemm};
 use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
@@ -117,7 +117,19 @@ pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Op
         };
         for t in 0..s.k * s.k {
             let pack_b = |r: PackParams| matmul::pack_matrix(gpu, weight, s.tap_block(t, false, r));
-            matmul::gemm_tiles(gpu, sg, (pixels, s.cout, s.cin), 0, None, &tap, 1.0, false, &pack_a, &pack_b, None)?;
+            matmul::gemm_tiles(
+                gpu,
+                sg,
+                (pixels, s.cout, s.cin),
+                0,
+                None,
+                GemmOut::Buffer(&tap),
+                1.0,
+                false,
+                &pack_a,
+                &pack_b,
+                None,
+            )?;
             scatter(t, &tap)?;
         }
         return Ok(y);
@@ -198,7 +210,7 @@ fn conv_transpose2d_backward_gemm(
                 (pixels, s.cin, s.cout),
                 0,
                 None,
-                dx,
+                GemmOut::Buffer(dx),
                 1.0,
                 accumulate,
                 &pack_tap,
@@ -210,7 +222,19 @@ fn conv_transpose2d_backward_gemm(
             // op(A)[ci, pixel] = x[pixel, ci]: x transposed.
             let pack_x = |r: PackParams| matmul::pack_matrix(gpu, x, PackParams { ld: s.cin as u32, trans: 1, ..r });
             let c_base = t * s.cin * s.cout;
-            matmul::gemm_tiles(gpu, sg, (s.cin, s.cout, pixels), c_base, None, dw, 1.0, acc, &pack_x, &pack_tap, None)?;
+            matmul::gemm_tiles(
+                gpu,
+                sg,
+                (s.cin, s.cout, pixels),
+                c_base,
+                None,
+                GemmOut::Buffer(dw),
+                1.0,
+                acc,
+                &pack_x,
+                &pack_tap,
+                None,
+            )?;
         }
     }
     Ok(())

@@ -131,8 +131,10 @@ pub(crate) enum Operands {
     ImplicitB,
 }
 
-/// The GEMM body, unrolled over the rows, the lane's column groups and the SG broadcast lanes.
-pub(crate) fn subgroup_body(sg: u32, rows: u32, cols: u32, operands: Operands) -> String {
+/// The GEMM body, unrolled over the rows, the lane's column groups and the SG broadcast lanes;
+/// `store` is the WGSL function that stores a lane's vec4 of a row (`store4`, or `store_texel`
+/// for a texture output).
+pub(crate) fn subgroup_body(sg: u32, rows: u32, cols: u32, operands: Operands, store: &str) -> String {
     let mut s = String::from("    let row0 = wid.y * ROWS;\n");
     for c in 0..cols {
         s.push_str(&format!("    let col4_{c} = (wid.x * {cols}u + {c}u) * SG + lane;\n"));
@@ -212,7 +214,7 @@ pub(crate) fn subgroup_body(sg: u32, rows: u32, cols: u32, operands: Operands) -
     s.push_str("    }\n");
     for r in 0..rows {
         for c in 0..cols {
-            s.push_str(&format!("    store4(row0 + {r}u, 4u * col4_{c}, acc{r}_{c});\n"));
+            s.push_str(&format!("    {store}(row0 + {r}u, 4u * col4_{c}, acc{r}_{c});\n"));
         }
     }
     s
@@ -228,9 +230,31 @@ pub fn subgroup_key(sg: u32, rows: u32, cols: u32) -> KernelKey {
 pub fn scaled_subgroup_key(sg: u32, rows: u32, cols: u32, scale_cols: bool) -> KernelKey {
     KernelKey::new("matmul_subgroup", "matmul_subgroup_forward")
         .with_consts(format!(
-            "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst SCALE_COLS: bool = {scale_cols};\n"
+            "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst SCALE_COLS: bool = {scale_cols};\n\
+             const GELU_OUT: bool = false;\n"
         ))
-        .with_generated(|a| subgroup_body(a[0], a[1], a[2], Operands::Packed), [sg, rows, cols, 0])
+        .with_generated(|a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store4"), [sg, rows, cols, 0])
+}
+
+/// The kernel that stores its output as the next GEMM's packed A operand (`store_texel`), with
+/// GELU applied when `gelu`.
+pub fn texture_out_subgroup_key(sg: u32, rows: u32, cols: u32, gelu: bool) -> KernelKey {
+    KernelKey::new("matmul_subgroup", "matmul_subgroup_forward")
+        .with_consts(format!(
+            "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst SCALE_COLS: bool = false;\n\
+             const GELU_OUT: bool = {gelu};\n"
+        ))
+        .with_generated(|a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store_texel"), [sg, rows, cols, 1])
+}
+
+/// Where a subgroup GEMM's output goes.
+#[derive(Clone, Copy)]
+pub(crate) enum GemmOut<'a> {
+    /// C, a row-major [m, n] matrix at `c_base`.
+    Buffer(&'a Tensor),
+    /// A texture laid out as the next GEMM's packed A operand (K = this n, zero-padded to the
+    /// texture's width), GELU applied when `gelu`. One K chunk, no accumulation, no column scale.
+    Texture { tex: &'a Texture, gelu: bool },
 }
 
 fn check_operands(s: &MatmulShape, a: &Tensor, b: &Tensor, bias: Option<&Tensor>, c: &Tensor) -> Result<()> {
@@ -369,7 +393,7 @@ pub(crate) fn gemm_tiles(
     (m, n, k): (usize, usize, usize),
     c_base: usize,
     bias: Option<&Tensor>,
-    c: &Tensor,
+    out: GemmOut,
     alpha: f32,
     accumulate: bool,
     pack_a: &dyn Fn(PackParams) -> Result<Rc<Texture>>,
@@ -382,7 +406,16 @@ pub(crate) fn gemm_tiles(
     let k_chunk = k_chunk_of(gpu, sg);
     let m_chunk = (side / rows) * rows;
     let n_tex = n.div_ceil(4 * sg_us * cols) * sg_us * cols;
-    let key = scaled_subgroup_key(sg, rows as u32, cols as u32, col_scale.is_some());
+    let key = match out {
+        GemmOut::Buffer(_) => scaled_subgroup_key(sg, rows as u32, cols as u32, col_scale.is_some()),
+        GemmOut::Texture { tex, gelu } => {
+            let (w, h) = tex.size();
+            if k > k_chunk || m > h as usize || (w as usize) < n.div_ceil(4) || accumulate || col_scale.is_some() {
+                bail!("matmul: a {m}x{n} (K {k}) GEMM cannot store into a {w}x{h} operand texture");
+            }
+            texture_out_subgroup_key(sg, rows as u32, cols as u32, gelu)
+        }
+    };
     if col_scale.is_some() && k > k_chunk {
         bail!("matmul: a column-scaled GEMM must fit one K chunk ({k} > {k_chunk})");
     }
@@ -423,12 +456,21 @@ pub(crate) fn gemm_tiles(
                 c_base: c_base as u32,
                 c_row0: m0 as u32,
             };
-            gpu.dispatch(
-                &key,
-                bytemuck::bytes_of(&p),
-                &[bias_t.ro(3), c.rw(4), ta.sampled(5), tb.sampled(6), col_scale.unwrap_or(bias_t).ro(7)],
-                [n_tex.div_ceil(sg_us * cols) as u32, m_count.div_ceil(rows) as u32, 1],
-            )?;
+            let groups = [n_tex.div_ceil(sg_us * cols) as u32, m_count.div_ceil(rows) as u32, 1];
+            match out {
+                GemmOut::Buffer(c) => gpu.dispatch(
+                    &key,
+                    bytemuck::bytes_of(&p),
+                    &[bias_t.ro(3), c.rw(4), ta.sampled(5), tb.sampled(6), col_scale.unwrap_or(bias_t).ro(7)],
+                    groups,
+                )?,
+                GemmOut::Texture { tex, .. } => gpu.dispatch(
+                    &key,
+                    bytemuck::bytes_of(&p),
+                    &[bias_t.ro(3), ta.sampled(5), tb.sampled(6), tex.storage(8)],
+                    groups,
+                )?,
+            }
         }
     }
     Ok(())
@@ -458,7 +500,8 @@ fn matmul_subgroup_into(
             let ld = if s.trans_b { s.k } else { s.n } as u32;
             pack_matrix_cached(gpu, b, PackParams { base: base_b, ld, trans: flag(s.trans_b), ..r })
         };
-        gemm_tiles(gpu, sg, (s.m, s.n, s.k), bi * s.m * s.n, bias, c, alpha, accumulate, &pack_a, &pack_b, None)?;
+        let out = GemmOut::Buffer(c);
+        gemm_tiles(gpu, sg, (s.m, s.n, s.k), bi * s.m * s.n, bias, out, alpha, accumulate, &pack_a, &pack_b, None)?;
     }
     Ok(())
 }
@@ -541,7 +584,8 @@ pub fn linear_scaled_residual_forward(
             let entry = if gelu_input { "matmul_pack_gelu" } else { "matmul_pack" };
             let pack_a = |r: PackParams| pack(gpu, entry, x, PackParams { ld: k as u32, ..r });
             let pack_b = |r: PackParams| pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r });
-            gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), &out, 1.0, true, &pack_a, &pack_b, Some(gamma))?;
+            let c = GemmOut::Buffer(&out);
+            gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), c, 1.0, true, &pack_a, &pack_b, Some(gamma))?;
             Ok(out)
         }
         None if gpu.subgroup_size.is_none() => {
@@ -567,4 +611,59 @@ pub fn linear_scaled_residual_forward(
             elementwise::add_forward(gpu, residual, &y)
         }
     }
+}
+
+/// `residual + gamma * (gelu(x @ w1^T + b1) @ w2^T + b2)` over the last dimension of x (w1
+/// [H, K], w2 [N, H] as PyTorch Linears, gamma [N]): a ViT block's MLP with its LayerScale and
+/// residual add. On the subgroup path fc1 stores gelu(fc1) straight into the texture that fc2
+/// reads as its operand, so the hidden layer never exists as a buffer and is never packed.
+/// Inference only: nothing in between is kept for a backward.
+#[allow(clippy::too_many_arguments)]
+pub fn mlp_scaled_residual_forward(
+    gpu: &Gpu,
+    x: &Tensor,
+    w1: &Tensor,
+    b1: &Tensor,
+    w2: &Tensor,
+    b2: &Tensor,
+    gamma: &Tensor,
+    residual: &Tensor,
+) -> Result<Tensor> {
+    let k = x.dim(-1);
+    let m = x.numel() / k.max(1);
+    let (hidden, n) = (w1.shape()[0], w2.shape()[0]);
+    if w1.numel() != hidden * k || b1.numel() != hidden || w2.numel() != n * hidden {
+        bail!("mlp: x {:?}, fc1 {:?} + {:?}, fc2 {:?} do not fit", x.shape(), w1.shape(), b1.shape(), w2.shape());
+    }
+    let fused = subgroup_gemm_fits(gpu, hidden)
+        .filter(|&sg| subgroup_gemm_fits(gpu, n).is_some() && k.max(hidden) <= k_chunk_of(gpu, sg));
+    let rows2 = gemm_tile_for(gpu, n).0 as usize;
+    let (Some(sg), true) = (fused, m.div_ceil(rows2) * rows2 <= gpu.max_texture_side() as usize) else {
+        let s = MatmulShape { trans_b: true, ..MatmulShape::new(m, hidden, k) };
+        let pre = matmul_forward(gpu, &s, x, w1, Some(b1))?;
+        return linear_scaled_residual_forward(gpu, &pre, w2, b2, gamma, residual, true);
+    };
+    if residual.numel() != m * n || gamma.numel() != n || b2.numel() != n {
+        bail!("mlp: fc2 {:?}, gamma {:?}, residual {:?} do not fit", b2.shape(), gamma.shape(), residual.shape());
+    }
+    // The hidden layer as fc2's A operand: K = hidden padded to whole broadcast chunks, rows
+    // padded to fc2's tile (rows past m are computed by fc2 but never stored).
+    let kpad = hidden.div_ceil(4 * sg as usize) * 4 * sg as usize;
+    let h = Rc::new(gpu.texture((kpad / 4) as u32, (m.div_ceil(rows2) * rows2) as u32)?);
+    let pack_x = |r: PackParams| pack_matrix(gpu, x, PackParams { ld: k as u32, ..r });
+    let pack_w1 = |r: PackParams| pack_matrix_cached(gpu, w1, PackParams { ld: k as u32, trans: 1, ..r });
+    let into_h = GemmOut::Texture { tex: &h, gelu: true };
+    gemm_tiles(gpu, sg, (m, hidden, k), 0, Some(b1), into_h, 1.0, false, &pack_x, &pack_w1, None)?;
+    let out = gpu.empty(residual.shape())?;
+    gpu.copy(residual.buffer(), out.buffer(), residual.bytes());
+    let read_h = |r: PackParams| {
+        if (r.tex_w, r.tex_h) != h.size() {
+            bail!("mlp: fc2 wants a {}x{} operand, the hidden layer is {:?}", r.tex_w, r.tex_h, h.size());
+        }
+        Ok(h.clone())
+    };
+    let pack_w2 = |r: PackParams| pack_matrix_cached(gpu, w2, PackParams { ld: hidden as u32, trans: 1, ..r });
+    let c = GemmOut::Buffer(&out);
+    gemm_tiles(gpu, sg, (m, n, hidden), 0, Some(b2), c, 1.0, true, &read_h, &pack_w2, Some(gamma))?;
+    Ok(out)
 }

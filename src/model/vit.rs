@@ -85,8 +85,9 @@ impl Block {
             ls2: vb.pp("ls2").get("gamma", GpuLayout::Same)?,
         })
     }
-    /// x + ls1 * attn(norm1(x)), then + ls2 * mlp(norm2(x)); the projections, LayerScale and
-    /// residual adds run as one fused GEMM each where nothing records.
+    /// x + ls1 * attn(norm1(x)), then + ls2 * mlp(norm2(x)); where nothing records, the
+    /// projection, LayerScale and residual add run as one fused GEMM, and the MLP as two GEMMs
+    /// with the GELU'd hidden layer passed between them as a texture.
     pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
         let h = self.norm1.forward(g, x)?;
         let qkv = self.attn.qkv.forward(g, &h)?;
@@ -94,9 +95,9 @@ impl Block {
         let p = &self.attn.proj;
         let x = g.linear_scaled_residual(&a, &g.param(&p.weight), &g.param(&p.bias), &g.param(&self.ls1), x, false)?;
         let h = self.norm2.forward(g, &x)?;
-        let pre = self.mlp.fc1.forward(g, &h)?;
-        let f = &self.mlp.fc2;
-        g.linear_scaled_residual(&pre, &g.param(&f.weight), &g.param(&f.bias), &g.param(&self.ls2), &x, true)
+        let (fc1, fc2) = (&self.mlp.fc1, &self.mlp.fc2);
+        let (w1, b1) = (g.param(&fc1.weight), g.param(&fc1.bias));
+        g.mlp_scaled_residual(&h, &w1, &b1, &g.param(&fc2.weight), &g.param(&fc2.bias), &g.param(&self.ls2), &x)
     }
     pub fn params(&self) -> Vec<&Rc<Param>> {
         vec![
