@@ -127,57 +127,101 @@ fn a_staged_weight_is_restaged_after_it_changes() {
     });
 }
 
+/// A GEMM whose A operand is m x kpad (kpad: k padded to the subgroup GEMM's broadcast chunk)
+/// packs a texture of that size full of NaNs and returns it to the pool, where the next operand
+/// texture of that size is taken from: whatever stores an operand must write its padding.
+fn leave_nan_texture(gpu: &odgpu::gpu::Gpu, m: usize, k: usize) {
+    let kpad = k.next_multiple_of(4 * gpu.subgroup_size.unwrap_or(1) as usize);
+    let s = MatmulShape::new(m, 4, kpad);
+    // B too: its texture may have the size asked for, and the pool hands out the last returned.
+    let a = upload(gpu, &[m, kpad], &vec![f64::NAN; m * kpad]);
+    let (b, c) = (upload(gpu, &[kpad, 4], &vec![f64::NAN; kpad * 4]), upload(gpu, &[m, 4], &vec![0.0; m * 4]));
+    matmul::matmul_into(gpu, &s, &a, &b, None, &c, 1.0, false).unwrap();
+}
+
 #[test]
 fn mlp_scaled_residual_matches_reference() {
-    // residual + gamma * fc2(gelu(fc1(x))) against the composite of reference ops. Hidden widths
-    // that are and are not whole broadcast chunks (the texture's K padding must hold zeros, not
-    // anything else), rows that are not whole tiles, and a pooled texture of the hidden layer's
-    // size left full of NaNs (the padding must be written, not assumed).
-    use odgpu::reference::elementwise as ew;
+    // residual + gamma * fc2(gelu(fc1(x))), and with a LayerNorm first, against the composite of
+    // reference ops. Hidden widths that are and are not whole broadcast chunks, rows that are not
+    // whole tiles, and pooled textures of the operands' sizes left full of NaNs (fc2's B operand
+    // is zero past K, which would hide any finite value left in the padding).
+    use odgpu::reference::{elementwise as ew, layernorm as ln};
     with_each_gpu(|gpu| {
         for (i, &(m, k, hidden, n)) in [(1, 4, 4, 4), (37, 20, 44, 12), (70, 64, 256, 40)].iter().enumerate() {
-            let seed = 950 + 10 * i as u64;
+            for normed in [false, true] {
+                let seed = 950 + 10 * i as u64;
+                let x = rounded(&rand_vec(m * k, seed));
+                let w1 = rounded(&rand_vec(hidden * k, seed + 1));
+                let b1 = rounded(&rand_vec(hidden, seed + 2));
+                let w2 = rounded(&rand_vec(n * hidden, seed + 3));
+                let b2 = rounded(&rand_vec(n, seed + 4));
+                let gamma = rounded(&rand_vec(n, seed + 5));
+                let res = rounded(&rand_vec(m * n, seed + 6));
+                let (nw, nb) = (rounded(&rand_vec(k, seed + 7)), rounded(&rand_vec(k, seed + 8)));
+                let xin = if normed { ln::layernorm_forward(&x, &nw, &nb, 1e-6) } else { x.clone() };
+                let s1 = MatmulShape { trans_b: true, ..MatmulShape::new(m, hidden, k) };
+                let h = ew::gelu_forward(&cpu::matmul_forward(&s1, &xin, &w1, Some(&b1)));
+                let s2 = MatmulShape { trans_b: true, ..MatmulShape::new(m, n, hidden) };
+                let y = cpu::matmul_forward(&s2, &h, &w2, Some(&b2));
+                let want: Vec<f64> = y.iter().enumerate().map(|(j, v)| res[j] + gamma[j % n] * v).collect();
+                let (tx, tnw, tnb) = (upload(gpu, &[m, k], &x), upload(gpu, &[k], &nw), upload(gpu, &[k], &nb));
+                let input = if normed {
+                    matmul::LinearInput::LayerNorm { x: &tx, weight: &tnw, bias: &tnb, eps: 1e-6 }
+                } else {
+                    matmul::LinearInput::Plain(&tx)
+                };
+                for run in 0..2 {
+                    leave_nan_texture(gpu, m, k);
+                    leave_nan_texture(gpu, m, hidden);
+                    let got = matmul::mlp_scaled_residual_forward(
+                        gpu,
+                        input,
+                        &upload(gpu, &[hidden, k], &w1),
+                        &upload(gpu, &[hidden], &b1),
+                        &upload(gpu, &[n, hidden], &w2),
+                        &upload(gpu, &[n], &b2),
+                        &upload(gpu, &[n], &gamma),
+                        &upload(gpu, &[m, n], &res),
+                    )
+                    .unwrap();
+                    assert_eq!(got.shape(), &[m, n]);
+                    let what = format!("mlp_scaled_residual {m}x{k} -> {hidden} -> {n}, norm {normed}, run {run}");
+                    assert_close(&what, &read(gpu, &got), &want, 1e-5 * (hidden as f64).sqrt(), 1e-5);
+                }
+            }
+        }
+    });
+}
+
+#[test]
+fn linear_of_a_layernorm_matches_reference() {
+    // LayerNorm(x) @ w^T + b with the LayerNorm stored straight into the GEMM's operand
+    // texture, for widths that are and are not whole broadcast chunks, batched input shapes,
+    // and a NaN-filled pooled texture of the operand's size; and a plain input alike.
+    use odgpu::reference::layernorm as ln;
+    with_each_gpu(|gpu| {
+        for (i, &(m, k, n)) in [(1, 4, 4), (37, 20, 70), (130, 384, 96)].iter().enumerate() {
+            let seed = 1300 + 10 * i as u64;
             let x = rounded(&rand_vec(m * k, seed));
-            let w1 = rounded(&rand_vec(hidden * k, seed + 1));
-            let b1 = rounded(&rand_vec(hidden, seed + 2));
-            let w2 = rounded(&rand_vec(n * hidden, seed + 3));
-            let b2 = rounded(&rand_vec(n, seed + 4));
-            let gamma = rounded(&rand_vec(n, seed + 5));
-            let res = rounded(&rand_vec(m * n, seed + 6));
-            let s1 = MatmulShape { trans_b: true, ..MatmulShape::new(m, hidden, k) };
-            let h = ew::gelu_forward(&cpu::matmul_forward(&s1, &x, &w1, Some(&b1)));
-            let s2 = MatmulShape { trans_b: true, ..MatmulShape::new(m, n, hidden) };
-            let y = cpu::matmul_forward(&s2, &h, &w2, Some(&b2));
-            let want: Vec<f64> = y.iter().enumerate().map(|(j, v)| res[j] + gamma[j % n] * v).collect();
-            // A GEMM whose A operand is m x kpad packs a texture of the hidden layer's size full
-            // of NaNs and returns it to the pool, where the MLP's fc1 then takes it from. (fc2's
-            // B operand is zero past K, which would hide any finite value left in the padding.)
-            let kpad = hidden.next_multiple_of(4 * gpu.subgroup_size.unwrap_or(1) as usize);
-            let dirty = |gpu: &odgpu::gpu::Gpu| {
-                let s = MatmulShape::new(m, 4, kpad);
-                let (a, b, c) = (
-                    upload(gpu, &[m, kpad], &vec![f64::NAN; m * kpad]),
-                    upload(gpu, &[kpad, 4], &vec![1.0; kpad * 4]),
-                    upload(gpu, &[m, 4], &vec![0.0; m * 4]),
-                );
-                matmul::matmul_into(gpu, &s, &a, &b, None, &c, 1.0, false).unwrap();
-            };
-            for run in 0..2 {
-                dirty(gpu);
-                let got = matmul::mlp_scaled_residual_forward(
-                    gpu,
-                    &upload(gpu, &[m, k], &x),
-                    &upload(gpu, &[hidden, k], &w1),
-                    &upload(gpu, &[hidden], &b1),
-                    &upload(gpu, &[n, hidden], &w2),
-                    &upload(gpu, &[n], &b2),
-                    &upload(gpu, &[n], &gamma),
-                    &upload(gpu, &[m, n], &res),
-                )
-                .unwrap();
-                assert_eq!(got.shape(), &[m, n]);
-                let what = format!("mlp_scaled_residual {m}x{k} -> {hidden} -> {n}, run {run}");
-                assert_close(&what, &read(gpu, &got), &want, 1e-5 * (hidden as f64).sqrt(), 1e-5);
+            let w = rounded(&rand_vec(n * k, seed + 1));
+            let b = rounded(&rand_vec(n, seed + 2));
+            let (nw, nb) = (rounded(&rand_vec(k, seed + 3)), rounded(&rand_vec(k, seed + 4)));
+            let (tx, tnw, tnb) = (upload(gpu, &[1, m, k], &x), upload(gpu, &[k], &nw), upload(gpu, &[k], &nb));
+            let (tw, tb) = (upload(gpu, &[n, k], &w), upload(gpu, &[n], &b));
+            let s = MatmulShape { trans_b: true, ..MatmulShape::new(m, n, k) };
+            for normed in [false, true] {
+                let xin = if normed { ln::layernorm_forward(&x, &nw, &nb, 1e-5) } else { x.clone() };
+                let want = cpu::matmul_forward(&s, &xin, &w, Some(&b));
+                let input = if normed {
+                    matmul::LinearInput::LayerNorm { x: &tx, weight: &tnw, bias: &tnb, eps: 1e-5 }
+                } else {
+                    matmul::LinearInput::Plain(&tx)
+                };
+                leave_nan_texture(gpu, m, k);
+                let got = matmul::linear_forward(gpu, input, &tw, &tb).unwrap();
+                assert_eq!(got.shape(), &[1, m, n]);
+                let what = format!("linear of {m}x{k} -> {n}, norm {normed}");
+                assert_close(&what, &read(gpu, &got), &want, 1e-5 * (k as f64).sqrt(), 1e-5);
             }
         }
     });

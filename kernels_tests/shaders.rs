@@ -99,6 +99,8 @@ fn subgroup_conv_and_layernorm_validate_for_every_subgroup_size() {
         }
         let text = odgpu::kernels::layernorm::subgroup_key(sg).source().text;
         validate(&format!("layernorm_subgroup sg={sg}"), &text, true);
+        let text = odgpu::kernels::layernorm::packed_subgroup_key(sg).source().text;
+        validate(&format!("layernorm_subgroup into a texture sg={sg}"), &text, true);
     }
 }
 

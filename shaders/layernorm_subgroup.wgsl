@@ -19,6 +19,17 @@ struct Params {
 @group(0) @binding(5) var<storage, read_write> mean: array<f32>;
 @group(0) @binding(6) var<storage, read_write> rstd: array<f32>;
 
+// The row's mean and 1/std, in every lane.
+fn row_stats(base: u32, c4: u32, lane: u32) -> vec2<f32> {
+    var s = vec4<f32>(0.0);
+    for (var c = lane; c < c4; c = c + SG) { s = s + x[base + c]; }
+    let mu = subgroupAdd(s.x + s.y + s.z + s.w) / f32(p.cols);
+    // Two passes (mean, then squared deviations): no cancellation for rows with a large mean.
+    var v = vec4<f32>(0.0);
+    for (var c = lane; c < c4; c = c + SG) { let d = x[base + c] - mu; v = v + d * d; }
+    return vec2<f32>(mu, inverseSqrt(subgroupAdd(v.x + v.y + v.z + v.w) / f32(p.cols) + p.eps));
+}
+
 @compute @workgroup_size(SG)
 fn layernorm_subgroup_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                               @builtin(subgroup_invocation_id) lane: u32) {
@@ -26,18 +37,34 @@ fn layernorm_subgroup_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(nu
     if (row >= p.rows) { return; }
     let c4 = p.cols / 4u;
     let base = row * c4;
-    var s = vec4<f32>(0.0);
-    for (var c = lane; c < c4; c = c + SG) { s = s + x[base + c]; }
-    let mu = subgroupAdd(s.x + s.y + s.z + s.w) / f32(p.cols);
-    // Two passes (mean, then squared deviations): no cancellation for rows with a large mean.
-    var v = vec4<f32>(0.0);
-    for (var c = lane; c < c4; c = c + SG) { let d = x[base + c] - mu; v = v + d * d; }
-    let r = inverseSqrt(subgroupAdd(v.x + v.y + v.z + v.w) / f32(p.cols) + p.eps);
+    let st = row_stats(base, c4, lane);
     for (var c = lane; c < c4; c = c + SG) {
-        y[base + c] = (x[base + c] - mu) * r * weight[c] + bias[c];
+        y[base + c] = (x[base + c] - st.x) * st.y * weight[c] + bias[c];
     }
     if (lane == 0u) {
-        mean[row] = mu;
-        rstd[row] = r;
+        mean[row] = st.x;
+        rstd[row] = st.y;
+    }
+}
+
+// The same LayerNorm stored as a GEMM's packed A operand (matmul_pack.wgsl's layout): texel
+// (c, row) = y[row, 4c .. 4c+3], and zero from cols/4 to the texture's width (the GEMM's K
+// padding). The qkv and fc1 GEMMs read it with no y buffer and no pack pass in between
+// (inference: no mean or 1/std either).
+@group(0) @binding(8) var packed: texture_storage_2d<rgba32float, write>;
+
+@compute @workgroup_size(SG)
+fn layernorm_subgroup_forward_packed(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                                     @builtin(subgroup_invocation_id) lane: u32) {
+    let row = wid.x + wid.y * nwg.x;
+    if (row >= p.rows) { return; }
+    let c4 = p.cols / 4u;
+    let base = row * c4;
+    let st = row_stats(base, c4, lane);
+    for (var c = lane; c < c4; c = c + SG) {
+        textureStore(packed, vec2<u32>(c, row), (x[base + c] - st.x) * st.y * weight[c] + bias[c]);
+    }
+    for (var c = c4 + lane; c < textureDimensions(packed).x; c = c + SG) {
+        textureStore(packed, vec2<u32>(c, row), vec4<f32>(0.0));
     }
 }

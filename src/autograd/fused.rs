@@ -4,7 +4,8 @@
 use anyhow::Result;
 
 use super::{Graph, Var};
-use crate::kernels::{conv2d, matmul};
+use crate::kernels::conv2d;
+use crate::kernels::matmul::{self, LinearInput};
 
 impl Graph<'_> {
     /// residual + gamma * (act(x) @ w^T + b), act = GELU when `gelu_input` else identity:
@@ -35,25 +36,47 @@ impl Graph<'_> {
         Ok(self.constant(y))
     }
 
-    /// residual + gamma * fc2(gelu(fc1(x))): a ViT block's MLP, LayerScale and residual add
-    /// (fc1 = (w1, b1), fc2 = (w2, b2), PyTorch Linears).
+    /// Linear(LayerNorm(x)): a ViT block's norm1 and qkv (`norm` = LayerNorm weight, bias, eps).
+    pub fn layernorm_linear(&self, x: &Var, norm: (&Var, &Var, f32), w: &Var, b: &Var) -> Result<Var> {
+        let (nw, nb, eps) = norm;
+        if self.records(&[x, nw, nb, w, b]) {
+            return self.linear(&self.layernorm(x, nw, nb, eps)?, w, Some(b));
+        }
+        let input = LinearInput::LayerNorm { x: &x.value, weight: &nw.value, bias: &nb.value, eps };
+        Ok(self.constant(matmul::linear_forward(self.gpu, input, &w.value, &b.value)?))
+    }
+
+    /// residual + gamma * fc2(gelu(fc1(LayerNorm(x)))), the LayerNorm only where `norm` is
+    /// given (weight, bias, eps): a ViT block's norm2, MLP, LayerScale and residual add (fc1 =
+    /// (w1, b1), fc2 = (w2, b2), PyTorch Linears).
     #[allow(clippy::too_many_arguments)]
     pub fn mlp_scaled_residual(
         &self,
         x: &Var,
-        w1: &Var,
-        b1: &Var,
-        w2: &Var,
-        b2: &Var,
+        norm: Option<(&Var, &Var, f32)>,
+        (w1, b1): (&Var, &Var),
+        (w2, b2): (&Var, &Var),
         gamma: &Var,
         residual: &Var,
     ) -> Result<Var> {
-        if self.records(&[x, w1, b1, w2, b2, gamma, residual]) {
-            let pre = self.linear(x, w1, Some(b1))?;
+        let mut inputs = vec![x, w1, b1, w2, b2, gamma, residual];
+        if let Some((nw, nb, _)) = norm {
+            inputs.extend([nw, nb]);
+        }
+        if self.records(&inputs) {
+            let h = match norm {
+                Some((nw, nb, eps)) => self.layernorm(x, nw, nb, eps)?,
+                None => x.clone(),
+            };
+            let pre = self.linear(&h, w1, Some(b1))?;
             return self.linear_scaled_residual(&pre, w2, b2, gamma, residual, true);
         }
+        let input = match norm {
+            Some((nw, nb, eps)) => LinearInput::LayerNorm { x: &x.value, weight: &nw.value, bias: &nb.value, eps },
+            None => LinearInput::Plain(&x.value),
+        };
         let (w1, b1, w2, b2) = (&w1.value, &b1.value, &w2.value, &b2.value);
-        let y = matmul::mlp_scaled_residual_forward(self.gpu, &x.value, w1, b1, w2, b2, &gamma.value, &residual.value)?;
+        let y = matmul::mlp_scaled_residual_forward(self.gpu, input, w1, b1, w2, b2, &gamma.value, &residual.value)?;
         Ok(self.constant(y))
     }
 

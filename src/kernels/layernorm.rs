@@ -1,10 +1,10 @@
 //! Launchers for shaders/layernorm.wgsl.
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::{ensure_numel, ensure_u32, flag, grid_1d, reduce};
-use crate::gpu::{Gpu, KernelKey, Tensor};
+use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -53,6 +53,41 @@ pub fn layernorm_forward(
 /// The subgroup forward's key (public for the shader validation test).
 pub fn subgroup_key(sg: u32) -> KernelKey {
     KernelKey::new("layernorm_subgroup", "layernorm_subgroup_forward").with_consts(format!("const SG: u32 = {sg}u;"))
+}
+
+/// The key of the subgroup forward that stores into a GEMM's operand texture.
+pub fn packed_subgroup_key(sg: u32) -> KernelKey {
+    KernelKey::new("layernorm_subgroup", "layernorm_subgroup_forward_packed")
+        .with_consts(format!("const SG: u32 = {sg}u;"))
+}
+
+/// LayerNorm over the last dimension stored straight into `tex` as a GEMM's packed A operand
+/// (texel (c, row) = y[row, 4c .. 4c+3], zero past the columns; rows past x's are left as they
+/// are). Subgroup adapters and a column count that is a multiple of 4 only.
+pub(crate) fn layernorm_packed_into(
+    gpu: &Gpu,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f32,
+    tex: &Texture,
+) -> Result<()> {
+    let cols = x.dim(-1);
+    let rows = x.numel() / cols.max(1);
+    ensure_numel("layernorm_forward weight", weight, cols)?;
+    ensure_numel("layernorm_forward bias", bias, cols)?;
+    let (w, h) = tex.size();
+    let Some(sg) = gpu.subgroup_size.filter(|_| cols.is_multiple_of(4) && cols / 4 <= w as usize && rows <= h as usize)
+    else {
+        bail!("layernorm: {rows}x{cols} cannot be stored into a {w}x{h} operand texture on this adapter");
+    };
+    let p = Params { rows: ensure_u32("layernorm", rows)?, cols: cols as u32, eps, accumulate: 0 };
+    gpu.dispatch(
+        &packed_subgroup_key(sg),
+        bytemuck::bytes_of(&p),
+        &[x.ro(1), weight.ro(2), bias.ro(3), tex.storage(8)],
+        grid_1d(rows, 1),
+    )
 }
 
 /// Writes (or adds) dx; adds the weight and bias gradients to `dweight`, `dbias` when given

@@ -8,7 +8,7 @@ use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::matmul_tiled::{matmul_tiled_into, BatchLayout, OperandA, TiledGemm};
-use super::{ensure_u32, flag};
+use super::{ensure_u32, flag, layernorm};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
 #[repr(C)]
@@ -613,15 +613,112 @@ pub fn linear_scaled_residual_forward(
     }
 }
 
-/// `residual + gamma * (gelu(x @ w1^T + b1) @ w2^T + b2)` over the last dimension of x (w1
-/// [H, K], w2 [N, H] as PyTorch Linears, gamma [N]): a ViT block's MLP with its LayerScale and
-/// residual add. On the subgroup path fc1 stores gelu(fc1) straight into the texture that fc2
-/// reads as its operand, so the hidden layer never exists as a buffer and is never packed.
-/// Inference only: nothing in between is kept for a backward.
+/// The A operand [m, k] of a Linear: a matrix, or LayerNorm(x), which on the subgroup path is
+/// stored straight into the GEMM's operand texture (no normalised copy, no pack pass).
+#[derive(Clone, Copy)]
+pub enum LinearInput<'a> {
+    Plain(&'a Tensor),
+    LayerNorm { x: &'a Tensor, weight: &'a Tensor, bias: &'a Tensor, eps: f32 },
+}
+
+impl LinearInput<'_> {
+    fn x(&self) -> &Tensor {
+        match self {
+            LinearInput::Plain(x) | LinearInput::LayerNorm { x, .. } => x,
+        }
+    }
+    /// (m, k) of the operand.
+    fn dims(&self) -> (usize, usize) {
+        let k = self.x().dim(-1);
+        (self.x().numel() / k.max(1), k)
+    }
+    /// The operand as a matrix (the paths without operand textures).
+    fn matrix(&self, gpu: &Gpu) -> Result<Tensor> {
+        match *self {
+            LinearInput::Plain(x) => Ok(x.clone()),
+            LinearInput::LayerNorm { x, weight, bias, eps } => {
+                Ok(layernorm::layernorm_forward(gpu, x, weight, bias, eps)?.0)
+            }
+        }
+    }
+    /// The operand packed for a subgroup GEMM whose tile is `rows` high, in one K chunk.
+    fn packed(&self, gpu: &Gpu, sg: u32, rows: usize) -> Result<Rc<Texture>> {
+        let (m, k) = self.dims();
+        let kpad = k.div_ceil(4 * sg as usize).max(1) * 4 * sg as usize;
+        let (w, h) = ((kpad / 4) as u32, (m.div_ceil(rows) * rows) as u32);
+        match *self {
+            LinearInput::Plain(x) => {
+                let p = PackParams {
+                    ld: k as u32,
+                    rows_end: m as u32,
+                    cols_end: k as u32,
+                    tex_w: w,
+                    tex_h: h,
+                    ..Default::default()
+                };
+                pack_matrix(gpu, x, p)
+            }
+            LinearInput::LayerNorm { x, weight, bias, eps } => {
+                let tex = gpu.texture(w, h)?;
+                layernorm::layernorm_packed_into(gpu, x, weight, bias, eps, &tex)?;
+                Ok(Rc::new(tex))
+            }
+        }
+    }
+    /// Whether `packed` can stage it for a GEMM with `rows`-high tiles on this adapter.
+    fn packs(&self, gpu: &Gpu, sg: u32, rows: usize) -> bool {
+        let (m, k) = self.dims();
+        let normed_ok = match self {
+            LinearInput::Plain(_) => true,
+            LinearInput::LayerNorm { .. } => k.is_multiple_of(4),
+        };
+        normed_ok && k <= k_chunk_of(gpu, sg) && m.div_ceil(rows) * rows <= gpu.max_texture_side() as usize
+    }
+}
+
+/// A GEMM operand already staged: hands out `tex` where its region is exactly the texture.
+fn staged_operand<'t>(tex: &'t Rc<Texture>, what: &'static str) -> impl Fn(PackParams) -> Result<Rc<Texture>> + 't {
+    move |r: PackParams| {
+        if (r.tex_w, r.tex_h) != tex.size() {
+            bail!("{what}: the GEMM wants a {}x{} operand, the staged one is {:?}", r.tex_w, r.tex_h, tex.size());
+        }
+        Ok(tex.clone())
+    }
+}
+
+/// `input @ w^T + b` (w [N, K], a PyTorch Linear), over the last dimension of the input.
+pub fn linear_forward(gpu: &Gpu, input: LinearInput, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let (m, k) = input.dims();
+    let n = w.shape()[0];
+    if w.numel() != n * k || b.numel() != n {
+        bail!("linear: input {:?}, w {:?}, b {:?} do not fit", input.x().shape(), w.shape(), b.shape());
+    }
+    let mut shape = input.x().shape().to_vec();
+    *shape.last_mut().unwrap() = n;
+    let s = MatmulShape { trans_b: true, ..MatmulShape::new(m, n, k) };
+    match subgroup_gemm_fits(gpu, n) {
+        Some(sg) if input.packs(gpu, sg, gemm_tile_for(gpu, n).0 as usize) => {
+            let ta = input.packed(gpu, sg, gemm_tile_for(gpu, n).0 as usize)?;
+            let y = gpu.empty(&shape)?;
+            let pack_w = |r: PackParams| pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r });
+            let out = GemmOut::Buffer(&y);
+            gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), out, 1.0, false, &staged_operand(&ta, "linear"), &pack_w, None)?;
+            Ok(y)
+        }
+        _ => Ok(matmul_forward(gpu, &s, &input.matrix(gpu)?, w, Some(b))?.reshape(&shape)?),
+    }
+}
+
+/// `residual + gamma * (gelu(input @ w1^T + b1) @ w2^T + b2)` over the last dimension of the
+/// input (w1 [H, K], w2 [N, H] as PyTorch Linears, gamma [N]): a ViT block's MLP with its
+/// LayerScale and residual add, its LayerNorm too when the input is one. On the subgroup path
+/// fc1 stores gelu(fc1) straight into the texture that fc2 reads as its operand, so the hidden
+/// layer never exists as a buffer and is never packed. Inference only: nothing in between is
+/// kept for a backward.
 #[allow(clippy::too_many_arguments)]
 pub fn mlp_scaled_residual_forward(
     gpu: &Gpu,
-    x: &Tensor,
+    input: LinearInput,
     w1: &Tensor,
     b1: &Tensor,
     w2: &Tensor,
@@ -629,41 +726,68 @@ pub fn mlp_scaled_residual_forward(
     gamma: &Tensor,
     residual: &Tensor,
 ) -> Result<Tensor> {
-    let k = x.dim(-1);
-    let m = x.numel() / k.max(1);
+    let (m, k) = input.dims();
     let (hidden, n) = (w1.shape()[0], w2.shape()[0]);
     if w1.numel() != hidden * k || b1.numel() != hidden || w2.numel() != n * hidden {
-        bail!("mlp: x {:?}, fc1 {:?} + {:?}, fc2 {:?} do not fit", x.shape(), w1.shape(), b1.shape(), w2.shape());
+        bail!(
+            "mlp: input {:?}, fc1 {:?} + {:?}, fc2 {:?} do not fit",
+            input.x().shape(),
+            w1.shape(),
+            b1.shape(),
+            w2.shape()
+        );
     }
-    let fused = subgroup_gemm_fits(gpu, hidden)
-        .filter(|&sg| subgroup_gemm_fits(gpu, n).is_some() && k.max(hidden) <= k_chunk_of(gpu, sg));
-    let rows2 = gemm_tile_for(gpu, n).0 as usize;
-    let (Some(sg), true) = (fused, m.div_ceil(rows2) * rows2 <= gpu.max_texture_side() as usize) else {
-        let s = MatmulShape { trans_b: true, ..MatmulShape::new(m, hidden, k) };
-        let pre = matmul_forward(gpu, &s, x, w1, Some(b1))?;
+    let (rows1, rows2) = (gemm_tile_for(gpu, hidden).0 as usize, gemm_tile_for(gpu, n).0 as usize);
+    let fused = subgroup_gemm_fits(gpu, hidden).filter(|&sg| {
+        subgroup_gemm_fits(gpu, n).is_some()
+            && input.packs(gpu, sg, rows1)
+            && hidden <= k_chunk_of(gpu, sg)
+            && m.div_ceil(rows2) * rows2 <= gpu.max_texture_side() as usize
+    });
+    let Some(sg) = fused else {
+        let pre = linear_forward(gpu, LinearInput::Plain(&input.matrix(gpu)?), w1, b1)?;
         return linear_scaled_residual_forward(gpu, &pre, w2, b2, gamma, residual, true);
     };
     if residual.numel() != m * n || gamma.numel() != n || b2.numel() != n {
         bail!("mlp: fc2 {:?}, gamma {:?}, residual {:?} do not fit", b2.shape(), gamma.shape(), residual.shape());
     }
+    let ta = input.packed(gpu, sg, rows1)?;
     // The hidden layer as fc2's A operand: K = hidden padded to whole broadcast chunks, rows
     // padded to fc2's tile (rows past m are computed by fc2 but never stored).
     let kpad = hidden.div_ceil(4 * sg as usize) * 4 * sg as usize;
     let h = Rc::new(gpu.texture((kpad / 4) as u32, (m.div_ceil(rows2) * rows2) as u32)?);
-    let pack_x = |r: PackParams| pack_matrix(gpu, x, PackParams { ld: k as u32, ..r });
     let pack_w1 = |r: PackParams| pack_matrix_cached(gpu, w1, PackParams { ld: k as u32, trans: 1, ..r });
     let into_h = GemmOut::Texture { tex: &h, gelu: true };
-    gemm_tiles(gpu, sg, (m, hidden, k), 0, Some(b1), into_h, 1.0, false, &pack_x, &pack_w1, None)?;
+    gemm_tiles(
+        gpu,
+        sg,
+        (m, hidden, k),
+        0,
+        Some(b1),
+        into_h,
+        1.0,
+        false,
+        &staged_operand(&ta, "mlp fc1"),
+        &pack_w1,
+        None,
+    )?;
+    drop(ta);
     let out = gpu.empty(residual.shape())?;
     gpu.copy(residual.buffer(), out.buffer(), residual.bytes());
-    let read_h = |r: PackParams| {
-        if (r.tex_w, r.tex_h) != h.size() {
-            bail!("mlp: fc2 wants a {}x{} operand, the hidden layer is {:?}", r.tex_w, r.tex_h, h.size());
-        }
-        Ok(h.clone())
-    };
     let pack_w2 = |r: PackParams| pack_matrix_cached(gpu, w2, PackParams { ld: hidden as u32, trans: 1, ..r });
     let c = GemmOut::Buffer(&out);
-    gemm_tiles(gpu, sg, (m, n, hidden), 0, Some(b2), c, 1.0, true, &read_h, &pack_w2, Some(gamma))?;
+    gemm_tiles(
+        gpu,
+        sg,
+        (m, n, hidden),
+        0,
+        Some(b2),
+        c,
+        1.0,
+        true,
+        &staged_operand(&h, "mlp fc2"),
+        &pack_w2,
+        Some(gamma),
+    )?;
     Ok(out)
 }

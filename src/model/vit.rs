@@ -85,19 +85,27 @@ impl Block {
             ls2: vb.pp("ls2").get("gamma", GpuLayout::Same)?,
         })
     }
-    /// x + ls1 * attn(norm1(x)), then + ls2 * mlp(norm2(x)); where nothing records, the
-    /// projection, LayerScale and residual add run as one fused GEMM, and the MLP as two GEMMs
-    /// with the GELU'd hidden layer passed between them as a texture.
+    /// x + ls1 * attn(norm1(x)), then + ls2 * mlp(norm2(x)). Where nothing records, each
+    /// LayerNorm writes the next GEMM's operand texture, the projection, LayerScale and residual
+    /// add run as one GEMM, and the MLP as two GEMMs with the GELU'd hidden layer passed between
+    /// them as a texture.
     pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
-        let h = self.norm1.forward(g, x)?;
-        let qkv = self.attn.qkv.forward(g, &h)?;
+        let p = |t: &Rc<Param>| g.param(t);
+        let (n1, qkv) = (&self.norm1, &self.attn.qkv);
+        let qkv = g.layernorm_linear(x, (&p(&n1.weight), &p(&n1.bias), n1.eps), &p(&qkv.weight), &p(&qkv.bias))?;
         let a = g.attention(&qkv, self.attn.heads)?;
-        let p = &self.attn.proj;
-        let x = g.linear_scaled_residual(&a, &g.param(&p.weight), &g.param(&p.bias), &g.param(&self.ls1), x, false)?;
-        let h = self.norm2.forward(g, &x)?;
-        let (fc1, fc2) = (&self.mlp.fc1, &self.mlp.fc2);
-        let (w1, b1) = (g.param(&fc1.weight), g.param(&fc1.bias));
-        g.mlp_scaled_residual(&h, &w1, &b1, &g.param(&fc2.weight), &g.param(&fc2.bias), &g.param(&self.ls2), &x)
+        let pr = &self.attn.proj;
+        let x = g.linear_scaled_residual(&a, &p(&pr.weight), &p(&pr.bias), &p(&self.ls1), x, false)?;
+        let (n2, fc1, fc2) = (&self.norm2, &self.mlp.fc1, &self.mlp.fc2);
+        let norm = Some((&p(&n2.weight), &p(&n2.bias), n2.eps));
+        g.mlp_scaled_residual(
+            &x,
+            norm,
+            (&p(&fc1.weight), &p(&fc1.bias)),
+            (&p(&fc2.weight), &p(&fc2.bias)),
+            &p(&self.ls2),
+            &x,
+        )
     }
     pub fn params(&self) -> Vec<&Rc<Param>> {
         vec![
