@@ -145,3 +145,88 @@ fn conv2d_fused_relu_input_and_residual_match_reference() {
         }
     });
 }
+
+#[test]
+fn conv2d_chain_matches_reference() {
+    // resize? -> conv -> conv (-> conv) (+ residual) against the reference, each intermediate
+    // map passed as the next convolution's staged input texture on the subgroup path: a residual
+    // conv unit (two 3x3, ReLU before each, plus the input), a fusion block's upsample and 1x1,
+    // and the output tail's resize, 3x3, ReLU and 1x1 (whole and as a band of rows, as an
+    // output too large for one buffer runs), with strides, batches and channels past one tile.
+    use odgpu::kernels::conv_chain::{conv2d_chain_forward, ConvStep, ResizeFirst};
+    use odgpu::reference::{elementwise as ew, resample as rs};
+    // (batch, h, w, cin), resize, steps as (kernel, cout, stride, pad, relu), residual
+    type Case = ([usize; 4], Option<ResizeFirst>, Vec<(usize, usize, usize, usize, bool)>, bool);
+    let cases: Vec<Case> = vec![
+        ([1, 9, 11, 8], None, vec![(3, 8, 1, 1, true), (3, 8, 1, 1, true)], true),
+        ([2, 5, 6, 12], Some(ResizeFirst::whole(10, 12, true)), vec![(1, 12, 1, 0, false)], false),
+        ([1, 7, 6, 16], Some(ResizeFirst::whole(13, 11, true)), vec![(3, 8, 1, 1, false), (1, 4, 1, 0, true)], false),
+        (
+            [1, 7, 6, 16],
+            Some(ResizeFirst { out_h: 13, out_w: 11, row0: 4, rows: 5, align_corners: true }),
+            vec![(3, 8, 1, 1, false), (1, 4, 1, 0, true)],
+            false,
+        ),
+        ([1, 12, 10, 4], None, vec![(3, 72, 2, 1, true), (3, 4, 1, 1, true), (1, 8, 1, 0, false)], false),
+        ([1, 6, 5, 4], Some(ResizeFirst::whole(9, 7, false)), vec![(3, 4, 1, 1, true)], false),
+    ];
+    with_each_gpu(|gpu| {
+        for (i, (xd, resize, steps, with_residual)) in cases.iter().enumerate() {
+            let seed = 2000 + 10 * i as u64;
+            let x = rounded(&rand_vec(xd.iter().product(), seed));
+            let (mut dims, mut want) = match resize {
+                Some(r) => {
+                    let full = rs::resize_bilinear_forward(*xd, &x, r.out_h, r.out_w, r.align_corners);
+                    let row = r.out_w * xd[3];
+                    let image = |b: usize| &full[(b * r.out_h + r.row0) * row..(b * r.out_h + r.row0 + r.rows) * row];
+                    let band: Vec<f64> = (0..xd[0]).flat_map(image).copied().collect();
+                    ([xd[0], r.rows, r.out_w, xd[3]], band)
+                }
+                None => (*xd, x.clone()),
+            };
+            let mut weights = Vec::new();
+            for (j, &(kh, cout, stride, pad, relu)) in steps.iter().enumerate() {
+                let d = ConvDims {
+                    batch: dims[0],
+                    in_h: dims[1],
+                    in_w: dims[2],
+                    cin: dims[3],
+                    cout,
+                    kh,
+                    kw: kh,
+                    stride,
+                    pad,
+                };
+                let w = rounded(&rand_vec(kh * kh * dims[3] * cout, seed + 1 + 2 * j as u64));
+                let b = rounded(&rand_vec(cout, seed + 2 + 2 * j as u64));
+                let input = if relu { ew::relu_forward(&want) } else { want.clone() };
+                want = cpu::conv2d_forward(&d, &input, &w, Some(&b));
+                weights.push((upload(gpu, &[kh, kh, dims[3], cout], &w), upload(gpu, &[cout], &b)));
+                dims = [d.batch, d.out_h(), d.out_w(), cout];
+            }
+            let residual = rounded(&rand_vec(want.len(), seed + 99));
+            if *with_residual {
+                want = ew::add_forward(&want, &residual);
+            }
+            let tres = upload(gpu, &dims, &residual);
+            let kernel_steps: Vec<ConvStep> = steps
+                .iter()
+                .zip(&weights)
+                .map(|(&(_, _, stride, pad, relu_input), (w, b))| ConvStep {
+                    weight: w,
+                    bias: Some(b),
+                    stride,
+                    pad,
+                    relu_input,
+                })
+                .collect();
+            let tx = upload(gpu, xd, &x);
+            for run in 0..2 {
+                let y = conv2d_chain_forward(gpu, &tx, *resize, &kernel_steps, with_residual.then_some(&tres)).unwrap();
+                assert_eq!(y.shape(), &dims);
+                let tol = 1e-5 * (9.0 * 72.0f64).sqrt();
+                assert_close(&format!("conv2d chain case {i}, run {run}"), &read(gpu, &y), &want, tol, 1e-5);
+            }
+        }
+    });
+}

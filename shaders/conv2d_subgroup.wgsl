@@ -52,6 +52,20 @@ fn store4(row: u32, col0: u32, v: vec4<f32>) {
     }
 }
 
+// The kernels with a texture output store y as the next convolution's staged input instead
+// (the layout tx has: texel (ox*n/4 + c4, b*out_h + oy) = channels 4c4.. of output pixel
+// (b, oy, ox); Cout a multiple of 4), one texel per lane: a residual conv unit's first
+// convolution hands its output to the second with no buffer and no pack in between.
+@group(0) @binding(8) var out_tex: texture_storage_2d<rgba32float, write>;
+
+fn store_texel(row: u32, col0: u32, v: vec4<f32>) {
+    if (row >= p.m || col0 >= p.n) { return; }
+    var o = p.alpha * v;
+    if (p.has_bias == 1u) { o = o + vec4<f32>(bias[col0], bias[col0 + 1u], bias[col0 + 2u], bias[col0 + 3u]); }
+    let pix = p.c_row0 + row;
+    textureStore(out_tex, vec2<u32>((pix % p.out_w) * (p.n / 4u) + col0 / 4u, pix / p.out_w), o);
+}
+
 //@INCLUDE im2col_load
 
 @compute @workgroup_size(SG)

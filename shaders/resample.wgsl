@@ -82,11 +82,9 @@ fn resize_bilinear_forward(@builtin(global_invocation_id) gid: vec3<u32>, @built
 @group(0) @binding(3) var<storage, read> x4: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> y4: array<vec4<f32>>;
 
-@compute @workgroup_size(64)
-fn resize_bilinear_forward_vec4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let idx = index(gid, nwg);
+// Output texel idx of the resize: four channels of one output pixel.
+fn bilinear4(idx: u32) -> vec4<f32> {
     let c4s = p.channels / 4u;
-    if (idx >= p.total / 4u) { return; }
     let c = idx % c4s;
     let pix = idx / c4s;
     let ox = pix % p.out_w;
@@ -102,7 +100,27 @@ fn resize_bilinear_forward_vec4(@builtin(global_invocation_id) gid: vec3<u32>, @
     let v11 = x4[(row1 + tx.i1) * c4s + c];
     let top = (1.0 - tx.w1) * v00 + tx.w1 * v01;
     let bot = (1.0 - tx.w1) * v10 + tx.w1 * v11;
-    y4[idx] = (1.0 - ty.w1) * top + ty.w1 * bot;
+    return (1.0 - ty.w1) * top + ty.w1 * bot;
+}
+
+@compute @workgroup_size(64)
+fn resize_bilinear_forward_vec4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total / 4u) { return; }
+    y4[idx] = bilinear4(idx);
+}
+
+// The same resize stored as a convolution's staged input (conv2d_subgroup.wgsl's tx: texel
+// (ox*C/4 + c4, b*out_rows + oy - row0) = channels 4c4.. of output pixel (b, oy, ox)): the DPT
+// head's upsampling feeds the next convolution with no buffer and no pack in between.
+@group(0) @binding(5) var resized: texture_storage_2d<rgba32float, write>;
+
+@compute @workgroup_size(64)
+fn resize_bilinear_forward_texture(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total / 4u) { return; }
+    let row_texels = p.out_w * (p.channels / 4u);
+    textureStore(resized, vec2<u32>(idx % row_texels, idx / row_texels), bilinear4(idx));
 }
 
 // Weight with which output coordinate dst reads input coordinate i.

@@ -1,10 +1,11 @@
 //! Fused ops for inference: one kernel where nothing records (a no-grad graph, a frozen
 //! encoder), the plain recorded ops otherwise, with the same result either way.
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 
 use super::{Graph, Var};
 use crate::kernels::conv2d;
+use crate::kernels::conv_chain::{self, ConvStep, ResizeFirst};
 use crate::kernels::matmul::{self, LinearInput};
 
 impl Graph<'_> {
@@ -114,4 +115,59 @@ impl Graph<'_> {
         )?;
         Ok(self.constant(y))
     }
+
+    /// `steps[n-1](... steps[0](resize?(x)))` (+ residual on the last), each step
+    /// conv2d(relu?(input), w) + b as [`Graph::conv2d_fused`]: the DPT head's convolutions in a
+    /// row, with no intermediate map in a buffer where nothing records. A banded resize (a part
+    /// of its rows) only where nothing records.
+    pub fn conv2d_chain(
+        &self,
+        x: &Var,
+        resize: Option<ResizeFirst>,
+        steps: &[ChainStep],
+        residual: Option<&Var>,
+    ) -> Result<Var> {
+        let mut inputs = vec![x];
+        for st in steps {
+            inputs.push(&st.w);
+            inputs.extend(st.b.as_ref());
+        }
+        inputs.extend(residual);
+        if self.records(&inputs) {
+            let mut y = match resize {
+                Some(r) if r.row0 == 0 && r.rows == r.out_h => {
+                    self.resize_bilinear(x, r.out_h, r.out_w, r.align_corners)?
+                }
+                Some(r) => bail!("a banded resize ({:?}) cannot record a backward", r),
+                None => x.clone(),
+            };
+            for (i, st) in steps.iter().enumerate() {
+                let res = if i + 1 == steps.len() { residual } else { None };
+                y = self.conv2d_fused(&y, &st.w, st.b.as_ref(), st.stride, st.pad, st.relu_input, res)?;
+            }
+            return Ok(y);
+        }
+        let kernel_steps: Vec<ConvStep> = steps
+            .iter()
+            .map(|st| ConvStep {
+                weight: &st.w.value,
+                bias: st.b.as_ref().map(|b| &b.value),
+                stride: st.stride,
+                pad: st.pad,
+                relu_input: st.relu_input,
+            })
+            .collect();
+        let y =
+            conv_chain::conv2d_chain_forward(self.gpu, &x.value, resize, &kernel_steps, residual.map(|r| &r.value))?;
+        Ok(self.constant(y))
+    }
+}
+
+/// One convolution of [`Graph::conv2d_chain`]: conv2d(relu?(input), w) + b.
+pub struct ChainStep {
+    pub w: Var,
+    pub b: Option<Var>,
+    pub stride: usize,
+    pub pad: usize,
+    pub relu_input: bool,
 }

@@ -17,6 +17,7 @@ use std::rc::Rc;
 use anyhow::{bail, Result};
 
 use crate::gpu::{Gpu, Tensor};
+pub use fused::ChainStep;
 pub use ops::{Op, SilogLoss};
 
 /// A named trainable tensor with a persistent gradient.

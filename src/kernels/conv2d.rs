@@ -47,7 +47,11 @@ pub struct Conv2dShape {
 
 impl Conv2dShape {
     pub fn of(x: &Tensor, weight: &Tensor, stride: usize, pad: usize) -> Result<Conv2dShape> {
-        let (xs, ws) = (x.shape(), weight.shape());
+        Conv2dShape::of_dims(x.shape(), weight, stride, pad)
+    }
+    /// The same for an input of shape `xs` that need not exist as a tensor.
+    pub fn of_dims(xs: &[usize], weight: &Tensor, stride: usize, pad: usize) -> Result<Conv2dShape> {
+        let ws = weight.shape();
         if xs.len() != 4 || ws.len() != 4 || xs[3] != ws[2] {
             bail!("conv2d: x must be [B, H, W, Cin] and weight [KH, KW, Cin, Cout]; got {:?} and {:?}", xs, ws);
         }
@@ -310,7 +314,7 @@ impl ImplicitGeometry {
 /// x [B, H, W, Cin] staged as the texture both implicit-im2col shaders read (texel
 /// (x*cin4 + c4, b*H + y) = channels 4c4.. of pixel (b, y, x)); None where it cannot be (Cin not a
 /// multiple of 4, or past the texture side).
-fn stage_input(gpu: &Gpu, s: &Conv2dShape, x: &Tensor) -> Result<Option<Rc<Texture>>> {
+pub(crate) fn stage_input(gpu: &Gpu, s: &Conv2dShape, x: &Tensor) -> Result<Option<Rc<Texture>>> {
     let side = gpu.max_texture_side() as usize;
     let (x_w, x_h) = (s.in_w * s.cin / 4, s.batch * s.in_h);
     if !s.cin.is_multiple_of(4) || x_w > side || x_h > side {
@@ -327,16 +331,43 @@ fn stage_input(gpu: &Gpu, s: &Conv2dShape, x: &Tensor) -> Result<Option<Rc<Textu
     Ok(Some(matmul::pack_matrix(gpu, x, row)?))
 }
 
-/// The implicit-im2col kernel's key (public for the shader validation test).
-pub fn implicit_key(sg: u32, rows: u32, cols: u32, relu_input: bool) -> KernelKey {
+/// The implicit-im2col kernel's key (public for the shader validation test); `texture_out`
+/// stores y as the next convolution's staged input (`store_texel`) instead of into a buffer.
+pub fn implicit_key(sg: u32, rows: u32, cols: u32, relu_input: bool, texture_out: bool) -> KernelKey {
     KernelKey::new("conv2d_subgroup", "conv2d_subgroup_forward")
         .with_consts(format!(
             "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst RELU_INPUT: bool = {relu_input};\n"
         ))
         .with_generated(
-            |a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitA, "store4"),
-            [sg, rows, cols, relu_input as u32],
+            |a| {
+                let store = if a[3] & 2 != 0 { "store_texel" } else { "store4" };
+                matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitA, store)
+            },
+            [sg, rows, cols, relu_input as u32 | (texture_out as u32) << 1],
         )
+}
+
+/// Where the implicit-im2col convolution writes y.
+#[derive(Clone, Copy)]
+pub(crate) enum ConvOut<'a> {
+    /// y [B, OH, OW, Cout], accumulated onto when asked.
+    Buffer(&'a Tensor),
+    /// The next convolution's staged input (Cout a multiple of 4; never accumulated).
+    Texture(&'a Texture),
+}
+
+/// Whether the implicit-im2col kernel takes this convolution, reading x staged as a texture.
+pub(crate) fn implicit_fits(gpu: &Gpu, s: &Conv2dShape) -> Option<u32> {
+    let sg = matmul::subgroup_gemm_fits(gpu, s.cout)?;
+    let side = gpu.max_texture_side() as usize;
+    let kpad = (s.kh * s.kw * s.cin).div_ceil(4 * sg as usize).max(1) * 4 * sg as usize;
+    let staged = s.in_w * s.cin / 4 <= side && s.batch * s.in_h <= side;
+    (s.cin.is_multiple_of(4) && kpad <= side && staged).then_some(sg)
+}
+
+/// The (width, height) of x [B, H, W, C] staged as the implicit-im2col kernel reads it.
+pub(crate) fn staged_size(batch: usize, h: usize, w: usize, c: usize) -> (u32, u32) {
+    ((w * c / 4) as u32, (batch * h) as u32)
 }
 
 /// The implicit-im2col weight-gradient kernel's key (public for the shader validation test).
@@ -440,12 +471,7 @@ fn conv2d_implicit_into(
     relu_input: bool,
     residual: Option<&Tensor>,
 ) -> Result<bool> {
-    let side = gpu.max_texture_side() as usize;
-    let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
-    let (rows, cols) = matmul::gemm_tile_for(gpu, n);
-    let (sg_us, rows_us, cols_us) = (sg as usize, rows as usize, cols as usize);
-    let kpad = k.div_ceil(4 * sg_us).max(1) * 4 * sg_us;
-    if kpad > side {
+    if implicit_fits(gpu, s) != Some(sg) {
         return Ok(false);
     }
     let Some(tx) = stage_input(gpu, s, x)? else {
@@ -455,6 +481,35 @@ fn conv2d_implicit_into(
         gpu.copy(r.buffer(), y.buffer(), r.bytes());
     }
     let accumulate = accumulate || residual.is_some();
+    conv2d_implicit_staged(gpu, sg, s, &tx, weight, bias, ConvOut::Buffer(y), accumulate, relu_input)?;
+    Ok(true)
+}
+
+/// The implicit-im2col convolution of x already staged as `tx` (`implicit_fits` holds).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn conv2d_implicit_staged(
+    gpu: &Gpu,
+    sg: u32,
+    s: &Conv2dShape,
+    tx: &Texture,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    out: ConvOut,
+    accumulate: bool,
+    relu_input: bool,
+) -> Result<()> {
+    let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
+    let (rows, cols) = matmul::gemm_tile_for(gpu, n);
+    let (sg_us, rows_us, cols_us) = (sg as usize, rows as usize, cols as usize);
+    let kpad = k.div_ceil(4 * sg_us).max(1) * 4 * sg_us;
+    if tx.size() != staged_size(s.batch, s.in_h, s.in_w, s.cin) || weight.numel() != s.weight_len() {
+        bail!("conv2d: a staged input of {:?} and weight {:?} do not fit {:?}", tx.size(), weight.shape(), s);
+    }
+    if let ConvOut::Texture(t) = out {
+        if t.size() != staged_size(s.batch, s.out_h(), s.out_w(), n) || !n.is_multiple_of(4) || accumulate {
+            bail!("conv2d: {:?} cannot store its output into a {:?} staged texture", s, t.size());
+        }
+    }
     let n_tex = n.div_ceil(4 * sg_us * cols_us) * sg_us * cols_us;
     let wp = PackParams {
         ld: n as u32,
@@ -466,7 +521,7 @@ fn conv2d_implicit_into(
     };
     let tb = matmul::pack_matrix_cached(gpu, weight, wp)?;
     let bias_t = &matmul::bias_binding(gpu, bias)?;
-    let key = implicit_key(sg, rows, cols, relu_input);
+    let key = implicit_key(sg, rows, cols, relu_input, matches!(out, ConvOut::Texture(_)));
     let max_groups = gpu.limits.max_compute_workgroups_per_dimension as usize;
     let m_chunk = max_groups * rows_us;
     for m0 in (0..m).step_by(m_chunk) {
@@ -483,14 +538,23 @@ fn conv2d_implicit_into(
             k4: (k / 4) as u32,
             geometry: ImplicitGeometry::of(s),
         };
-        gpu.dispatch(
-            &key,
-            bytemuck::bytes_of(&p),
-            &[bias_t.ro(3), y.rw(4), tx.sampled(5), tb.sampled(6)],
-            [n_tex.div_ceil(sg_us * cols_us) as u32, m_count.div_ceil(rows_us) as u32, 1],
-        )?;
+        let groups = [n_tex.div_ceil(sg_us * cols_us) as u32, m_count.div_ceil(rows_us) as u32, 1];
+        match out {
+            ConvOut::Buffer(y) => gpu.dispatch(
+                &key,
+                bytemuck::bytes_of(&p),
+                &[bias_t.ro(3), y.rw(4), tx.sampled(5), tb.sampled(6)],
+                groups,
+            )?,
+            ConvOut::Texture(t) => gpu.dispatch(
+                &key,
+                bytemuck::bytes_of(&p),
+                &[bias_t.ro(3), tx.sampled(5), tb.sampled(6), t.storage(8)],
+                groups,
+            )?,
+        }
     }
-    Ok(true)
+    Ok(())
 }
 
 /// The direct kernel, one output element per invocation (adapters without subgroups).

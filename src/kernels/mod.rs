@@ -5,6 +5,7 @@
 
 pub mod attention;
 pub mod conv2d;
+pub mod conv_chain;
 pub mod conv_transpose2d;
 pub mod elementwise;
 pub mod layernorm;

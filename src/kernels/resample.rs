@@ -4,7 +4,7 @@ use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::{ensure_shape, ensure_u32, flag, grid_1d};
-use crate::gpu::{Gpu, KernelKey, Tensor};
+use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -108,6 +108,44 @@ pub fn resize_bilinear_rows_forward(
         grid_1d(y.numel(), 64),
     )?;
     Ok(y)
+}
+
+/// Rows row0 .. row0 + rows of the (out_h, out_w) bilinear resize stored into `tex` as a
+/// convolution's staged input (texel (x*C/4 + c4, b*rows + y) = channels 4c4.. of output pixel
+/// (b, y, x)); C a multiple of 4, and `tex` exactly that size.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn resize_bilinear_rows_into_texture(
+    gpu: &Gpu,
+    x: &Tensor,
+    out_h: usize,
+    out_w: usize,
+    row0: usize,
+    rows: usize,
+    align_corners: bool,
+    tex: &Texture,
+) -> Result<()> {
+    let i = nhwc("resize_bilinear", x)?;
+    let want = ((out_w * i[3] / 4) as u32, (i[0] * rows) as u32);
+    if out_h == 0 || out_w == 0 || rows == 0 || row0 + rows > out_h || !i[3].is_multiple_of(4) || tex.size() != want {
+        bail!(
+            "resize_bilinear: rows {row0}..{} of a {out_h}x{out_w} resize of {:?} cannot fill a {:?} texture",
+            row0 + rows,
+            x.shape(),
+            tex.size()
+        );
+    }
+    let total = i[0] * rows * out_w * i[3];
+    let p = Params {
+        row0: row0 as u32,
+        out_rows: rows as u32,
+        ..params(i, out_h, out_w, align_corners, false, total, (0.0, 0.0))?
+    };
+    gpu.dispatch(
+        &KernelKey::new("resample", "resize_bilinear_forward_texture"),
+        bytemuck::bytes_of(&p),
+        &[x.ro(3), tex.storage(5)],
+        grid_1d(total / 4, 64),
+    )
 }
 
 /// Writes (or adds) dx [B, H, W, C] from dy [B, OH, OW, C].

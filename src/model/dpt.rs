@@ -6,7 +6,7 @@ use anyhow::{bail, Result};
 use super::config::{HeadConfig, OutputKind};
 use super::params::{Conv2d, ConvTranspose2d, Vb};
 use crate::autograd::{Graph, Var};
-use crate::kernels::resample;
+use crate::kernels::conv_chain::ResizeFirst;
 
 /// `resConfUnit{1,2}`: conv2(relu(conv1(relu(x)))) + x, no BatchNorm.
 pub struct ResidualConvUnit {
@@ -22,12 +22,7 @@ impl ResidualConvUnit {
         })
     }
     pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
-        let conv = |c: &Conv2d, x: &Var, residual: Option<&Var>| {
-            let b = c.bias.as_ref().map(|b| g.param(b));
-            g.conv2d_fused(x, &g.param(&c.weight), b.as_ref(), c.stride, c.pad, true, residual)
-        };
-        let h = conv(&self.conv1, x, None)?;
-        conv(&self.conv2, &h, Some(x))
+        g.conv2d_chain(x, None, &[self.conv1.step(g, true), self.conv2.step(g, true)], Some(x))
     }
 }
 
@@ -54,8 +49,7 @@ impl FeatureFusionBlock {
         }
         out = self.res_conf_unit2.forward(g, &out)?;
         let (h, w) = size.unwrap_or((2 * out.shape()[1], 2 * out.shape()[2]));
-        out = g.resize_bilinear(&out, h, w, true)?;
-        self.out_conv.forward(g, &out)
+        g.conv2d_chain(&out, Some(ResizeFirst::whole(h, w, true)), &[self.out_conv.step(g, false)], None)
     }
 }
 
@@ -164,12 +158,10 @@ impl DptHead {
         let c2 = &self.output_conv2_2;
         let params = [&c0.weight, c0.bias.as_ref().unwrap(), &c2.weight, c2.bias.as_ref().unwrap()];
         let recording = g.records(&[out]) || params.iter().any(|p| g.records(&[&g.param(p)]));
+        // The resize, the 3x3 conv, and ReLU then the 1x1 conv: one chain.
+        let steps = [c0.step(g, false), c2.step(g, true)];
         if (b * h) as u64 * row_bytes <= limit || recording {
-            let x = g.resize_bilinear(out, h, w, true)?;
-            let x = c0.forward(g, &x)?;
-            // ReLU then the 1x1 conv: one pass where nothing records.
-            let bias = c2.bias.as_ref().map(|b| g.param(b));
-            let x = g.conv2d_fused(&x, &g.param(&c2.weight), bias.as_ref(), c2.stride, c2.pad, true, None)?;
+            let x = g.conv2d_chain(out, Some(ResizeFirst::whole(h, w, true)), &steps, None)?;
             return self.activate(g, &x);
         }
         if b != 1 {
@@ -184,10 +176,8 @@ impl DptHead {
         for r0 in (0..h).step_by(band) {
             let r1 = (r0 + band).min(h);
             let (a, z) = (r0.saturating_sub(1), (r1 + 1).min(h));
-            let x = g.constant(resample::resize_bilinear_rows_forward(g.gpu, &out.value, h, w, a, z - a, true)?);
-            let x = c0.forward(g, &x)?;
-            let bias = c2.bias.as_ref().map(|b| g.param(b));
-            let x = g.conv2d_fused(&x, &g.param(&c2.weight), bias.as_ref(), c2.stride, c2.pad, true, None)?;
+            let band = ResizeFirst { out_h: h, out_w: w, row0: a, rows: z - a, align_corners: true };
+            let x = g.conv2d_chain(out, Some(band), &steps, None)?;
             let x = self.activate(g, &x)?;
             // Rows of the band that are its own (the halo rows only fed the 3x3 convolution).
             g.gpu.copy_elements(&x.value, (r0 - a) * w, &depth, r0 * w, (r1 - r0) * w)?;

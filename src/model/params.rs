@@ -227,6 +227,16 @@ impl Conv2d {
         let b = self.bias.as_ref().map(|b| g.param(b));
         g.conv2d(x, &g.param(&self.weight), b.as_ref(), self.stride, self.pad)
     }
+    /// This convolution as a step of `Graph::conv2d_chain`, ReLU applied to its input when asked.
+    pub fn step(&self, g: &crate::autograd::Graph, relu_input: bool) -> crate::autograd::ChainStep {
+        crate::autograd::ChainStep {
+            w: g.param(&self.weight),
+            b: self.bias.as_ref().map(|b| g.param(b)),
+            stride: self.stride,
+            pad: self.pad,
+            relu_input,
+        }
+    }
 }
 
 /// A ConvTranspose2d with kernel == stride.
