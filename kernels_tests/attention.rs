@@ -123,3 +123,42 @@ fn attention_cpu_backward_matches_finite_differences() {
     let fd = finite_diff(&qkv, 1e-6, |q| dot(&r, &cpu::attention_forward(&d, q)));
     assert_close64("attention dqkv", &cpu::attention_backward(&d, &qkv, &r), &fd, 1e-7, 1e-5);
 }
+
+#[test]
+fn attention_projection_and_residual_match_reference() {
+    // residual + gamma * (attention(qkv) @ w^T + b), the attention storing O straight into the
+    // projection's operand texture where the subgroup forward runs (batch 2: rows of the second
+    // image follow the first's; D = 128 and 64, whole broadcast chunks at 4 to 16 lanes), and a
+    // head dim of 8, which the subgroup forward does not take (the buffer path); tokens off the
+    // GEMM's row tile.
+    use odgpu::kernels::matmul::{self, MatmulShape};
+    use odgpu::reference::matmul as mm;
+    with_each_gpu(|gpu| {
+        for &(batch, tokens, heads, hd, n) in &[(2, 37, 2, 64, 96), (1, 70, 1, 64, 64), (1, 9, 3, 8, 12)] {
+            let d = Dims { batch, tokens, heads, head_dim: hd };
+            let (width, dim) = (3 * heads * hd, heads * hd);
+            let qkv = rounded(&rand_vec(batch * tokens * width, 7 + tokens as u64));
+            let w = rounded(&rand_vec(n * dim, 8));
+            let b = rounded(&rand_vec(n, 9));
+            let gamma = rounded(&rand_vec(n, 10));
+            let res = rounded(&rand_vec(batch * tokens * n, 11));
+            let o = cpu::attention_forward(&d, &qkv);
+            let s = MatmulShape { trans_b: true, ..MatmulShape::new(batch * tokens, n, dim) };
+            let y = mm::matmul_forward(&s, &o, &w, Some(&b));
+            let want: Vec<f64> = y.iter().enumerate().map(|(j, v)| res[j] + gamma[j % n] * v).collect();
+            let got = matmul::attention_proj_residual_forward(
+                gpu,
+                &upload(gpu, &[batch, tokens, width], &qkv),
+                heads,
+                &upload(gpu, &[n, dim], &w),
+                &upload(gpu, &[n], &b),
+                &upload(gpu, &[n], &gamma),
+                &upload(gpu, &[batch, tokens, n], &res),
+            )
+            .unwrap();
+            assert_eq!(got.shape(), &[batch, tokens, n]);
+            let what = format!("attention projection {batch}x{tokens} {heads}x{hd} -> {n}");
+            assert_close(&what, &read(gpu, &got), &want, 1e-5 * (dim as f64).sqrt(), 1e-4);
+        }
+    });
+}

@@ -109,9 +109,11 @@ fn subgroup_conv_and_layernorm_validate_for_every_subgroup_size() {
 fn subgroup_attention_validates_for_the_sizes_it_runs_at() {
     use odgpu::kernels::attention::subgroup_key as attention_key;
     for (sg, hd4) in [(4, 16), (8, 16), (16, 16), (8, 8), (4, 4)] {
-        let text = attention_key(sg, 16, hd4).source().text;
-        let m = validate(&format!("attention_subgroup sg={sg} hd4={hd4}"), &text, true);
-        assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
+        for tex in [false, true] {
+            let text = attention_key(sg, 16, hd4, tex).source().text;
+            let m = validate(&format!("attention_subgroup sg={sg} hd4={hd4} texture out={tex}"), &text, true);
+            assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
+        }
     }
 }
 

@@ -44,6 +44,16 @@ fn store_row(row: u32, h: u32, d4: u32, v: vec4<f32>) {
     out[(p.b * p.tokens + row) * p.heads * HD4 + h * HD4 + d4] = v;
 }
 
+// The kernel with a texture output stores O as the projection GEMM's packed A operand instead
+// (texel (h*HD4 + d4, b*tokens + row), the layout matmul_pack.wgsl gives; D a multiple of the
+// GEMM's broadcast chunk, so there is no K padding to write): no O buffer, no pack pass.
+@group(0) @binding(8) var out_tex: texture_storage_2d<rgba32float, write>;
+
+fn store_row_texel(row: u32, h: u32, d4: u32, v: vec4<f32>) {
+    if (row >= p.tokens) { return; }
+    textureStore(out_tex, vec2<u32>(h * HD4 + d4, p.b * p.tokens + row), v);
+}
+
 fn store_lse(row: u32, h: u32, m: f32, l: f32, lane: u32) {
     if (row >= p.tokens || lane != 0u) { return; }
     lse[(p.b * p.heads + h) * p.tokens + row] = m + log(l);

@@ -37,6 +37,24 @@ impl Graph<'_> {
         Ok(self.constant(y))
     }
 
+    /// residual + gamma * (attention(qkv) @ w^T + b): a ViT block's attention, projection,
+    /// LayerScale and residual add.
+    pub fn attention_proj_residual(
+        &self,
+        qkv: &Var,
+        heads: usize,
+        (w, b): (&Var, &Var),
+        gamma: &Var,
+        residual: &Var,
+    ) -> Result<Var> {
+        if self.records(&[qkv, w, b, gamma, residual]) {
+            let a = self.attention(qkv, heads)?;
+            return self.linear_scaled_residual(&a, w, b, gamma, residual, false);
+        }
+        let (w, b, gamma, r) = (&w.value, &b.value, &gamma.value, &residual.value);
+        Ok(self.constant(matmul::attention_proj_residual_forward(self.gpu, &qkv.value, heads, w, b, gamma, r)?))
+    }
+
     /// Linear(LayerNorm(x)): a ViT block's norm1 and qkv (`norm` = LayerNorm weight, bias, eps).
     pub fn layernorm_linear(&self, x: &Var, norm: (&Var, &Var, f32), w: &Var, b: &Var) -> Result<Var> {
         let (nw, nb, eps) = norm;

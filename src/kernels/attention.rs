@@ -123,7 +123,7 @@ fn subgroup_rows(gpu: &Gpu) -> u32 {
 }
 
 /// The subgroup forward's body, unrolled over rows, broadcast lanes and column groups.
-fn subgroup_body(sg: u32, rows: u32, hd4: u32) -> String {
+fn subgroup_body(sg: u32, rows: u32, hd4: u32, store: &str) -> String {
     let groups = hd4 / sg; // vec4 texels of a head per lane, for Q and for O
     let mut s = String::from("    let row0 = wid.x * ROWS;\n    let h = wid.y;\n");
     for r in 0..rows {
@@ -194,32 +194,73 @@ fn subgroup_body(sg: u32, rows: u32, hd4: u32) -> String {
     for r in 0..rows {
         s.push_str(&format!("    let inv{r} = 1.0 / l{r};\n"));
         for c in 0..groups {
-            s.push_str(&format!("    store_row(row0 + {r}u, h, {c}u * SG + lane, o{r}_{c} * inv{r});\n"));
+            s.push_str(&format!("    {store}(row0 + {r}u, h, {c}u * SG + lane, o{r}_{c} * inv{r});\n"));
         }
         s.push_str(&format!("    store_lse(row0 + {r}u, h, m{r}, l{r}, lane);\n"));
     }
     s
 }
 
-/// The subgroup forward's key (public for the shader validation test).
-pub fn subgroup_key(sg: u32, rows: u32, hd4: u32) -> KernelKey {
+/// The subgroup forward's key (public for the shader validation test); `texture_out` stores O
+/// as the projection GEMM's operand texture (`store_row_texel`) instead of into a buffer.
+pub fn subgroup_key(sg: u32, rows: u32, hd4: u32, texture_out: bool) -> KernelKey {
     KernelKey::new("attention_subgroup", "attention_subgroup_forward")
         .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst HD4: u32 = {hd4}u;\n"))
-        .with_generated(|a| subgroup_body(a[0], a[1], a[2]), [sg, rows, hd4, 0])
+        .with_generated(
+            |a| subgroup_body(a[0], a[1], a[2], if a[3] == 1 { "store_row_texel" } else { "store_row" }),
+            [sg, rows, hd4, texture_out as u32],
+        )
 }
 
-/// The forward on the subgroup path, where the head dim splits evenly over the lanes.
-fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: &Tensor, lse: &Tensor) -> Result<bool> {
-    let Some(sg) = gpu.subgroup_size else { return Ok(false) };
-    let hd4 = (s.head_dim / 4) as u32;
+/// Where the subgroup forward writes O.
+#[derive(Clone, Copy)]
+enum AttnOut<'a> {
+    /// out [B, N, D].
+    Buffer(&'a Tensor),
+    /// A GEMM's packed A operand: texel (d4, b*N + token), D/4 texels wide.
+    Texture(&'a Texture),
+}
+
+/// Whether the subgroup forward runs this attention (the head dim splits evenly over the lanes).
+fn subgroup_fits(gpu: &Gpu, s: &AttentionShape) -> Option<u32> {
+    let sg = gpu.subgroup_size?;
     let side = gpu.max_texture_side() as usize;
     let (sg_us, rows) = (sg as usize, subgroup_rows(gpu) as usize);
     let keys_pad = s.tokens.div_ceil(4 * sg_us) * 4 * sg_us;
-    if !hd4.is_multiple_of(sg) || keys_pad.max(s.dim()) > side || s.tokens.div_ceil(rows) * rows > side {
+    let fits = (s.head_dim / 4).is_multiple_of(sg_us) && keys_pad.max(s.dim()) <= side;
+    (fits && s.tokens.div_ceil(rows) * rows <= side).then_some(sg)
+}
+
+/// O = attention(qkv) stored into `tex` as the projection GEMM's packed A operand (texel
+/// (d4, b*N + token); rows past B*N are left as they are); false, with nothing done, where the
+/// subgroup forward does not run or D would need K padding (not a multiple of `k_multiple`).
+pub(crate) fn attention_into_texture(
+    gpu: &Gpu,
+    qkv: &Tensor,
+    heads: usize,
+    tex: &Texture,
+    k_multiple: usize,
+) -> Result<bool> {
+    let s = AttentionShape::of(qkv, heads)?;
+    let (w, h) = tex.size();
+    if subgroup_fits(gpu, &s).is_none() || !s.dim().is_multiple_of(k_multiple) {
         return Ok(false);
     }
+    if w as usize != s.dim() / 4 || (h as usize) < s.batch * s.tokens {
+        bail!("attention: O of {:?} cannot be stored into a {w}x{h} operand texture", qkv.shape());
+    }
+    let lse = gpu.empty(&[s.batch, s.heads, s.tokens])?;
+    attention_subgroup_forward(gpu, &s, qkv, AttnOut::Texture(tex), &lse)
+}
+
+/// The forward on the subgroup path, where the head dim splits evenly over the lanes.
+fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: AttnOut, lse: &Tensor) -> Result<bool> {
+    let Some(sg) = subgroup_fits(gpu, s) else { return Ok(false) };
+    let hd4 = (s.head_dim / 4) as u32;
+    let (sg_us, rows) = (sg as usize, subgroup_rows(gpu) as usize);
+    let keys_pad = s.tokens.div_ceil(4 * sg_us) * 4 * sg_us;
     let (d, ld) = (s.dim(), 3 * s.dim());
-    let key = subgroup_key(sg, rows as u32, hd4);
+    let key = subgroup_key(sg, rows as u32, hd4, matches!(out, AttnOut::Texture(_)));
     for b in 0..s.batch {
         let base = b * s.tokens * ld;
         let tq = s.rows_texture_padded(gpu, qkv, b, ld, 0, s.tokens.div_ceil(rows) * rows)?;
@@ -237,12 +278,18 @@ fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: 
         };
         let tkt = matmul::pack_matrix(gpu, qkv, kt)?;
         let p = Params { b: b as u32, kblocks: (keys_pad / (4 * sg_us)) as u32, ..s.params(false)? };
-        gpu.dispatch(
-            &key,
-            bytemuck::bytes_of(&p),
-            &[out.rw(2), lse.rw(3), tq.sampled(5), tkt.sampled(6), tv.sampled(7)],
-            [s.tokens.div_ceil(rows) as u32, s.heads as u32, 1],
-        )?;
+        let groups = [s.tokens.div_ceil(rows) as u32, s.heads as u32, 1];
+        let inputs = [tq.sampled(5), tkt.sampled(6), tv.sampled(7)];
+        match out {
+            AttnOut::Buffer(o) => {
+                let binds = [o.rw(2), lse.rw(3)].into_iter().chain(inputs).collect::<Vec<_>>();
+                gpu.dispatch(&key, bytemuck::bytes_of(&p), &binds, groups)?
+            }
+            AttnOut::Texture(t) => {
+                let binds = [lse.rw(3), t.storage(8)].into_iter().chain(inputs).collect::<Vec<_>>();
+                gpu.dispatch(&key, bytemuck::bytes_of(&p), &binds, groups)?
+            }
+        }
     }
     Ok(true)
 }
@@ -339,7 +386,7 @@ pub fn attention_forward_in_chunks(
     let s = AttentionShape::of(qkv, heads)?;
     let out = gpu.empty(&[s.batch, s.tokens, s.dim()])?;
     let lse = gpu.empty(&[s.batch, s.heads, s.tokens])?;
-    if attention_subgroup_forward(gpu, &s, qkv, &out, &lse)? {
+    if attention_subgroup_forward(gpu, &s, qkv, AttnOut::Buffer(&out), &lse)? {
         return Ok((out, lse));
     }
     if gpu.subgroup_size.is_none() {

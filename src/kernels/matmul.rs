@@ -8,7 +8,7 @@ use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::matmul_tiled::{matmul_tiled_into, BatchLayout, OperandA, TiledGemm};
-use super::{ensure_u32, flag, layernorm};
+use super::{attention, ensure_u32, flag, layernorm};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
 #[repr(C)]
@@ -790,4 +790,53 @@ pub fn mlp_scaled_residual_forward(
         Some(gamma),
     )?;
     Ok(out)
+}
+
+/// `residual + gamma * (attention(qkv) @ w^T + b)` (qkv [B, N, 3D], w [N', D]): a ViT block's
+/// attention, projection, LayerScale and residual add. On the subgroup path the attention
+/// stores O straight into the texture the projection reads as its operand (no O buffer, no
+/// pack pass). Inference only.
+pub fn attention_proj_residual_forward(
+    gpu: &Gpu,
+    qkv: &Tensor,
+    heads: usize,
+    w: &Tensor,
+    b: &Tensor,
+    gamma: &Tensor,
+    residual: &Tensor,
+) -> Result<Tensor> {
+    let qs = qkv.shape();
+    let (m, k, n) = (qs[..qs.len().saturating_sub(1)].iter().product::<usize>(), qkv.dim(-1) / 3, w.shape()[0]);
+    let rows = gemm_tile_for(gpu, n).0 as usize;
+    let fits = subgroup_gemm_fits(gpu, n).filter(|&sg| {
+        k <= k_chunk_of(gpu, sg) && m.div_ceil(rows) * rows <= gpu.max_texture_side() as usize && k.is_multiple_of(4)
+    });
+    if let Some(sg) = fits {
+        if w.numel() != n * k || b.numel() != n || gamma.numel() != n || residual.numel() != m * n {
+            bail!("attention projection: qkv {:?}, w {:?}, residual {:?} do not fit", qs, w.shape(), residual.shape());
+        }
+        let o = Rc::new(gpu.texture((k / 4) as u32, (m.div_ceil(rows) * rows) as u32)?);
+        if attention::attention_into_texture(gpu, qkv, heads, &o, 4 * sg as usize)? {
+            let out = gpu.empty(residual.shape())?;
+            gpu.copy(residual.buffer(), out.buffer(), residual.bytes());
+            let pack_w = |r: PackParams| pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r });
+            let c = GemmOut::Buffer(&out);
+            gemm_tiles(
+                gpu,
+                sg,
+                (m, n, k),
+                0,
+                Some(b),
+                c,
+                1.0,
+                true,
+                &staged_operand(&o, "attention projection"),
+                &pack_w,
+                Some(gamma),
+            )?;
+            return Ok(out);
+        }
+    }
+    let (o, _lse) = attention::attention_forward(gpu, qkv, heads)?;
+    linear_scaled_residual_forward(gpu, &o, w, b, gamma, residual, false)
 }

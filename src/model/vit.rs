@@ -86,16 +86,15 @@ impl Block {
         })
     }
     /// x + ls1 * attn(norm1(x)), then + ls2 * mlp(norm2(x)). Where nothing records, each
-    /// LayerNorm writes the next GEMM's operand texture, the projection, LayerScale and residual
-    /// add run as one GEMM, and the MLP as two GEMMs with the GELU'd hidden layer passed between
-    /// them as a texture.
+    /// LayerNorm writes the next GEMM's operand texture, the attention writes the projection's,
+    /// the projection, LayerScale and residual add run as one GEMM, and the MLP as two GEMMs with
+    /// the GELU'd hidden layer passed between them as a texture.
     pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
         let p = |t: &Rc<Param>| g.param(t);
         let (n1, qkv) = (&self.norm1, &self.attn.qkv);
         let qkv = g.layernorm_linear(x, (&p(&n1.weight), &p(&n1.bias), n1.eps), &p(&qkv.weight), &p(&qkv.bias))?;
-        let a = g.attention(&qkv, self.attn.heads)?;
         let pr = &self.attn.proj;
-        let x = g.linear_scaled_residual(&a, &p(&pr.weight), &p(&pr.bias), &p(&self.ls1), x, false)?;
+        let x = g.attention_proj_residual(&qkv, self.attn.heads, (&p(&pr.weight), &p(&pr.bias)), &p(&self.ls1), x)?;
         let (n2, fc1, fc2) = (&self.norm2, &self.mlp.fc1, &self.mlp.fc2);
         let norm = Some((&p(&n2.weight), &p(&n2.bias), n2.eps));
         g.mlp_scaled_residual(
