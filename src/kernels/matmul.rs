@@ -367,6 +367,13 @@ pub(crate) fn subgroup_gemm_fits(gpu: &Gpu, n: usize) -> Option<u32> {
     (n.div_ceil(4 * sg as usize) * sg as usize <= gpu.max_texture_side() as usize).then_some(sg)
 }
 
+/// A new tensor holding `t`'s values: the output a fused GEMM accumulates onto (its residual).
+fn copy_of(gpu: &Gpu, t: &Tensor) -> Result<Tensor> {
+    let out = gpu.empty(t.shape())?;
+    gpu.copy(t.buffer(), out.buffer(), t.bytes());
+    Ok(out)
+}
+
 /// What binds as the bias: the bias, or where there is none a pooled stand-in (the binding still
 /// needs a buffer, and not C: read-only and read-write bindings of one buffer conflict).
 pub(crate) fn bias_binding(gpu: &Gpu, bias: Option<&Tensor>) -> Result<Tensor> {
@@ -579,8 +586,7 @@ pub fn linear_scaled_residual_forward(
     }
     match subgroup_gemm_fits(gpu, n).filter(|&sg| k <= k_chunk_of(gpu, sg)) {
         Some(sg) => {
-            let out = gpu.empty(residual.shape())?;
-            gpu.copy(residual.buffer(), out.buffer(), residual.bytes());
+            let out = copy_of(gpu, residual)?;
             let entry = if gelu_input { "matmul_pack_gelu" } else { "matmul_pack" };
             let pack_a = |r: PackParams| pack(gpu, entry, x, PackParams { ld: k as u32, ..r });
             let pack_b = |r: PackParams| pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r });
@@ -589,8 +595,7 @@ pub fn linear_scaled_residual_forward(
             Ok(out)
         }
         None if gpu.subgroup_size.is_none() => {
-            let out = gpu.empty(residual.shape())?;
-            gpu.copy(residual.buffer(), out.buffer(), residual.bytes());
+            let out = copy_of(gpu, residual)?;
             let g = TiledGemm {
                 trans_b: true,
                 ldb: k,
@@ -772,8 +777,7 @@ pub fn mlp_scaled_residual_forward(
         None,
     )?;
     drop(ta);
-    let out = gpu.empty(residual.shape())?;
-    gpu.copy(residual.buffer(), out.buffer(), residual.bytes());
+    let out = copy_of(gpu, residual)?;
     let pack_w2 = |r: PackParams| pack_matrix_cached(gpu, w2, PackParams { ld: hidden as u32, trans: 1, ..r });
     let c = GemmOut::Buffer(&out);
     gemm_tiles(
@@ -817,8 +821,7 @@ pub fn attention_proj_residual_forward(
         }
         let o = Rc::new(gpu.texture((k / 4) as u32, (m.div_ceil(rows) * rows) as u32)?);
         if attention::attention_into_texture(gpu, qkv, heads, &o, 4 * sg as usize)? {
-            let out = gpu.empty(residual.shape())?;
-            gpu.copy(residual.buffer(), out.buffer(), residual.bytes());
+            let out = copy_of(gpu, residual)?;
             let pack_w = |r: PackParams| pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r });
             let c = GemmOut::Buffer(&out);
             gemm_tiles(
