@@ -231,26 +231,26 @@ fn subgroup_fits(gpu: &Gpu, s: &AttentionShape) -> Option<u32> {
     (fits && s.tokens.div_ceil(rows) * rows <= side).then_some(sg)
 }
 
+/// Whether [`attention_into_texture`] runs for this qkv: the subgroup forward takes it and D
+/// needs no K padding (is a multiple of `k_multiple`, the GEMM's broadcast chunk).
+pub(crate) fn stores_into_texture(gpu: &Gpu, qkv: &Tensor, heads: usize, k_multiple: usize) -> Result<bool> {
+    let s = AttentionShape::of(qkv, heads)?;
+    Ok(subgroup_fits(gpu, &s).is_some() && s.dim().is_multiple_of(k_multiple))
+}
+
 /// O = attention(qkv) stored into `tex` as the projection GEMM's packed A operand (texel
-/// (d4, b*N + token); rows past B*N are left as they are); false, with nothing done, where the
-/// subgroup forward does not run or D would need K padding (not a multiple of `k_multiple`).
-pub(crate) fn attention_into_texture(
-    gpu: &Gpu,
-    qkv: &Tensor,
-    heads: usize,
-    tex: &Texture,
-    k_multiple: usize,
-) -> Result<bool> {
+/// (d4, b*N + token); rows past B*N are left as they are), where [`stores_into_texture`] holds.
+pub(crate) fn attention_into_texture(gpu: &Gpu, qkv: &Tensor, heads: usize, tex: &Texture) -> Result<()> {
     let s = AttentionShape::of(qkv, heads)?;
     let (w, h) = tex.size();
-    if subgroup_fits(gpu, &s).is_none() || !s.dim().is_multiple_of(k_multiple) {
-        return Ok(false);
-    }
     if w as usize != s.dim() / 4 || (h as usize) < s.batch * s.tokens {
         bail!("attention: O of {:?} cannot be stored into a {w}x{h} operand texture", qkv.shape());
     }
     let lse = gpu.empty(&[s.batch, s.heads, s.tokens])?;
-    attention_subgroup_forward(gpu, &s, qkv, AttnOut::Texture(tex), &lse)
+    if !attention_subgroup_forward(gpu, &s, qkv, AttnOut::Texture(tex), &lse)? {
+        bail!("attention: the subgroup forward does not take {:?} with {heads} heads", qkv.shape());
+    }
+    Ok(())
 }
 
 /// The forward on the subgroup path, where the head dim splits evenly over the lanes.

@@ -819,8 +819,10 @@ pub fn attention_proj_residual_forward(
         if w.numel() != n * k || b.numel() != n || gamma.numel() != n || residual.numel() != m * n {
             bail!("attention projection: qkv {:?}, w {:?}, residual {:?} do not fit", qs, w.shape(), residual.shape());
         }
-        let o = Rc::new(gpu.texture((k / 4) as u32, (m.div_ceil(rows) * rows) as u32)?);
-        if attention::attention_into_texture(gpu, qkv, heads, &o, 4 * sg as usize)? {
+        // Asked before the texture is taken: the pool keeps every size it ever creates.
+        if attention::stores_into_texture(gpu, qkv, heads, 4 * sg as usize)? {
+            let o = Rc::new(gpu.texture((k / 4) as u32, (m.div_ceil(rows) * rows) as u32)?);
+            attention::attention_into_texture(gpu, qkv, heads, &o)?;
             let out = copy_of(gpu, residual)?;
             let pack_w = |r: PackParams| pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r });
             let c = GemmOut::Buffer(&out);
