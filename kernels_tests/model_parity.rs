@@ -11,7 +11,7 @@ use odgpu::model::load::{open, LoadOptions};
 use odgpu::model::preprocess::image_to_tensor;
 use odgpu::model::weights::HostTensor;
 
-use crate::common::{assert_close, with_gpu};
+use crate::common::{assert_close, with_each_gpu, with_gpu};
 
 pub fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("kernels_tests/fixtures/dav2_tiny")
@@ -109,9 +109,10 @@ fn depth_within_a_millimetre_in_both_layouts() {
 
 #[test]
 fn banded_output_head_matches_the_whole_one() {
-    // Where the full-resolution head maps exceed one buffer binding (vits at 1036x1036 on
-    // lavapipe), the last stage runs in bands of rows with a one-row halo; with the limit lowered
-    // to 8 MiB the tiny model's 518x518 output takes five bands and must not change.
+    // Where a full-resolution head map exceeds `band_bytes` (8 MiB by default, at most one
+    // binding), the last stage runs in bands of rows with a one-row halo: the tiny model's
+    // 518x518 output takes five bands by default, as many under an 8 MiB binding limit, and
+    // more in 2 MiB bands (the last shifted inwards); none may change the depth of the whole map.
     with_gpu(|gpu| {
         let ck = open(&fixtures().join("original.safetensors"), &LoadOptions::default()).unwrap();
         let model = ck.build(gpu).unwrap();
@@ -122,11 +123,60 @@ fn banded_output_head_matches_the_whole_one() {
             let out = model.forward(&g, &g.constant(gpu.upload(&[1, 3, h, w], &x).unwrap())).unwrap();
             gpu.to_vec(&out.depth.value).unwrap()
         };
+        let default_budget = gpu.band_bytes();
+        gpu.set_band_bytes(u64::MAX);
         let whole = run();
         gpu.set_binding_limit(Some(8 << 20));
-        let banded = run();
+        let by_binding = run();
         gpu.set_binding_limit(None);
+        gpu.set_band_bytes(2 << 20);
+        let narrow = run();
+        gpu.set_band_bytes(default_budget);
+        let banded = run();
         let want: Vec<f64> = whole.iter().map(|&v| v as f64).collect();
         assert_close("banded head", &banded, &want, 1e-4, 1e-6);
+        assert_close("banded head, 8 MiB bindings", &by_binding, &want, 1e-4, 1e-6);
+        assert_close("banded head, 2 MiB bands", &narrow, &want, 1e-4, 1e-6);
+    });
+}
+
+#[test]
+fn weights_held_as_textures_give_the_same_depth() {
+    // A predictor frees the buffers of the encoder's GEMM weights once they are staged into the
+    // textures the subgroup GEMMs read (before its first forward pass): the depth must be that
+    // of a model that keeps them, at a batch size they were not staged at too; the pool must
+    // hold that much less, and a freed weight must not be read.
+    with_each_gpu(|gpu| {
+        let ck = open(&fixtures().join("original.safetensors"), &LoadOptions::default()).unwrap();
+        let img = load_rgb(&fixtures().join("wide.png")).unwrap();
+        let (x, h, w) = image_to_tensor(&img, 224, 14);
+        let run = |model: &odgpu::model::DepthAnything, batch: usize| {
+            let g = Graph::no_grad(gpu);
+            let xs: Vec<f32> = (0..batch).flat_map(|_| x.iter().copied()).collect();
+            let out = model.forward(&g, &g.constant(gpu.upload(&[batch, 3, h, w], &xs).unwrap())).unwrap();
+            gpu.to_vec(&out.depth.value).unwrap()
+        };
+        let want: Vec<f64> = run(&ck.build(gpu).unwrap(), 1).iter().map(|&v| v as f64).collect();
+        let model = ck.build(gpu).unwrap();
+        let linear: Vec<_> = (model.pretrained.blocks.iter())
+            .flat_map(|b| [&b.attn.qkv, &b.attn.proj, &b.mlp.fc1, &b.mlp.fc2])
+            .map(|l| l.weight.value.clone())
+            .collect();
+        let held = gpu.memory().0;
+        let freed = model.pretrained.hold_weights_as_textures(gpu).unwrap();
+        if gpu.subgroup_size.is_some() {
+            assert_eq!(freed, linear.iter().map(|t| t.bytes()).sum::<u64>(), "every block's Linear weights");
+            assert!(linear.iter().all(|t| t.is_released()));
+            assert!(gpu.to_vec(&linear[0]).unwrap_err().to_string().contains("held only as a GEMM's texture"));
+        } else {
+            // The portable kernels read weights from their buffers.
+            assert_eq!(freed, 0);
+            assert!(linear.iter().all(|t| !t.is_released()));
+        }
+        assert_eq!(gpu.memory().0, held - freed, "the pool holds the freed buffers no more");
+        assert_eq!(model.pretrained.hold_weights_as_textures(gpu).unwrap(), 0, "a second call frees nothing");
+        assert_close("depth with the weights as textures", &run(&model, 1), &want, 1e-6, 1e-6);
+        let two = run(&model, 2);
+        assert_close("second image of a batch of two", &two[want.len()..], &want, 1e-5, 1e-5);
     });
 }

@@ -24,8 +24,15 @@ pub struct InferBench {
     pub texture_bytes: u64,
     /// Of those, bytes in textures alive after the runs (the weights' staged operands).
     pub texture_weight_bytes: u64,
+    /// The most bytes of textures in use at once.
+    pub texture_peak_bytes: u64,
     /// Bytes the buffer pool holds after the runs, in use or free.
     pub buffer_bytes: u64,
+    /// Bytes of weight buffers freed because their GEMMs read them from textures
+    /// (`hold_weights_as_textures`, as `odgpu infer` runs).
+    pub released_bytes: u64,
+    /// wgpu's allocations and the memory blocks its allocator reserved, after the runs.
+    pub allocator: Option<(u64, u64)>,
     /// Peak resident memory of the process before the model was built and after the runs.
     pub rss_before: Option<u64>,
     pub rss_peak: Option<u64>,
@@ -60,6 +67,8 @@ pub fn bench_infer(
     let model = DepthAnything::random(gpu, &cfg, 1)?;
     gpu.sync()?;
     let weights_bytes = gpu.memory().1;
+    // As `odgpu infer` holds them (Predictor::new).
+    let released_bytes = model.pretrained.hold_weights_as_textures(gpu)?;
     let image: Vec<f32> = (0..3 * height * width).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
     let x = gpu.upload(&[1, 3, height, width], &image)?;
     let (ph, pw) = (height / p, width / p);
@@ -123,7 +132,10 @@ pub fn bench_infer(
         weights_bytes,
         texture_bytes: gpu.texture_bytes(),
         texture_weight_bytes: gpu.texture_live_bytes(),
+        texture_peak_bytes: gpu.texture_peak_bytes(),
         buffer_bytes: gpu.memory().0,
+        released_bytes,
+        allocator: gpu.allocator_bytes(),
         rss_before,
         rss_peak: super::peak_rss_bytes(),
         first_s,

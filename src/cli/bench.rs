@@ -139,14 +139,24 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
             println!("  head     {:>8.3} s   peak {:>8.1} MiB of activations", b.head_s, mib(b.head_peak));
             println!("  total    {:>8.3} s per image", b.encoder_s + b.head_s);
             println!(
-                "  weights {:.1} MiB, staging textures held {:.1} MiB ({:.1} of them the weights'), buffers held {:.1} MiB; \
+                "  weights {:.1} MiB ({:.1} of them held only as the GEMMs' textures), staging textures held {:.1} MiB \
+                 ({:.1} of them the weights', at most {:.1} in use at once), buffers held {:.1} MiB; \
                  first run (compiling pipelines) {:.2} s",
                 mib(b.weights_bytes),
+                mib(b.released_bytes),
                 mib(b.texture_bytes),
                 mib(b.texture_weight_bytes),
+                mib(b.texture_peak_bytes),
                 mib(b.buffer_bytes),
                 b.first_s
             );
+            if let Some((allocated, reserved)) = b.allocator {
+                println!(
+                    "  wgpu allocator: {:.1} MiB allocated in {:.1} MiB of memory blocks",
+                    mib(allocated),
+                    mib(reserved)
+                );
+            }
             if let (Some(before), Some(peak)) = (b.rss_before, b.rss_peak) {
                 println!(
                     "  peak resident memory {:.0} MB ({:.0} MB before the model was built)",

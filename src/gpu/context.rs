@@ -111,12 +111,24 @@ pub struct FeaturesInUse {
     pub f16_available: bool,
 }
 
+/// queue.write_buffer stages every write in a buffer of its own, freed when the device has
+/// finished the submission that carries it; past this many bytes written `write` waits for that,
+/// so that loading a model does not interleave its weights' buffers with ~100 MiB of staging
+/// holes in the allocator's memory blocks (which lavapipe keeps resident).
+const WRITE_STAGING_BYTES: u64 = 16 << 20;
+
+/// The default of `band_bytes`: the head's last stage at 518x518 (vits: two 34 MB maps) runs in
+/// five bands, which holds 55 MB less at once for 2 % more work in halo rows.
+const DEFAULT_BAND_BYTES: u64 = 8 << 20;
+
 struct Recorder {
     encoder: Option<wgpu::CommandEncoder>,
     pass: Option<wgpu::ComputePass<'static>>,
     /// Next free byte in the uniform ring for this submission.
     uniform_cursor: u64,
     dispatches: u32,
+    /// Bytes written through queue.write_buffer since the device last finished its work.
+    staged_write_bytes: u64,
 }
 
 /// The GPU: device, queue, pipeline cache, buffer pool and the command recorder.
@@ -143,6 +155,7 @@ pub struct Gpu {
     gemm_tile: Cell<Option<(u32, u32)>>,
     tiled_tile: Cell<Option<TiledTile>>,
     binding_limit: Cell<Option<u64>>,
+    band_budget: Cell<u64>,
     /// What the host has asked of the device so far.
     counts: Cell<HostCounts>,
     /// Per-entry-point (count, seconds) while profiling: every dispatch waited for on its own.
@@ -371,13 +384,20 @@ impl Gpu {
             textures: Rc::new(RefCell::new(TexturePool::default())),
             uniform_ring,
             uniform_align,
-            recorder: RefCell::new(Recorder { encoder: None, pass: None, uniform_cursor: 0, dispatches: 0 }),
+            recorder: RefCell::new(Recorder {
+                encoder: None,
+                pass: None,
+                uniform_cursor: 0,
+                dispatches: 0,
+                staged_write_bytes: 0,
+            }),
             gemm_tile: Cell::new(None),
             tiled_tile: Cell::new(None),
             counts: Cell::new(HostCounts::default()),
             profile: RefCell::new(None),
             device_error,
             binding_limit: Cell::new(None),
+            band_budget: Cell::new(DEFAULT_BAND_BYTES),
             device,
             queue,
         })
@@ -439,6 +459,17 @@ impl Gpu {
     /// code paths of a small device, such as banded inference, at small sizes.
     pub fn set_binding_limit(&self, bytes: Option<u64>) {
         self.binding_limit.set(bytes);
+    }
+
+    /// Bytes one full-resolution map of the depth head's last stage may take where nothing
+    /// records; larger outputs run in bands of rows (never more than one binding).
+    pub fn band_bytes(&self) -> u64 {
+        self.band_budget.get().min(self.max_binding_bytes())
+    }
+
+    /// Sets `band_bytes` (tests compare a banded head with a whole one).
+    pub fn set_band_bytes(&self, bytes: u64) {
+        self.band_budget.set(bytes);
     }
 
     /// A new rgba32float texture that kernels read with textureLoad and write as a storage
@@ -682,6 +713,7 @@ impl Gpu {
         self.device
             .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
             .map_err(|e| anyhow!("waiting for the GPU: {e}"))?;
+        self.recorder.borrow_mut().staged_write_bytes = 0;
         if let Some(e) = self.device_error.lock().ok().and_then(|mut first| first.take()) {
             bail!("{e}");
         }
@@ -707,6 +739,19 @@ impl Gpu {
         self.flush();
         self.count(|c| c.writes += 1);
         self.queue.write_buffer(buffer, 0, data);
+        let staged = {
+            let mut rec = self.recorder.borrow_mut();
+            rec.staged_write_bytes += data.len() as u64;
+            rec.staged_write_bytes
+        };
+        if staged > WRITE_STAGING_BYTES {
+            // Submits the pending writes and waits, which frees their staging; a device error
+            // here comes back from the next `sync`, as every device error does.
+            self.queue.submit([]);
+            self.count(|c| c.waits += 1);
+            let _ = self.device.poll(wgpu::PollType::Wait { submission_index: None, timeout: None });
+            self.recorder.borrow_mut().staged_write_bytes = 0;
+        }
     }
 
     /// Records a fill of `bytes` bytes with zeros.
@@ -822,5 +867,15 @@ impl Gpu {
             }),
         });
         drop(pass);
+    }
+}
+
+impl Gpu {
+    /// Bytes in wgpu's allocations and in the memory blocks its allocator reserved for them
+    /// (on lavapipe, host memory the process keeps resident once touched), where the backend
+    /// reports them.
+    pub fn allocator_bytes(&self) -> Option<(u64, u64)> {
+        let r = self.device.generate_allocator_report()?;
+        Some((r.total_allocated_bytes, r.total_reserved_bytes))
     }
 }

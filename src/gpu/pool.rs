@@ -48,6 +48,12 @@ impl BufferPool {
         self.note_live(class as i64);
     }
 
+    /// A buffer of `class` in use was destroyed: the pool no longer holds it.
+    pub fn note_released(&mut self, class: u64) {
+        self.held_bytes -= class;
+        self.note_live(-(class as i64));
+    }
+
     pub fn give_back(&mut self, class: u64, buffer: wgpu::Buffer) {
         self.note_live(-(class as i64));
         self.free.entry(class).or_default().push(buffer);

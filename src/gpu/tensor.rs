@@ -18,12 +18,16 @@ struct Storage {
     /// The last texture this tensor was staged into, with the staging parameters and the
     /// version it was made from: a weight is packed for the matmul once, not every call.
     staged: RefCell<Option<(Vec<u8>, u64, Rc<Texture>)>>,
+    /// The buffer was destroyed and the staged texture is all that is left (`release_buffer`).
+    released: Cell<bool>,
 }
 
 impl Drop for Storage {
     fn drop(&mut self) {
         if let Some(b) = self.buffer.take() {
-            self.pool.borrow_mut().give_back(self.class, b);
+            if !self.released.get() {
+                self.pool.borrow_mut().give_back(self.class, b);
+            }
         }
     }
 }
@@ -88,6 +92,25 @@ impl Tensor {
     pub(crate) fn set_staged(&self, key: Vec<u8>, texture: Rc<Texture>) {
         self.storage.staged.replace(Some((key, self.storage.version.get(), texture)));
     }
+    /// Frees the buffer of a tensor that from now on is read only through the texture it was
+    /// staged into: the GEMM weights of a model that only infers, which would otherwise be held
+    /// twice. The work recorded so far that reads the buffer must have been submitted
+    /// (`Gpu::flush`). Afterwards, staging the tensor anew or reading it back is an error, and
+    /// binding it a device error.
+    pub(crate) fn release_buffer(&self) -> Result<()> {
+        if self.storage.staged.borrow().is_none() {
+            bail!("a {:?} tensor that was not staged into a texture cannot give up its buffer", self.shape);
+        }
+        if !self.storage.released.replace(true) {
+            self.buffer().destroy();
+            self.storage.pool.borrow_mut().note_released(self.storage.class);
+        }
+        Ok(())
+    }
+    /// Whether `release_buffer` freed this tensor's buffer.
+    pub fn is_released(&self) -> bool {
+        self.storage.released.get()
+    }
     /// Binds the tensor read-only at `binding`.
     pub fn ro(&self, binding: u32) -> Bind<'_> {
         Bind { binding, resource: Resource::Buffer { buffer: self.buffer(), size: self.bytes() }, access: Access::Read }
@@ -133,6 +156,7 @@ impl Gpu {
                 pool: self.pool.clone(),
                 version: Cell::new(0),
                 staged: RefCell::new(None),
+                released: Cell::new(false),
             }),
             shape: shape.to_vec(),
         })
@@ -172,6 +196,9 @@ impl Gpu {
     pub fn to_vec(&self, t: &Tensor) -> Result<Vec<f32>> {
         if t.numel() == 0 {
             return Ok(Vec::new());
+        }
+        if t.is_released() {
+            bail!("a {:?} tensor held only as a GEMM's texture cannot be read back", t.shape());
         }
         let bytes = self.read(t.buffer(), t.bytes())?;
         Ok(bytemuck::pod_collect_to_vec(&bytes))

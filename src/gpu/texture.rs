@@ -17,6 +17,8 @@ pub(crate) struct TexturePool {
     pub held_bytes: u64,
     /// Bytes of the textures in use now (staged operands, weights' textures).
     pub live_bytes: u64,
+    /// The most bytes of textures in use at once.
+    pub peak_live_bytes: u64,
 }
 
 struct TextureStorage {
@@ -63,6 +65,10 @@ impl Gpu {
         self.textures.borrow().held_bytes
     }
     /// Bytes in textures in use now.
+    /// The most bytes of textures in use at once.
+    pub fn texture_peak_bytes(&self) -> u64 {
+        self.textures.borrow().peak_live_bytes
+    }
     pub fn texture_live_bytes(&self) -> u64 {
         self.textures.borrow().live_bytes
     }
@@ -82,7 +88,10 @@ impl Gpu {
                 self.create_texture(width, height)
             }
         };
-        self.textures.borrow_mut().live_bytes += bytes;
+        let mut pool = self.textures.borrow_mut();
+        pool.live_bytes += bytes;
+        pool.peak_live_bytes = pool.peak_live_bytes.max(pool.live_bytes);
+        drop(pool);
         Ok(Texture {
             storage: TextureStorage { inner: Some(inner), size: (width, height), pool: self.textures.clone() },
         })

@@ -356,9 +356,56 @@ pub(crate) fn pack_matrix_cached(gpu: &Gpu, src: &Tensor, p: PackParams) -> Resu
     if let Some(t) = src.staged(&key) {
         return Ok(t);
     }
+    if src.is_released() {
+        bail!(
+            "matmul: a {:?} weight held only as a texture was asked for as a {}x{} operand it was not staged into",
+            src.shape(),
+            p.tex_w,
+            p.tex_h
+        );
+    }
     let t = pack_matrix(gpu, src, p)?;
     src.set_staged(key, t.clone());
     Ok(t)
+}
+
+/// Packs region `r` of a Linear weight w [N, K] as a GEMM's B operand (B = w^T).
+fn pack_linear_weight(gpu: &Gpu, w: &Tensor, k: usize, r: PackParams) -> Result<Rc<Texture>> {
+    pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r })
+}
+
+/// The region of B [K, N] that the subgroup GEMM stages for its K chunk k0..k_end: whole
+/// columns padded to the tile, rows padded to whole broadcast chunks. It depends on N and K
+/// only, not on M, so a weight's texture serves every batch and image size.
+fn b_operand_region(gpu: &Gpu, sg: u32, n: usize, (k0, k_end): (usize, usize)) -> PackParams {
+    let sg_us = sg as usize;
+    let cols = gemm_tile_for(gpu, n).1 as usize;
+    let n_tex = n.div_ceil(4 * sg_us * cols) * sg_us * cols;
+    let kpad = (k_end - k0).div_ceil(4 * sg_us).max(1) * 4 * sg_us;
+    PackParams {
+        row0: k0 as u32,
+        rows_end: k_end as u32,
+        col0: 0,
+        cols_end: n as u32,
+        tex_w: n_tex as u32,
+        tex_h: kpad as u32,
+        ..Default::default()
+    }
+}
+
+/// Stages a Linear weight w [N, K] into the texture that every subgroup GEMM reading it as B
+/// then takes from `pack_matrix_cached`, where there is one (the subgroup path, K in one
+/// chunk); whether it did. A model that only infers stages its weights so and frees their
+/// buffers (`Tensor::release_buffer`).
+pub fn stage_linear_weight(gpu: &Gpu, w: &Tensor) -> Result<bool> {
+    let &[n, k] = w.shape() else {
+        bail!("stage_linear_weight: a Linear weight is [out, in], got {:?}", w.shape());
+    };
+    let Some(sg) = subgroup_gemm_fits(gpu, n).filter(|&sg| k <= k_chunk_of(gpu, sg)) else {
+        return Ok(false);
+    };
+    pack_linear_weight(gpu, w, k, b_operand_region(gpu, sg, n, (0, k)))?;
+    Ok(true)
 }
 
 /// Whether an [M, K] @ [K, N] GEMM can take the subgroup path on this device.
@@ -412,7 +459,7 @@ pub(crate) fn gemm_tiles(
     let side = gpu.max_texture_side() as usize;
     let k_chunk = k_chunk_of(gpu, sg);
     let m_chunk = (side / rows) * rows;
-    let n_tex = n.div_ceil(4 * sg_us * cols) * sg_us * cols;
+    let n_tex = b_operand_region(gpu, sg, n, (0, k.min(k_chunk))).tex_w as usize;
     let key = match out {
         GemmOut::Buffer(_) => scaled_subgroup_key(sg, rows as u32, cols as u32, col_scale.is_some()),
         GemmOut::Texture { tex, gelu } => {
@@ -429,17 +476,9 @@ pub(crate) fn gemm_tiles(
     let bias_t = &bias_binding(gpu, bias)?;
     for k0 in (0..k.max(1)).step_by(k_chunk) {
         let k_end = (k0 + k_chunk).min(k);
-        let kpad = (k_end - k0).div_ceil(4 * sg_us).max(1) * 4 * sg_us;
-        let region = PackParams {
-            row0: k0 as u32,
-            rows_end: k_end as u32,
-            col0: 0,
-            cols_end: n as u32,
-            tex_w: n_tex as u32,
-            tex_h: kpad as u32,
-            ..Default::default()
-        };
-        let tb = pack_b(region)?;
+        let b_region = b_operand_region(gpu, sg, n, (k0, k_end));
+        let kpad = b_region.tex_h as usize;
+        let tb = pack_b(b_region)?;
         for m0 in (0..m).step_by(m_chunk) {
             let m_count = m_chunk.min(m - m0);
             let region = PackParams {
@@ -589,7 +628,7 @@ pub fn linear_scaled_residual_forward(
             let out = copy_of(gpu, residual)?;
             let entry = if gelu_input { "matmul_pack_gelu" } else { "matmul_pack" };
             let pack_a = |r: PackParams| pack(gpu, entry, x, PackParams { ld: k as u32, ..r });
-            let pack_b = |r: PackParams| pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r });
+            let pack_b = |r: PackParams| pack_linear_weight(gpu, w, k, r);
             let c = GemmOut::Buffer(&out);
             gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), c, 1.0, true, &pack_a, &pack_b, Some(gamma))?;
             Ok(out)
@@ -705,7 +744,7 @@ pub fn linear_forward(gpu: &Gpu, input: LinearInput, w: &Tensor, b: &Tensor) -> 
         Some(sg) if input.packs(gpu, sg, gemm_tile_for(gpu, n).0 as usize) => {
             let ta = input.packed(gpu, sg, gemm_tile_for(gpu, n).0 as usize)?;
             let y = gpu.empty(&shape)?;
-            let pack_w = |r: PackParams| pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r });
+            let pack_w = |r: PackParams| pack_linear_weight(gpu, w, k, r);
             let out = GemmOut::Buffer(&y);
             gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), out, 1.0, false, &staged_operand(&ta, "linear"), &pack_w, None)?;
             Ok(y)
@@ -761,7 +800,7 @@ pub fn mlp_scaled_residual_forward(
     // padded to fc2's tile (rows past m are computed by fc2 but never stored).
     let kpad = hidden.div_ceil(4 * sg as usize) * 4 * sg as usize;
     let h = Rc::new(gpu.texture((kpad / 4) as u32, (m.div_ceil(rows2) * rows2) as u32)?);
-    let pack_w1 = |r: PackParams| pack_matrix_cached(gpu, w1, PackParams { ld: k as u32, trans: 1, ..r });
+    let pack_w1 = |r: PackParams| pack_linear_weight(gpu, w1, k, r);
     let into_h = GemmOut::Texture { tex: &h, gelu: true };
     gemm_tiles(
         gpu,
@@ -778,7 +817,7 @@ pub fn mlp_scaled_residual_forward(
     )?;
     drop(ta);
     let out = copy_of(gpu, residual)?;
-    let pack_w2 = |r: PackParams| pack_matrix_cached(gpu, w2, PackParams { ld: hidden as u32, trans: 1, ..r });
+    let pack_w2 = |r: PackParams| pack_linear_weight(gpu, w2, hidden, r);
     let c = GemmOut::Buffer(&out);
     gemm_tiles(
         gpu,
@@ -824,7 +863,7 @@ pub fn attention_proj_residual_forward(
             let o = Rc::new(gpu.texture((k / 4) as u32, (m.div_ceil(rows) * rows) as u32)?);
             attention::attention_into_texture(gpu, qkv, heads, &o)?;
             let out = copy_of(gpu, residual)?;
-            let pack_w = |r: PackParams| pack_matrix_cached(gpu, w, PackParams { ld: k as u32, trans: 1, ..r });
+            let pack_w = |r: PackParams| pack_linear_weight(gpu, w, k, r);
             let c = GemmOut::Buffer(&out);
             gemm_tiles(
                 gpu,

@@ -146,40 +146,49 @@ impl DptHead {
     }
 
     /// bilinear to (h, w) -> output_conv2 -> sigmoid x max_depth (or ReLU), on `out`
-    /// [B, 8ph, 8pw, F/2]. Where the full-resolution maps would exceed one buffer binding (vits at
-    /// 1036x1036 on lavapipe's 128 MiB) and nothing records, it runs in bands of output rows,
-    /// each with one row of halo on either side for the 3x3 convolution.
+    /// [B, 8ph, 8pw, F/2]. Where nothing records and a full-resolution map would exceed
+    /// `Gpu::band_bytes` (8 MiB, never more than one binding), it runs in bands of output rows,
+    /// each with one row of halo on either side for the 3x3 convolution: these are the head's
+    /// largest maps, and a band's are freed before the next is made.
     fn output_tail(&self, g: &Graph, out: &Var, h: usize, w: usize) -> Result<Var> {
         let (b, c) = (out.shape()[0], out.shape()[3]);
         let widest = c.max(self.cfg.head_hidden);
         let row_bytes = (w * widest * 4) as u64;
         let limit = g.gpu.max_binding_bytes();
+        let budget = g.gpu.band_bytes();
         let c0 = &self.output_conv2_0;
         let c2 = &self.output_conv2_2;
         let params = [&c0.weight, c0.bias.as_ref().unwrap(), &c2.weight, c2.bias.as_ref().unwrap()];
         let recording = g.records(&[out]) || params.iter().any(|p| g.records(&[&g.param(p)]));
         // The resize, the 3x3 conv, and ReLU then the 1x1 conv: one chain.
         let steps = [c0.step(g, false), c2.step(g, true)];
-        if (b * h) as u64 * row_bytes <= limit || recording {
+        let whole_fits = (b * h) as u64 * row_bytes <= limit;
+        // Bands take one image at a time: a batch that fits one binding runs whole.
+        if recording || (whole_fits && (b > 1 || h as u64 * row_bytes <= budget)) {
             let x = g.conv2d_chain(out, Some(ResizeFirst::whole(h, w, true)), &steps, None)?;
             return self.activate(g, &x);
         }
         if b != 1 {
             bail!("a {h}x{w} output needs banded inference, which takes one image at a time (batch {b})");
         }
-        let band = (limit / row_bytes) as usize;
-        if band < 3 {
+        let max_rows = (budget.max(3 * row_bytes).min(limit) / row_bytes) as usize;
+        if max_rows < 3 {
             bail!("a {w}-pixel-wide output row does not fit this device's {} MiB buffer binding", limit >> 20);
         }
-        let band = band - 2;
+        // Bands of equal height, each computed over a window of the same number of rows (its own
+        // with a halo row either side, shifted inwards at the image's edges): every band's
+        // maps then have one size, which the texture pool hands back from band to band.
+        let bands = h.div_ceil(max_rows - 2);
+        let band = h.div_ceil(bands);
+        let window = (band + 2).min(h);
         let depth = g.gpu.empty(&[1, h, w, 1])?;
         for r0 in (0..h).step_by(band) {
             let r1 = (r0 + band).min(h);
-            let (a, z) = (r0.saturating_sub(1), (r1 + 1).min(h));
-            let band = ResizeFirst { out_h: h, out_w: w, row0: a, rows: z - a, align_corners: true };
-            let x = g.conv2d_chain(out, Some(band), &steps, None)?;
+            let a = r0.saturating_sub(1).min(h - window);
+            let rows = ResizeFirst { out_h: h, out_w: w, row0: a, rows: window, align_corners: true };
+            let x = g.conv2d_chain(out, Some(rows), &steps, None)?;
             let x = self.activate(g, &x)?;
-            // Rows of the band that are its own (the halo rows only fed the 3x3 convolution).
+            // Rows of the band that are its own (the others only fed the 3x3 convolution).
             g.gpu.copy_elements(&x.value, (r0 - a) * w, &depth, r0 * w, (r1 - r0) * w)?;
         }
         Ok(g.constant(depth))

@@ -9,7 +9,7 @@ use super::config::EncoderConfig;
 use super::params::{GpuLayout, LayerNorm, Linear, Vb};
 use crate::autograd::{Graph, Param, Var};
 use crate::gpu::{Gpu, Tensor};
-use crate::kernels::{resample, tokens};
+use crate::kernels::{matmul, resample, tokens};
 
 /// `patch_embed`: Conv2d(3, D, k=P, s=P) as patchify + Linear.
 pub struct PatchEmbed {
@@ -138,6 +138,30 @@ pub struct DinoVisionTransformer {
 }
 
 impl DinoVisionTransformer {
+    /// For a model that only infers: stages every block's Linear weights into the textures its
+    /// GEMMs read and frees their buffers, so that those weights are held once, not twice (85 of
+    /// vits' 96 MiB). Training never calls it: gradients and the optimiser need the buffers.
+    /// Weights no subgroup GEMM reads from a texture (the portable kernels) keep their buffers.
+    /// Returns the bytes of buffer freed.
+    pub fn hold_weights_as_textures(&self, gpu: &Gpu) -> Result<u64> {
+        let mut freed = 0;
+        for b in &self.blocks {
+            for l in [&b.attn.qkv, &b.attn.proj, &b.mlp.fc1, &b.mlp.fc2] {
+                let w = &l.weight.value;
+                if w.is_released() || !matmul::stage_linear_weight(gpu, w)? {
+                    continue;
+                }
+                // One weight at a time, its pack finished before its buffer goes: the next
+                // weight's texture then takes the memory this buffer leaves (staging them all
+                // first and freeing after left the allocator's blocks full of holes).
+                gpu.sync()?;
+                w.release_buffer()?;
+                freed += w.bytes();
+            }
+        }
+        Ok(freed)
+    }
+
     pub fn new(vb: &Vb, cfg: &EncoderConfig, has_mask_token: bool) -> Result<DinoVisionTransformer> {
         let blocks = (0..cfg.depth).map(|i| Block::new(&vb.pp("blocks").pp(i), cfg)).collect::<Result<Vec<_>>>()?;
         Ok(DinoVisionTransformer {
