@@ -139,7 +139,7 @@ pub struct DinoVisionTransformer {
 
 impl DinoVisionTransformer {
     /// For a model that only infers: stages every block's Linear weights into the textures its
-    /// GEMMs read and frees their buffers, so that those weights are held once, not twice (85 of
+    /// GEMMs read and frees their buffers, so that those weights are held once, not twice (81 of
     /// vits' 96 MiB). Training never calls it: gradients and the optimiser need the buffers.
     /// Weights no subgroup GEMM reads from a texture (the portable kernels) keep their buffers.
     /// Returns the bytes of buffer freed.
