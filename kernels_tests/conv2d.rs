@@ -230,3 +230,35 @@ fn conv2d_chain_matches_reference() {
         }
     });
 }
+
+#[test]
+fn conv2d_dilate_matches_reference() {
+    // The spread dy of a strided convolution's input gradient: grids that fit the strided
+    // elements exactly, with room to spare and too small for them (the last dropped).
+    with_each_gpu(|gpu| {
+        for (i, (dims, stride, out_h, out_w)) in [
+            ((2, 3, 5, 3), 2, 5, 9),
+            ((1, 4, 4, 8), 2, 8, 8),
+            ((1, 4, 4, 8), 2, 6, 7),
+            ((3, 2, 3, 5), 3, 7, 9),
+            ((1, 3, 3, 4), 1, 3, 3),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let (b, h, w, c) = dims;
+            let dy = rounded(&rand_vec(b * h * w * c, 500 + i as u64));
+            let t = upload(gpu, &[b, h, w, c], &dy);
+            let got = k::conv2d_dilate(gpu, &t, stride, out_h, out_w).unwrap();
+            assert_eq!(got.shape(), &[b, out_h, out_w, c]);
+            let want = cpu::conv2d_dilate(&dy, dims, stride, out_h, out_w);
+            assert_close(
+                &format!("conv2d_dilate {dims:?} stride {stride} to {out_h}x{out_w}"),
+                &read(gpu, &got),
+                &want,
+                0.0,
+                0.0,
+            );
+        }
+    });
+}

@@ -179,3 +179,24 @@ fn conv2d_flip_weight(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(nu
     let ky = idx / (p.cin * p.cout * p.kw);
     y[idx] = weight[(((p.kh - 1u - ky) * p.kw + (p.kw - 1u - kx)) * p.cin + ci) * p.cout + co];
 }
+
+// dy [B, in_h, in_w, cin] spread onto a [B, out_h, out_w, cin] grid of zeros, element (y, x) at
+// (stride*y, stride*x): a strided convolution's input gradient is then a stride-1 convolution
+// of this with the flipped weight, which runs on the GEMM path instead of the direct kernel.
+@compute @workgroup_size(64)
+fn conv2d_dilate(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total) { return; }
+    let c = idx % p.cin;
+    let pix = idx / p.cin;
+    let ox = pix % p.out_w;
+    let oy = (pix / p.out_w) % p.out_h;
+    let b = pix / (p.out_w * p.out_h);
+    var v = 0.0;
+    if (ox % p.stride == 0u && oy % p.stride == 0u) {
+        let iy = oy / p.stride;
+        let ix = ox / p.stride;
+        if (iy < p.in_h && ix < p.in_w) { v = dy[((b * p.in_h + iy) * p.in_w + ix) * p.cin + c]; }
+    }
+    y[idx] = v;
+}

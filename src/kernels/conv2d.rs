@@ -612,6 +612,38 @@ fn conv2d_weight_grad_into(gpu: &Gpu, s: &Conv2dShape, x: &Tensor, dy: &Tensor, 
     reduce::sum_rows_into(gpu, &partials, s.weight_len(), dw, acc)
 }
 
+/// dy [B, H, W, C] spread onto a [B, out_h, out_w, C] grid of zeros, element (y, x) at
+/// (stride*y, stride*x) (elements past the grid dropped): a strided convolution's input
+/// gradient is a stride-1 convolution of this with the flipped weight.
+pub fn conv2d_dilate(gpu: &Gpu, dy: &Tensor, stride: usize, out_h: usize, out_w: usize) -> Result<Tensor> {
+    let &[b, h, w, c] = dy.shape() else {
+        bail!("conv2d_dilate: dy must be [B, H, W, C], got {:?}", dy.shape());
+    };
+    if stride == 0 {
+        bail!("conv2d_dilate: stride must be positive");
+    }
+    let out = gpu.empty(&[b, out_h, out_w, c])?;
+    ensure_u32("conv2d_dilate", dy.numel())?;
+    let p = Params {
+        batch: b as u32,
+        in_h: h as u32,
+        in_w: w as u32,
+        cin: c as u32,
+        out_h: out_h as u32,
+        out_w: out_w as u32,
+        stride: stride as u32,
+        total: ensure_u32("conv2d_dilate", out.numel())?,
+        ..Params::zeroed()
+    };
+    gpu.dispatch(
+        &KernelKey::new("conv2d", "conv2d_dilate"),
+        bytemuck::bytes_of(&p),
+        &[dy.ro(5), out.rw(4)],
+        grid_1d(out.numel(), 64),
+    )?;
+    Ok(out)
+}
+
 /// Output pixels per partial sum in the weight gradient: the partials stay small and there are
 /// enough of them to keep every core busy.
 const WEIGHT_CHUNK: usize = 1024;
@@ -633,9 +665,12 @@ pub fn conv2d_backward(
     ensure_shape("conv2d_backward dy", dy, &s.out_shape())?;
     if let Some((dx, acc)) = dx {
         ensure_shape("conv2d_backward dx", dx, x.shape())?;
-        // Stride 1: dx is the convolution of dy with the flipped, transposed weight.
+        // Stride 1: dx is the convolution of dy with the flipped, transposed weight; stride 2:
+        // the same over dy spread onto every other row and column (conv2d_dilate), 4x the
+        // multiplies on the GEMM path, where the direct kernel took 2.2 s of vits' 13 s
+        // training step for the head's one stride-2 3x3 convolution.
         let mut done = false;
-        if stride == 1
+        if stride <= 2
             && s.pad < s.kh
             && s.pad < s.kw
             && s.kh == s.kw
@@ -654,9 +689,15 @@ pub fn conv2d_backward(
                 &[weight.ro(2), flipped.rw(4)],
                 grid_1d(weight.numel(), 64),
             )?;
-            let sf = Conv2dShape::of(dy, &flipped, 1, s.kh - 1 - s.pad)?;
+            // Spread dy over (in + 2 pad - k + 1) rows and columns: the flipped convolution with
+            // padding k - 1 - pad then gives exactly the input's size.
+            let spread = match stride {
+                1 => dy.clone(),
+                _ => conv2d_dilate(gpu, dy, stride, s.in_h + 2 * s.pad + 1 - s.kh, s.in_w + 2 * s.pad + 1 - s.kw)?,
+            };
+            let sf = Conv2dShape::of(&spread, &flipped, 1, s.kh - 1 - s.pad)?;
             ensure_shape("conv2d_backward dx (flipped conv)", dx, &sf.out_shape())?;
-            done = conv2d_gemm_into(gpu, &sf, dy, &flipped, None, dx, acc)?;
+            done = conv2d_gemm_into(gpu, &sf, &spread, &flipped, None, dx, acc)?;
         }
         if !done {
             let p = s.params(x.numel(), false, acc, 0)?;

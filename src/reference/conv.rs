@@ -142,3 +142,29 @@ pub fn conv_transpose2d_backward(
     }
     (dx, dw, db)
 }
+
+/// shaders/conv2d.wgsl `conv2d_dilate`: dy [B, H, W, C] at (stride*y, stride*x) of a
+/// [B, out_h, out_w, C] grid of zeros.
+pub fn conv2d_dilate(
+    dy: &[f64],
+    (b, h, w, c): (usize, usize, usize, usize),
+    stride: usize,
+    out_h: usize,
+    out_w: usize,
+) -> Vec<f64> {
+    let mut out = vec![0.0; b * out_h * out_w * c];
+    for bi in 0..b {
+        for y in 0..h {
+            for x in 0..w {
+                let (oy, ox) = (y * stride, x * stride);
+                if oy >= out_h || ox >= out_w {
+                    continue;
+                }
+                for ci in 0..c {
+                    out[((bi * out_h + oy) * out_w + ox) * c + ci] = dy[((bi * h + y) * w + x) * c + ci];
+                }
+            }
+        }
+    }
+    out
+}
