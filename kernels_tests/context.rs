@@ -132,3 +132,22 @@ fn a_forward_pass_waits_for_the_device_once() {
         assert!(c.submits <= c.dispatches.div_ceil(256) + 1, "{c:?}: the dispatches go in large submits");
     });
 }
+
+#[test]
+fn uploads_wait_for_the_device_every_16_mib() {
+    // Each queue write stages its bytes in a buffer of its own until the device has run the
+    // submission carrying it: loading a model must not pile up all its weights' staging at once
+    // (freed later, it left holes in the allocator's blocks), and the data must still arrive.
+    with_gpu(|gpu| {
+        gpu.sync().unwrap();
+        let before = gpu.host_counts();
+        let n = 2 << 20; // 8 MiB of f32
+        let tensors: Vec<_> = (0..6).map(|i| gpu.upload(&[n], &vec![i as f32 + 0.5; n]).unwrap()).collect();
+        let c = gpu.host_counts().since(&before);
+        assert_eq!((c.writes, c.waits), (6, 2), "48 MiB of uploads wait after 24 and 48 MiB: {c:?}");
+        for (i, t) in tensors.iter().enumerate() {
+            let v = gpu.to_vec(t).unwrap();
+            assert!(v.iter().all(|&x| x == i as f32 + 0.5), "upload {i} arrived changed");
+        }
+    });
+}

@@ -467,6 +467,14 @@ impl Gpu {
         self.band_budget.get().min(self.max_binding_bytes())
     }
 
+    /// Bytes in wgpu's allocations and in the memory blocks its allocator reserved for them
+    /// (on lavapipe, host memory the process keeps resident once touched), where the backend
+    /// reports them.
+    pub fn allocator_bytes(&self) -> Option<(u64, u64)> {
+        let r = self.device.generate_allocator_report()?;
+        Some((r.total_allocated_bytes, r.total_reserved_bytes))
+    }
+
     /// Sets `band_bytes` (tests compare a banded head with a whole one).
     pub fn set_band_bytes(&self, bytes: u64) {
         self.band_budget.set(bytes);
@@ -867,15 +875,5 @@ impl Gpu {
             }),
         });
         drop(pass);
-    }
-}
-
-impl Gpu {
-    /// Bytes in wgpu's allocations and in the memory blocks its allocator reserved for them
-    /// (on lavapipe, host memory the process keeps resident once touched), where the backend
-    /// reports them.
-    pub fn allocator_bytes(&self) -> Option<(u64, u64)> {
-        let r = self.device.generate_allocator_report()?;
-        Some((r.total_allocated_bytes, r.total_reserved_bytes))
     }
 }

@@ -64,11 +64,11 @@ impl Gpu {
     pub fn texture_bytes(&self) -> u64 {
         self.textures.borrow().held_bytes
     }
-    /// Bytes in textures in use now.
     /// The most bytes of textures in use at once.
     pub fn texture_peak_bytes(&self) -> u64 {
         self.textures.borrow().peak_live_bytes
     }
+    /// Bytes in textures in use now.
     pub fn texture_live_bytes(&self) -> u64 {
         self.textures.borrow().live_bytes
     }

@@ -123,7 +123,10 @@ fn subgroup_rows(gpu: &Gpu) -> u32 {
 }
 
 /// The subgroup forward's body, unrolled over rows, broadcast lanes and column groups.
-fn subgroup_body(sg: u32, rows: u32, hd4: u32, store: &str) -> String {
+/// `texture_out` stores O as the projection's operand texture and no log-sum-exp (inference:
+/// only a backward reads it).
+fn subgroup_body(sg: u32, rows: u32, hd4: u32, texture_out: bool) -> String {
+    let store = if texture_out { "store_row_texel" } else { "store_row" };
     let groups = hd4 / sg; // vec4 texels of a head per lane, for Q and for O
     let mut s = String::from("    let row0 = wid.x * ROWS;\n    let h = wid.y;\n");
     for r in 0..rows {
@@ -196,7 +199,9 @@ fn subgroup_body(sg: u32, rows: u32, hd4: u32, store: &str) -> String {
         for c in 0..groups {
             s.push_str(&format!("    {store}(row0 + {r}u, h, {c}u * SG + lane, o{r}_{c} * inv{r});\n"));
         }
-        s.push_str(&format!("    store_lse(row0 + {r}u, h, m{r}, l{r}, lane);\n"));
+        if !texture_out {
+            s.push_str(&format!("    store_lse(row0 + {r}u, h, m{r}, l{r}, lane);\n"));
+        }
     }
     s
 }
@@ -206,17 +211,14 @@ fn subgroup_body(sg: u32, rows: u32, hd4: u32, store: &str) -> String {
 pub fn subgroup_key(sg: u32, rows: u32, hd4: u32, texture_out: bool) -> KernelKey {
     KernelKey::new("attention_subgroup", "attention_subgroup_forward")
         .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst HD4: u32 = {hd4}u;\n"))
-        .with_generated(
-            |a| subgroup_body(a[0], a[1], a[2], if a[3] == 1 { "store_row_texel" } else { "store_row" }),
-            [sg, rows, hd4, texture_out as u32],
-        )
+        .with_generated(|a| subgroup_body(a[0], a[1], a[2], a[3] == 1), [sg, rows, hd4, texture_out as u32])
 }
 
 /// Where the subgroup forward writes O.
 #[derive(Clone, Copy)]
 enum AttnOut<'a> {
-    /// out [B, N, D].
-    Buffer(&'a Tensor),
+    /// out [B, N, D], with each row's log-sum-exp in lse [B, heads, N] for the backward.
+    Buffer { out: &'a Tensor, lse: &'a Tensor },
     /// A GEMM's packed A operand: texel (d4, b*N + token), D/4 texels wide.
     Texture(&'a Texture),
 }
@@ -246,15 +248,14 @@ pub(crate) fn attention_into_texture(gpu: &Gpu, qkv: &Tensor, heads: usize, tex:
     if w as usize != s.dim() / 4 || (h as usize) < s.batch * s.tokens {
         bail!("attention: O of {:?} cannot be stored into a {w}x{h} operand texture", qkv.shape());
     }
-    let lse = gpu.empty(&[s.batch, s.heads, s.tokens])?;
-    if !attention_subgroup_forward(gpu, &s, qkv, AttnOut::Texture(tex), &lse)? {
+    if !attention_subgroup_forward(gpu, &s, qkv, AttnOut::Texture(tex))? {
         bail!("attention: the subgroup forward does not take {:?} with {heads} heads", qkv.shape());
     }
     Ok(())
 }
 
 /// The forward on the subgroup path, where the head dim splits evenly over the lanes.
-fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: AttnOut, lse: &Tensor) -> Result<bool> {
+fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: AttnOut) -> Result<bool> {
     let Some(sg) = subgroup_fits(gpu, s) else { return Ok(false) };
     let hd4 = (s.head_dim / 4) as u32;
     let (sg_us, rows) = (sg as usize, subgroup_rows(gpu) as usize);
@@ -281,12 +282,12 @@ fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: 
         let groups = [s.tokens.div_ceil(rows) as u32, s.heads as u32, 1];
         let inputs = [tq.sampled(5), tkt.sampled(6), tv.sampled(7)];
         match out {
-            AttnOut::Buffer(o) => {
-                let binds = [o.rw(2), lse.rw(3)].into_iter().chain(inputs).collect::<Vec<_>>();
+            AttnOut::Buffer { out, lse } => {
+                let binds = [out.rw(2), lse.rw(3)].into_iter().chain(inputs).collect::<Vec<_>>();
                 gpu.dispatch(&key, bytemuck::bytes_of(&p), &binds, groups)?
             }
             AttnOut::Texture(t) => {
-                let binds = [lse.rw(3), t.storage(8)].into_iter().chain(inputs).collect::<Vec<_>>();
+                let binds = [t.storage(8)].into_iter().chain(inputs).collect::<Vec<_>>();
                 gpu.dispatch(&key, bytemuck::bytes_of(&p), &binds, groups)?
             }
         }
@@ -386,7 +387,7 @@ pub fn attention_forward_in_chunks(
     let s = AttentionShape::of(qkv, heads)?;
     let out = gpu.empty(&[s.batch, s.tokens, s.dim()])?;
     let lse = gpu.empty(&[s.batch, s.heads, s.tokens])?;
-    if attention_subgroup_forward(gpu, &s, qkv, AttnOut::Buffer(&out), &lse)? {
+    if attention_subgroup_forward(gpu, &s, qkv, AttnOut::Buffer { out: &out, lse: &lse })? {
         return Ok((out, lse));
     }
     if gpu.subgroup_size.is_none() {

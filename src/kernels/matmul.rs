@@ -378,19 +378,22 @@ fn pack_linear_weight(gpu: &Gpu, w: &Tensor, k: usize, r: PackParams) -> Result<
 /// columns padded to the tile, rows padded to whole broadcast chunks. It depends on N and K
 /// only, not on M, so a weight's texture serves every batch and image size.
 fn b_operand_region(gpu: &Gpu, sg: u32, n: usize, (k0, k_end): (usize, usize)) -> PackParams {
-    let sg_us = sg as usize;
-    let cols = gemm_tile_for(gpu, n).1 as usize;
-    let n_tex = n.div_ceil(4 * sg_us * cols) * sg_us * cols;
-    let kpad = (k_end - k0).div_ceil(4 * sg_us).max(1) * 4 * sg_us;
+    let kpad = (k_end - k0).div_ceil(4 * sg as usize).max(1) * 4 * sg as usize;
     PackParams {
         row0: k0 as u32,
         rows_end: k_end as u32,
         col0: 0,
         cols_end: n as u32,
-        tex_w: n_tex as u32,
+        tex_w: b_operand_width(gpu, sg, n) as u32,
         tex_h: kpad as u32,
         ..Default::default()
     }
+}
+
+/// Texels across B's texture (and C's column groups): N padded to whole column tiles.
+fn b_operand_width(gpu: &Gpu, sg: u32, n: usize) -> usize {
+    let (sg, cols) = (sg as usize, gemm_tile_for(gpu, n).1 as usize);
+    n.div_ceil(4 * sg * cols) * sg * cols
 }
 
 /// Stages a Linear weight w [N, K] into the texture that every subgroup GEMM reading it as B
@@ -412,13 +415,6 @@ pub fn stage_linear_weight(gpu: &Gpu, w: &Tensor) -> Result<bool> {
 pub(crate) fn subgroup_gemm_fits(gpu: &Gpu, n: usize) -> Option<u32> {
     let sg = gpu.subgroup_size?;
     (n.div_ceil(4 * sg as usize) * sg as usize <= gpu.max_texture_side() as usize).then_some(sg)
-}
-
-/// A new tensor holding `t`'s values: the output a fused GEMM accumulates onto (its residual).
-fn copy_of(gpu: &Gpu, t: &Tensor) -> Result<Tensor> {
-    let out = gpu.empty(t.shape())?;
-    gpu.copy(t.buffer(), out.buffer(), t.bytes());
-    Ok(out)
 }
 
 /// What binds as the bias: the bias, or where there is none a pooled stand-in (the binding still
@@ -459,7 +455,7 @@ pub(crate) fn gemm_tiles(
     let side = gpu.max_texture_side() as usize;
     let k_chunk = k_chunk_of(gpu, sg);
     let m_chunk = (side / rows) * rows;
-    let n_tex = b_operand_region(gpu, sg, n, (0, k.min(k_chunk))).tex_w as usize;
+    let n_tex = b_operand_width(gpu, sg, n);
     let key = match out {
         GemmOut::Buffer(_) => scaled_subgroup_key(sg, rows as u32, cols as u32, col_scale.is_some()),
         GemmOut::Texture { tex, gelu } => {
@@ -625,7 +621,7 @@ pub fn linear_scaled_residual_forward(
     }
     match subgroup_gemm_fits(gpu, n).filter(|&sg| k <= k_chunk_of(gpu, sg)) {
         Some(sg) => {
-            let out = copy_of(gpu, residual)?;
+            let out = gpu.duplicate(residual)?;
             let entry = if gelu_input { "matmul_pack_gelu" } else { "matmul_pack" };
             let pack_a = |r: PackParams| pack(gpu, entry, x, PackParams { ld: k as u32, ..r });
             let pack_b = |r: PackParams| pack_linear_weight(gpu, w, k, r);
@@ -634,7 +630,7 @@ pub fn linear_scaled_residual_forward(
             Ok(out)
         }
         None if gpu.subgroup_size.is_none() => {
-            let out = copy_of(gpu, residual)?;
+            let out = gpu.duplicate(residual)?;
             let g = TiledGemm {
                 trans_b: true,
                 ldb: k,
@@ -816,7 +812,7 @@ pub fn mlp_scaled_residual_forward(
         None,
     )?;
     drop(ta);
-    let out = copy_of(gpu, residual)?;
+    let out = gpu.duplicate(residual)?;
     let pack_w2 = |r: PackParams| pack_linear_weight(gpu, w2, hidden, r);
     let c = GemmOut::Buffer(&out);
     gemm_tiles(
@@ -862,7 +858,7 @@ pub fn attention_proj_residual_forward(
         if attention::stores_into_texture(gpu, qkv, heads, 4 * sg as usize)? {
             let o = Rc::new(gpu.texture((k / 4) as u32, (m.div_ceil(rows) * rows) as u32)?);
             attention::attention_into_texture(gpu, qkv, heads, &o)?;
-            let out = copy_of(gpu, residual)?;
+            let out = gpu.duplicate(residual)?;
             let pack_w = |r: PackParams| pack_linear_weight(gpu, w, k, r);
             let c = GemmOut::Buffer(&out);
             gemm_tiles(
