@@ -37,28 +37,72 @@ fn attention_in_chunks_of_query_rows_matches_reference_and_accumulates() {
     // The portable path computes the scores a chunk of query rows at a time: chunks that do
     // not divide the tokens (the forward 12 rows of 65, the backward 4), keys and values
     // gathered over the chunks, into a dqkv written over or added to. The other paths
-    // ignore the chunk and must agree all the same.
+    // ignore the chunk and must agree all the same: head dim 8 takes the per-query kernels on
+    // a subgroup device, 64 the subgroup backward (37 tokens: a part block and a part
+    // workgroup of rows at every width).
     with_each_gpu(|gpu| {
-        let (batch, tokens, heads, hd) = (2, 65, 3, 8);
-        let d = Dims { batch, tokens, heads, head_dim: hd };
-        let width = 3 * heads * hd;
-        let chunk = 4 * heads * tokens * 12;
-        let qkv = rounded(&rand_vec(batch * tokens * width, 7).iter().map(|v| v * 2.0).collect::<Vec<_>>());
-        let t = upload(gpu, &[batch, tokens, width], &qkv);
-        let (out, lse) = k::attention_forward_in_chunks(gpu, &t, heads, chunk).unwrap();
-        assert_close("attention_forward in chunks", &read(gpu, &out), &cpu::attention_forward(&d, &qkv), 1e-5, 1e-4);
-        let dout = rounded(&rand_vec(batch * tokens * heads * hd, 8));
-        let held = rounded(&rand_vec(batch * tokens * width, 9));
-        let g = upload(gpu, out.shape(), &dout);
-        let grad = cpu::attention_backward(&d, &qkv, &dout);
-        for accumulate in [false, true] {
-            // dqkv holds something either way: written over, or added to.
-            let dqkv = upload(gpu, &[batch, tokens, width], &held);
-            k::attention_backward_in_chunks(gpu, &t, &out, &lse, &g, heads, &dqkv, accumulate, chunk).unwrap();
-            let want: Vec<f64> = grad.iter().zip(&held).map(|(g, h)| if accumulate { g + h } else { *g }).collect();
-            let what = format!("attention_backward in chunks, accumulate {accumulate}");
-            assert_close(&what, &read(gpu, &dqkv), &want, 1e-4, 1e-3);
+        for (batch, tokens, heads, hd) in [(2, 65, 3, 8), (2, 37, 2, 64)] {
+            let d = Dims { batch, tokens, heads, head_dim: hd };
+            let width = 3 * heads * hd;
+            let chunk = 4 * heads * tokens * 12;
+            let qkv = rounded(&rand_vec(batch * tokens * width, 7).iter().map(|v| v * 2.0).collect::<Vec<_>>());
+            let t = upload(gpu, &[batch, tokens, width], &qkv);
+            let (out, lse) = k::attention_forward_in_chunks(gpu, &t, heads, chunk).unwrap();
+            assert_close(
+                "attention_forward in chunks",
+                &read(gpu, &out),
+                &cpu::attention_forward(&d, &qkv),
+                1e-5,
+                1e-4,
+            );
+            let dout = rounded(&rand_vec(batch * tokens * heads * hd, 8));
+            let held = rounded(&rand_vec(batch * tokens * width, 9));
+            let g = upload(gpu, out.shape(), &dout);
+            let grad = cpu::attention_backward(&d, &qkv, &dout);
+            for accumulate in [false, true] {
+                // dqkv holds something either way: written over, or added to.
+                let dqkv = upload(gpu, &[batch, tokens, width], &held);
+                k::attention_backward_in_chunks(gpu, &t, &out, &lse, &g, heads, &dqkv, accumulate, chunk).unwrap();
+                let want: Vec<f64> = grad.iter().zip(&held).map(|(g, h)| if accumulate { g + h } else { *g }).collect();
+                let what =
+                    format!("attention_backward in chunks, {tokens} tokens, {heads}x{hd}, accumulate {accumulate}");
+                assert_close(&what, &read(gpu, &dqkv), &want, 1e-4, 1e-3);
+            }
         }
+    });
+}
+
+#[test]
+fn attention_backward_is_finite_where_every_score_is_far_below_zero() {
+    // q . k * scale near -128 for every pair: the log-sum-exp is about -124 and exp(-lse) is
+    // infinite in f32, so a backward that let the zero-padded tokens past the last block (score
+    // 0) into P would multiply infinity by their zero rows. 37 tokens: padding at every width.
+    with_each_gpu(|gpu| {
+        let (batch, tokens, heads, hd) = (1, 37, 2, 64);
+        let d = Dims { batch, tokens, heads, head_dim: hd };
+        let dim = heads * hd;
+        let noise = rand_vec(tokens * 3 * dim, 21);
+        let qkv: Vec<f64> = (0..tokens * 3 * dim)
+            .map(|i| match (i % (3 * dim)) / dim {
+                0 => 4.0,
+                1 => -4.0 + 0.05 * noise[i],
+                _ => noise[i],
+            })
+            .collect();
+        let qkv = rounded(&qkv);
+        let t = upload(gpu, &[batch, tokens, 3 * dim], &qkv);
+        let (out, lse) = k::attention_forward(gpu, &t, heads).unwrap();
+        assert!(read(gpu, &lse).iter().all(|&l| l < -100.0), "the scores are not as low as this test needs");
+        let dout = rounded(&rand_vec(tokens * dim, 22));
+        let dqkv = gpu.empty(&[batch, tokens, 3 * dim]).unwrap();
+        k::attention_backward(gpu, &t, &out, &lse, &upload(gpu, out.shape(), &dout), heads, &dqkv, false).unwrap();
+        assert_close(
+            "attention_backward, scores near -128",
+            &read(gpu, &dqkv),
+            &cpu::attention_backward(&d, &qkv, &dout),
+            1e-4,
+            1e-3,
+        );
     });
 }
 

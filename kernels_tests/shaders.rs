@@ -108,11 +108,18 @@ fn subgroup_conv_and_layernorm_validate_for_every_subgroup_size() {
 #[test]
 fn subgroup_attention_validates_for_the_sizes_it_runs_at() {
     use odgpu::kernels::attention::subgroup_key as attention_key;
+    use odgpu::kernels::attention_subgroup_backward::{subgroup_backward_key, Side};
     for (sg, hd4) in [(4, 16), (8, 16), (16, 16), (8, 8), (4, 4)] {
         for tex in [false, true] {
             let text = attention_key(sg, 16, hd4, tex).source().text;
             let m = validate(&format!("attention_subgroup sg={sg} hd4={hd4} texture out={tex}"), &text, true);
             assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
+        }
+        for side in [Side::Query, Side::Key] {
+            let key = subgroup_backward_key(side, sg, 16, hd4);
+            let m = validate(&format!("{} sg={sg} hd4={hd4}", key.entry), &key.source().text, true);
+            let entry = m.entry_points.iter().find(|e| e.name == key.entry).expect("the key's entry point");
+            assert_eq!(entry.workgroup_size, [sg, 1, 1]);
         }
     }
 }

@@ -5,6 +5,7 @@
 pub const SHADER_FILES: &[(&str, &str)] = &[
     ("attention", include_str!("../../shaders/attention.wgsl")),
     ("attention_subgroup", include_str!("../../shaders/attention_subgroup.wgsl")),
+    ("attention_subgroup_backward", include_str!("../../shaders/attention_subgroup_backward.wgsl")),
     ("conv2d", include_str!("../../shaders/conv2d.wgsl")),
     ("conv2d_subgroup", include_str!("../../shaders/conv2d_subgroup.wgsl")),
     ("conv2d_subgroup_weight", include_str!("../../shaders/conv2d_subgroup_weight.wgsl")),
@@ -107,8 +108,21 @@ impl KernelKey {
 
     pub fn source(&self) -> ShaderSource {
         let body = shader_text(self.file);
+        // A file with one generated entry point marks its body `//@GENERATED`; a file with
+        // several marks each `//@GENERATED <entry>`, and this key's module leaves the other
+        // entries' bodies empty (they are not this pipeline's, and would only cost compile time).
         let body = match &self.generated {
-            Some(g) => body.replace("//@GENERATED", &(g.build)(g.args)),
+            Some(g) => {
+                let code = (g.build)(g.args);
+                body.lines()
+                    .map(|line| match line.trim().strip_prefix("//@GENERATED") {
+                        Some(name) if name.trim().is_empty() || name.trim() == self.entry => code.as_str(),
+                        Some(_) => "",
+                        None => line,
+                    })
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            }
             None => body,
         };
         ShaderSource { text: format!("{}\n{}", self.consts, body) }

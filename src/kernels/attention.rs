@@ -7,6 +7,7 @@ use std::rc::Rc;
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
+use super::attention_subgroup_backward::attention_subgroup_backward;
 use super::matmul::{self, PackParams};
 use super::matmul_tiled::{matmul_tiled_into, BatchLayout, OperandA, TiledGemm};
 use super::softmax::{self, LsePlacement};
@@ -16,15 +17,15 @@ use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 /// The Params of attention.wgsl and attention_subgroup.wgsl.
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    batch: u32,
-    tokens: u32,
-    heads: u32,
-    accumulate: u32,
-    scale: f32,
-    b: u32,
-    kblocks: u32,
-    _pad: u32,
+pub(crate) struct Params {
+    pub(crate) batch: u32,
+    pub(crate) tokens: u32,
+    pub(crate) heads: u32,
+    pub(crate) accumulate: u32,
+    pub(crate) scale: f32,
+    pub(crate) b: u32,
+    pub(crate) kblocks: u32,
+    pub(crate) _pad: u32,
 }
 
 /// Attention over a fused qkv tensor [B, N, 3*H*hd].
@@ -48,10 +49,10 @@ impl AttentionShape {
         }
         Ok(AttentionShape { batch: s[0], tokens: s[1], heads, head_dim })
     }
-    fn dim(&self) -> usize {
+    pub(crate) fn dim(&self) -> usize {
         self.heads * self.head_dim
     }
-    fn params(&self, accumulate: bool) -> Result<Params> {
+    pub(crate) fn params(&self, accumulate: bool) -> Result<Params> {
         ensure_u32("attention", self.batch * self.tokens * 3 * self.dim())?;
         Ok(Params {
             batch: self.batch as u32,
@@ -76,7 +77,7 @@ impl AttentionShape {
         self.rows_texture_padded(gpu, src, b, ld, col, self.tokens)
     }
     /// The same, zero-padded to `height` rows.
-    fn rows_texture_padded(
+    pub(crate) fn rows_texture_padded(
         &self,
         gpu: &Gpu,
         src: &Tensor,
@@ -96,6 +97,29 @@ impl AttentionShape {
             cols_end: self.dim() as u32,
             tex_w: (self.dim() / 4) as u32,
             tex_h: height as u32,
+            ..Default::default()
+        };
+        matmul::pack_matrix(gpu, src, p)
+    }
+    /// The same rows transposed: texture of `pad`/4 x D texels, texel (token/4, d) holding
+    /// tokens token .. token+3 of column d (zero past the token count).
+    pub(crate) fn cols_texture(
+        &self,
+        gpu: &Gpu,
+        src: &Tensor,
+        b: usize,
+        ld: usize,
+        col: usize,
+        pad: usize,
+    ) -> Result<Rc<Texture>> {
+        let p = PackParams {
+            base: ensure_u32("attention", b * self.tokens * ld + col)?,
+            ld: ld as u32,
+            trans: 1,
+            rows_end: self.dim() as u32,
+            cols_end: self.tokens as u32,
+            tex_w: (pad / 4) as u32,
+            tex_h: self.dim() as u32,
             ..Default::default()
         };
         matmul::pack_matrix(gpu, src, p)
@@ -224,7 +248,7 @@ enum AttnOut<'a> {
 }
 
 /// Whether the subgroup forward runs this attention (the head dim splits evenly over the lanes).
-fn subgroup_fits(gpu: &Gpu, s: &AttentionShape) -> Option<u32> {
+pub(crate) fn subgroup_fits(gpu: &Gpu, s: &AttentionShape) -> Option<u32> {
     let sg = gpu.subgroup_size?;
     let side = gpu.max_texture_side() as usize;
     let (sg_us, rows) = (sg as usize, subgroup_rows(gpu) as usize);
@@ -263,21 +287,10 @@ fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: 
     let (d, ld) = (s.dim(), 3 * s.dim());
     let key = subgroup_key(sg, rows as u32, hd4, matches!(out, AttnOut::Texture(_)));
     for b in 0..s.batch {
-        let base = b * s.tokens * ld;
         let tq = s.rows_texture_padded(gpu, qkv, b, ld, 0, s.tokens.div_ceil(rows) * rows)?;
         let tv = s.rows_texture_padded(gpu, qkv, b, ld, 2 * d, keys_pad)?;
         // K transposed: texel (key/4, dim) = K[key .. key+3, dim].
-        let kt = PackParams {
-            base: (base + d) as u32,
-            ld: ld as u32,
-            trans: 1,
-            rows_end: d as u32,
-            cols_end: s.tokens as u32,
-            tex_w: (keys_pad / 4) as u32,
-            tex_h: d as u32,
-            ..Default::default()
-        };
-        let tkt = matmul::pack_matrix(gpu, qkv, kt)?;
+        let tkt = s.cols_texture(gpu, qkv, b, ld, d, keys_pad)?;
         let p = Params { b: b as u32, kblocks: (keys_pad / (4 * sg_us)) as u32, ..s.params(false)? };
         let groups = [s.tokens.div_ceil(rows) as u32, s.heads as u32, 1];
         let inputs = [tq.sampled(5), tkt.sampled(6), tv.sampled(7)];
@@ -534,6 +547,9 @@ pub fn attention_backward_in_chunks(
     ensure_shape("attention_backward dout", dout, &[s.batch, s.tokens, s.dim()])?;
     ensure_shape("attention_backward lse", lse, &[s.batch, s.heads, s.tokens])?;
     ensure_shape("attention_backward dqkv", dqkv, qkv.shape())?;
+    if attention_subgroup_backward(gpu, &s, qkv, out, lse, dout, dqkv, accumulate)? {
+        return Ok(());
+    }
     if gpu.subgroup_size.is_none() {
         return attention_portable_backward(gpu, &s, qkv, dout, dqkv, accumulate, score_chunk_bytes);
     }

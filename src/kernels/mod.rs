@@ -4,6 +4,7 @@
 //! (parameter gradients accumulate, activation gradients are written).
 
 pub mod attention;
+pub mod attention_subgroup_backward;
 pub mod conv2d;
 pub mod conv_chain;
 pub mod conv_transpose2d;
