@@ -31,6 +31,9 @@ fn cases() -> Vec<ConvDims> {
         c(1, 13, 10, 12, 5, 3, 2, 1),
         c(3, 8, 8, 4, 4, 3, 2, 1),
         c(1, 5, 6, 16, 9, 1, 1, 0),
+        // Cout 1 (the depth head's last convolution): the direct input gradients, 1x1 and 3x3.
+        c(2, 7, 5, 32, 1, 1, 1, 0),
+        c(1, 6, 7, 8, 1, 3, 1, 1),
         // More output pixels than one chunk of the weight gradient's dy^T texture (4 x the
         // texture side: 65536 on lavapipe), so the chunks accumulate.
         c(1, 130, 520, 4, 4, 3, 1, 1),
@@ -71,8 +74,12 @@ fn conv2d_forward_and_backward_match_reference() {
             .unwrap();
             assert_close(&format!("conv2d_backward dx {d:?}"), &read(gpu, &dx), &rdx, 1e-5, 1e-4);
             assert_close(&format!("conv2d_backward dweight {d:?}"), &read(gpu, &dw), &rdw, 1e-4, 1e-4);
-            // Parameter gradients accumulate: a second call adds the same again.
-            k::conv2d_backward(gpu, &tx, &tw, &tdy, d.stride, d.pad, None, Some((&dw, true)), None).unwrap();
+            // Parameter gradients accumulate: a second call adds the same again (and so does dx
+            // when asked, as where an activation feeds two consumers).
+            k::conv2d_backward(gpu, &tx, &tw, &tdy, d.stride, d.pad, Some((&dx, true)), Some((&dw, true)), None)
+                .unwrap();
+            let twice_dx: Vec<f64> = rdx.iter().map(|v| 2.0 * v).collect();
+            assert_close(&format!("conv2d_backward dx accumulated {d:?}"), &read(gpu, &dx), &twice_dx, 2e-5, 1e-4);
             let twice: Vec<f64> = rdw.iter().map(|v| 2.0 * v).collect();
             assert_close(&format!("conv2d_backward dweight accumulated {d:?}"), &read(gpu, &dw), &twice, 2e-4, 1e-4);
             assert_close(&format!("conv2d_backward dbias {d:?}"), &read(gpu, &db), &rdb, 1e-4, 1e-5);

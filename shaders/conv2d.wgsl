@@ -31,6 +31,10 @@ struct Params {
 @group(0) @binding(5) var<storage, read> dy: array<f32>;
 @group(0) @binding(6) var<storage, read_write> dx: array<f32>;
 @group(0) @binding(7) var<storage, read_write> partials: array<f32>;
+// conv2d_backward_input_vec4: the weight flipped by conv2d_flip_weight ([KH, KW, Cout, Cin], so
+// four input channels are one vec4) and dx as vec4s.
+@group(0) @binding(8) var<storage, read> flipped4: array<vec4<f32>>;
+@group(0) @binding(9) var<storage, read_write> dx4: array<vec4<f32>>;
 
 fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * 64u;
@@ -104,14 +108,14 @@ fn conv2d_backward_input(@builtin(global_invocation_id) gid: vec3<u32>, @builtin
 }
 
 // conv2d_backward_input for four input channels per invocation (Cin a multiple of 4): each dy
-// value is loaded once for the four, which is what makes it worth it where Cout is small (the
-// depth head's last convolution, 32 -> 1 at full resolution).
+// value is loaded once for the four, which is what makes it worth it where Cout is small. The
+// four channels' weights are one vec4 of the flipped weight, and dx is stored as one vec4.
 @compute @workgroup_size(64)
 fn conv2d_backward_input_vec4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let idx = index(gid, nwg);
     if (idx >= p.total / 4u) { return; }
     let c4s = p.cin / 4u;
-    let ci = 4u * (idx % c4s);
+    let ci4 = idx % c4s;
     let pix = idx / c4s;
     let ix = pix % p.in_w;
     let iy = (pix / p.in_w) % p.in_h;
@@ -124,17 +128,34 @@ fn conv2d_backward_input_vec4(@builtin(global_invocation_id) gid: vec3<u32>, @bu
             let ox = tap_out(ix, kx, p.out_w);
             if (ox < 0) { continue; }
             let ya = ((b * p.out_h + u32(oy)) * p.out_w + u32(ox)) * p.cout;
-            let wa = ((ky * p.kw + kx) * p.cin + ci) * p.cout;
+            // Tap (ky, kx) of the weight is tap (kh-1-ky, kw-1-kx) of the flipped one.
+            let wa = (((p.kh - 1u - ky) * p.kw + (p.kw - 1u - kx)) * p.cout) * c4s + ci4;
             for (var co = 0u; co < p.cout; co = co + 1u) {
-                let w = vec4<f32>(weight[wa + co], weight[wa + p.cout + co], weight[wa + 2u * p.cout + co],
-                                  weight[wa + 3u * p.cout + co]);
-                acc = acc + dy[ya + co] * w;
+                acc = acc + dy[ya + co] * flipped4[wa + co * c4s];
             }
         }
     }
-    let o = pix * p.cin + ci;
-    for (var j = 0u; j < 4u; j = j + 1u) {
-        if (p.accumulate == 1u) { dx[o + j] = dx[o + j] + acc[j]; } else { dx[o + j] = acc[j]; }
+    if (p.accumulate == 1u) { dx4[idx] = dx4[idx] + acc; } else { dx4[idx] = acc; }
+}
+
+// conv2d_backward_input_vec4 for a 1x1 convolution at stride 1 without padding (the depth head's
+// last one, 32 -> 1 at full resolution): dx[pixel] = W dy[pixel], one pixel per invocation and a
+// loop over its vec4s of input channels. The general kernel spends its time on the integer
+// divisions that find a pixel's coordinates and taps (a vector division is a scalar loop on
+// AVX2): 203 ms for the tiny training step's 32 -> 1 convolution at 224x294, batch 4, on lavapipe.
+@compute @workgroup_size(64)
+fn conv2d_backward_input_1x1(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let pix = index(gid, nwg);
+    if (pix >= p.total / p.cin) { return; }
+    let c4s = p.cin / 4u;
+    let ya = pix * p.cout;
+    for (var ci4 = 0u; ci4 < c4s; ci4 = ci4 + 1u) {
+        var acc = vec4<f32>(0.0);
+        for (var co = 0u; co < p.cout; co = co + 1u) {
+            acc = acc + dy[ya + co] * flipped4[co * c4s + ci4];
+        }
+        let o = pix * c4s + ci4;
+        if (p.accumulate == 1u) { dx4[o] = dx4[o] + acc; } else { dx4[o] = acc; }
     }
 }
 

@@ -648,6 +648,20 @@ pub fn conv2d_dilate(gpu: &Gpu, dy: &Tensor, stride: usize, out_h: usize, out_w:
 /// enough of them to keep every core busy.
 const WEIGHT_CHUNK: usize = 1024;
 
+/// The weight [KH, KW, Cin, Cout] flipped in both taps and transposed to [KH, KW, Cout, Cin]: the
+/// weight of the convolution that gives a stride-1 convolution's input gradient.
+fn flip_weight(gpu: &Gpu, s: &Conv2dShape, weight: &Tensor) -> Result<Tensor> {
+    let p = s.params(weight.numel(), false, false, 0)?;
+    let flipped = gpu.empty(&[s.kh, s.kw, s.cout, s.cin])?;
+    gpu.dispatch(
+        &KernelKey::new("conv2d", "conv2d_flip_weight"),
+        bytemuck::bytes_of(&p),
+        &[weight.ro(2), flipped.rw(4)],
+        grid_1d(weight.numel(), 64),
+    )?;
+    Ok(flipped)
+}
+
 /// Writes (or adds) dx when given, and adds (or writes) dweight and dbias when given.
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d_backward(
@@ -681,14 +695,7 @@ pub fn conv2d_backward(
                 // The portable GEMM reads any im2col straight from dy.
                 || gpu.subgroup_size.is_none())
         {
-            let p = s.params(weight.numel(), false, false, 0)?;
-            let flipped = gpu.empty(&[s.kh, s.kw, s.cout, s.cin])?;
-            gpu.dispatch(
-                &KernelKey::new("conv2d", "conv2d_flip_weight"),
-                bytemuck::bytes_of(&p),
-                &[weight.ro(2), flipped.rw(4)],
-                grid_1d(weight.numel(), 64),
-            )?;
+            let flipped = flip_weight(gpu, &s, weight)?;
             // Spread dy over (in + 2 pad - k + 1) rows and columns: the flipped convolution with
             // padding k - 1 - pad then gives exactly the input's size.
             let spread = match stride {
@@ -701,14 +708,27 @@ pub fn conv2d_backward(
         }
         if !done {
             let p = s.params(x.numel(), false, acc, 0)?;
-            let (entry, per) =
-                if s.cin.is_multiple_of(4) { ("conv2d_backward_input_vec4", 4) } else { ("conv2d_backward_input", 1) };
-            gpu.dispatch(
-                &KernelKey::new("conv2d", entry),
-                bytemuck::bytes_of(&p),
-                &[weight.ro(2), dy.ro(5), dx.rw(6)],
-                grid_1d(x.numel() / per, 64),
-            )?;
+            if s.cin.is_multiple_of(4) {
+                let flipped = flip_weight(gpu, &s, weight)?;
+                let pointwise = s.kh == 1 && s.kw == 1 && s.stride == 1 && s.pad == 0;
+                let (entry, per) = match pointwise {
+                    true => ("conv2d_backward_input_1x1", s.cin),
+                    false => ("conv2d_backward_input_vec4", 4),
+                };
+                gpu.dispatch(
+                    &KernelKey::new("conv2d", entry),
+                    bytemuck::bytes_of(&p),
+                    &[flipped.ro(8), dy.ro(5), dx.rw(9)],
+                    grid_1d(x.numel() / per, 64),
+                )?;
+            } else {
+                gpu.dispatch(
+                    &KernelKey::new("conv2d", "conv2d_backward_input"),
+                    bytemuck::bytes_of(&p),
+                    &[weight.ro(2), dy.ro(5), dx.rw(6)],
+                    grid_1d(x.numel(), 64),
+                )?;
+            }
         }
     }
     if let Some((dw, acc)) = dweight {
