@@ -151,3 +151,16 @@ fn uploads_wait_for_the_device_every_16_mib() {
         }
     });
 }
+
+#[test]
+fn a_tensor_is_copied_into_a_texture_only_as_whole_rows_of_16_texels() {
+    // wgpu copies rows of multiples of 256 bytes, and the copy takes the tensor's own bytes
+    // only: other shapes are refused (the callers pack those instead).
+    with_gpu(|gpu| {
+        let t = gpu.zeros(&[2, 16, 4]).unwrap();
+        assert!(gpu.texture_of_rows(&t, 16, 2).is_ok());
+        let odd = gpu.zeros(&[2, 15, 4]).unwrap();
+        assert!(gpu.texture_of_rows(&odd, 15, 2).is_err(), "15-texel rows");
+        assert!(gpu.texture_of_rows(&t, 16, 3).is_err(), "a texture larger than the tensor");
+    });
+}

@@ -31,12 +31,17 @@ fn cases() -> Vec<ConvDims> {
         c(1, 13, 10, 12, 5, 3, 2, 1),
         c(3, 8, 8, 4, 4, 3, 2, 1),
         c(1, 5, 6, 16, 9, 1, 1, 0),
-        // Cout 1 (the depth head's last convolution): the direct input gradients, 1x1 and 3x3.
-        c(2, 7, 5, 32, 1, 1, 1, 0),
-        c(1, 6, 7, 8, 1, 3, 1, 1),
         // More output pixels than one chunk of the weight gradient's dy^T texture (4 x the
         // texture side: 65536 on lavapipe), so the chunks accumulate.
         c(1, 130, 520, 4, 4, 3, 1, 1),
+        // (New cases go last: each case's random data is seeded by its index, and the one above
+        // sums 67600 products into each weight gradient.)
+        // Rows of x a multiple of 16 texels (W * Cin / 4): staged by a copy, not a pack.
+        c(2, 6, 8, 8, 5, 3, 1, 1),
+        c(1, 9, 16, 4, 8, 3, 2, 1),
+        // Cout 1 (the depth head's last convolution): the direct input gradients, 1x1 and 3x3.
+        c(2, 7, 5, 32, 1, 1, 1, 0),
+        c(1, 6, 7, 8, 1, 3, 1, 1),
     ]
 }
 

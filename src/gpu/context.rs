@@ -481,7 +481,7 @@ impl Gpu {
     }
 
     /// A new rgba32float texture that kernels read with textureLoad and write as a storage
-    /// texture (used by the texture pool).
+    /// texture, or that a buffer is copied into (used by the texture pool).
     pub(crate) fn create_texture(&self, width: u32, height: u32) -> (wgpu::Texture, wgpu::TextureView) {
         let texture = self.device.create_texture(&wgpu::TextureDescriptor {
             label: None,
@@ -490,7 +490,9 @@ impl Gpu {
             sample_count: 1,
             dimension: wgpu::TextureDimension::D2,
             format: wgpu::TextureFormat::Rgba32Float,
-            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::STORAGE_BINDING,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING
+                | wgpu::TextureUsages::STORAGE_BINDING
+                | wgpu::TextureUsages::COPY_DST,
             view_formats: &[],
         });
         let view = texture.create_view(&Default::default());
@@ -789,6 +791,38 @@ impl Gpu {
         rec.pass = None;
         let enc = rec.encoder.get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
         enc.copy_buffer_to_buffer(src, src_offset, dst, dst_offset, Some(bytes));
+    }
+
+    /// Records a copy of `buffer`'s first width x height texels (rows of `width` vec4s, `width`
+    /// a multiple of 16: wgpu copies rows of multiples of 256 bytes) into `texture`.
+    pub(crate) fn copy_buffer_rows_to_texture(
+        &self,
+        buffer: &wgpu::Buffer,
+        texture: &wgpu::Texture,
+        width: u32,
+        height: u32,
+    ) {
+        debug_assert!(width.is_multiple_of(16));
+        let mut rec = self.recorder.borrow_mut();
+        rec.pass = None;
+        let enc = rec.encoder.get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+        enc.copy_buffer_to_texture(
+            wgpu::TexelCopyBufferInfo {
+                buffer,
+                layout: wgpu::TexelCopyBufferLayout {
+                    offset: 0,
+                    bytes_per_row: Some(width * 16),
+                    rows_per_image: Some(height),
+                },
+            },
+            wgpu::TexelCopyTextureInfo {
+                texture,
+                mip_level: 0,
+                origin: wgpu::Origin3d::ZERO,
+                aspect: wgpu::TextureAspect::All,
+            },
+            wgpu::Extent3d { width, height, depth_or_array_layers: 1 },
+        );
     }
 
     /// Reads `bytes` bytes from the start of `buffer` (waits for all recorded work).

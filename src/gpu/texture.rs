@@ -9,6 +9,7 @@ use std::rc::Rc;
 use anyhow::{bail, Result};
 
 use super::context::{Access, Bind, Gpu, Resource};
+use super::Tensor;
 
 #[derive(Default)]
 pub(crate) struct TexturePool {
@@ -46,6 +47,9 @@ impl Texture {
     pub fn size(&self) -> (u32, u32) {
         self.storage.size
     }
+    fn raw(&self) -> &wgpu::Texture {
+        &self.storage.inner.as_ref().expect("live texture").0
+    }
     fn view(&self) -> &wgpu::TextureView {
         &self.storage.inner.as_ref().expect("live texture").1
     }
@@ -71,6 +75,18 @@ impl Gpu {
     /// Bytes in textures in use now.
     pub fn texture_live_bytes(&self) -> u64 {
         self.textures.borrow().live_bytes
+    }
+
+    /// A texture of `t`'s elements as they lie, rows of `width` texels (`width` a multiple of 16
+    /// and the tensor exactly width x height vec4s): a copy, where a pack kernel would be a
+    /// per-texel store (on lavapipe a copy moves rows with memcpy, several times faster).
+    pub fn texture_of_rows(&self, t: &Tensor, width: u32, height: u32) -> Result<Texture> {
+        if !width.is_multiple_of(16) || t.numel() as u64 != width as u64 * height as u64 * 4 {
+            bail!("a {:?} tensor cannot be copied into a {width}x{height} texture as rows", t.shape());
+        }
+        let tex = self.texture(width, height)?;
+        self.copy_buffer_rows_to_texture(t.buffer(), tex.raw(), width, height);
+        Ok(tex)
     }
 
     /// A texture of width x height texels with undefined contents, from the pool.
