@@ -44,10 +44,14 @@ pub fn case(name: &'static str) -> Case {
 
 impl Case {
     fn check_samples(&self, what: &str, got: &[f32], abs: f64, rel: f64) {
+        self.check_samples_as(what, what, got, abs, rel)
+    }
+    /// `check_samples` of fixture tensor `what`, reported as `label`.
+    fn check_samples_as(&self, what: &str, label: &str, got: &[f32], abs: f64, rel: f64) {
         let ix = &self.index[&format!("{what}.index")];
         let want: Vec<f64> = self.tensors[&format!("{what}.value")].data.iter().map(|&v| v as f64).collect();
         let picked: Vec<f32> = ix.iter().map(|&i| got[i]).collect();
-        assert_close(&format!("{} {what}", self.name), &picked, &want, abs, rel);
+        assert_close(&format!("{} {label}", self.name), &picked, &want, abs, rel);
     }
 }
 
@@ -76,15 +80,25 @@ fn taps_fusions_and_depth_match_pytorch() {
             let c = case(name);
             let img = load_rgb(&fixtures().join(format!("{name}.png"))).unwrap();
             let (x, h, w) = image_to_tensor(&img, 518, 14);
+            // Every map whole (no bands), so that path_1 exists to be compared; then the depth
+            // again as it is made by default (the wide image's path_1, 296x528x16, in bands).
+            let default_budget = gpu.band_bytes();
+            gpu.set_band_bytes(u64::MAX);
             let g = Graph::no_grad(gpu);
             let out = model.forward(&g, &g.constant(gpu.upload(&[1, 3, h, w], &x).unwrap())).unwrap();
+            gpu.set_band_bytes(default_budget);
             for (i, t) in out.taps.iter().enumerate() {
                 c.check_samples(&format!("tap{i}"), &gpu.to_vec(&t.value).unwrap(), 2e-4, 1e-3);
             }
+            assert_eq!(out.paths.len(), 4, "path_1 was made in bands");
             for (k, p) in [4, 3, 2, 1].iter().zip(&out.paths) {
                 c.check_samples(&format!("path{k}"), &gpu.to_vec(&p.value).unwrap(), 2e-4, 1e-3);
             }
             c.check_samples("net_depth", &gpu.to_vec(&out.depth.value).unwrap(), 1e-3, 0.0);
+            let g = Graph::no_grad(gpu);
+            let out = model.forward(&g, &g.constant(gpu.upload(&[1, 3, h, w], &x).unwrap())).unwrap();
+            let depth = gpu.to_vec(&out.depth.value).unwrap();
+            c.check_samples_as("net_depth", "net_depth, default bands", &depth, 1e-3, 0.0);
         }
     });
 }
@@ -113,26 +127,29 @@ fn banded_output_head_matches_the_whole_one() {
     // binding), the last stage runs in bands of rows with a one-row halo: the tiny model's
     // 518x518 output takes five bands by default, as many under an 8 MiB binding limit, and
     // more in 2 MiB bands (the last shifted inwards); none may change the depth of the whole map.
+    // In 2 MiB bands path_1 (296x296x16, 5.6 MB) is made in bands too (resize, out_conv and
+    // output_conv1 over each band's window): three bands of 101 rows, the last shifted inwards.
     with_gpu(|gpu| {
         let ck = open(&fixtures().join("original.safetensors"), &LoadOptions::default()).unwrap();
         let model = ck.build(gpu).unwrap();
         let img = load_rgb(&fixtures().join("square.png")).unwrap();
         let (x, h, w) = image_to_tensor(&img, 518, 14);
-        let run = || {
+        let run = |paths: usize| {
             let g = Graph::no_grad(gpu);
             let out = model.forward(&g, &g.constant(gpu.upload(&[1, 3, h, w], &x).unwrap())).unwrap();
+            assert_eq!(out.paths.len(), paths, "path_1 made whole (4 paths) or in bands (3)");
             gpu.to_vec(&out.depth.value).unwrap()
         };
         let default_budget = gpu.band_bytes();
         gpu.set_band_bytes(u64::MAX);
-        let whole = run();
+        let whole = run(4);
         gpu.set_binding_limit(Some(8 << 20));
-        let by_binding = run();
+        let by_binding = run(4);
         gpu.set_binding_limit(None);
         gpu.set_band_bytes(2 << 20);
-        let narrow = run();
+        let narrow = run(3);
         gpu.set_band_bytes(default_budget);
-        let banded = run();
+        let banded = run(4);
         let want: Vec<f64> = whole.iter().map(|&v| v as f64).collect();
         assert_close("banded head", &banded, &want, 1e-4, 1e-6);
         assert_close("banded head, 8 MiB bindings", &by_binding, &want, 1e-4, 1e-6);

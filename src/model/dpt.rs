@@ -43,14 +43,29 @@ impl FeatureFusionBlock {
     }
     /// out = out_conv(resize(rcu2(x0 + rcu1(x1)))) to `size`, or twice x0's size.
     pub fn forward(&self, g: &Graph, x0: &Var, x1: Option<&Var>, size: Option<(usize, usize)>) -> Result<Var> {
+        let out = self.fuse(g, x0, x1)?;
+        let (h, w) = size.unwrap_or((2 * out.shape()[1], 2 * out.shape()[2]));
+        g.conv2d_chain(&out, Some(ResizeFirst::whole(h, w, true)), &[self.out_conv.step(g, false)], None)
+    }
+
+    /// rcu2(x0 + rcu1(x1)): the block before its resize and `out_conv`.
+    pub fn fuse(&self, g: &Graph, x0: &Var, x1: Option<&Var>) -> Result<Var> {
         let mut out = x0.clone();
         if let Some(x1) = x1 {
             out = g.add(&out, &self.res_conf_unit1.forward(g, x1)?)?;
         }
-        out = self.res_conf_unit2.forward(g, &out)?;
-        let (h, w) = size.unwrap_or((2 * out.shape()[1], 2 * out.shape()[2]));
-        g.conv2d_chain(&out, Some(ResizeFirst::whole(h, w, true)), &[self.out_conv.step(g, false)], None)
+        self.res_conf_unit2.forward(g, &out)
     }
+}
+
+/// Rows [0, h) in bands of equal height, each computed over a window of the same number of rows
+/// (its own with a halo row either side, shifted inwards at the image's edges), at most
+/// `max_rows` (at least 3) rows a window: every band's maps then have one size, which the pools
+/// hand back from band to band. Yields (first row, end row, window's first row, window rows).
+fn bands(h: usize, max_rows: usize) -> impl Iterator<Item = (usize, usize, usize, usize)> {
+    let band = h.div_ceil(h.div_ceil(max_rows - 2));
+    let window = (band + 2).min(h);
+    (0..h).step_by(band).map(move |r0| (r0, (r0 + band).min(h), r0.saturating_sub(1).min(h - window), window))
 }
 
 /// `resize_layers.{i}`: ConvTranspose k4 s4, k2 s2, identity, Conv2d k3 s2 p1.
@@ -75,7 +90,8 @@ impl Resize {
 pub struct HeadOutput {
     /// [B, 14 ph, 14 pw, 1]: metres for metric models, relative values otherwise.
     pub depth: Var,
-    /// path_4, path_3, path_2, path_1.
+    /// path_4, path_3, path_2, path_1 (path_1 left out where it was made only in bands:
+    /// `DptHead::stage1_in_bands`).
     pub paths: Vec<Var>,
 }
 
@@ -139,10 +155,54 @@ impl DptHead {
         let path4 = r[3].forward(g, &rn[3], None, size(&rn[2]))?;
         let path3 = r[2].forward(g, &path4, Some(&rn[2]), size(&rn[1]))?;
         let path2 = r[1].forward(g, &path3, Some(&rn[1]), size(&rn[0]))?;
-        let path1 = r[0].forward(g, &path2, Some(&rn[0]), None)?;
-        let out = self.output_conv1.forward(g, &path1)?;
+        let fused = r[0].fuse(g, &path2, Some(&rn[0]))?;
+        let mut paths = vec![path4, path3, path2];
+        let out = match self.stage1_in_bands(g, &fused)? {
+            Some(out) => out,
+            None => {
+                let size = (2 * fused.shape()[1], 2 * fused.shape()[2]);
+                let path1 = g.conv2d_chain(
+                    &fused,
+                    Some(ResizeFirst::whole(size.0, size.1, true)),
+                    &[r[0].out_conv.step(g, false)],
+                    None,
+                )?;
+                let out = self.output_conv1.forward(g, &path1)?;
+                paths.push(path1);
+                out
+            }
+        };
         let depth = self.output_tail(g, &out, patch * ph, patch * pw)?;
-        Ok(HeadOutput { depth, paths: vec![path4, path3, path2, path1] })
+        Ok(HeadOutput { depth, paths })
+    }
+
+    /// output_conv1(refinenet1's resize and out_conv of `fused`) in bands of rows, where nothing
+    /// records and path_1 (twice `fused`'s size, `features` channels: 296x296x64 for vits at
+    /// 518x518, 22 MB, the largest map after the last stage's) would exceed `Gpu::band_bytes`;
+    /// None (nothing run) elsewhere. Each band runs resize, out_conv and the 3x3 output_conv1 as
+    /// one chain over its window, so that path_1 and output_conv1's staged input exist only a band
+    /// at a time; output_conv1's output, half path_1's channels, is assembled whole for the tail.
+    fn stage1_in_bands(&self, g: &Graph, fused: &Var) -> Result<Option<Var>> {
+        let (b, h, w, c) = (fused.shape()[0], 2 * fused.shape()[1], 2 * fused.shape()[2], fused.shape()[3]);
+        let out_conv = &self.refinenet[0].out_conv;
+        let oc1 = &self.output_conv1;
+        let params = [&out_conv.weight, out_conv.bias.as_ref().unwrap(), &oc1.weight, oc1.bias.as_ref().unwrap()];
+        let recording = g.records(&[fused]) || params.iter().any(|p| g.records(&[&g.param(p)]));
+        let row_bytes = (w * c * 4) as u64;
+        let budget = g.gpu.band_bytes().min(g.gpu.max_binding_bytes());
+        if recording || b != 1 || h as u64 * row_bytes <= budget || budget < 3 * row_bytes {
+            return Ok(None);
+        }
+        let steps = [out_conv.step(g, false), oc1.step(g, false)];
+        let c_out = oc1.weight.value.shape()[3];
+        let out = g.gpu.empty(&[1, h, w, c_out])?;
+        for (r0, r1, a, window) in bands(h, (budget / row_bytes) as usize) {
+            let rows = ResizeFirst { out_h: h, out_w: w, row0: a, rows: window, align_corners: true };
+            let x = g.conv2d_chain(fused, Some(rows), &steps, None)?;
+            // Rows of the band that are its own (the others only fed the 3x3 convolution).
+            g.gpu.copy_elements(&x.value, (r0 - a) * w * c_out, &out, r0 * w * c_out, (r1 - r0) * w * c_out)?;
+        }
+        Ok(Some(g.constant(out)))
     }
 
     /// bilinear to (h, w) -> output_conv2 -> sigmoid x max_depth (or ReLU), on `out`
@@ -175,16 +235,8 @@ impl DptHead {
         if max_rows < 3 {
             bail!("a {w}-pixel-wide output row does not fit this device's {} MiB buffer binding", limit >> 20);
         }
-        // Bands of equal height, each computed over a window of the same number of rows (its own
-        // with a halo row either side, shifted inwards at the image's edges): every band's
-        // maps then have one size, which the texture pool hands back from band to band.
-        let bands = h.div_ceil(max_rows - 2);
-        let band = h.div_ceil(bands);
-        let window = (band + 2).min(h);
         let depth = g.gpu.empty(&[1, h, w, 1])?;
-        for r0 in (0..h).step_by(band) {
-            let r1 = (r0 + band).min(h);
-            let a = r0.saturating_sub(1).min(h - window);
+        for (r0, r1, a, window) in bands(h, max_rows) {
             let rows = ResizeFirst { out_h: h, out_w: w, row0: a, rows: window, align_corners: true };
             let x = g.conv2d_chain(out, Some(rows), &steps, None)?;
             let x = self.activate(g, &x)?;
