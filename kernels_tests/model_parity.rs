@@ -123,12 +123,13 @@ fn depth_within_a_millimetre_in_both_layouts() {
 
 #[test]
 fn banded_output_head_matches_the_whole_one() {
-    // Where a full-resolution head map exceeds `band_bytes` (8 MiB by default, at most one
+    // Where a full-resolution head map exceeds `band_bytes` (4 MiB by default, at most one
     // binding), the last stage runs in bands of rows with a one-row halo: the tiny model's
-    // 518x518 output takes five bands by default, as many under an 8 MiB binding limit, and
-    // more in 2 MiB bands (the last shifted inwards); none may change the depth of the whole map.
-    // In 2 MiB bands path_1 (296x296x16, 5.6 MB) is made in bands too (resize, out_conv and
-    // output_conv1 over each band's window): three bands of 101 rows, the last shifted inwards.
+    // 518x518 output takes nine bands by default, five under an 8 MiB binding limit (and no band
+    // budget), and 18 in 2 MiB bands (the last shifted inwards); none may change the depth of the
+    // whole map. path_1 (296x296x16, 5.6 MB) is made in bands too (resize, out_conv and
+    // output_conv1 over each band's window) by default (two bands) and in 2 MiB bands (three),
+    // but whole under the 8 MiB binding limit alone.
     with_gpu(|gpu| {
         let ck = open(&fixtures().join("original.safetensors"), &LoadOptions::default()).unwrap();
         let model = ck.build(gpu).unwrap();
@@ -149,7 +150,7 @@ fn banded_output_head_matches_the_whole_one() {
         gpu.set_band_bytes(2 << 20);
         let narrow = run(3);
         gpu.set_band_bytes(default_budget);
-        let banded = run(4);
+        let banded = run(3);
         let want: Vec<f64> = whole.iter().map(|&v| v as f64).collect();
         assert_close("banded head", &banded, &want, 1e-4, 1e-6);
         assert_close("banded head, 8 MiB bindings", &by_binding, &want, 1e-4, 1e-6);

@@ -117,9 +117,11 @@ pub struct FeaturesInUse {
 /// holes in the allocator's memory blocks (which lavapipe keeps resident).
 const WRITE_STAGING_BYTES: u64 = 16 << 20;
 
-/// The default of `band_bytes`: the head's last stage at 518x518 (vits: two 34 MB maps) runs in
-/// five bands, which holds 55 MB less at once for 2 % more work in halo rows.
-const DEFAULT_BAND_BYTES: u64 = 8 << 20;
+/// The default of `band_bytes`. vits at 518x518 on lavapipe: the head's last stage (two 34 MB
+/// maps) and its 296x296 stage (path_1, 22 MB) run in 9 and 6 bands; against 8 MiB bands (5 and
+/// 3) the process peaks 13 MB lower (543 against 556 MB) for 3 % more head time (1.15 against
+/// 1.11 s); 2 MiB bands: 537 MB, 8 % more.
+const DEFAULT_BAND_BYTES: u64 = 4 << 20;
 
 struct Recorder {
     encoder: Option<wgpu::CommandEncoder>,
@@ -461,8 +463,9 @@ impl Gpu {
         self.binding_limit.set(bytes);
     }
 
-    /// Bytes one full-resolution map of the depth head's last stage may take where nothing
-    /// records; larger outputs run in bands of rows (never more than one binding).
+    /// Bytes one map of the depth head's last two stages (path_1 and the full-resolution tail)
+    /// may take where nothing records; larger ones run in bands of rows (never more than one
+    /// binding).
     pub fn band_bytes(&self) -> u64 {
         self.band_budget.get().min(self.max_binding_bytes())
     }

@@ -189,7 +189,7 @@ impl DptHead {
         let params = [&out_conv.weight, out_conv.bias.as_ref().unwrap(), &oc1.weight, oc1.bias.as_ref().unwrap()];
         let recording = g.records(&[fused]) || params.iter().any(|p| g.records(&[&g.param(p)]));
         let row_bytes = (w * c * 4) as u64;
-        let budget = g.gpu.band_bytes().min(g.gpu.max_binding_bytes());
+        let budget = g.gpu.band_bytes();
         if recording || b != 1 || h as u64 * row_bytes <= budget || budget < 3 * row_bytes {
             return Ok(None);
         }
@@ -207,7 +207,7 @@ impl DptHead {
 
     /// bilinear to (h, w) -> output_conv2 -> sigmoid x max_depth (or ReLU), on `out`
     /// [B, 8ph, 8pw, F/2]. Where nothing records and a full-resolution map would exceed
-    /// `Gpu::band_bytes` (8 MiB, never more than one binding), it runs in bands of output rows,
+    /// `Gpu::band_bytes` (4 MiB, never more than one binding), it runs in bands of output rows,
     /// each with one row of halo on either side for the 3x3 convolution: these are the head's
     /// largest maps, and a band's are freed before the next is made.
     fn output_tail(&self, g: &Graph, out: &Var, h: usize, w: usize) -> Result<Var> {
