@@ -14,16 +14,7 @@
 //
 // Prepended by src/kernels/attention.rs: const HD4 (head dim / 4).
 
-struct Params {
-    batch: u32,
-    tokens: u32,
-    heads: u32,
-    accumulate: u32,
-    scale: f32,
-    b: u32,        // the batch entry of this launch
-    kblocks: u32,  // attention_subgroup.wgsl only
-    _pad: u32,
-}
+//@INCLUDE attention_params
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> qkv: array<vec4<f32>>;

@@ -14,17 +14,7 @@
 // Prepended by src/kernels/attention.rs: const SG, ROWS, HD4. The body marked GENERATED is
 // written out there, unrolled over rows, lanes and column groups.
 
-// The same Params as attention.wgsl.
-struct Params {
-    batch: u32,
-    tokens: u32,
-    heads: u32,
-    accumulate: u32,
-    scale: f32,
-    b: u32,        // the batch entry of this launch
-    kblocks: u32,  // key blocks of 4*SG
-    _pad: u32,
-}
+//@INCLUDE attention_params
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(2) var<storage, read_write> out: array<vec4<f32>>;

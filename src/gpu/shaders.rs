@@ -29,6 +29,7 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
 /// Pieces several shader files share (WGSL has no includes), each placed where a file has the
 /// line `//@INCLUDE <name>`.
 pub const SHARED_SNIPPETS: &[(&str, &str)] = &[
+    ("attention_params", include_str!("../../shaders/common/attention_params.wgsl")),
     ("erf", include_str!("../../shaders/common/erf.wgsl")),
     ("im2col_load", include_str!("../../shaders/common/im2col_load.wgsl")),
 ];

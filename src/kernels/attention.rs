@@ -14,7 +14,7 @@ use super::softmax::{self, LsePlacement};
 use super::{ensure_shape, ensure_u32, flag};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
 
-/// The Params of attention.wgsl and attention_subgroup.wgsl.
+/// The Params of the attention shaders (shaders/common/attention_params.wgsl).
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 pub(crate) struct Params {
