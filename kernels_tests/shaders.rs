@@ -21,6 +21,7 @@ fn every_shader_validates_with_naga() {
         let m = match *name {
             "matmul_subgroup"
             | "attention_subgroup"
+            | "attention_subgroup_backward"
             | "conv2d_subgroup"
             | "conv2d_subgroup_weight"
             | "layernorm_subgroup" => {
