@@ -38,16 +38,6 @@ fn row_b(h: u32, t: u32, d: u32) -> vec4<f32> {
     return textureLoad(rows_b, vec2<u32>(h * HD4 + d, t), 0);
 }
 
-// vec4 index of row `t` of batch `b`, section `sec` (0 q, 1 k, 2 v), head `h`.
-fn qkv_at(b: u32, t: u32, sec: u32, h: u32) -> u32 {
-    let d4 = p.heads * HD4;
-    return (b * p.tokens + t) * 3u * d4 + sec * d4 + h * HD4;
-}
-
-fn out_at(b: u32, t: u32, h: u32) -> u32 {
-    return (b * p.tokens + t) * p.heads * HD4 + h * HD4;
-}
-
 @compute @workgroup_size(64)
 fn attention_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let i = gid.x;

@@ -45,16 +45,6 @@ fn held_row(row: u32) -> u32 {
     return min(row, p.tokens - 1u);
 }
 
-// vec4 index of row `t` of this batch entry, section `sec` (0 q, 1 k, 2 v), head `h`.
-fn qkv_at(t: u32, sec: u32, h: u32) -> u32 {
-    let d4 = p.heads * HD4;
-    return (p.b * p.tokens + t) * 3u * d4 + sec * d4 + h * HD4;
-}
-
-fn out_at(t: u32, h: u32) -> u32 {
-    return (p.b * p.tokens + t) * p.heads * HD4 + h * HD4;
-}
-
 // Index of token t's row statistic (lse or D) for head h.
 fn stat_at(h: u32, t: u32) -> u32 {
     return (p.b * p.heads + h) * p.tokens + t;

@@ -44,10 +44,14 @@ fn backward_body(sg: u32, rows: u32, hd4: u32, side: Side) -> String {
     for r in 0..rows {
         s.push_str(&format!("    let hr{r} = held_row(row0 + {r}u);\n"));
         let src_b = if key_side {
-            s.push_str(&format!("    let at_a{r} = qkv_at(hr{r}, 1u, h);\n    let at_b{r} = qkv_at(hr{r}, 2u, h);\n"));
+            s.push_str(&format!(
+                "    let at_a{r} = qkv_at(p.b, hr{r}, 1u, h);\n    let at_b{r} = qkv_at(p.b, hr{r}, 2u, h);\n"
+            ));
             "qkv"
         } else {
-            s.push_str(&format!("    let at_a{r} = qkv_at(hr{r}, 0u, h);\n    let at_b{r} = out_at(hr{r}, h);\n"));
+            s.push_str(&format!(
+                "    let at_a{r} = qkv_at(p.b, hr{r}, 0u, h);\n    let at_b{r} = out_at(p.b, hr{r}, h);\n"
+            ));
             "dout"
         };
         for c in 0..groups {
