@@ -164,3 +164,17 @@ fn a_tensor_is_copied_into_a_texture_only_as_whole_rows_of_16_texels() {
         assert!(gpu.texture_of_rows(&t, 16, 3).is_err(), "a texture larger than the tensor");
     });
 }
+
+#[test]
+fn textures_are_allocated_with_no_power_of_two_side() {
+    // llvmpipe compiles a pipeline again for every mix of power-of-two and other texture sides
+    // it is bound to; odgpu's textures keep their asked-for size and get a larger allocation.
+    with_gpu(|gpu| {
+        for ((w, h), allocated) in [((16, 64), (17, 65)), ((1, 1), (3, 3)), ((96, 37), (96, 37)), ((2, 300), (3, 300))]
+        {
+            let t = gpu.texture(w, h).unwrap();
+            assert_eq!(t.size(), (w, h));
+            assert_eq!(t.allocated_size(), allocated, "a {w}x{h} texture");
+        }
+    });
+}

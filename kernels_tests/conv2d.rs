@@ -274,3 +274,25 @@ fn conv2d_dilate_matches_reference() {
         }
     });
 }
+
+#[test]
+fn convolutions_with_and_without_relu_and_into_either_output_share_one_pipeline() {
+    // Whether x is read through a ReLU and whether y goes to a buffer or to the next
+    // convolution's staged texture are parameters of one implicit-im2col pipeline per tile: on
+    // lavapipe every compiled variant of the unrolled kernel stays resident (5-20 MB each).
+    use odgpu::kernels::conv_chain::{conv2d_chain_forward, ConvStep};
+    with_each_gpu(|gpu| {
+        let x = upload(gpu, &[1, 9, 11, 8], &rounded(&rand_vec(9 * 11 * 8, 31)));
+        let w = upload(gpu, &[3, 3, 8, 8], &rounded(&rand_vec(9 * 8 * 8, 32)));
+        let b = upload(gpu, &[8], &rounded(&rand_vec(8, 33)));
+        k::conv2d_fused_forward(gpu, &x, &w, Some(&b), 1, 1, false, None).unwrap();
+        let pipelines = gpu.pipeline_count_of("conv2d_subgroup");
+        assert_eq!(pipelines > 0, gpu.subgroup_size.is_some(), "the subgroup family runs the implicit kernel");
+        k::conv2d_fused_forward(gpu, &x, &w, Some(&b), 1, 1, true, None).unwrap();
+        assert_eq!(gpu.pipeline_count_of("conv2d_subgroup"), pipelines, "conv(relu(x)) made a pipeline of its own");
+        let step = |relu_input| ConvStep { weight: &w, bias: Some(&b), stride: 1, pad: 1, relu_input };
+        let y = conv2d_chain_forward(gpu, &x, None, &[step(true), step(false)], None).unwrap();
+        assert_eq!(y.shape(), &[1, 9, 11, 8]);
+        assert_eq!(gpu.pipeline_count_of("conv2d_subgroup"), pipelines, "a texture output made a pipeline of its own");
+    });
+}

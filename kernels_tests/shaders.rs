@@ -87,12 +87,9 @@ fn subgroup_matmul_validates_for_every_subgroup_size() {
 fn subgroup_conv_and_layernorm_validate_for_every_subgroup_size() {
     for sg in [4, 8, 16, 32, 64, 128] {
         for (rows, cols) in [(8, 1), (32, 2)] {
-            for (relu, tex) in [(false, false), (true, false), (false, true), (true, true)] {
-                let text = odgpu::kernels::conv2d::implicit_key(sg, rows, cols, relu, tex).source().text;
-                let what = format!("conv2d_subgroup sg={sg} tile={rows}x{cols} relu={relu} texture out={tex}");
-                let m = validate(&what, &text, true);
-                assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
-            }
+            let text = odgpu::kernels::conv2d::implicit_key(sg, rows, cols).source().text;
+            let m = validate(&format!("conv2d_subgroup sg={sg} tile={rows}x{cols}"), &text, true);
+            assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
         }
         for (rows, cols) in [(8, 1), (32, 2)] {
             let text = odgpu::kernels::conv2d::weight_grad_key(sg, rows, cols).source().text;

@@ -7,8 +7,12 @@
 // itself. Needs Cin a multiple of 4 (a texel is four channels of one pixel).
 //
 // Prepended by src/kernels/conv2d.rs: const SG, ROWS; the GENERATED body (matmul.rs's generator
-// with its conv loads) is unrolled over rows and lanes as in matmul_subgroup.wgsl. RELU_INPUT
-// (a specialisation) applies max(x, 0) to x as it is read: conv(relu(x)) in one pass.
+// with its conv loads) is unrolled over rows and lanes as in matmul_subgroup.wgsl. relu_input
+// applies max(x, 0) to x as it is read (conv(relu(x)) in one pass) and texture_out picks where y
+// goes. Both are parameters, not specialisations: on lavapipe each compiled variant of this
+// unrolled kernel keeps 5-20 MB resident, while the flags cost a select per load and, as
+// llvmpipe runs both arms of a branch under a mask, the other store's masked-off writes, once
+// per output texel against a K loop of 2 to 108 chunks.
 
 struct Params {
     m: u32,        // rows (output pixels) of this tile that exist
@@ -28,9 +32,9 @@ struct Params {
     out_w: u32,
     stride: u32,
     pad: u32,
+    relu_input: u32,
+    texture_out: u32,  // 1: y goes to out_tex (store_texel), 0: to c (store4)
     _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -64,6 +68,12 @@ fn store_texel(row: u32, col0: u32, v: vec4<f32>) {
     if (p.has_bias == 1u) { o = o + vec4<f32>(bias[col0], bias[col0 + 1u], bias[col0 + 2u], bias[col0 + 3u]); }
     let pix = p.c_row0 + row;
     textureStore(out_tex, vec2<u32>((pix % p.out_w) * (p.n / 4u) + col0 / 4u, pix / p.out_w), o);
+}
+
+fn relu_input() -> bool { return p.relu_input == 1u; }
+
+fn store_out(row: u32, col0: u32, v: vec4<f32>) {
+    if (p.texture_out == 1u) { store_texel(row, col0, v); } else { store4(row, col0, v); }
 }
 
 //@INCLUDE im2col_load

@@ -53,7 +53,7 @@ fn store4(row: u32, col0: u32, v: vec4<f32>) {
 }
 
 // The B texel of output pixel q for tap (ky, kx): x is read as it is (no ReLU).
-const RELU_INPUT: bool = false;
+fn relu_input() -> bool { return false; }
 
 //@INCLUDE im2col_load
 

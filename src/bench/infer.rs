@@ -38,6 +38,8 @@ pub struct InferBench {
     pub rss_peak: Option<u64>,
     /// The first (compiling) run's total.
     pub first_s: f64,
+    /// Pipelines the device made by the end (every one the runs used).
+    pub pipelines: usize,
     /// With `profile`: (kernel, dispatches, seconds) of one more run, each dispatch waited for.
     pub kernels: Vec<(&'static str, u32, f64)>,
     /// What one whole forward pass and the depth's readback asked of the host (no timing syncs
@@ -139,6 +141,7 @@ pub fn bench_infer(
         rss_before,
         rss_peak: super::peak_rss_bytes(),
         first_s,
+        pipelines: gpu.pipeline_count(),
         kernels,
         host,
     })

@@ -423,6 +423,17 @@ impl Gpu {
         self.counts.get()
     }
 
+    /// Pipelines created so far (each compiled by the driver; on lavapipe each of the unrolled
+    /// GEMMs keeps several MB resident, so `bench infer` prints how many a forward pass made).
+    pub fn pipeline_count(&self) -> usize {
+        self.pipelines.borrow().len()
+    }
+
+    /// Pipelines created so far from one shader file (`shaders/<file>.wgsl`).
+    pub fn pipeline_count_of(&self, file: &str) -> usize {
+        self.pipelines.borrow().keys().filter(|k| k.file == file).count()
+    }
+
     fn count(&self, f: impl FnOnce(&mut HostCounts)) {
         let mut c = self.counts.get();
         f(&mut c);
@@ -484,11 +495,17 @@ impl Gpu {
     }
 
     /// A new rgba32float texture that kernels read with textureLoad and write as a storage
-    /// texture, or that a buffer is copied into (used by the texture pool).
+    /// texture, or that a buffer is copied into (used by the texture pool). Its sides are
+    /// `allocated_side`s: at least width x height, never a power of two where that fits.
     pub(crate) fn create_texture(&self, width: u32, height: u32) -> (wgpu::Texture, wgpu::TextureView) {
+        let max = self.max_texture_side();
         let texture = self.device.create_texture(&wgpu::TextureDescriptor {
             label: None,
-            size: wgpu::Extent3d { width, height, depth_or_array_layers: 1 },
+            size: wgpu::Extent3d {
+                width: allocated_side(width, max),
+                height: allocated_side(height, max),
+                depth_or_array_layers: 1,
+            },
             mip_level_count: 1,
             sample_count: 1,
             dimension: wgpu::TextureDimension::D2,
@@ -912,5 +929,38 @@ impl Gpu {
             }),
         });
         drop(pass);
+    }
+}
+
+/// The side a texture asked for with `side` texels is allocated with: the next side that is not
+/// a power of two where one fits (1 -> 3, 2 -> 3, 16 -> 17). llvmpipe compiles a pipeline once
+/// for each mix of power-of-two and other sides among the textures bound to it (its sampler and
+/// image state records both), and for the unrolled GEMMs each such variant costs 0.2-8 s of LLVM
+/// and 5-150 MB that stay resident. Kernels address the texels asked for and never read the
+/// extra column or row; the two that bound a loop or a store by `textureDimensions` write zeros
+/// there.
+pub(crate) fn allocated_side(side: u32, max: u32) -> u32 {
+    let mut s = side;
+    while s.is_power_of_two() && s < max {
+        s += 1;
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::allocated_side;
+
+    #[test]
+    fn no_allocated_texture_side_is_a_power_of_two_where_a_larger_one_fits() {
+        let max = 16384;
+        for (asked, allocated) in [(1, 3), (2, 3), (3, 3), (4, 5), (16, 17), (96, 96), (1369, 1369), (4096, 4097)] {
+            assert_eq!(allocated_side(asked, max), allocated, "a side of {asked}");
+        }
+        assert_eq!(allocated_side(max, max), max, "the largest side has no larger one");
+        for side in 1..3000 {
+            let a = allocated_side(side, max);
+            assert!(a >= side && a <= side + 2 && !a.is_power_of_two(), "{side} -> {a}");
+        }
     }
 }

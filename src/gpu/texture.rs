@@ -8,7 +8,7 @@ use std::rc::Rc;
 
 use anyhow::{bail, Result};
 
-use super::context::{Access, Bind, Gpu, Resource};
+use super::context::{allocated_side, Access, Bind, Gpu, Resource};
 use super::Tensor;
 
 #[derive(Default)]
@@ -46,6 +46,10 @@ pub struct Texture {
 impl Texture {
     pub fn size(&self) -> (u32, u32) {
         self.storage.size
+    }
+    /// The sides the texture was allocated with (`allocated_side` of `size()`'s).
+    pub fn allocated_size(&self) -> (u32, u32) {
+        (self.raw().width(), self.raw().height())
     }
     fn raw(&self) -> &wgpu::Texture {
         &self.storage.inner.as_ref().expect("live texture").0
@@ -100,7 +104,8 @@ impl Gpu {
         let inner = match reused {
             Some(t) => t,
             None => {
-                self.textures.borrow_mut().held_bytes += bytes;
+                let (w, h) = (allocated_side(width, max), allocated_side(height, max));
+                self.textures.borrow_mut().held_bytes += w as u64 * h as u64 * 16;
                 self.create_texture(width, height)
             }
         };

@@ -278,6 +278,9 @@ struct ImplicitParams {
     c_row0: u32,
     k4: u32,
     geometry: ImplicitGeometry,
+    relu_input: u32,
+    texture_out: u32,
+    _pad: u32,
 }
 
 /// The convolution's geometry as both implicit-im2col shaders read it (the tail of their Params).
@@ -292,7 +295,6 @@ struct ImplicitGeometry {
     out_w: u32,
     stride: u32,
     pad: u32,
-    _pad: [u32; 3],
 }
 
 impl ImplicitGeometry {
@@ -306,7 +308,6 @@ impl ImplicitGeometry {
             out_w: s.out_w() as u32,
             stride: s.stride as u32,
             pad: s.pad as u32,
-            _pad: [0; 3],
         }
     }
 }
@@ -334,19 +335,15 @@ pub(crate) fn stage_input(gpu: &Gpu, s: &Conv2dShape, x: &Tensor) -> Result<Opti
     Ok(Some(matmul::pack_matrix(gpu, x, row)?))
 }
 
-/// The implicit-im2col kernel's key (public for the shader validation test); `texture_out`
-/// stores y as the next convolution's staged input (`store_texel`) instead of into a buffer.
-pub fn implicit_key(sg: u32, rows: u32, cols: u32, relu_input: bool, texture_out: bool) -> KernelKey {
+/// The implicit-im2col kernel's key (public for the shader validation test): one pipeline per
+/// tile. Whether x is read through a ReLU and whether y goes to a buffer or to the next
+/// convolution's staged input (`store_texel`) are parameters.
+pub fn implicit_key(sg: u32, rows: u32, cols: u32) -> KernelKey {
     KernelKey::new("conv2d_subgroup", "conv2d_subgroup_forward")
-        .with_consts(format!(
-            "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst RELU_INPUT: bool = {relu_input};\n"
-        ))
+        .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\n"))
         .with_generated(
-            |a| {
-                let store = if a[3] & 2 != 0 { "store_texel" } else { "store4" };
-                matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitA, store)
-            },
-            [sg, rows, cols, relu_input as u32 | (texture_out as u32) << 1],
+            |a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitA, "store_out"),
+            [sg, rows, cols, 0],
         )
 }
 
@@ -393,6 +390,7 @@ struct WeightGradParams {
     k_end: u32,
     n4: u32,
     geometry: ImplicitGeometry,
+    _pad: [u32; 3],
 }
 
 /// dW (+)= im2col(x)^T @ dy with conv2d_subgroup_weight.wgsl: dy^T packed per chunk of pixels,
@@ -448,6 +446,7 @@ fn conv2d_weight_grad_implicit_into(
             k_end: k_end as u32,
             n4: (n / 4) as u32,
             geometry: ImplicitGeometry::of(s),
+            _pad: [0; 3],
         };
         gpu.dispatch(
             &key,
@@ -524,7 +523,19 @@ pub(crate) fn conv2d_implicit_staged(
     };
     let tb = matmul::pack_matrix_cached(gpu, weight, wp)?;
     let bias_t = &matmul::bias_binding(gpu, bias)?;
-    let key = implicit_key(sg, rows, cols, relu_input, matches!(out, ConvOut::Texture(_)));
+    let key = implicit_key(sg, rows, cols);
+    // One pipeline for both outputs binds both, the unused one a stand-in.
+    let (stand_in_y, stand_in_tex);
+    let (y, y_tex) = match out {
+        ConvOut::Buffer(y) => {
+            stand_in_tex = gpu.texture(1, 1)?;
+            (y, &stand_in_tex)
+        }
+        ConvOut::Texture(t) => {
+            stand_in_y = gpu.empty(&[4])?;
+            (&stand_in_y, t)
+        }
+    };
     let max_groups = gpu.limits.max_compute_workgroups_per_dimension as usize;
     let m_chunk = max_groups * rows_us;
     for m0 in (0..m).step_by(m_chunk) {
@@ -540,22 +551,17 @@ pub(crate) fn conv2d_implicit_staged(
             c_row0: ensure_u32("conv2d", m0)?,
             k4: (k / 4) as u32,
             geometry: ImplicitGeometry::of(s),
+            relu_input: flag(relu_input),
+            texture_out: flag(matches!(out, ConvOut::Texture(_))),
+            _pad: 0,
         };
         let groups = [n_tex.div_ceil(sg_us * cols_us) as u32, m_count.div_ceil(rows_us) as u32, 1];
-        match out {
-            ConvOut::Buffer(y) => gpu.dispatch(
-                &key,
-                bytemuck::bytes_of(&p),
-                &[bias_t.ro(3), y.rw(4), tx.sampled(5), tb.sampled(6)],
-                groups,
-            )?,
-            ConvOut::Texture(t) => gpu.dispatch(
-                &key,
-                bytemuck::bytes_of(&p),
-                &[bias_t.ro(3), tx.sampled(5), tb.sampled(6), t.storage(8)],
-                groups,
-            )?,
-        }
+        gpu.dispatch(
+            &key,
+            bytemuck::bytes_of(&p),
+            &[bias_t.ro(3), y.rw(4), tx.sampled(5), tb.sampled(6), y_tex.storage(8)],
+            groups,
+        )?;
     }
     Ok(())
 }
