@@ -187,8 +187,17 @@ pub fn training_curves(path: &Path, name: &str, records: &[Record]) -> Result<()
                     .label("learning rate")
                     .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], black.stroke_width(2)));
             }
-            // The factors start at 1.2, 1.2 and 0.5: their legend goes between them.
-            let corner = if k == 3 { SeriesLabelPosition::MiddleRight } else { SeriesLabelPosition::UpperRight };
+            // The factors start at 1.2, 1.2 and 0.5: their legend goes between them. Elsewhere
+            // it sits top right but 22 px down, below the row of epoch labels, so that the last
+            // epoch's label (left of its line, near the right edge) is not under it; its width
+            // is estimated from the longest label at the 13 px font.
+            let corner = if k == 3 {
+                SeriesLabelPosition::MiddleRight
+            } else {
+                let width = chart.plotting_area().dim_in_pixel().0 as i32;
+                let longest = panel.series.iter().map(|s| s.0.chars().count()).max().unwrap_or(0) as i32;
+                SeriesLabelPosition::Coordinate((width - 48 - 8 * longest - 5).max(0), 22)
+            };
             chart
                 .configure_series_labels()
                 .position(corner)
