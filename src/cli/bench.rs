@@ -141,15 +141,15 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
             println!(
                 "  weights {:.1} MiB ({:.1} of them held only as the GEMMs' textures), staging textures held {:.1} MiB \
                  ({:.1} of them the weights', at most {:.1} in use at once), buffers held {:.1} MiB; \
-                 first run (compiling {} pipelines) {:.2} s",
+                 first run (compiling) {:.2} s, {} pipelines made in all",
                 mib(b.weights_bytes),
                 mib(b.released_bytes),
                 mib(b.texture_bytes),
                 mib(b.texture_weight_bytes),
                 mib(b.texture_peak_bytes),
                 mib(b.buffer_bytes),
-                b.pipelines,
-                b.first_s
+                b.first_s,
+                b.pipelines
             );
             if let Some((allocated, reserved)) = b.allocator {
                 println!(

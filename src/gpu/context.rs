@@ -939,7 +939,7 @@ impl Gpu {
 /// and 5-150 MB that stay resident. Kernels address the texels asked for and never read the
 /// extra column or row; the two that bound a loop or a store by `textureDimensions` write zeros
 /// there.
-pub(crate) fn allocated_side(side: u32, max: u32) -> u32 {
+fn allocated_side(side: u32, max: u32) -> u32 {
     let mut s = side;
     while s.is_power_of_two() && s < max {
         s += 1;

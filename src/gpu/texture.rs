@@ -8,7 +8,7 @@ use std::rc::Rc;
 
 use anyhow::{bail, Result};
 
-use super::context::{allocated_side, Access, Bind, Gpu, Resource};
+use super::context::{Access, Bind, Gpu, Resource};
 use super::Tensor;
 
 #[derive(Default)]
@@ -47,7 +47,7 @@ impl Texture {
     pub fn size(&self) -> (u32, u32) {
         self.storage.size
     }
-    /// The sides the texture was allocated with (`allocated_side` of `size()`'s).
+    /// The sides the texture was allocated with (`Gpu::create_texture`: no power of two).
     pub fn allocated_size(&self) -> (u32, u32) {
         (self.raw().width(), self.raw().height())
     }
@@ -104,9 +104,10 @@ impl Gpu {
         let inner = match reused {
             Some(t) => t,
             None => {
-                let (w, h) = (allocated_side(width, max), allocated_side(height, max));
-                self.textures.borrow_mut().held_bytes += w as u64 * h as u64 * 16;
-                self.create_texture(width, height)
+                let t = self.create_texture(width, height);
+                // What was allocated, which may be larger than asked (`allocated_side`).
+                self.textures.borrow_mut().held_bytes += t.0.width() as u64 * t.0.height() as u64 * 16;
+                t
             }
         };
         let mut pool = self.textures.borrow_mut();
