@@ -43,6 +43,10 @@ enum BenchWhat {
         /// Also time every kernel of one more run (each dispatch waited for alone).
         #[arg(long)]
         profile: bool,
+        /// Subgroup GEMM tile as ROWSxCOLS for every GEMM and convolution of the model, instead
+        /// of the adapter's default; for tuning on a new adapter (see `bench kernels`).
+        #[arg(long, value_parser = parse_tile)]
+        gemm_tile: Option<(u32, u32)>,
     },
     /// Time of one training step of a random model on a synthetic batch: forward, backward and
     /// optimiser update, and the peak GPU memory.
@@ -63,6 +67,9 @@ enum BenchWhat {
         /// Also time every kernel of one more step (each dispatch waited for alone).
         #[arg(long)]
         profile: bool,
+        /// Subgroup GEMM tile as ROWSxCOLS, instead of the adapter's default (see `bench kernels`).
+        #[arg(long, value_parser = parse_tile)]
+        gemm_tile: Option<(u32, u32)>,
     },
     /// Time per kernel at ViT-S and DPT sizes.
     Kernels {
@@ -123,7 +130,8 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
             );
             Ok(())
         }
-        BenchWhat::Infer { preset, size, width, reps, profile } => {
+        BenchWhat::Infer { preset, size, width, reps, profile, gemm_tile } => {
+            gpu.set_gemm_tile(gemm_tile);
             print_adapter_line(gpu);
             let b = odgpu::bench::infer::bench_infer(gpu, &preset, size, width.unwrap_or(size), reps.max(1), profile)?;
             let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
@@ -173,7 +181,8 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
             print_kernel_profile(&b.kernels);
             Ok(())
         }
-        BenchWhat::Train { preset, crop, micro_batch, unfreeze_last, reps, profile } => {
+        BenchWhat::Train { preset, crop, micro_batch, unfreeze_last, reps, profile, gemm_tile } => {
+            gpu.set_gemm_tile(gemm_tile);
             print_adapter_line(gpu);
             let crop = super::train::parse_crop(&crop)?;
             let b =

@@ -501,7 +501,7 @@ pub(crate) fn conv2d_implicit_staged(
     relu_input: bool,
 ) -> Result<()> {
     let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
-    let (rows, cols) = matmul::gemm_tile_for(gpu, n);
+    let (rows, cols) = matmul::conv_tile(gpu);
     let (sg_us, rows_us, cols_us) = (sg as usize, rows as usize, cols as usize);
     let kpad = k.div_ceil(4 * sg_us).max(1) * 4 * sg_us;
     if tx.size() != staged_size(s.batch, s.in_h, s.in_w, s.cin) || weight.numel() != s.weight_len() {

@@ -101,6 +101,18 @@ pub fn gemm_tile(gpu: &Gpu) -> (u32, u32) {
     gpu.gemm_tile_override().unwrap_or(if gpu.report.device_type == "Cpu" { (32, 2) } else { (8, 1) })
 }
 
+/// Tile of the implicit-im2col convolution (forward and input gradient), where M is the output
+/// pixels and N the output channels (32 to 256 in the DPT head). On a CPU device 32x1, one tile
+/// for every Cout where `gemm_tile_for` gave 32x2 or 32x1: vits on lavapipe, 21 December 2026,
+/// binaries in turn, the head took 1.16-1.31 s at 518x518 against 1.33-1.40 s, the tiny training
+/// step 2.34-2.43 s against 2.52-2.73 s; with one pipeline fewer and a body half the size, a
+/// cold first forward compiled in 28 s against 43 s and peaked at 612 MB against 664 MB (442
+/// against 472 MB with Mesa's shader cache warm). 24x1 and 16x1 ran the head slower (1.39-1.49
+/// s), 12x2 slower still. The override (`Gpu::set_gemm_tile`) sets both this and `gemm_tile`.
+pub fn conv_tile(gpu: &Gpu) -> (u32, u32) {
+    gpu.gemm_tile_override().unwrap_or(if gpu.report.device_type == "Cpu" { (32, 1) } else { (8, 1) })
+}
+
 /// The tile for an output `n` columns wide: the adapter's default, narrowed to one column group
 /// per lane where two would leave more than a quarter of the columns empty (Cout 32 or 48 in
 /// the DPT head ran half idle at 32x2).
