@@ -108,9 +108,14 @@ pub fn gemm_tile(gpu: &Gpu) -> (u32, u32) {
 /// step 2.34-2.43 s against 2.52-2.73 s; with one pipeline fewer and a body half the size, a
 /// cold first forward compiled in 28 s against 43 s and peaked at 612 MB against 664 MB (442
 /// against 472 MB with Mesa's shader cache warm). 24x1 and 16x1 ran the head slower (1.39-1.49
-/// s), 12x2 slower still. The override (`Gpu::set_gemm_tile`) sets both this and `gemm_tile`.
+/// s), 12x2 slower still. Elsewhere, and under the override (`Gpu::set_gemm_tile`), it is
+/// `gemm_tile`.
 pub fn conv_tile(gpu: &Gpu) -> (u32, u32) {
-    gpu.gemm_tile_override().unwrap_or(if gpu.report.device_type == "Cpu" { (32, 1) } else { (8, 1) })
+    if gpu.gemm_tile_override().is_none() && gpu.report.device_type == "Cpu" {
+        (32, 1)
+    } else {
+        gemm_tile(gpu)
+    }
 }
 
 /// The tile for an output `n` columns wide: the adapter's default, narrowed to one column group
