@@ -43,13 +43,29 @@ struct Params {
 @group(0) @binding(5) var tx: texture_2d<f32>;
 @group(0) @binding(6) var tb: texture_2d<f32>;
 
-fn store4(row: u32, col0: u32, v: vec4<f32>) {
+// The bias of a lane's four columns, loaded once per column group (the GENERATED body calls
+// col_terms after the K loop) instead of once per row in the store: on llvmpipe each storage
+// load whose address differs between lanes is a per-lane scalar loop.
+struct ColTerms {
+    bias: vec4<f32>,  // 0 without a bias and past n
+}
+
+fn bias_at(col: u32) -> f32 {
+    if (p.has_bias == 1u && col < p.n) { return bias[col]; }
+    return 0.0;
+}
+
+fn col_terms(col0: u32) -> ColTerms {
+    return ColTerms(vec4<f32>(bias_at(col0), bias_at(col0 + 1u), bias_at(col0 + 2u), bias_at(col0 + 3u)));
+}
+
+fn store4(row: u32, col0: u32, v: vec4<f32>, t: ColTerms) {
     if (row >= p.m) { return; }
+    let y = p.alpha * v + t.bias;
     for (var j = 0u; j < 4u; j = j + 1u) {
         let col = col0 + j;
         if (col >= p.n) { return; }
-        var x = p.alpha * v[j];
-        if (p.has_bias == 1u) { x = x + bias[col]; }
+        var x = y[j];
         let o = p.c_base + (p.c_row0 + row) * p.n + col;
         if (p.accumulate == 1u) { x = x + c[o]; }
         c[o] = x;
@@ -62,18 +78,17 @@ fn store4(row: u32, col0: u32, v: vec4<f32>) {
 // convolution hands its output to the second with no buffer and no pack in between.
 @group(0) @binding(8) var out_tex: texture_storage_2d<rgba32float, write>;
 
-fn store_texel(row: u32, col0: u32, v: vec4<f32>) {
+fn store_texel(row: u32, col0: u32, v: vec4<f32>, t: ColTerms) {
     if (row >= p.m || col0 >= p.n) { return; }
-    var o = p.alpha * v;
-    if (p.has_bias == 1u) { o = o + vec4<f32>(bias[col0], bias[col0 + 1u], bias[col0 + 2u], bias[col0 + 3u]); }
+    let o = p.alpha * v + t.bias;
     let pix = p.c_row0 + row;
     textureStore(out_tex, vec2<u32>((pix % p.out_w) * (p.n / 4u) + col0 / 4u, pix / p.out_w), o);
 }
 
 fn relu_input() -> bool { return p.relu_input == 1u; }
 
-fn store_out(row: u32, col0: u32, v: vec4<f32>) {
-    if (p.texture_out == 1u) { store_texel(row, col0, v); } else { store4(row, col0, v); }
+fn store_out(row: u32, col0: u32, v: vec4<f32>, t: ColTerms) {
+    if (p.texture_out == 1u) { store_texel(row, col0, v, t); } else { store4(row, col0, v, t); }
 }
 
 //@INCLUDE im2col_load

@@ -34,14 +34,41 @@ struct Params {
 // c = residual + gamma * (A @ B + bias) (LayerScale and the residual add) happens in the store.
 @group(0) @binding(7) var<storage, read> col_scale: array<f32>;
 
-fn store4(row: u32, col0: u32, v: vec4<f32>) {
+// The bias and column scale of a lane's four columns, loaded once per column group (the
+// GENERATED body calls col_terms, or bias_terms, after the K loop) instead of once per row in the store: on
+// llvmpipe each storage load whose address differs between lanes is a per-lane scalar loop.
+struct ColTerms {
+    bias: vec4<f32>,   // 0 without a bias and past n
+    scale: vec4<f32>,  // 1 without SCALE_COLS and past n
+}
+
+fn bias_at(col: u32) -> f32 {
+    if (p.has_bias == 1u && col < p.n) { return bias[col]; }
+    return 0.0;
+}
+
+fn scale_at(col: u32) -> f32 {
+    if (SCALE_COLS && col < p.n) { return col_scale[col]; }
+    return 1.0;
+}
+
+// The texture output's terms: it has no column scale (and no binding for one).
+fn bias_terms(col0: u32) -> ColTerms {
+    return ColTerms(vec4<f32>(bias_at(col0), bias_at(col0 + 1u), bias_at(col0 + 2u), bias_at(col0 + 3u)), vec4<f32>(1.0));
+}
+
+fn col_terms(col0: u32) -> ColTerms {
+    return ColTerms(vec4<f32>(bias_at(col0), bias_at(col0 + 1u), bias_at(col0 + 2u), bias_at(col0 + 3u)),
+                    vec4<f32>(scale_at(col0), scale_at(col0 + 1u), scale_at(col0 + 2u), scale_at(col0 + 3u)));
+}
+
+fn store4(row: u32, col0: u32, v: vec4<f32>, t: ColTerms) {
     if (row >= p.m) { return; }
+    let y = (p.alpha * v + t.bias) * t.scale;
     for (var j = 0u; j < 4u; j = j + 1u) {
         let col = col0 + j;
         if (col >= p.n) { return; }
-        var x = p.alpha * v[j];
-        if (p.has_bias == 1u) { x = x + bias[col]; }
-        if (SCALE_COLS) { x = x * col_scale[col]; }
+        var x = y[j];
         let o = p.c_base + (p.c_row0 + row) * p.n + col;
         if (p.accumulate == 1u) { x = x + c[o]; }
         c[o] = x;
@@ -59,15 +86,14 @@ fn store4(row: u32, col0: u32, v: vec4<f32>) {
 
 fn out_elem(col: u32, v: f32) -> f32 {
     if (col >= p.n) { return 0.0; }
-    var x = p.alpha * v;
-    if (p.has_bias == 1u) { x = x + bias[col]; }
-    if (GELU_OUT) { x = gelu(x); }
-    return x;
+    if (GELU_OUT) { return gelu(v); }
+    return v;
 }
 
-fn store_texel(row: u32, col0: u32, v: vec4<f32>) {
+fn store_texel(row: u32, col0: u32, v: vec4<f32>, t: ColTerms) {
     if (row >= p.m || col0 / 4u >= textureDimensions(out_tex).x) { return; }
-    let o = vec4<f32>(out_elem(col0, v.x), out_elem(col0 + 1u, v.y), out_elem(col0 + 2u, v.z), out_elem(col0 + 3u, v.w));
+    let y = p.alpha * v + t.bias;
+    let o = vec4<f32>(out_elem(col0, y.x), out_elem(col0 + 1u, y.y), out_elem(col0 + 2u, y.z), out_elem(col0 + 3u, y.w));
     textureStore(out_tex, vec2<u32>(col0 / 4u, p.c_row0 + row), o);
 }
 

@@ -150,8 +150,19 @@ pub(crate) enum Operands {
 
 /// The GEMM body, unrolled over the rows, the lane's column groups and the SG broadcast lanes;
 /// `store` is the WGSL function that stores a lane's vec4 of a row (`store4`, or `store_texel`
-/// for a texture output).
-pub(crate) fn subgroup_body(sg: u32, rows: u32, cols: u32, operands: Operands, store: &str) -> String {
+/// for a texture output). With `col_terms`, that WGSL function of a column group's first column
+/// gives the per-column terms of the store (bias, column scale) once per column group, and the
+/// store takes them as a fourth argument: loaded in the store they were loaded again for every
+/// row, and on llvmpipe each storage load whose address differs between lanes is a per-lane
+/// scalar loop.
+pub(crate) fn subgroup_body(
+    sg: u32,
+    rows: u32,
+    cols: u32,
+    operands: Operands,
+    store: &str,
+    col_terms: Option<&str>,
+) -> String {
     let mut s = String::from("    let row0 = wid.y * ROWS;\n");
     for c in 0..cols {
         s.push_str(&format!("    let col4_{c} = (wid.x * {cols}u + {c}u) * SG + lane;\n"));
@@ -229,9 +240,15 @@ pub(crate) fn subgroup_body(sg: u32, rows: u32, cols: u32, operands: Operands, s
         }
     }
     s.push_str("    }\n");
+    let terms_arg = |c: u32| if col_terms.is_some() { format!(", terms{c}") } else { String::new() };
+    if let Some(f) = col_terms {
+        for c in 0..cols {
+            s.push_str(&format!("    let terms{c} = {f}(4u * col4_{c});\n"));
+        }
+    }
     for r in 0..rows {
         for c in 0..cols {
-            s.push_str(&format!("    {store}(row0 + {r}u, 4u * col4_{c}, acc{r}_{c});\n"));
+            s.push_str(&format!("    {store}(row0 + {r}u, 4u * col4_{c}, acc{r}_{c}{});\n", terms_arg(c)));
         }
     }
     s
@@ -250,7 +267,7 @@ pub fn scaled_subgroup_key(sg: u32, rows: u32, cols: u32, scale_cols: bool) -> K
             "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst SCALE_COLS: bool = {scale_cols};\n\
              const GELU_OUT: bool = false;\n"
         ))
-        .with_generated(|a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store4"), [sg, rows, cols, 0])
+        .with_generated(|a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store4", Some("col_terms")), [sg, rows, cols, 0])
 }
 
 /// The kernel that stores its output as the next GEMM's packed A operand (`store_texel`), with
@@ -261,7 +278,7 @@ pub fn texture_out_subgroup_key(sg: u32, rows: u32, cols: u32, gelu: bool) -> Ke
             "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst SCALE_COLS: bool = false;\n\
              const GELU_OUT: bool = {gelu};\n"
         ))
-        .with_generated(|a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store_texel"), [sg, rows, cols, 1])
+        .with_generated(|a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store_texel", Some("bias_terms")), [sg, rows, cols, 1])
 }
 
 /// Where a subgroup GEMM's output goes.
