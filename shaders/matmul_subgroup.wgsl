@@ -27,7 +27,10 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> c: array<f32>;
+// C as vec4s: n and c_base are multiples of 4 (subgroup_gemm_fits), so a lane's four columns
+// are one vec4 and its store one per-lane access instead of four (each a per-lane scalar loop on
+// llvmpipe).
+@group(0) @binding(4) var<storage, read_write> c: array<vec4<f32>>;
 @group(0) @binding(5) var ta: texture_2d<f32>;
 @group(0) @binding(6) var tb: texture_2d<f32>;
 // SCALE_COLS (a specialisation): the sum is scaled per column before accumulating, so that
@@ -63,16 +66,11 @@ fn col_terms(col0: u32) -> ColTerms {
 }
 
 fn store4(row: u32, col0: u32, v: vec4<f32>, t: ColTerms) {
-    if (row >= p.m) { return; }
-    let y = (p.alpha * v + t.bias) * t.scale;
-    for (var j = 0u; j < 4u; j = j + 1u) {
-        let col = col0 + j;
-        if (col >= p.n) { return; }
-        var x = y[j];
-        let o = p.c_base + (p.c_row0 + row) * p.n + col;
-        if (p.accumulate == 1u) { x = x + c[o]; }
-        c[o] = x;
-    }
+    if (row >= p.m || col0 >= p.n) { return; }
+    var y = (p.alpha * v + t.bias) * t.scale;
+    let o = (p.c_base + (p.c_row0 + row) * p.n + col0) / 4u;
+    if (p.accumulate == 1u) { y = y + c[o]; }
+    c[o] = y;
 }
 
 // The kernels with a texture output store C as the next GEMM's packed A operand instead of in c:

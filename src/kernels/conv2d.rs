@@ -166,10 +166,12 @@ fn conv2d_gemm_into(
         conv2d_portable_into(gpu, s, x, weight, bias, y, accumulate, false, None)?;
         return Ok(true);
     }
-    let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) else { return Ok(false) };
-    if conv2d_implicit_into(gpu, sg, s, x, weight, bias, y, accumulate, false, None)? {
-        return Ok(true);
+    if let Some(sg) = implicit_fits(gpu, s) {
+        if conv2d_implicit_into(gpu, sg, s, x, weight, bias, y, accumulate, false, None)? {
+            return Ok(true);
+        }
     }
+    let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) else { return Ok(false) };
     let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
     let pack_a = |r: PackParams| {
         let entry = if s.cin.is_multiple_of(4) { "matmul_pack_im2col_vec4" } else { "matmul_pack_im2col" };
@@ -207,7 +209,7 @@ pub fn conv2d_fused_forward(
         conv2d_portable_into(gpu, &s, x, weight, bias, &y, false, relu_input, residual)?;
         return Ok(y);
     }
-    if let Some(sg) = matmul::subgroup_gemm_fits(gpu, s.cout) {
+    if let Some(sg) = implicit_fits(gpu, &s) {
         let y = gpu.empty(&s.out_shape())?;
         if conv2d_implicit_into(gpu, sg, &s, x, weight, bias, &y, false, relu_input, residual)? {
             return Ok(y);
@@ -358,7 +360,7 @@ pub(crate) enum ConvOut<'a> {
 
 /// Whether the implicit-im2col kernel takes this convolution, reading x staged as a texture.
 pub(crate) fn implicit_fits(gpu: &Gpu, s: &Conv2dShape) -> Option<u32> {
-    let sg = matmul::subgroup_gemm_fits(gpu, s.cout)?;
+    let sg = matmul::subgroup_width_fits(gpu, s.cout)?;
     let side = gpu.max_texture_side() as usize;
     let kpad = (s.kh * s.kw * s.cin).div_ceil(4 * sg as usize).max(1) * 4 * sg as usize;
     let staged = s.in_w * s.cin / 4 <= side && s.batch * s.in_h <= side;
@@ -700,7 +702,7 @@ pub fn conv2d_backward(
             // The flipped convolution reads dy (Cout channels) through the implicit im2col only
             // when Cout is a multiple of 4; otherwise it would pack a 9x im2col of dy, and the
             // direct kernel is faster.
-            && ((s.cout.is_multiple_of(4) && matmul::subgroup_gemm_fits(gpu, s.cin).is_some())
+            && ((s.cout.is_multiple_of(4) && matmul::subgroup_width_fits(gpu, s.cin).is_some())
                 // The portable GEMM reads any im2col straight from dy.
                 || gpu.subgroup_size.is_none())
         {

@@ -264,7 +264,8 @@ pub fn conv_transpose2d_backward(
     let gemm = if gpu.subgroup_size.is_none() {
         Some(None)
     } else {
-        matmul::subgroup_gemm_fits(gpu, s.cin.max(s.cout)).map(Some)
+        // dx is Cin wide, dW Cout wide.
+        matmul::subgroup_gemm_fits(gpu, s.cin).and(matmul::subgroup_gemm_fits(gpu, s.cout)).map(Some)
     };
     if let Some(sg) = gemm {
         conv_transpose2d_backward_gemm(gpu, sg, &s, x, weight, dy, dx, dweight)?;

@@ -445,8 +445,16 @@ pub fn stage_linear_weight(gpu: &Gpu, w: &Tensor) -> Result<bool> {
     Ok(true)
 }
 
-/// Whether an [M, K] @ [K, N] GEMM can take the subgroup path on this device.
+/// Whether an [M, K] @ [K, N] GEMM can take the subgroup path on this device: N a multiple of
+/// 4, as its store writes a lane's four columns as one vec4 of C, and its B operand no wider
+/// than a texture.
 pub(crate) fn subgroup_gemm_fits(gpu: &Gpu, n: usize) -> Option<u32> {
+    subgroup_width_fits(gpu, n).filter(|_| n.is_multiple_of(4))
+}
+
+/// Whether a subgroup kernel's B operand N columns wide fits a texture (the implicit-im2col
+/// convolution, which stores scalars and so takes any N).
+pub(crate) fn subgroup_width_fits(gpu: &Gpu, n: usize) -> Option<u32> {
     let sg = gpu.subgroup_size?;
     (n.div_ceil(4 * sg as usize) * sg as usize <= gpu.max_texture_side() as usize).then_some(sg)
 }
@@ -484,6 +492,10 @@ pub(crate) fn gemm_tiles(
     pack_b: &dyn Fn(PackParams) -> Result<Rc<Texture>>,
     col_scale: Option<&Tensor>,
 ) -> Result<()> {
+    if !n.is_multiple_of(4) || !c_base.is_multiple_of(4) {
+        // The store writes vec4s of C (subgroup_gemm_fits routes other widths elsewhere).
+        bail!("matmul: the subgroup GEMM needs N and the C offset a multiple of 4 (N {n}, offset {c_base})");
+    }
     let (rows, cols) = gemm_tile_for(gpu, n);
     let (sg_us, rows, cols) = (sg as usize, rows as usize, cols as usize);
     let side = gpu.max_texture_side() as usize;
