@@ -376,7 +376,10 @@ pub(crate) fn staged_size(batch: usize, h: usize, w: usize, c: usize) -> (u32, u
 pub fn weight_grad_key(sg: u32, rows: u32, cols: u32) -> KernelKey {
     KernelKey::new("conv2d_subgroup_weight", "conv2d_subgroup_backward_weight")
         .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\n"))
-        .with_generated(|a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitB, "store4", None), [sg, rows, cols, 0])
+        .with_generated(
+            |a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitB, "store4", None),
+            [sg, rows, cols, 0],
+        )
 }
 
 #[repr(C)]

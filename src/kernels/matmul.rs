@@ -208,18 +208,23 @@ pub(crate) fn subgroup_body(
             }
         }
     }
+    // Per broadcast lane j and column group c: the four B texels of (j, c), then every row's
+    // update from them. Loading the B texels of every column group before the rows (the order
+    // up to 21 December) keeps twice as many vectors live across the row updates: with 32x2
+    // tiles on lavapipe the Linear GEMMs ran about 7 % slower (their time over the unchanged
+    // attention's, three profiled vits 518 runs each, 1.86-1.88 against 1.73-1.76).
     for j in 0..sg {
-        for t in 0..4 {
-            let q = 4 * j + t;
-            if operands == Operands::ImplicitB {
-                // The output pixel of k row q: the same for every lane.
-                s.push_str(&format!(
-                    "        let q{q} = p.k_base + k0 + {q}u; let qok{q} = q{q} < p.k_end; let qx{q} = q{q} % p.out_w; \
-                     let qt{q} = q{q} / p.out_w; let qy{q} = i32((qt{q} % p.out_h) * p.stride) - i32(p.pad); \
-                     let qxs{q} = i32(qx{q} * p.stride) - i32(p.pad); let qrow{q} = i32((qt{q} / p.out_h) * p.in_h);\n"
-                ));
-            }
-            for c in 0..cols {
+        for c in 0..cols {
+            for t in 0..4 {
+                let q = 4 * j + t;
+                if operands == Operands::ImplicitB && c == 0 {
+                    // The output pixel of k row q: the same for every lane and column group.
+                    s.push_str(&format!(
+                        "        let q{q} = p.k_base + k0 + {q}u; let qok{q} = q{q} < p.k_end; let qx{q} = q{q} % p.out_w; \
+                         let qt{q} = q{q} / p.out_w; let qy{q} = i32((qt{q} % p.out_h) * p.stride) - i32(p.pad); \
+                         let qxs{q} = i32(qx{q} * p.stride) - i32(p.pad); let qrow{q} = i32((qt{q} / p.out_h) * p.in_h);\n"
+                    ));
+                }
                 let load = match operands {
                     Operands::ImplicitB => {
                         format!("load_im2col(qok{q} && bok{c}, qrow{q}, qy{q}, qxs{q}, bky{c}, bkx{c}, bc4_{c})")
@@ -228,15 +233,12 @@ pub(crate) fn subgroup_body(
                 };
                 s.push_str(&format!("        let b{j}_{t}_{c} = {load};\n"));
             }
-        }
-        for r in 0..rows {
-            s.push_str(&format!("        {{ let s = subgroupBroadcast(a{r}, {j}u);"));
-            for c in 0..cols {
+            for r in 0..rows {
                 s.push_str(&format!(
-                    " acc{r}_{c} = acc{r}_{c} + s.x * b{j}_0_{c} + s.y * b{j}_1_{c} + s.z * b{j}_2_{c} + s.w * b{j}_3_{c};"
+                    "        {{ let s = subgroupBroadcast(a{r}, {j}u); \
+                     acc{r}_{c} = acc{r}_{c} + s.x * b{j}_0_{c} + s.y * b{j}_1_{c} + s.z * b{j}_2_{c} + s.w * b{j}_3_{c}; }}\n"
                 ));
             }
-            s.push_str(" }\n");
         }
     }
     s.push_str("    }\n");
@@ -267,7 +269,10 @@ pub fn scaled_subgroup_key(sg: u32, rows: u32, cols: u32, scale_cols: bool) -> K
             "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst SCALE_COLS: bool = {scale_cols};\n\
              const GELU_OUT: bool = false;\n"
         ))
-        .with_generated(|a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store4", Some("col_terms")), [sg, rows, cols, 0])
+        .with_generated(
+            |a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store4", Some("col_terms")),
+            [sg, rows, cols, 0],
+        )
 }
 
 /// The kernel that stores its output as the next GEMM's packed A operand (`store_texel`), with
@@ -278,7 +283,10 @@ pub fn texture_out_subgroup_key(sg: u32, rows: u32, cols: u32, gelu: bool) -> Ke
             "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst SCALE_COLS: bool = false;\n\
              const GELU_OUT: bool = {gelu};\n"
         ))
-        .with_generated(|a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store_texel", Some("bias_terms")), [sg, rows, cols, 1])
+        .with_generated(
+            |a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store_texel", Some("bias_terms")),
+            [sg, rows, cols, 1],
+        )
 }
 
 /// Where a subgroup GEMM's output goes.
