@@ -46,6 +46,8 @@ fn infer_writes_npy_matching_pytorch_and_says_no_rescaling_happened() {
     let text =
         ok(&odgpu(&["infer", "--model", s(&model), "--input", s(&fixtures().join("wide.png")), "--output", s(&out)]));
     assert!(text.contains("no focal rescaling"), "{text}");
+    // A fresh machine's first pass compiles for many seconds: the user is told so beforehand.
+    assert!(text.contains("the first forward pass also compiles the kernels"), "{text}");
     let d = read_npy(&out).unwrap();
     assert_eq!((d.height, d.width), (60, 80));
     let case = crate::model_parity::case("wide");

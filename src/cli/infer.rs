@@ -191,6 +191,14 @@ pub fn run(gpu: &Gpu, comm: &Comm, args: &InferArgs) -> Result<()> {
     let predictor = Predictor::new(gpu, model, input_size)?;
     if root {
         eprintln!("loaded in {:.2} s", t0.elapsed().as_secs_f64());
+        // The driver compiles each kernel at its first dispatch, so the first pass is slower;
+        // on llvmpipe (vits, no shader cache yet) it is silent for 17-28 s without this line.
+        let how_long = if gpu.report.device_type == "Cpu" {
+            " (on this CPU device up to a minute the first time; Mesa caches them for later runs)"
+        } else {
+            ""
+        };
+        eprintln!("the first forward pass also compiles the kernels{how_long}");
     }
     let unit = if predictor.is_metric() { "m" } else { "(relative, not metres)" };
     let values = if predictor.is_metric() { Values::Metres } else { Values::Relative };
