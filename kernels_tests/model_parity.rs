@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use odgpu::autograd::Graph;
 use odgpu::infer::Predictor;
 use odgpu::io::image::load_rgb;
+use odgpu::kernels::matmul;
 use odgpu::model::load::{open, LoadOptions};
 use odgpu::model::preprocess::image_to_tensor;
 use odgpu::model::weights::HostTensor;
@@ -186,6 +187,13 @@ fn weights_held_as_textures_give_the_same_depth() {
             assert_eq!(freed, linear.iter().map(|t| t.bytes()).sum::<u64>(), "every block's Linear weights");
             assert!(linear.iter().all(|t| t.is_released()));
             assert!(gpu.to_vec(&linear[0]).unwrap_err().to_string().contains("held only as a GEMM's texture"));
+            // The projection and fc2 carry the LayerScale after them (the order is qkv, proj, fc1, fc2).
+            let folded: Vec<bool> = linear.iter().map(matmul::holds_folded_layerscale).collect();
+            assert_eq!(
+                folded,
+                [false, true, false, true].repeat(linear.len() / 4),
+                "LayerScale folded into proj and fc2"
+            );
         } else {
             // The portable kernels read weights from their buffers.
             assert_eq!(freed, 0);

@@ -66,6 +66,25 @@ fn matmul_pack_gelu(@builtin(global_invocation_id) gid: vec3<u32>) {
     textureStore(packed, vec2<u32>(gid.x, gid.y), vec4<f32>(gelu(v.x), gelu(v.y), gelu(v.z), gelu(v.w)));
 }
 
+// matmul_pack with column j of the region scaled by col_scale[j]: a Linear weight's B = w^T with
+// a ViT block's LayerScale folded in, staged once for a model that only infers, so that its
+// projection and fc2 GEMMs need no per-column scale (and lavapipe no pipeline for one).
+@group(0) @binding(3) var<storage, read> col_scale: array<f32>;
+
+fn scaled_elem(i: u32, j: u32) -> f32 {
+    if (j >= p.cols_end) { return 0.0; }
+    return elem(i, j) * col_scale[j];
+}
+
+@compute @workgroup_size(16, 16)
+fn matmul_pack_col_scaled(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x >= p.tex_w || gid.y >= p.tex_h) { return; }
+    let i = p.row0 + gid.y;
+    let j = p.col0 + 4u * gid.x;
+    let v = vec4<f32>(scaled_elem(i, j), scaled_elem(i, j + 1u), scaled_elem(i, j + 2u), scaled_elem(i, j + 3u));
+    textureStore(packed, vec2<u32>(gid.x, gid.y), v);
+}
+
 // Index into x of im2col element (output pixel, (ky, kx, ci)), or -1 where the kernel
 // overhangs the image (zero padding).
 fn im2col_index(pixel: u32, col: u32) -> i32 {

@@ -89,6 +89,11 @@ impl Tensor {
             _ => None,
         }
     }
+    /// Whether the texture this tensor was last staged into, contents unchanged since, has a
+    /// key that ends with `suffix`.
+    pub(crate) fn staged_key_ends_with(&self, suffix: &[u8]) -> bool {
+        matches!(&*self.storage.staged.borrow(), Some((k, v, _)) if k.ends_with(suffix) && *v == self.storage.version.get())
+    }
     pub(crate) fn set_staged(&self, key: Vec<u8>, texture: Rc<Texture>) {
         self.storage.staged.replace(Some((key, self.storage.version.get(), texture)));
     }

@@ -453,6 +453,75 @@ pub fn stage_linear_weight(gpu: &Gpu, w: &Tensor) -> Result<bool> {
     Ok(true)
 }
 
+/// Stages a Linear weight w [N, K] as `stage_linear_weight` does, with the LayerScale gamma [N]
+/// that follows it folded in (B = w^T diag(gamma)), under a key of its own: the projection and
+/// fc2 of a model that only infers then compute residual + A @ B + gamma * b with no column
+/// scale in the GEMM, and lavapipe compiles one unrolled GEMM fewer (17 MB of resident memory
+/// for vits). Whether it did.
+pub fn stage_scaled_linear_weight(gpu: &Gpu, w: &Tensor, gamma: &Tensor) -> Result<bool> {
+    let &[n, k] = w.shape() else {
+        bail!("stage_scaled_linear_weight: a Linear weight is [out, in], got {:?}", w.shape());
+    };
+    if gamma.numel() != n {
+        bail!("stage_scaled_linear_weight: gamma has shape {:?} for a {:?} weight", gamma.shape(), w.shape());
+    }
+    let Some(sg) = subgroup_gemm_fits(gpu, n).filter(|&sg| k <= k_chunk_of(gpu, sg)) else {
+        return Ok(false);
+    };
+    let p = PackParams { ld: k as u32, trans: 1, ..b_operand_region(gpu, sg, n, (0, k)) };
+    let tex = gpu.texture(p.tex_w, p.tex_h)?;
+    gpu.dispatch(
+        &KernelKey::new("matmul_pack", "matmul_pack_col_scaled"),
+        bytemuck::bytes_of(&p),
+        &[w.ro(1), tex.storage(2), gamma.ro(3)],
+        [p.tex_w.div_ceil(16), p.tex_h.div_ceil(16), 1],
+    )?;
+    w.set_staged(scaled_staging_key(&p), Rc::new(tex));
+    Ok(true)
+}
+
+const LAYERSCALE_KEY: &[u8] = b"layerscale";
+
+fn scaled_staging_key(p: &PackParams) -> Vec<u8> {
+    let mut key = bytemuck::bytes_of(p).to_vec();
+    key.extend_from_slice(LAYERSCALE_KEY);
+    key
+}
+
+/// Whether w is held as a texture with a LayerScale folded in (`stage_scaled_linear_weight`).
+pub fn holds_folded_layerscale(w: &Tensor) -> bool {
+    w.staged_key_ends_with(LAYERSCALE_KEY)
+}
+
+/// The texture `stage_scaled_linear_weight` left for a GEMM of w over all of K = `k` in one chunk,
+/// if it ran.
+fn scaled_linear_weight(gpu: &Gpu, sg: u32, w: &Tensor, (n, k): (usize, usize)) -> Option<Rc<Texture>> {
+    w.staged(&scaled_staging_key(&PackParams { ld: k as u32, trans: 1, ..b_operand_region(gpu, sg, n, (0, k)) }))
+}
+
+/// `residual + A @ w^T diag(gamma) + gamma * b` (the residual already in `out`): the end of a ViT
+/// block's attention or MLP, on w's LayerScale-folded texture where there is one (false where
+/// there is none: then the caller scales the columns in the GEMM).
+#[allow(clippy::too_many_arguments)]
+fn folded_scaled_residual(
+    gpu: &Gpu,
+    sg: u32,
+    (m, n, k): (usize, usize, usize),
+    w: &Tensor,
+    b: &Tensor,
+    gamma: &Tensor,
+    out: &Tensor,
+    pack_a: &dyn Fn(PackParams) -> Result<Rc<Texture>>,
+) -> Result<bool> {
+    let Some(tb) = scaled_linear_weight(gpu, sg, w, (n, k)) else {
+        return Ok(false);
+    };
+    let bias = super::elementwise::mul_forward(gpu, b, gamma)?;
+    let pack_b = |_: PackParams| Ok(tb.clone());
+    gemm_tiles(gpu, sg, (m, n, k), 0, Some(&bias), GemmOut::Buffer(out), 1.0, true, pack_a, &pack_b, None)?;
+    Ok(true)
+}
+
 /// Whether an [M, K] @ [K, N] GEMM can take the subgroup path on this device: N a multiple of
 /// 4, as its store writes a lane's four columns as one vec4 of C, and its B operand no wider
 /// than a texture.
@@ -678,9 +747,11 @@ pub fn linear_scaled_residual_forward(
             let out = gpu.duplicate(residual)?;
             let entry = if gelu_input { "matmul_pack_gelu" } else { "matmul_pack" };
             let pack_a = |r: PackParams| pack(gpu, entry, x, PackParams { ld: k as u32, ..r });
-            let pack_b = |r: PackParams| pack_linear_weight(gpu, w, k, r);
-            let c = GemmOut::Buffer(&out);
-            gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), c, 1.0, true, &pack_a, &pack_b, Some(gamma))?;
+            if !folded_scaled_residual(gpu, sg, (m, n, k), w, b, gamma, &out, &pack_a)? {
+                let pack_b = |r: PackParams| pack_linear_weight(gpu, w, k, r);
+                let c = GemmOut::Buffer(&out);
+                gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), c, 1.0, true, &pack_a, &pack_b, Some(gamma))?;
+            }
             Ok(out)
         }
         None if gpu.subgroup_size.is_none() => {
@@ -867,21 +938,13 @@ pub fn mlp_scaled_residual_forward(
     )?;
     drop(ta);
     let out = gpu.duplicate(residual)?;
+    let pack_h = staged_operand(&h, "mlp fc2");
+    if folded_scaled_residual(gpu, sg, (m, n, hidden), w2, b2, gamma, &out, &pack_h)? {
+        return Ok(out);
+    }
     let pack_w2 = |r: PackParams| pack_linear_weight(gpu, w2, hidden, r);
     let c = GemmOut::Buffer(&out);
-    gemm_tiles(
-        gpu,
-        sg,
-        (m, n, hidden),
-        0,
-        Some(b2),
-        c,
-        1.0,
-        true,
-        &staged_operand(&h, "mlp fc2"),
-        &pack_w2,
-        Some(gamma),
-    )?;
+    gemm_tiles(gpu, sg, (m, n, hidden), 0, Some(b2), c, 1.0, true, &pack_h, &pack_w2, Some(gamma))?;
     Ok(out)
 }
 
@@ -913,21 +976,13 @@ pub fn attention_proj_residual_forward(
             let o = Rc::new(gpu.texture((k / 4) as u32, (m.div_ceil(rows) * rows) as u32)?);
             attention::attention_into_texture(gpu, qkv, heads, &o)?;
             let out = gpu.duplicate(residual)?;
+            let pack_o = staged_operand(&o, "attention projection");
+            if folded_scaled_residual(gpu, sg, (m, n, k), w, b, gamma, &out, &pack_o)? {
+                return Ok(out);
+            }
             let pack_w = |r: PackParams| pack_linear_weight(gpu, w, k, r);
             let c = GemmOut::Buffer(&out);
-            gemm_tiles(
-                gpu,
-                sg,
-                (m, n, k),
-                0,
-                Some(b),
-                c,
-                1.0,
-                true,
-                &staged_operand(&o, "attention projection"),
-                &pack_w,
-                Some(gamma),
-            )?;
+            gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), c, 1.0, true, &pack_o, &pack_w, Some(gamma))?;
             return Ok(out);
         }
     }

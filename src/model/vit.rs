@@ -146,9 +146,19 @@ impl DinoVisionTransformer {
     pub fn hold_weights_as_textures(&self, gpu: &Gpu) -> Result<u64> {
         let mut freed = 0;
         for b in &self.blocks {
-            for l in [&b.attn.qkv, &b.attn.proj, &b.mlp.fc1, &b.mlp.fc2] {
+            // The projection and fc2 with the LayerScale after them folded in.
+            let layers =
+                [(&b.attn.qkv, None), (&b.attn.proj, Some(&b.ls1)), (&b.mlp.fc1, None), (&b.mlp.fc2, Some(&b.ls2))];
+            for (l, gamma) in layers {
                 let w = &l.weight.value;
-                if w.is_released() || !matmul::stage_linear_weight(gpu, w)? {
+                if w.is_released() {
+                    continue;
+                }
+                let staged = match gamma {
+                    Some(g) => matmul::stage_scaled_linear_weight(gpu, w, &g.value)?,
+                    None => matmul::stage_linear_weight(gpu, w)?,
+                };
+                if !staged {
                     continue;
                 }
                 // One weight at a time, its pack finished before its buffer goes: the next
