@@ -44,12 +44,17 @@ fn elem(i: u32, j: u32) -> f32 {
     return src[p.base + i * p.ld + j];
 }
 
+// The four elements of texel gid of the region (zero outside it).
+fn region_texel(gid: vec3<u32>) -> vec4<f32> {
+    let i = p.row0 + gid.y;
+    let j = p.col0 + 4u * gid.x;
+    return vec4<f32>(elem(i, j), elem(i, j + 1u), elem(i, j + 2u), elem(i, j + 3u));
+}
+
 @compute @workgroup_size(16, 16)
 fn matmul_pack(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (gid.x >= p.tex_w || gid.y >= p.tex_h) { return; }
-    let i = p.row0 + gid.y;
-    let j = p.col0 + 4u * gid.x;
-    textureStore(packed, vec2<u32>(gid.x, gid.y), vec4<f32>(elem(i, j), elem(i, j + 1u), elem(i, j + 2u), elem(i, j + 3u)));
+    textureStore(packed, vec2<u32>(gid.x, gid.y), region_texel(gid));
 }
 
 // matmul_pack with GELU applied to every element: the fc2 operand of an MLP straight from fc1's
@@ -59,10 +64,8 @@ fn matmul_pack(@builtin(global_invocation_id) gid: vec3<u32>) {
 @compute @workgroup_size(16, 16)
 fn matmul_pack_gelu(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (gid.x >= p.tex_w || gid.y >= p.tex_h) { return; }
-    let i = p.row0 + gid.y;
-    let j = p.col0 + 4u * gid.x;
     // gelu(0) = 0 keeps the zero padding.
-    let v = vec4<f32>(elem(i, j), elem(i, j + 1u), elem(i, j + 2u), elem(i, j + 3u));
+    let v = region_texel(gid);
     textureStore(packed, vec2<u32>(gid.x, gid.y), vec4<f32>(gelu(v.x), gelu(v.y), gelu(v.z), gelu(v.w)));
 }
 
@@ -71,18 +74,17 @@ fn matmul_pack_gelu(@builtin(global_invocation_id) gid: vec3<u32>) {
 // projection and fc2 GEMMs need no per-column scale (and lavapipe no pipeline for one).
 @group(0) @binding(3) var<storage, read> col_scale: array<f32>;
 
-fn scaled_elem(i: u32, j: u32) -> f32 {
+fn scale_at(j: u32) -> f32 {
     if (j >= p.cols_end) { return 0.0; }
-    return elem(i, j) * col_scale[j];
+    return col_scale[j];
 }
 
 @compute @workgroup_size(16, 16)
 fn matmul_pack_col_scaled(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (gid.x >= p.tex_w || gid.y >= p.tex_h) { return; }
-    let i = p.row0 + gid.y;
     let j = p.col0 + 4u * gid.x;
-    let v = vec4<f32>(scaled_elem(i, j), scaled_elem(i, j + 1u), scaled_elem(i, j + 2u), scaled_elem(i, j + 3u));
-    textureStore(packed, vec2<u32>(gid.x, gid.y), v);
+    let scale = vec4<f32>(scale_at(j), scale_at(j + 1u), scale_at(j + 2u), scale_at(j + 3u));
+    textureStore(packed, vec2<u32>(gid.x, gid.y), region_texel(gid) * scale);
 }
 
 // Index into x of im2col element (output pixel, (ky, kx, ci)), or -1 where the kernel

@@ -38,8 +38,9 @@ struct Params {
 @group(0) @binding(7) var<storage, read> col_scale: array<f32>;
 
 // The bias and column scale of a lane's four columns, loaded once per column group (the
-// GENERATED body calls col_terms, or bias_terms, after the K loop) instead of once per row in the store: on
-// llvmpipe each storage load whose address differs between lanes is a per-lane scalar loop.
+// GENERATED body calls col_terms, or bias_terms, after the K loop) instead of once per row in
+// the store: on llvmpipe each storage load whose address differs between lanes is a per-lane
+// scalar loop.
 struct ColTerms {
     bias: vec4<f32>,   // 0 without a bias and past n
     scale: vec4<f32>,  // 1 without SCALE_COLS and past n
@@ -55,14 +56,17 @@ fn scale_at(col: u32) -> f32 {
     return 1.0;
 }
 
+fn bias4(col0: u32) -> vec4<f32> {
+    return vec4<f32>(bias_at(col0), bias_at(col0 + 1u), bias_at(col0 + 2u), bias_at(col0 + 3u));
+}
+
 // The texture output's terms: it has no column scale (and no binding for one).
 fn bias_terms(col0: u32) -> ColTerms {
-    return ColTerms(vec4<f32>(bias_at(col0), bias_at(col0 + 1u), bias_at(col0 + 2u), bias_at(col0 + 3u)), vec4<f32>(1.0));
+    return ColTerms(bias4(col0), vec4<f32>(1.0));
 }
 
 fn col_terms(col0: u32) -> ColTerms {
-    return ColTerms(vec4<f32>(bias_at(col0), bias_at(col0 + 1u), bias_at(col0 + 2u), bias_at(col0 + 3u)),
-                    vec4<f32>(scale_at(col0), scale_at(col0 + 1u), scale_at(col0 + 2u), scale_at(col0 + 3u)));
+    return ColTerms(bias4(col0), vec4<f32>(scale_at(col0), scale_at(col0 + 1u), scale_at(col0 + 2u), scale_at(col0 + 3u)));
 }
 
 fn store4(row: u32, col0: u32, v: vec4<f32>, t: ColTerms) {
