@@ -7,16 +7,19 @@ use crate::common::*;
 
 #[test]
 fn conv_transpose2d_forward_and_backward_match_reference() {
-    // Both paths: per-tap GEMMs (subgroups) and the direct kernels (fallback).
+    // Every path: the one GEMM of N = K*K*Cout (subgroup and portable families; the subgroup
+    // backward where Cin is a multiple of 4) and the direct kernels (other widths).
     with_each_gpu(|gpu| {
         // (batch, h, w, cin, cout, k): the DPT k4 s4 and k2 s2 upsamplers, and a 1x1 edge.
         for (i, &(b, h, w, cin, cout, kk)) in
-            [(1, 1, 1, 1, 1, 1), (2, 3, 5, 4, 3, 4), (1, 5, 4, 6, 5, 2), (1, 7, 7, 3, 8, 4)].iter().enumerate()
+            [(1, 1, 1, 1, 1, 1), (2, 3, 5, 4, 3, 4), (1, 5, 4, 6, 5, 2), (1, 7, 7, 3, 8, 4), (1, 6, 9, 8, 12, 2)]
+                .iter()
+                .enumerate()
         {
             let x = rounded(&rand_vec(b * h * w * cin, i as u64));
             let wt = rounded(&rand_vec(kk * kk * cin * cout, 10 + i as u64));
             let bias = rounded(&rand_vec(cout, 20 + i as u64));
-            let (tx, tw) = (upload(gpu, &[b, h, w, cin], &x), upload(gpu, &[kk, kk, cin, cout], &wt));
+            let (tx, tw) = (upload(gpu, &[b, h, w, cin], &x), upload(gpu, &[cin, kk, kk, cout], &wt));
             let y = k::conv_transpose2d_forward(gpu, &tx, &tw, Some(&upload(gpu, &[cout], &bias))).unwrap();
             assert_eq!(y.shape(), &[b, h * kk, w * kk, cout]);
             let want = cpu::conv_transpose2d_forward(b, h, w, cin, cout, kk, &x, &wt, Some(&bias));
@@ -39,6 +42,11 @@ fn conv_transpose2d_forward_and_backward_match_reference() {
             assert_close("conv_transpose2d_backward dx", &read(gpu, &dx), &rdx, 1e-5, 1e-4);
             assert_close("conv_transpose2d_backward dweight", &read(gpu, &dw), &rdw, 1e-5, 1e-4);
             assert_close("conv_transpose2d_backward dbias", &read(gpu, &db), &rdb, 1e-5, 1e-5);
+            // Gradients accumulate: a second pass adds the same again.
+            k::conv_transpose2d_backward(gpu, &tx, &tw, &tdy, Some((&dx, true)), Some((&dw, true)), None).unwrap();
+            let twice = |v: &[f64]| v.iter().map(|g| 2.0 * g).collect::<Vec<f64>>();
+            assert_close("conv_transpose2d_backward dx accumulated", &read(gpu, &dx), &twice(&rdx), 2e-5, 2e-4);
+            assert_close("conv_transpose2d_backward dweight accumulated", &read(gpu, &dw), &twice(&rdw), 2e-5, 2e-4);
         }
     });
 }

@@ -1,7 +1,9 @@
 // Transposed 2-D convolution with kernel == stride (the DPT reassemble upsamplers, k4 s4 and
 // k2 s2): every output pixel comes from exactly one input pixel. Channels last: x [B, H, W, Cin],
-// weight [K, K, Cin, Cout] (the loader permutes PyTorch's [Cin, Cout, K, K]), bias [Cout],
-// y [B, H*K, W*K, Cout]: y[b, K*y+ky, K*x+kx, o] = bias[o] + sum_i x[b, y, x, i] * w[ky, kx, i, o].
+// weight [Cin, K, K, Cout] (the loader permutes PyTorch's [Cin, Cout, K, K]), bias [Cout],
+// y [B, H*K, W*K, Cout]: y[b, K*y+ky, K*x+kx, o] = bias[o] + sum_i x[b, y, x, i] * w[i, ky, kx, o].
+// The weight read as a matrix [Cin, K*K*Cout] makes the whole layer one GEMM, x [pixels, Cin] @ w,
+// whose rows are the K*K output pixels of each input pixel (the GEMM paths of the launcher).
 
 struct Params {
     batch: u32,
@@ -49,9 +51,10 @@ fn conv_transpose2d_forward(@builtin(global_invocation_id) gid: vec3<u32>, @buil
     var acc = 0.0;
     if (p.has_bias == 1u) { acc = bias[co]; }
     let xa = ((b * p.in_h + iy) * p.in_w + ix) * p.cin;
-    let wa = (ky * p.k + kx) * p.cin * p.cout + co;
+    let wa = (ky * p.k + kx) * p.cout + co;
+    let w_ld = p.k * p.k * p.cout;
     for (var ci = 0u; ci < p.cin; ci = ci + 1u) {
-        acc = acc + x[xa + ci] * weight[wa + ci * p.cout];
+        acc = acc + x[xa + ci] * weight[wa + ci * w_ld];
     }
     y[idx] = acc;
 }
@@ -71,7 +74,7 @@ fn conv_transpose2d_backward_input(@builtin(global_invocation_id) gid: vec3<u32>
     for (var ky = 0u; ky < p.k; ky = ky + 1u) {
         for (var kx = 0u; kx < p.k; kx = kx + 1u) {
             let ya = ((b * out_h + iy * p.k + ky) * out_w + ix * p.k + kx) * p.cout;
-            let wa = ((ky * p.k + kx) * p.cin + ci) * p.cout;
+            let wa = ((ci * p.k + ky) * p.k + kx) * p.cout;
             for (var co = 0u; co < p.cout; co = co + 1u) {
                 acc = acc + dy[ya + co] * weight[wa + co];
             }
@@ -90,9 +93,9 @@ fn conv_transpose2d_backward_weight(@builtin(global_invocation_id) gid: vec3<u32
     let w = idx % wn;
     let chunk = idx / wn;
     let co = w % p.cout;
-    let ci = (w / p.cout) % p.cin;
-    let kx = (w / (p.cout * p.cin)) % p.k;
-    let ky = w / (p.cout * p.cin * p.k);
+    let kx = (w / p.cout) % p.k;
+    let ky = (w / (p.cout * p.k)) % p.k;
+    let ci = w / (p.cout * p.k * p.k);
     let npix = p.batch * p.in_h * p.in_w;
     let start = chunk * p.chunk;
     let stop = min(start + p.chunk, npix);
@@ -107,26 +110,27 @@ fn conv_transpose2d_backward_weight(@builtin(global_invocation_id) gid: vec3<u32
     partials[idx] = acc;
 }
 
-// The GEMM path (src/kernels/conv_transpose2d.rs) computes, per kernel tap (ky, kx), the
-// [pixels, Cout] product x @ w[ky, kx]; these two move one tap's block between that layout and
-// the interleaved output. p.chunk holds the tap index ky * K + kx here.
+// The GEMM paths (src/kernels/conv_transpose2d.rs) compute the [pixels, K*K*Cout] product
+// x @ w; these two move a tensor between that layout (row = input pixel, column = (ky, kx, o))
+// and the interleaved [B, H*K, W*K, Cout] one.
 
-// Element idx = (pixel, o) of a tap's [pixels, Cout] block -> its index in the interleaved
-// [B, H*K, W*K, Cout] tensor, for the tap p.chunk = ky * K + kx.
+// Element idx = (pixel, (ky, kx, o)) of the GEMM's [pixels, K*K*Cout] layout -> its index in the
+// interleaved [B, H*K, W*K, Cout] tensor.
 fn tap_index(idx: u32) -> u32 {
     let co = idx % p.cout;
-    let pix = idx / p.cout;
+    let tap = (idx / p.cout) % (p.k * p.k);
+    let pix = idx / (p.cout * p.k * p.k);
     let ix = pix % p.in_w;
     let iy = (pix / p.in_w) % p.in_h;
     let b = pix / (p.in_w * p.in_h);
-    let ky = p.chunk / p.k;
-    let kx = p.chunk % p.k;
+    let ky = tap / p.k;
+    let kx = tap % p.k;
     return ((b * p.in_h * p.k + iy * p.k + ky) * p.in_w * p.k + ix * p.k + kx) * p.cout + co;
 }
 
-// y[b, K*iy+ky, K*ix+kx, o] = partials[pixel, o] + bias[o]  (partials: the tap's GEMM output)
+// y[b, K*iy+ky, K*ix+kx, o] = partials[pixel, (ky, kx, o)] + bias[o]  (partials: the GEMM's output)
 @compute @workgroup_size(64)
-fn conv_transpose2d_scatter_tap(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+fn conv_transpose2d_scatter(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let idx = index(gid, nwg);
     if (idx >= p.total) { return; }
     var v = partials[idx];
@@ -134,10 +138,36 @@ fn conv_transpose2d_scatter_tap(@builtin(global_invocation_id) gid: vec3<u32>, @
     y[tap_index(idx)] = v;
 }
 
-// partials[pixel, o] = dy[b, K*iy+ky, K*ix+kx, o]  (one tap's block of the output gradient)
+// partials[pixel, (ky, kx, o)] = dy[b, K*iy+ky, K*ix+kx, o]  (the output gradient in the GEMM's layout)
 @compute @workgroup_size(64)
-fn conv_transpose2d_gather_tap(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+fn conv_transpose2d_gather(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let idx = index(gid, nwg);
     if (idx >= p.total) { return; }
     partials[idx] = dy[tap_index(idx)];
+}
+
+// The same, four channels at a time, for Cout a multiple of 4 (the DPT upsamplers): one vec4
+// load and store per invocation where the scalar entries make four of each, which on lavapipe
+// are per-lane scalar loops (the k4 s4 layer 54 -> 30 ms). p.total counts vec4s here. (A variant
+// with no division per element, each workgroup walking an output row, measured the same there
+// and would leave a GPU's lanes idle.)
+@group(0) @binding(8) var<storage, read> bias4: array<vec4<f32>>;
+@group(0) @binding(9) var<storage, read_write> y4: array<vec4<f32>>;
+@group(0) @binding(10) var<storage, read_write> partials4: array<vec4<f32>>;
+@group(0) @binding(11) var<storage, read> dy4: array<vec4<f32>>;
+
+@compute @workgroup_size(64)
+fn conv_transpose2d_scatter_vec4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total) { return; }
+    var v = partials4[idx];
+    if (p.has_bias == 1u) { v = v + bias4[idx % (p.cout / 4u)]; }
+    y4[tap_index(4u * idx) / 4u] = v;
+}
+
+@compute @workgroup_size(64)
+fn conv_transpose2d_gather_vec4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    if (idx >= p.total) { return; }
+    partials4[idx] = dy4[tap_index(4u * idx) / 4u];
 }

@@ -207,9 +207,21 @@ pub fn bench_kernels(gpu: &Gpu, reps: usize, filter: Option<&str>) -> Result<Vec
     }
     if want("conv_transpose2d") {
         let x = random(gpu, &[1, 37, 37, 48], 19)?;
-        let wt = random(gpu, &[4, 4, 48, 48], 20)?;
+        let wt = random(gpu, &[48, 4, 4, 48], 20)?;
         let t = time_it(gpu, reps, || conv_transpose2d::conv_transpose2d_forward(gpu, &x, &wt, None).map(|_| ()))?;
         push("conv_transpose2d", "37x37x48 k4 s4 -> 48".into(), t, Some(2.0 * (148 * 148 * 48 * 48) as f64), None);
+        let dy = random(gpu, &[1, 148, 148, 48], 30)?;
+        let (dx, dw) = (gpu.empty(x.shape())?, gpu.empty(wt.shape())?);
+        let t = time_it(gpu, reps, || {
+            conv_transpose2d::conv_transpose2d_backward(gpu, &x, &wt, &dy, Some((&dx, false)), Some((&dw, false)), None)
+        })?;
+        push(
+            "conv_transpose2d_backward",
+            "37x37x48 k4 s4, dx + dW".into(),
+            t,
+            Some(4.0 * (148 * 148 * 48 * 48) as f64),
+            None,
+        );
     }
     if want("resize_bilinear") {
         let x = random(gpu, &[1, 148, 148, 64], 21)?;

@@ -19,7 +19,8 @@ pub enum GpuLayout {
     Same,
     /// Conv2d [O, I, KH, KW] -> [KH, KW, I, O] (HWIO, channels-last convolution).
     Conv,
-    /// ConvTranspose2d [I, O, K, K] -> [K, K, I, O].
+    /// ConvTranspose2d [I, O, K, K] -> [I, K, K, O]: read as a matrix [I, K*K*O], the layer is
+    /// one GEMM.
     ConvTranspose,
     /// Conv2d [O, I, P, P] as a Linear [O, I*P*P] over (c, ky, kx) patch columns.
     PatchLinear,
@@ -61,7 +62,7 @@ impl GpuLayout {
     fn perm(self) -> Option<[usize; 4]> {
         match self {
             GpuLayout::Conv => Some([2, 3, 1, 0]),
-            GpuLayout::ConvTranspose => Some([2, 3, 0, 1]),
+            GpuLayout::ConvTranspose => Some([0, 2, 3, 1]),
             _ => None,
         }
     }

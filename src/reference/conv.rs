@@ -75,7 +75,7 @@ pub fn conv2d_backward(d: &ConvDims, x: &[f64], w: &[f64], dy: &[f64]) -> (Vec<f
     (dx, dw, db)
 }
 
-/// Transposed conv with kernel == stride == k: x [B, H, W, Cin], w [k, k, Cin, Cout].
+/// Transposed conv with kernel == stride == k: x [B, H, W, Cin], w [Cin, k, k, Cout].
 pub fn conv_transpose2d_forward(
     b: usize,
     h: usize,
@@ -96,7 +96,7 @@ pub fn conv_transpose2d_forward(
                 for co in 0..cout {
                     let mut acc = bias.map_or(0.0, |bb| bb[co]);
                     for ci in 0..cin {
-                        acc += x[((bi * h + iy) * wd + ix) * cin + ci] * w[((ky * k + kx) * cin + ci) * cout + co];
+                        acc += x[((bi * h + iy) * wd + ix) * cin + ci] * w[((ci * k + ky) * k + kx) * cout + co];
                     }
                     y[((bi * oh + oy) * ow + ox) * cout + co] = acc;
                 }
@@ -132,7 +132,7 @@ pub fn conv_transpose2d_backward(
                     db[co] += g;
                     for ci in 0..cin {
                         let xi = ((bi * h + iy) * wd + ix) * cin + ci;
-                        let wi = ((ky * k + kx) * cin + ci) * cout + co;
+                        let wi = ((ci * k + ky) * k + kx) * cout + co;
                         dx[xi] += g * w[wi];
                         dw[wi] += g * x[xi];
                     }
