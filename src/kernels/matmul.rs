@@ -454,16 +454,18 @@ pub fn stage_linear_weight(gpu: &Gpu, w: &Tensor) -> Result<bool> {
 }
 
 /// Stages a Linear weight w [N, K] as `stage_linear_weight` does, with the LayerScale gamma [N]
-/// that follows it folded in (B = w^T diag(gamma)), under a key of its own: the projection and
-/// fc2 of a model that only infers then compute residual + A @ B + gamma * b with no column
-/// scale in the GEMM, and lavapipe compiles one unrolled GEMM fewer (17 MB of resident memory
-/// for vits). Whether it did.
-pub fn stage_scaled_linear_weight(gpu: &Gpu, w: &Tensor, gamma: &Tensor) -> Result<bool> {
+/// that follows it folded in (B = w^T diag(gamma)), under a key of its own, and folds gamma into
+/// the bias b [N] in place (b becomes gamma * b): the projection and fc2 of a model that only
+/// infers then compute residual + A @ B + b with no column scale in the GEMM, and lavapipe
+/// compiles one unrolled GEMM fewer (17 MB of resident memory for vits). Whether it did; b is
+/// changed only where it did, so a folded bias always goes with a folded texture
+/// (`folded_scaled_residual`). w's buffer can then be released, and neither may be trained.
+pub fn stage_scaled_linear(gpu: &Gpu, w: &Tensor, b: &Tensor, gamma: &Tensor) -> Result<bool> {
     let &[n, k] = w.shape() else {
-        bail!("stage_scaled_linear_weight: a Linear weight is [out, in], got {:?}", w.shape());
+        bail!("stage_scaled_linear: a Linear weight is [out, in], got {:?}", w.shape());
     };
-    if gamma.numel() != n {
-        bail!("stage_scaled_linear_weight: gamma has shape {:?} for a {:?} weight", gamma.shape(), w.shape());
+    if gamma.numel() != n || b.numel() != n {
+        bail!("stage_scaled_linear: gamma {:?} and bias {:?} for a {:?} weight", gamma.shape(), b.shape(), w.shape());
     }
     let Some(sg) = subgroup_gemm_fits(gpu, n).filter(|&sg| k <= k_chunk_of(gpu, sg)) else {
         return Ok(false);
@@ -477,6 +479,10 @@ pub fn stage_scaled_linear_weight(gpu: &Gpu, w: &Tensor, gamma: &Tensor) -> Resu
         [p.tex_w.div_ceil(16), p.tex_h.div_ceil(16), 1],
     )?;
     w.set_staged(scaled_staging_key(&p), Rc::new(tex));
+    // Once here, where the GEMM took gamma * b from a multiply every pass (24 dispatches of a
+    // vits forward).
+    let folded = super::elementwise::mul_forward(gpu, b, gamma)?;
+    gpu.copy_elements(&folded, 0, b, 0, n)?;
     Ok(true)
 }
 
@@ -488,20 +494,21 @@ fn scaled_staging_key(p: &PackParams) -> Vec<u8> {
     key
 }
 
-/// Whether w is held as a texture with a LayerScale folded in (`stage_scaled_linear_weight`).
+/// Whether w is held as a texture with a LayerScale folded in (`stage_scaled_linear`).
 pub fn holds_folded_layerscale(w: &Tensor) -> bool {
     w.staged_key_ends_with(LAYERSCALE_KEY)
 }
 
-/// The texture `stage_scaled_linear_weight` left for a GEMM of w over all of K = `k` in one chunk,
+/// The texture `stage_scaled_linear` left for a GEMM of w over all of K = `k` in one chunk,
 /// if it ran.
 fn scaled_linear_weight(gpu: &Gpu, sg: u32, w: &Tensor, (n, k): (usize, usize)) -> Option<Rc<Texture>> {
     w.staged(&scaled_staging_key(&PackParams { ld: k as u32, trans: 1, ..b_operand_region(gpu, sg, n, (0, k)) }))
 }
 
 /// `residual + A @ w^T diag(gamma) + gamma * b` (the residual already in `out`): the end of a ViT
-/// block's attention or MLP, on w's LayerScale-folded texture where there is one (false where
-/// there is none: then the caller scales the columns in the GEMM).
+/// block's attention or MLP, on w's LayerScale-folded texture and b's folded values where
+/// `stage_scaled_linear` made them (false where it did not: then the caller scales the columns
+/// in the GEMM).
 #[allow(clippy::too_many_arguments)]
 fn folded_scaled_residual(
     gpu: &Gpu,
@@ -509,16 +516,14 @@ fn folded_scaled_residual(
     (m, n, k): (usize, usize, usize),
     w: &Tensor,
     b: &Tensor,
-    gamma: &Tensor,
     out: &Tensor,
     pack_a: &dyn Fn(PackParams) -> Result<Rc<Texture>>,
 ) -> Result<bool> {
     let Some(tb) = scaled_linear_weight(gpu, sg, w, (n, k)) else {
         return Ok(false);
     };
-    let bias = super::elementwise::mul_forward(gpu, b, gamma)?;
     let pack_b = |_: PackParams| Ok(tb.clone());
-    gemm_tiles(gpu, sg, (m, n, k), 0, Some(&bias), GemmOut::Buffer(out), 1.0, true, pack_a, &pack_b, None)?;
+    gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), GemmOut::Buffer(out), 1.0, true, pack_a, &pack_b, None)?;
     Ok(true)
 }
 
@@ -747,7 +752,7 @@ pub fn linear_scaled_residual_forward(
             let out = gpu.duplicate(residual)?;
             let entry = if gelu_input { "matmul_pack_gelu" } else { "matmul_pack" };
             let pack_a = |r: PackParams| pack(gpu, entry, x, PackParams { ld: k as u32, ..r });
-            if !folded_scaled_residual(gpu, sg, (m, n, k), w, b, gamma, &out, &pack_a)? {
+            if !folded_scaled_residual(gpu, sg, (m, n, k), w, b, &out, &pack_a)? {
                 let pack_b = |r: PackParams| pack_linear_weight(gpu, w, k, r);
                 let c = GemmOut::Buffer(&out);
                 gemm_tiles(gpu, sg, (m, n, k), 0, Some(b), c, 1.0, true, &pack_a, &pack_b, Some(gamma))?;
@@ -939,7 +944,7 @@ pub fn mlp_scaled_residual_forward(
     drop(ta);
     let out = gpu.duplicate(residual)?;
     let pack_h = staged_operand(&h, "mlp fc2");
-    if folded_scaled_residual(gpu, sg, (m, n, hidden), w2, b2, gamma, &out, &pack_h)? {
+    if folded_scaled_residual(gpu, sg, (m, n, hidden), w2, b2, &out, &pack_h)? {
         return Ok(out);
     }
     let pack_w2 = |r: PackParams| pack_linear_weight(gpu, w2, hidden, r);
@@ -977,7 +982,7 @@ pub fn attention_proj_residual_forward(
             attention::attention_into_texture(gpu, qkv, heads, &o)?;
             let out = gpu.duplicate(residual)?;
             let pack_o = staged_operand(&o, "attention projection");
-            if folded_scaled_residual(gpu, sg, (m, n, k), w, b, gamma, &out, &pack_o)? {
+            if folded_scaled_residual(gpu, sg, (m, n, k), w, b, &out, &pack_o)? {
                 return Ok(out);
             }
             let pack_w = |r: PackParams| pack_linear_weight(gpu, w, k, r);

@@ -146,7 +146,7 @@ impl DinoVisionTransformer {
     pub fn hold_weights_as_textures(&self, gpu: &Gpu) -> Result<u64> {
         let mut freed = 0;
         for b in &self.blocks {
-            // The projection and fc2 with the LayerScale after them folded in.
+            // The projection and fc2 with the LayerScale after them folded in (into the bias too).
             let layers =
                 [(&b.attn.qkv, None), (&b.attn.proj, Some(&b.ls1)), (&b.mlp.fc1, None), (&b.mlp.fc2, Some(&b.ls2))];
             for (l, gamma) in layers {
@@ -155,7 +155,7 @@ impl DinoVisionTransformer {
                     continue;
                 }
                 let staged = match gamma {
-                    Some(g) => matmul::stage_scaled_linear_weight(gpu, w, &g.value)?,
+                    Some(g) => matmul::stage_scaled_linear(gpu, w, &l.bias.value, &g.value)?,
                     None => matmul::stage_linear_weight(gpu, w)?,
                 };
                 if !staged {
