@@ -243,7 +243,8 @@ fn comparison_chart(
     seeds: &[u64],
     epochs: usize,
 ) -> Result<()> {
-    let metrics: [(&str, fn(&Figures) -> f64); 3] = [
+    type Metric = (&'static str, fn(&Figures) -> f64);
+    let metrics: [Metric; 3] = [
         ("AbsRel (lower is better)", |f| f.abs_rel),
         ("d1 (higher is better)", |f| f.d1),
         ("RMSE, m (lower is better)", |f| f.rmse),

@@ -134,6 +134,9 @@ fn run_model(gpu: &odgpu::gpu::Gpu, a: &EvalArgs, model: &Path, max_depth: f64) 
     Ok(())
 }
 
+/// Scores by relative path, and how many ground-truth files there were and were skipped.
+type ScoredPairs<T> = (Vec<(String, T)>, usize, usize);
+
 /// Calls `score` with every ground-truth PNG under `gt_dir` (its path relative to it) and its
 /// prediction from `pred_dir`, read and checked for size; a pair that cannot be read, or that
 /// `score` finds nothing to score in (it returns None), is reported and skipped. Returns the
@@ -142,7 +145,7 @@ fn score_pairs<T>(
     pred_dir: &Path,
     gt_dir: &Path,
     mut score: impl FnMut(&DepthMap, &DepthMap) -> Option<T>,
-) -> Result<(Vec<(String, T)>, usize, usize)> {
+) -> Result<ScoredPairs<T>> {
     for (flag, d) in [("--pred", pred_dir), ("--gt", gt_dir)] {
         if !d.is_dir() {
             bail!("{flag} {}: not a folder", d.display());
@@ -197,7 +200,7 @@ fn score_pairs<T>(
 /// `odgpu eval --table gt-disparity`: the paper's second table, per image and summarised.
 fn run_gt_disparity(a: &EvalArgs, pred_dir: &Path, gt_dir: &Path) -> Result<()> {
     for (flag, cap) in [("--max-depth", a.max_depth), ("--pred-max-depth", a.pred_max_depth)] {
-        if cap.is_some_and(|c| !(c > 0.0)) {
+        if cap.is_some_and(|c| c.is_nan() || c <= 0.0) {
             bail!("{flag} {}: must be positive", cap.unwrap());
         }
     }

@@ -21,7 +21,7 @@ pub fn run(open_gpu: impl FnOnce() -> Result<Gpu>) -> Result<()> {
     let l = &gpu.limits;
     println!("limits:");
     println!("  max_buffer_size                      {} MiB", l.max_buffer_size >> 20);
-    println!("  max_storage_buffer_binding_size      {} MiB", (l.max_storage_buffer_binding_size as u64) >> 20);
+    println!("  max_storage_buffer_binding_size      {} MiB", l.max_storage_buffer_binding_size >> 20);
     println!("  max_storage_buffers_per_shader_stage {}", l.max_storage_buffers_per_shader_stage);
     println!("  max_compute_workgroup_storage_size   {} KiB", l.max_compute_workgroup_storage_size >> 10);
     println!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
