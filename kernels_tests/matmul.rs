@@ -258,6 +258,23 @@ fn linear_scaled_residual_matches_reference() {
                 assert_eq!(got.shape(), &[m, n]);
                 let what = format!("linear_scaled_residual {m}x{k} @ {n} gelu={gelu}");
                 assert_close(&what, &read(gpu, &got), &want, 1e-5 * (k as f64).sqrt(), 1e-5);
+                // The same with gamma folded into w's texture and into b (a model that only
+                // infers), staged twice: the second staging must not fold b again.
+                let (tw, tb, tg) = (upload(gpu, &[n, k], &w), upload(gpu, &[n], &b), upload(gpu, &[n], &gamma));
+                let staged = matmul::stage_scaled_linear(gpu, &tw, &tb, &tg).unwrap();
+                assert_eq!(staged, gpu.subgroup_size.is_some() && n % 4 == 0, "{what}: staged with the fold");
+                assert_eq!(matmul::stage_scaled_linear(gpu, &tw, &tb, &tg).unwrap(), staged);
+                let got = matmul::linear_scaled_residual_forward(
+                    gpu,
+                    &upload(gpu, &[m, k], &x),
+                    &tw,
+                    &tb,
+                    &tg,
+                    &upload(gpu, &[m, n], &res),
+                    gelu,
+                )
+                .unwrap();
+                assert_close(&format!("{what}, folded"), &read(gpu, &got), &want, 1e-5 * (k as f64).sqrt(), 1e-5);
             }
         }
     });

@@ -9,7 +9,7 @@ use bytemuck::{Pod, Zeroable};
 
 use super::matmul_tiled::{matmul_tiled_into, BatchLayout, OperandA, TiledGemm};
 use super::{attention, ensure_u32, flag, layernorm};
-use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
+use crate::gpu::{Bind, Gpu, KernelKey, Tensor, Texture};
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -375,12 +375,19 @@ pub fn matmul_portable_into(
 /// Packs `src` into a new texture with `entry` of matmul_pack.wgsl (entries ending in `_vec4`
 /// read `src` as vec4s).
 pub(crate) fn pack(gpu: &Gpu, entry: &'static str, src: &Tensor, p: PackParams) -> Result<Rc<Texture>> {
+    pack_with(gpu, entry, src, p, vec![])
+}
+
+/// `pack` for an entry point that reads more bindings (`extra`, from binding 3 on).
+fn pack_with(gpu: &Gpu, entry: &'static str, src: &Tensor, p: PackParams, extra: Vec<Bind>) -> Result<Rc<Texture>> {
     let tex = gpu.texture(p.tex_w, p.tex_h)?;
     let src_bind = if entry.ends_with("_vec4") { src.ro(4) } else { src.ro(1) };
+    let mut binds = vec![src_bind, tex.storage(2)];
+    binds.extend(extra);
     gpu.dispatch(
         &KernelKey::new("matmul_pack", entry),
         bytemuck::bytes_of(&p),
-        &[src_bind, tex.storage(2)],
+        &binds,
         [p.tex_w.div_ceil(16), p.tex_h.div_ceil(16), 1],
     )?;
     Ok(Rc::new(tex))
@@ -438,18 +445,29 @@ fn b_operand_width(gpu: &Gpu, sg: u32, n: usize) -> usize {
     n.div_ceil(4 * sg * cols) * sg * cols
 }
 
+/// The region a subgroup GEMM over all of a Linear weight w [N, K] stages it as B = w^T in one K
+/// chunk, where that GEMM runs on this device (None elsewhere: the portable kernels, or K over
+/// one chunk). `what` names the caller in the shape error.
+fn whole_linear_weight_region(gpu: &Gpu, w: &Tensor, what: &str) -> Result<Option<PackParams>> {
+    let &[n, k] = w.shape() else {
+        bail!("{what}: a Linear weight is [out, in], got {:?}", w.shape());
+    };
+    Ok(subgroup_gemm_fits(gpu, n).filter(|&sg| k <= k_chunk_of(gpu, sg)).map(|sg| PackParams {
+        ld: k as u32,
+        trans: 1,
+        ..b_operand_region(gpu, sg, n, (0, k))
+    }))
+}
+
 /// Stages a Linear weight w [N, K] into the texture that every subgroup GEMM reading it as B
 /// then takes from `pack_matrix_cached`, where there is one (the subgroup path, K in one
 /// chunk); whether it did. A model that only infers stages its weights so and frees their
 /// buffers (`Tensor::release_buffer`).
 pub fn stage_linear_weight(gpu: &Gpu, w: &Tensor) -> Result<bool> {
-    let &[n, k] = w.shape() else {
-        bail!("stage_linear_weight: a Linear weight is [out, in], got {:?}", w.shape());
-    };
-    let Some(sg) = subgroup_gemm_fits(gpu, n).filter(|&sg| k <= k_chunk_of(gpu, sg)) else {
+    let Some(p) = whole_linear_weight_region(gpu, w, "stage_linear_weight")? else {
         return Ok(false);
     };
-    pack_linear_weight(gpu, w, k, b_operand_region(gpu, sg, n, (0, k)))?;
+    pack_matrix_cached(gpu, w, p)?;
     Ok(true)
 }
 
@@ -458,27 +476,23 @@ pub fn stage_linear_weight(gpu: &Gpu, w: &Tensor) -> Result<bool> {
 /// the bias b [N] in place (b becomes gamma * b): the projection and fc2 of a model that only
 /// infers then compute residual + A @ B + b with no column scale in the GEMM, and lavapipe
 /// compiles one unrolled GEMM fewer (17 MB of resident memory for vits). Whether it did; b is
-/// changed only where it did, so a folded bias always goes with a folded texture
-/// (`folded_scaled_residual`). w's buffer can then be released, and neither may be trained.
+/// changed only where it did, and only the first time, so a folded bias always goes with a
+/// folded texture (`folded_scaled_residual`). w's buffer can then be released, and neither may
+/// be trained.
 pub fn stage_scaled_linear(gpu: &Gpu, w: &Tensor, b: &Tensor, gamma: &Tensor) -> Result<bool> {
-    let &[n, k] = w.shape() else {
-        bail!("stage_scaled_linear: a Linear weight is [out, in], got {:?}", w.shape());
+    let Some(p) = whole_linear_weight_region(gpu, w, "stage_scaled_linear")? else {
+        return Ok(false);
     };
+    let n = w.shape()[0];
     if gamma.numel() != n || b.numel() != n {
         bail!("stage_scaled_linear: gamma {:?} and bias {:?} for a {:?} weight", gamma.shape(), b.shape(), w.shape());
     }
-    let Some(sg) = subgroup_gemm_fits(gpu, n).filter(|&sg| k <= k_chunk_of(gpu, sg)) else {
-        return Ok(false);
-    };
-    let p = PackParams { ld: k as u32, trans: 1, ..b_operand_region(gpu, sg, n, (0, k)) };
-    let tex = gpu.texture(p.tex_w, p.tex_h)?;
-    gpu.dispatch(
-        &KernelKey::new("matmul_pack", "matmul_pack_col_scaled"),
-        bytemuck::bytes_of(&p),
-        &[w.ro(1), tex.storage(2), gamma.ro(3)],
-        [p.tex_w.div_ceil(16), p.tex_h.div_ceil(16), 1],
-    )?;
-    w.set_staged(scaled_staging_key(&p), Rc::new(tex));
+    if w.staged(&scaled_staging_key(&p)).is_some() {
+        // Staged before: b holds gamma * b already.
+        return Ok(true);
+    }
+    let tex = pack_with(gpu, "matmul_pack_col_scaled", w, p, vec![gamma.ro(3)])?;
+    w.set_staged(scaled_staging_key(&p), tex);
     // Once here, where the GEMM took gamma * b from a multiply every pass (24 dispatches of a
     // vits forward).
     let folded = super::elementwise::mul_forward(gpu, b, gamma)?;
@@ -501,8 +515,9 @@ pub fn holds_folded_layerscale(w: &Tensor) -> bool {
 
 /// The texture `stage_scaled_linear` left for a GEMM of w over all of K = `k` in one chunk,
 /// if it ran.
-fn scaled_linear_weight(gpu: &Gpu, sg: u32, w: &Tensor, (n, k): (usize, usize)) -> Option<Rc<Texture>> {
-    w.staged(&scaled_staging_key(&PackParams { ld: k as u32, trans: 1, ..b_operand_region(gpu, sg, n, (0, k)) }))
+fn scaled_linear_weight(gpu: &Gpu, w: &Tensor) -> Result<Option<Rc<Texture>>> {
+    let p = whole_linear_weight_region(gpu, w, "scaled_linear_weight")?;
+    Ok(p.and_then(|p| w.staged(&scaled_staging_key(&p))))
 }
 
 /// `residual + A @ w^T diag(gamma) + gamma * b` (the residual already in `out`): the end of a ViT
@@ -519,7 +534,7 @@ fn folded_scaled_residual(
     out: &Tensor,
     pack_a: &dyn Fn(PackParams) -> Result<Rc<Texture>>,
 ) -> Result<bool> {
-    let Some(tb) = scaled_linear_weight(gpu, sg, w, (n, k)) else {
+    let Some(tb) = scaled_linear_weight(gpu, w)? else {
         return Ok(false);
     };
     let pack_b = |_: PackParams| Ok(tb.clone());
