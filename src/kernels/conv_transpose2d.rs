@@ -6,7 +6,7 @@ use bytemuck::{Pod, Zeroable};
 use super::matmul::{self, GemmOut, PackParams};
 use super::matmul_tiled::{matmul_tiled_into, OperandA, TiledGemm};
 use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
-use crate::gpu::{Gpu, KernelKey, Tensor};
+use crate::gpu::{Bind, Gpu, KernelKey, Tensor};
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -53,6 +53,27 @@ impl ConvTransposeShape {
     /// The GEMM's width: a row holds the K*K output pixels of one input pixel, (ky, kx, o).
     fn taps_width(&self) -> usize {
         self.k * self.k * self.cout
+    }
+    /// Moves `numel` elements between the GEMM's [pixels, K*K*Cout] layout and the interleaved
+    /// one: `entries` = [scalar, vec4] scatter or gather, the vec4 one (with its bindings) where
+    /// Cout is a multiple of 4.
+    fn move_taps(
+        &self,
+        gpu: &Gpu,
+        entries: [&'static str; 2],
+        numel: usize,
+        has_bias: bool,
+        scalar_binds: &[Bind],
+        vec4_binds: &[Bind],
+    ) -> Result<()> {
+        let key = |entry| KernelKey::new("conv_transpose2d", entry);
+        let (key, n, binds) = if self.cout.is_multiple_of(4) {
+            (key(entries[1]), numel / 4, vec4_binds)
+        } else {
+            (key(entries[0]), numel, scalar_binds)
+        };
+        let p = self.params(n, has_bias, false, 0)?;
+        gpu.dispatch(&key, bytemuck::bytes_of(&p), binds, grid_1d(n, 64))
     }
     fn params(&self, total: usize, has_bias: bool, accumulate: bool, chunk: usize) -> Result<Params> {
         ensure_u32("conv_transpose2d", self.out_shape().iter().product::<usize>().max(total))?;
@@ -120,23 +141,14 @@ pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Op
         }
     }
     let bias_or = bias.unwrap_or(weight);
-    if s.cout.is_multiple_of(4) {
-        let p = s.params(taps.numel() / 4, bias.is_some(), false, 0)?;
-        gpu.dispatch(
-            &KernelKey::new("conv_transpose2d", "conv_transpose2d_scatter_vec4"),
-            bytemuck::bytes_of(&p),
-            &[bias_or.ro(8), y.rw(9), taps.rw(10)],
-            grid_1d(taps.numel() / 4, 64),
-        )?;
-    } else {
-        let p = s.params(taps.numel(), bias.is_some(), false, 0)?;
-        gpu.dispatch(
-            &KernelKey::new("conv_transpose2d", "conv_transpose2d_scatter"),
-            bytemuck::bytes_of(&p),
-            &[bias_or.ro(3), y.rw(4), taps.rw(7)],
-            grid_1d(taps.numel(), 64),
-        )?;
-    }
+    s.move_taps(
+        gpu,
+        ["conv_transpose2d_scatter", "conv_transpose2d_scatter_vec4"],
+        taps.numel(),
+        bias.is_some(),
+        &[bias_or.ro(3), y.rw(4), taps.rw(7)],
+        &[bias_or.ro(8), y.rw(9), taps.rw(10)],
+    )?;
     Ok(y)
 }
 
@@ -156,23 +168,14 @@ fn conv_transpose2d_backward_gemm(
 ) -> Result<()> {
     let (pixels, width) = (s.pixels(), s.taps_width());
     let g = gpu.empty(&[pixels, width])?;
-    if s.cout.is_multiple_of(4) {
-        let p = s.params(g.numel() / 4, false, false, 0)?;
-        gpu.dispatch(
-            &KernelKey::new("conv_transpose2d", "conv_transpose2d_gather_vec4"),
-            bytemuck::bytes_of(&p),
-            &[dy.ro(11), g.rw(10)],
-            grid_1d(g.numel() / 4, 64),
-        )?;
-    } else {
-        let p = s.params(g.numel(), false, false, 0)?;
-        gpu.dispatch(
-            &KernelKey::new("conv_transpose2d", "conv_transpose2d_gather"),
-            bytemuck::bytes_of(&p),
-            &[dy.ro(5), g.rw(7)],
-            grid_1d(g.numel(), 64),
-        )?;
-    }
+    s.move_taps(
+        gpu,
+        ["conv_transpose2d_gather", "conv_transpose2d_gather_vec4"],
+        g.numel(),
+        false,
+        &[dy.ro(5), g.rw(7)],
+        &[dy.ro(11), g.rw(10)],
+    )?;
     let Some(sg) = sg else {
         if let Some((dx, acc)) = dx {
             // dx [pixels, Cin] (+)= G @ w^T, w [Cin, K*K*Cout] read transposed.
