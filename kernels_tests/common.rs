@@ -2,13 +2,31 @@
 //! first mismatches, and central finite differences.
 
 use odgpu::gpu::context::KernelChoice;
-use odgpu::gpu::{Gpu, Tensor};
+use odgpu::gpu::{DeviceOptions, Gpu, Tensor};
 
 thread_local! {
     // Leaked on purpose: wgpu's buffer drops touch thread-local state that is already gone when
     // a test thread's locals are destroyed.
     static GPU: &'static Gpu = open(None);
     static GPU_PORTABLE: &'static Gpu = open(Some(false));
+    static GPU_GUARDED: &'static Gpu = open_guarded();
+}
+
+/// The default device with guard zones after every tensor (`odgpu::gpu::guard`).
+fn open_guarded() -> &'static Gpu {
+    let adapter = std::env::var("ODGPU_ADAPTER").ok();
+    match DeviceOptions::from_env()
+        .and_then(|o| Gpu::with_options(adapter.as_deref(), &DeviceOptions { guard: true, ..o }))
+    {
+        Ok(g) => Box::leak(Box::new(g)),
+        Err(e) => panic!("kernel tests need a GPU adapter (CI={}): {e:#}", std::env::var("CI").unwrap_or_default()),
+    }
+}
+
+/// Runs `f` with this thread's device with guard zones: a kernel that reads past a tensor's end
+/// reads NaN, and one that writes past it fails the next readback or sync.
+pub fn with_guarded_gpu<R>(f: impl FnOnce(&Gpu) -> R) -> R {
+    GPU_GUARDED.with(|g| f(g))
 }
 
 /// The default device as `odgpu` opens it (`ODGPU_ADAPTER`, `ODGPU_KERNELS`), or with subgroups
@@ -17,7 +35,8 @@ fn open(subgroups: Option<bool>) -> &'static Gpu {
     let adapter = std::env::var("ODGPU_ADAPTER").ok();
     let opened = match subgroups {
         None => Gpu::with_adapter(adapter.as_deref()),
-        Some(allow) => Gpu::with_options(adapter.as_deref(), allow),
+        Some(allow) => DeviceOptions::from_env()
+            .and_then(|o| Gpu::with_options(adapter.as_deref(), &DeviceOptions { subgroups: allow, ..o })),
     };
     match opened {
         Ok(g) => Box::leak(Box::new(g)),

@@ -178,3 +178,55 @@ fn textures_are_allocated_with_no_power_of_two_side() {
         }
     });
 }
+
+/// elementwise.wgsl's Params (n, nb, accumulate, scale): a dispatch told of more elements than
+/// its tensors have reads or writes past their ends, as a kernel with a wrong count would.
+fn elementwise_params(n: u32, value: f32) -> Vec<u8> {
+    [n.to_le_bytes(), 1u32.to_le_bytes(), 0u32.to_le_bytes(), value.to_le_bytes()].concat()
+}
+
+#[test]
+fn guard_zones_catch_a_write_past_a_tensors_end() {
+    use odgpu::gpu::KernelKey;
+    with_guarded_gpu(|gpu| {
+        let fill = KernelKey::new("elementwise", "fill_forward");
+        // An output that is read back is checked at once, and the error names the kernel.
+        let t = gpu.zeros(&[10]).unwrap();
+        gpu.dispatch(&fill, &elementwise_params(13, 2.0), &[t.rw(3)], [1, 1, 1]).unwrap();
+        let err = gpu.to_vec(&t).expect_err("three elements were written past the end").to_string();
+        assert!(err.contains("past the end of a [10] tensor") && err.contains("fill_forward"), "{err}");
+        // Dropped, it is checked again at the next sync (which leaves no breach for a later test).
+        drop(t);
+        assert!(gpu.sync().is_err());
+        // A tensor that is only dropped is checked at the next sync.
+        let u = gpu.zeros(&[5, 7]).unwrap();
+        gpu.dispatch(&fill, &elementwise_params(36, 1.0), &[u.rw(3)], [1, 1, 1]).unwrap();
+        drop(u);
+        let err = gpu.sync().expect_err("one element was written past the end").to_string();
+        assert!(err.contains("[5, 7] tensor (0 bytes past its last element)"), "{err}");
+        // A kernel that stays inside its tensor passes, here and on a buffer reused from the pool.
+        for _ in 0..2 {
+            let v = gpu.zeros(&[5, 7]).unwrap();
+            gpu.dispatch(&fill, &elementwise_params(35, 1.0), &[v.rw(3)], [1, 1, 1]).unwrap();
+            assert_eq!(gpu.to_vec(&v).unwrap(), vec![1.0; 35]);
+            drop(v);
+            gpu.sync().unwrap();
+        }
+    });
+}
+
+#[test]
+fn guard_zones_make_a_read_past_a_tensors_end_nan() {
+    use odgpu::gpu::KernelKey;
+    with_guarded_gpu(|gpu| {
+        // out[i] = a[i] + b[0] over 12 elements, with a of 9: the last three read a's zone.
+        let a = gpu.upload(&[9], &[1.0; 9]).unwrap();
+        let b = gpu.upload(&[1], &[0.5]).unwrap();
+        let out = gpu.zeros(&[12]).unwrap();
+        let add = KernelKey::new("elementwise", "add_forward");
+        gpu.dispatch(&add, &elementwise_params(12, 0.0), &[a.ro(1), b.ro(2), out.rw(3)], [1, 1, 1]).unwrap();
+        let got = gpu.to_vec(&out).unwrap();
+        assert_eq!(&got[..9], &[1.5; 9]);
+        assert!(got[9..].iter().all(|v| v.is_nan()), "past a's end: {:?}", &got[9..]);
+    });
+}

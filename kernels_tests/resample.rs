@@ -45,6 +45,36 @@ fn bilinear_forward_and_backward_match_reference() {
     });
 }
 
+/// One band of rows of a resize (the DPT head's banded tail): fewer output elements than input
+/// ones, in a size whose last workgroup is partly past the output's end. The forward computed
+/// the input's element count, so that workgroup's spare invocations wrote past the band: lavapipe
+/// dropped the writes, SwiftShader clamped them onto the band's last element (two columns of a
+/// 518x518 depth map off by metres). The guard zones see such a write on every driver.
+#[test]
+fn bilinear_rows_forward_writes_only_its_band() {
+    with_guarded_gpu(|gpu| {
+        // [B, H, W, C], output size, band rows.
+        let cases =
+            [([1, 37, 37, 8], (74, 74), (57, 13)), ([1, 11, 9, 3], (30, 17), (29, 1)), ([1, 8, 8, 4], (3, 5), (0, 3))];
+        for (i, &(dims, (oh, ow), (row0, rows))) in cases.iter().enumerate() {
+            for align in [true, false] {
+                let n: usize = dims.iter().product();
+                let x = rounded(&rand_vec(n, 90 + i as u64));
+                let t = upload(gpu, &dims, &x);
+                let y = k::resize_bilinear_rows_forward(gpu, &t, oh, ow, row0, rows, align).unwrap();
+                let whole = cpu::resize_bilinear_forward(dims, &x, oh, ow, align);
+                let c = dims[3];
+                let want = &whole[row0 * ow * c..(row0 + rows) * ow * c];
+                let what = format!(
+                    "resize_bilinear_rows_forward {dims:?} -> rows {row0}+{rows} of {oh}x{ow} align_corners={align}"
+                );
+                assert_close(&what, &read(gpu, &y), want, 1e-6, 1e-5);
+            }
+        }
+        gpu.sync().unwrap();
+    });
+}
+
 #[test]
 fn bicubic_forward_matches_reference_with_position_embedding_scales() {
     with_gpu(|gpu| {

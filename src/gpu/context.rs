@@ -9,6 +9,7 @@ use std::rc::Rc;
 
 use anyhow::{anyhow, bail, Context, Result};
 
+use super::guard::{self, SharedGuard, Zone, GUARD_BYTES};
 use super::pool::BufferPool;
 use super::shaders::{KernelKey, ShaderSource};
 use super::texture::TexturePool;
@@ -40,6 +41,32 @@ impl KernelChoice {
             other => bail!("{KERNELS_ENV}='{other}' is not one of auto, subgroup, portable"),
         }
     }
+}
+
+/// How a device is opened: the kernel families allowed and the guard zones (`gpu::guard`).
+#[derive(Clone, Copy, Debug)]
+pub struct DeviceOptions {
+    /// false runs the portable kernels even where the adapter has subgroups.
+    pub subgroups: bool,
+    /// Guard zones after every tensor (`ODGPU_GUARD=1`).
+    pub guard: bool,
+}
+
+impl DeviceOptions {
+    /// What the environment asks for: `ODGPU_KERNELS=portable` leaves subgroups off, and
+    /// `ODGPU_GUARD` turns the guard zones on.
+    pub fn from_env() -> Result<DeviceOptions> {
+        Ok(DeviceOptions {
+            subgroups: KernelChoice::from_env()? != KernelChoice::Portable,
+            guard: guard::guard_from_env()?,
+        })
+    }
+}
+
+/// The guard zones' state and the canary their fills copy from.
+struct Guard {
+    state: SharedGuard,
+    canary: wgpu::Buffer,
 }
 
 /// What the host has asked of the device: kernel dispatches, queue submits, host-to-device
@@ -165,6 +192,8 @@ pub struct Gpu {
     /// The first error the device reported (out of memory, validation), returned by the next
     /// `sync`: wgpu's default handler would panic instead.
     device_error: std::sync::Arc<std::sync::Mutex<Option<String>>>,
+    /// Guard zones after every tensor, where the device was opened with them.
+    guard: Option<Guard>,
 }
 
 struct Pipeline {
@@ -291,7 +320,7 @@ impl Gpu {
     /// Opens the adapter `wanted`, with the kernel family `ODGPU_KERNELS` asks for.
     pub fn with_adapter(wanted: Option<&str>) -> Result<Gpu> {
         let choice = KernelChoice::from_env()?;
-        let gpu = Gpu::with_options(wanted, choice != KernelChoice::Portable)?;
+        let gpu = Gpu::with_options(wanted, &DeviceOptions::from_env()?)?;
         if choice == KernelChoice::Subgroup && gpu.subgroup_size.is_none() {
             bail!(
                 "{KERNELS_ENV}=subgroup, but adapter '{}' has no fixed subgroup size (it reports {}..{}); \
@@ -304,8 +333,9 @@ impl Gpu {
         Ok(gpu)
     }
 
-    /// `allow_subgroups` false runs the portable kernels even where subgroups exist.
-    pub fn with_options(wanted: Option<&str>, allow_subgroups: bool) -> Result<Gpu> {
+    /// Opens the adapter `wanted` as `options` say.
+    pub fn with_options(wanted: Option<&str>, options: &DeviceOptions) -> Result<Gpu> {
+        let allow_subgroups = options.subgroups;
         let inst = instance();
         let adapters = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
         let reports: Vec<AdapterReport> =
@@ -364,6 +394,19 @@ impl Gpu {
         let fixed_subgroup = info.subgroup_min_size == info.subgroup_max_size;
         let subgroup_size =
             (subgroups && fixed_subgroup && info.subgroup_min_size >= 4).then_some(info.subgroup_min_size);
+        let guard = options.guard.then(|| Guard {
+            state: SharedGuard::default(),
+            canary: {
+                let b = device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("guard canary"),
+                    size: GUARD_BYTES,
+                    usage: wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                queue.write_buffer(&b, 0, &guard::canary_bytes());
+                b
+            },
+        });
         let uniform_align = limits.min_uniform_buffer_offset_alignment as u64;
         let uniform_ring = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("uniform ring"),
@@ -398,6 +441,7 @@ impl Gpu {
             counts: Cell::new(HostCounts::default()),
             profile: RefCell::new(None),
             device_error,
+            guard,
             binding_limit: Cell::new(None),
             band_budget: Cell::new(DEFAULT_BAND_BYTES),
             device,
@@ -524,11 +568,12 @@ impl Gpu {
         self.limits.max_texture_dimension_2d
     }
 
-    /// A new storage buffer (used by the pool; everything else asks the pool).
+    /// A new storage buffer (used by the pool; everything else asks the pool), with room for a
+    /// guard zone after any tensor it may hold where guard zones are on.
     pub(crate) fn create_storage_buffer(&self, bytes: u64) -> wgpu::Buffer {
         self.device.create_buffer(&wgpu::BufferDescriptor {
             label: None,
-            size: bytes,
+            size: if self.guard.is_some() { (bytes + GUARD_BYTES).min(self.limits.max_buffer_size) } else { bytes },
             usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         })
@@ -636,6 +681,13 @@ impl Gpu {
                 }
             }
         }
+        if let Some(g) = &self.guard {
+            for b in binds.iter().filter(|b| b.access == Access::ReadWrite) {
+                if let Resource::Buffer { buffer, .. } = b.resource {
+                    g.state.borrow_mut().note_writer(buffer, key.entry);
+                }
+            }
+        }
         let access: Vec<(u32, Access)> = binds.iter().map(|b| (b.binding, b.access)).collect();
         let pipeline = self.pipeline(key, &access);
         let profiling = self.profile.borrow().is_some();
@@ -738,6 +790,7 @@ impl Gpu {
 
     /// Blocks until the device has finished all submitted work.
     pub fn sync(&self) -> Result<()> {
+        self.record_retired_guard_zones();
         self.flush();
         self.count(|c| c.waits += 1);
         self.device
@@ -746,6 +799,87 @@ impl Gpu {
         self.recorder.borrow_mut().staged_write_bytes = 0;
         if let Some(e) = self.device_error.lock().ok().and_then(|mut first| first.take()) {
             bail!("{e}");
+        }
+        self.check_copied_guard_zones()
+    }
+
+    /// The guard zones' shared state, where the device has them.
+    pub(crate) fn guard_state(&self) -> Option<SharedGuard> {
+        self.guard.as_ref().map(|g| g.state.clone())
+    }
+
+    /// Records a fill of the guard zone at `start` in `buffer` with the canary (a tensor was
+    /// made there), after the copies of the zones retired so far: the buffer may be one of them.
+    pub(crate) fn fill_guard_zone(&self, buffer: &wgpu::Buffer, start: u64) {
+        let Some(g) = &self.guard else { return };
+        self.record_retired_guard_zones();
+        let mut rec = self.recorder.borrow_mut();
+        rec.pass = None;
+        let enc = rec.encoder.get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+        enc.copy_buffer_to_buffer(&g.canary, 0, buffer, start, Some(GUARD_BYTES));
+    }
+
+    /// An error where `zone_bytes`, read back from `buffer`'s guard zone, is not all canary.
+    pub(crate) fn check_guard_zone(&self, buffer: &wgpu::Buffer, zone: &Zone, zone_bytes: &[u8]) -> Result<()> {
+        let Some(g) = &self.guard else { return Ok(()) };
+        let state = g.state.borrow();
+        let writers = state.writers.get(buffer).map_or(&[][..], |w| w.as_slice());
+        match guard::breach(zone, writers, zone_bytes) {
+            Some(e) => bail!("{e}"),
+            None => Ok(()),
+        }
+    }
+
+    /// Records copies of the retired tensors' zones into readback buffers, for the next sync.
+    fn record_retired_guard_zones(&self) {
+        let Some(g) = &self.guard else { return };
+        let mut state = g.state.borrow_mut();
+        if state.retired.is_empty() {
+            return;
+        }
+        let mut rec = self.recorder.borrow_mut();
+        rec.pass = None;
+        let enc = rec.encoder.get_or_insert_with(|| self.device.create_command_encoder(&Default::default()));
+        for r in std::mem::take(&mut state.retired) {
+            let open = state.copied.last().is_some_and(|c| c.zones.len() < guard::ZONES_PER_READBACK);
+            if !open {
+                let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("guard zones"),
+                    size: GUARD_BYTES * guard::ZONES_PER_READBACK as u64,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                state.copied.push(guard::Copied { staging, zones: Vec::new() });
+            }
+            let c = state.copied.last_mut().expect("a readback buffer");
+            let at = c.zones.len() as u64 * GUARD_BYTES;
+            enc.copy_buffer_to_buffer(&r.buffer, r.zone.start, &c.staging, at, Some(GUARD_BYTES));
+            c.zones.push(r);
+        }
+    }
+
+    /// Reads back the zones copied so far and checks them (the device is idle: the end of
+    /// `sync`). The first breach is the error.
+    fn check_copied_guard_zones(&self) -> Result<()> {
+        let Some(g) = &self.guard else { return Ok(()) };
+        let copied = std::mem::take(&mut g.state.borrow_mut().copied);
+        for c in &copied {
+            c.staging.map_async(wgpu::MapMode::Read, .., |_| ());
+        }
+        if copied.is_empty() {
+            return Ok(());
+        }
+        self.device
+            .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
+            .map_err(|e| anyhow!("waiting for the GPU: {e}"))?;
+        for c in &copied {
+            let view = c.staging.get_mapped_range(..).map_err(|e| anyhow!("reading the guard zones: {e:?}"))?;
+            for (i, r) in c.zones.iter().enumerate() {
+                let at = i * GUARD_BYTES as usize;
+                if let Some(e) = guard::breach(&r.zone, &r.writers, &view[at..at + GUARD_BYTES as usize]) {
+                    bail!("{e}");
+                }
+            }
         }
         Ok(())
     }

@@ -1,12 +1,15 @@
 //! The GPU layer: device ownership, tensors, buffer pool, shader table and pipeline cache.
 
 pub mod context;
+pub mod guard;
 pub mod pool;
 pub mod shaders;
 pub mod tensor;
 pub mod texture;
 
-pub use context::{disable_device_select_layer, list_adapters, Access, AdapterReport, Bind, Gpu, HostCounts};
+pub use context::{
+    disable_device_select_layer, list_adapters, Access, AdapterReport, Bind, DeviceOptions, Gpu, HostCounts,
+};
 pub use shaders::KernelKey;
 pub use tensor::Tensor;
 pub use texture::Texture;

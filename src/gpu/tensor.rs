@@ -6,6 +6,7 @@ use std::rc::Rc;
 use anyhow::{bail, Result};
 
 use super::context::{Access, Bind, Gpu, Resource};
+use super::guard::{SharedGuard, Zone, GUARD_BYTES};
 use super::pool::{size_class, BufferPool};
 use super::texture::Texture;
 
@@ -20,14 +21,22 @@ struct Storage {
     staged: RefCell<Option<(Vec<u8>, u64, Rc<Texture>)>>,
     /// The buffer was destroyed and the staged texture is all that is left (`release_buffer`).
     released: Cell<bool>,
+    /// With guard zones on (`gpu::guard`): the zone after the tensor's bytes, and the shared
+    /// state that checks it when the tensor is dropped.
+    guard: Option<(SharedGuard, Zone)>,
 }
 
 impl Drop for Storage {
     fn drop(&mut self) {
         if let Some(b) = self.buffer.take() {
-            if !self.released.get() {
-                self.pool.borrow_mut().give_back(self.class, b);
+            if self.released.get() {
+                return;
             }
+            // The zone is checked at the next sync (its copy recorded before the buffer's next use).
+            if let Some((guard, zone)) = self.guard.take() {
+                guard.borrow_mut().retire(&b, zone);
+            }
+            self.pool.borrow_mut().give_back(self.class, b);
         }
     }
 }
@@ -116,16 +125,29 @@ impl Tensor {
     pub fn is_released(&self) -> bool {
         self.storage.released.get()
     }
+    /// The guard zone after this view's last element: where guard zones are on and the view is
+    /// the whole tensor (a prefix is followed by the rest of the tensor, not by its zone).
+    pub(crate) fn guard_zone(&self) -> Option<&Zone> {
+        self.storage.guard.as_ref().map(|(_, z)| z).filter(|z| z.start == self.bytes())
+    }
+    /// Bytes a binding of this view covers: its own, and its guard zone where it has one.
+    fn binding_bytes(&self) -> u64 {
+        self.bytes() + if self.guard_zone().is_some() { GUARD_BYTES } else { 0 }
+    }
     /// Binds the tensor read-only at `binding`.
     pub fn ro(&self, binding: u32) -> Bind<'_> {
-        Bind { binding, resource: Resource::Buffer { buffer: self.buffer(), size: self.bytes() }, access: Access::Read }
+        Bind {
+            binding,
+            resource: Resource::Buffer { buffer: self.buffer(), size: self.binding_bytes() },
+            access: Access::Read,
+        }
     }
     /// Binds the tensor read-write at `binding` (which may change it: staged copies go stale).
     pub fn rw(&self, binding: u32) -> Bind<'_> {
         self.touch();
         Bind {
             binding,
-            resource: Resource::Buffer { buffer: self.buffer(), size: self.bytes() },
+            resource: Resource::Buffer { buffer: self.buffer(), size: self.binding_bytes() },
             access: Access::ReadWrite,
         }
     }
@@ -154,6 +176,12 @@ impl Gpu {
                 (wanted, b)
             }
         };
+        // A zone only where the binding with it still fits the device's limit.
+        let room = buffer.size().min(self.max_binding_bytes());
+        let guard = self.guard_state().filter(|_| bytes + GUARD_BYTES <= room).map(|g| {
+            self.fill_guard_zone(&buffer, bytes);
+            (g, Zone { start: bytes, shape: shape.to_vec() })
+        });
         Ok(Tensor {
             storage: Rc::new(Storage {
                 buffer: Some(buffer),
@@ -162,6 +190,7 @@ impl Gpu {
                 version: Cell::new(0),
                 staged: RefCell::new(None),
                 released: Cell::new(false),
+                guard,
             }),
             shape: shape.to_vec(),
         })
@@ -205,7 +234,13 @@ impl Gpu {
         if t.is_released() {
             bail!("a {:?} tensor held only as a GEMM's texture cannot be read back", t.shape());
         }
-        let bytes = self.read(t.buffer(), t.bytes())?;
+        let Some(zone) = t.guard_zone() else {
+            return Ok(bytemuck::pod_collect_to_vec(&self.read(t.buffer(), t.bytes())?));
+        };
+        // The tensor and its zone in one readback: an output read back is checked at once.
+        let mut bytes = self.read(t.buffer(), t.bytes() + GUARD_BYTES)?;
+        self.check_guard_zone(t.buffer(), zone, &bytes[t.bytes() as usize..])?;
+        bytes.truncate(t.bytes() as usize);
         Ok(bytemuck::pod_collect_to_vec(&bytes))
     }
 

@@ -51,7 +51,10 @@ fn params(
         channels: i[3] as u32,
         align_corners: flag(align_corners),
         accumulate: flag(accumulate),
-        total: ensure_u32("resize", total.max(i.iter().product()))?,
+        // The elements the kernel computes, one per invocation: the output's for a forward pass
+        // (which may be smaller than the input: a band, a downsampling), the input's for the
+        // backward.
+        total: ensure_u32("resize", total)?,
         inv_scale_h: inv.0,
         inv_scale_w: inv.1,
         row0: 0,
