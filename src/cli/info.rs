@@ -57,5 +57,6 @@ pub fn run(open_gpu: impl FnOnce() -> Result<Gpu>) -> Result<()> {
             String::new()
         }
     );
+    println!("tiles: {}", gpu.plan().describe());
     Ok(())
 }

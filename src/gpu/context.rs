@@ -14,6 +14,7 @@ use super::pool::BufferPool;
 use super::shaders::{KernelKey, ShaderSource};
 use super::texture::TexturePool;
 use crate::kernels::matmul_tiled::TiledTile;
+use crate::kernels::plan::KernelPlan;
 
 /// Environment variable naming the adapter to use (an index from `odgpu info` or a substring of
 /// the adapter's name, case-insensitive). `--adapter` on the command line sets the same thing.
@@ -174,6 +175,8 @@ pub struct Gpu {
     /// Subgroup size the subgroup kernels are specialised for; `None` where subgroups are off or
     /// the adapter's size is not fixed (then the portable kernels run).
     pub subgroup_size: Option<u32>,
+    /// The tiles the kernels run at on this adapter.
+    plan: KernelPlan,
     pipelines: RefCell<HashMap<KernelKey, Rc<Pipeline>>>,
     layouts: RefCell<HashMap<Vec<(u32, Access)>, Rc<wgpu::BindGroupLayout>>>,
     pub(crate) pool: Rc<RefCell<BufferPool>>,
@@ -422,6 +425,7 @@ impl Gpu {
                 f16_available: available.contains(wgpu::Features::SHADER_F16),
             },
             subgroup_size,
+            plan: KernelPlan::for_adapter(&info.name, &info.driver, subgroup_size),
             limits,
             pipelines: RefCell::new(HashMap::new()),
             layouts: RefCell::new(HashMap::new()),
@@ -482,6 +486,11 @@ impl Gpu {
         let mut c = self.counts.get();
         f(&mut c);
         self.counts.set(c);
+    }
+
+    /// The tiles the kernels run at on this adapter (`kernels::plan`).
+    pub fn plan(&self) -> &KernelPlan {
+        &self.plan
     }
 
     pub fn gemm_tile_override(&self) -> Option<(u32, u32)> {

@@ -136,14 +136,9 @@ impl AttentionShape {
 }
 
 /// Query rows per workgroup of the subgroup forward: more rows amortise each lane's key and
-/// value texel loads. On lavapipe (1369 tokens, 6 heads x 64): 8 rows 13.4, 16 rows 19.9,
-/// 32 rows 24.5 GFLOP/s. GPUs get 8, like the GEMM's tile (not yet measured on one).
+/// value texel loads (the adapter's kernel plan, `kernels::plan`).
 fn subgroup_rows(gpu: &Gpu) -> u32 {
-    if gpu.report.device_type == "Cpu" {
-        32
-    } else {
-        8
-    }
+    gpu.plan().attention_rows
 }
 
 /// The subgroup forward's body, unrolled over rows, broadcast lanes and column groups.

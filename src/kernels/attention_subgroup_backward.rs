@@ -9,21 +9,10 @@ use crate::gpu::{Gpu, KernelKey, Tensor};
 
 /// Held rows per workgroup. More rows amortise each lane's texel loads over more products, at
 /// the price of registers and code: each row holds four (query) or six (key) vec4 per column
-/// group, so CPU devices take at most `ROW_GROUPS_ON_CPU` rows x column groups. GPUs get 8, like
-/// the forward (not yet measured on one).
+/// group, so the adapter's kernel plan bounds rows x column groups (`kernels::plan`).
 fn backward_rows(gpu: &Gpu, groups: u32) -> u32 {
-    if gpu.report.device_type == "Cpu" {
-        (ROW_GROUPS_ON_CPU / groups).clamp(8, 32)
-    } else {
-        8
-    }
+    gpu.plan().attention_backward_rows(groups)
 }
-
-/// On lavapipe (1369 tokens, 6 heads x 64 at 8 lanes, so two column groups, 2-core EPYC, both
-/// kernels): 8 rows 397 ms, 16 rows 302 ms, 32 rows 259-274 ms, 64 rows 307 ms and two minutes
-/// of LLVM compiling the unrolled body. At 4 lanes (four groups) 32 rows took minutes to
-/// compile as well: so 64 row-groups, 32 rows at 8 lanes, 16 at 4.
-const ROW_GROUPS_ON_CPU: u32 = 64;
 
 /// Which of the two kernels.
 #[derive(Clone, Copy, PartialEq)]

@@ -89,32 +89,22 @@ impl MatmulShape {
     }
 }
 
-/// Tile of the subgroup kernel: rows per workgroup, and vec4 column groups per lane.
-/// On a CPU device (lavapipe) each row amortises the lane's B texel loads and each column group
-/// the A broadcasts, and larger tiles kept paying past the register file. Measured on fc1
-/// (GFLOP/s, rows x column groups): 8x1 11.6, 12x1 14.2, 16x1 15.3, 24x1 16.6, 32x1 18.1,
-/// 16x2 18.8, 24x2 20.6, 32x2 22.0, 48x2 22.1, 64x2 22.6, 12x3 17.6, 8x4 14.8; 32x2 is kept
-/// (larger tiles waste work on small M and compile longer). A real GPU has far fewer registers
-/// per lane, so it gets 8x1 (not yet measured on one). `Gpu::set_gemm_tile` overrides it
-/// (`odgpu bench kernels --gemm-tile 24x2` for tuning on a new adapter).
+/// Tile of the subgroup kernel: rows per workgroup, and vec4 column groups per lane. Each row
+/// amortises the lane's B texel loads and each column group the A broadcasts; the adapter's
+/// kernel plan says how far that pays (`kernels::plan`, with the measurements).
+/// `Gpu::set_gemm_tile` overrides it (`odgpu bench kernels --gemm-tile 24x2` for tuning on a new
+/// adapter).
 pub fn gemm_tile(gpu: &Gpu) -> (u32, u32) {
-    gpu.gemm_tile_override().unwrap_or(if gpu.report.device_type == "Cpu" { (32, 2) } else { (8, 1) })
+    gpu.gemm_tile_override().unwrap_or(gpu.plan().gemm_tile)
 }
 
 /// Tile of the implicit-im2col convolution (forward and input gradient), where M is the output
-/// pixels and N the output channels (32 to 256 in the DPT head). On a CPU device 32x1, one tile
-/// for every Cout where `gemm_tile_for` gave 32x2 or 32x1: vits on lavapipe, 21 December 2026,
-/// binaries in turn, the head took 1.16-1.31 s at 518x518 against 1.33-1.40 s, the tiny training
-/// step 2.34-2.43 s against 2.52-2.73 s; with one pipeline fewer and a body half the size, a
-/// cold first forward compiled in 28 s against 43 s and peaked at 612 MB against 664 MB (442
-/// against 472 MB with Mesa's shader cache warm). 24x1 and 16x1 ran the head slower (1.39-1.49
-/// s), 12x2 slower still. Elsewhere, and under the override (`Gpu::set_gemm_tile`), it is
-/// `gemm_tile`.
+/// pixels and N the output channels (32 to 256 in the DPT head): the plan's, one tile for every
+/// Cout; under the override (`Gpu::set_gemm_tile`) it is `gemm_tile`.
 pub fn conv_tile(gpu: &Gpu) -> (u32, u32) {
-    if gpu.gemm_tile_override().is_none() && gpu.report.device_type == "Cpu" {
-        (32, 1)
-    } else {
-        gemm_tile(gpu)
+    match gpu.gemm_tile_override() {
+        None => gpu.plan().conv_tile,
+        Some(t) => t,
     }
 }
 
@@ -227,7 +217,7 @@ pub(crate) fn subgroup_body(
                 }
                 let load = match operands {
                     Operands::ImplicitB => {
-                        format!("load_im2col(qok{q} && bok{c}, qrow{q}, qy{q}, qxs{q}, bky{c}, bkx{c}, bc4_{c})")
+                        format!("load_im2col(qok{q} & bok{c}, qrow{q}, qy{q}, qxs{q}, bky{c}, bkx{c}, bc4_{c})")
                     }
                     _ => format!("textureLoad(tb, vec2<u32>(col4_{c}, k0 + {q}u), 0)"),
                 };

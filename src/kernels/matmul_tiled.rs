@@ -159,20 +159,12 @@ impl TiledTile {
     }
 }
 
-/// The default tile. A GPU gets the common WebGPU shape: 16x16 invocations of 4x4 outputs, a
-/// 64x64 tile, K steps of 16 (8 KiB of workgroup memory). On a CPU device (lavapipe) each staged
-/// value is read back per lane, so more outputs per invocation pay: 8x8 invocations of 8x8
-/// (64x64 tile). `Gpu::set_tiled_tile` overrides it (`odgpu bench kernels --tiled-tile
+/// The tile: the adapter's kernel plan's (`kernels::plan`: an unmeasured GPU gets the common
+/// WebGPU shape, 16x16 invocations of 4x4 outputs, a 64x64 tile, K steps of 16, 8 KiB of
+/// workgroup memory). `Gpu::set_tiled_tile` overrides it (`odgpu bench kernels --tiled-tile
 /// WGxRMxCNxBK` for tuning on a new adapter).
 pub fn tiled_tile(gpu: &Gpu) -> TiledTile {
-    if let Some(t) = gpu.tiled_tile_override() {
-        return t;
-    }
-    if gpu.report.device_type == "Cpu" {
-        TiledTile { wg: 8, rm: 2, cn: 2, bk: 16 }
-    } else {
-        TiledTile { wg: 16, rm: 1, cn: 1, bk: 16 }
-    }
+    gpu.tiled_tile_override().unwrap_or(gpu.plan().tiled_tile)
 }
 
 /// Parses `WGxRMxCNxBK` (e.g. `16x1x1x16`).
