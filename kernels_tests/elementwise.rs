@@ -38,6 +38,11 @@ fn unary_forward_matches_reference() {
             let want: Vec<f64> = x.iter().map(|v| v * -1.5).collect();
             assert_close("scale_forward", &read(gpu, &k::scale_forward(gpu, &t, -1.5).unwrap()), &want, 0.0, 1e-7);
         }
+        // A NaN stays NaN (training stops at a NaN depth), whatever the driver's exp() makes of it;
+        // the infinities saturate.
+        let t = gpu.upload(&[4], &[f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 0.0]).unwrap();
+        let y = read(gpu, &k::sigmoid_forward(gpu, &t).unwrap());
+        assert!(y[0].is_nan() && y[1] == 1.0 && y[2] == 0.0 && y[3] == 0.5, "sigmoid of NaN, inf, -inf, 0: {y:?}");
     });
 }
 

@@ -93,7 +93,10 @@ fn relu_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
 fn sigmoid_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(gid, nwg);
     if (i >= p.n) { return; }
-    store(i, 1.0 / (1.0 + exp(-a[i])));
+    // NaN in, NaN out, tested by its bits: a driver may assume NaN never occurs, and
+    // SwiftShader's exp() gave a finite value for it, so a model with a NaN weight trained on.
+    let x = a[i];
+    store(i, select(1.0 / (1.0 + exp(-x)), x, (bitcast<u32>(x) & 0x7fffffffu) > 0x7f800000u));
 }
 
 // a = y (the forward output), b = dy: dx = dy * y * (1 - y)
