@@ -14,6 +14,7 @@ thread_local! {
 
 /// The default device with guard zones after every tensor (`odgpu::gpu::guard`).
 fn open_guarded() -> &'static Gpu {
+    odgpu::logging::init_for_tests();
     let adapter = std::env::var("ODGPU_ADAPTER").ok();
     match DeviceOptions::from_env()
         .and_then(|o| Gpu::with_options(adapter.as_deref(), &DeviceOptions { guard: true, ..o }))
@@ -32,6 +33,7 @@ pub fn with_guarded_gpu<R>(f: impl FnOnce(&Gpu) -> R) -> R {
 /// The default device as `odgpu` opens it (`ODGPU_ADAPTER`, `ODGPU_KERNELS`), or with subgroups
 /// allowed or not.
 fn open(subgroups: Option<bool>) -> &'static Gpu {
+    odgpu::logging::init_for_tests();
     let adapter = std::env::var("ODGPU_ADAPTER").ok();
     let opened = match subgroups {
         None => Gpu::with_adapter(adapter.as_deref()),

@@ -20,6 +20,7 @@ pub mod io;
 pub mod kernels;
 pub mod lidar;
 pub mod loaders;
+pub mod logging;
 pub mod model;
 pub mod plot;
 pub mod reference;

@@ -2,6 +2,7 @@ use std::process::ExitCode;
 
 fn main() -> ExitCode {
     odgpu::gpu::disable_device_select_layer();
+    odgpu::logging::init();
     // Before any thread starts: MPI is initialised here under a launcher (the `mpi` feature).
     let comm = odgpu::dist::Comm::init();
     match odgpu_cli::run(&comm) {

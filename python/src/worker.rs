@@ -63,6 +63,8 @@ impl Worker {
         std::thread::Builder::new()
             .name(format!("odgpu-gpu-{key}"))
             .spawn(move || {
+                // wgpu's warnings and the validation layer's errors on stderr, as the CLI has them.
+                odgpu::logging::init();
                 let gpu = match adapter {
                     Some(a) => Gpu::with_adapter(Some(&a)),
                     None => Gpu::new(),

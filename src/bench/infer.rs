@@ -6,6 +6,7 @@ use std::time::Instant;
 use anyhow::Result;
 
 use crate::autograd::Graph;
+use crate::gpu::context::CompileStat;
 use crate::gpu::{Gpu, HostCounts};
 use crate::model::{DepthAnything, ModelConfig, OutputKind};
 
@@ -40,6 +41,8 @@ pub struct InferBench {
     pub first_s: f64,
     /// Pipelines the device made by the end (every one the runs used).
     pub pipelines: usize,
+    /// Each pipeline's compile (the driver's time and peak resident memory), in the order made.
+    pub compiles: Vec<CompileStat>,
     /// With `profile`: (kernel, dispatches, seconds) of one more run, each dispatch waited for.
     pub kernels: Vec<(&'static str, u32, f64)>,
     /// What one whole forward pass and the depth's readback asked of the host (no timing syncs
@@ -66,6 +69,8 @@ pub fn bench_infer(
         anyhow::bail!("--size/--width must be positive multiples of {p}, got {height}x{width}");
     }
     let rss_before = super::peak_rss_bytes();
+    // Every pipeline the model's building and first run make, measured one by one.
+    gpu.set_compile_watch(true);
     let model = DepthAnything::random(gpu, &cfg, 1)?;
     gpu.sync()?;
     let weights_bytes = gpu.memory().1;
@@ -100,6 +105,7 @@ pub fn bench_infer(
             anyhow::bail!("bench infer: the random model produced a non-finite depth");
         }
         if rep == 0 {
+            gpu.set_compile_watch(false);
             first_s = (t2 - t0).as_secs_f64();
         } else {
             enc.push((t1 - t0).as_secs_f64());
@@ -142,6 +148,7 @@ pub fn bench_infer(
         rss_peak: super::peak_rss_bytes(),
         first_s,
         pipelines: gpu.pipeline_count(),
+        compiles: gpu.compiles(),
         kernels,
         host,
     })

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Args, Subcommand};
 
+use odgpu::gpu::context::CompileStat;
 use odgpu::gpu::Gpu;
 use odgpu::kernels::matmul_tiled::TiledTile;
 
@@ -94,6 +95,30 @@ fn parse_tiled_tile(s: &str) -> std::result::Result<TiledTile, String> {
     odgpu::kernels::matmul_tiled::parse_tiled_tile(s).map_err(|e| e.to_string())
 }
 
+/// The compiles `bench infer` measured (each was also reported on stderr as it ran): the total,
+/// and the slowest and the most memory-hungry five.
+fn print_compiles(compiles: &[CompileStat]) {
+    if compiles.is_empty() {
+        return;
+    }
+    let total: f64 = compiles.iter().map(|c| c.seconds).sum();
+    println!("  compiles: {} pipelines in {total:.2} s (created and first dispatched, one at a time)", compiles.len());
+    let line = |c: &CompileStat| match c.peak_bytes {
+        Some(b) => format!("{} [{}] {:.2} s, +{} MB resident", c.entry, c.variant, c.seconds, b >> 20),
+        None => format!("{} [{}] {:.2} s", c.entry, c.variant, c.seconds),
+    };
+    let mut by_time: Vec<&CompileStat> = compiles.iter().collect();
+    by_time.sort_by(|a, b| b.seconds.total_cmp(&a.seconds));
+    for c in by_time.iter().take(5) {
+        println!("    slowest: {}", line(c));
+    }
+    let mut by_memory: Vec<&CompileStat> = compiles.iter().filter(|c| c.peak_bytes.is_some()).collect();
+    by_memory.sort_by_key(|c| std::cmp::Reverse(c.peak_bytes));
+    for c in by_memory.iter().take(3) {
+        println!("    most memory: {}", line(c));
+    }
+}
+
 fn parse_tile(s: &str) -> std::result::Result<(u32, u32), String> {
     let bad = || format!("'{s}' is not ROWSxCOLS with both positive, e.g. 32x2");
     let (r, c) = s.split_once(['x', 'X']).ok_or_else(bad)?;
@@ -178,6 +203,7 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
                 "  host per forward: {} dispatches in {} submits, {} writes, {} readbacks, {} waits for the device",
                 h.dispatches, h.submits, h.writes, h.readbacks, h.waits
             );
+            print_compiles(&b.compiles);
             print_kernel_profile(&b.kernels);
             Ok(())
         }

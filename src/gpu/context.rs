@@ -64,6 +64,17 @@ impl DeviceOptions {
     }
 }
 
+/// What compiling one pipeline cost: the driver's time to create it and run its first dispatch
+/// (lavapipe compiles at the first dispatch, SwiftShader at creation), and the most resident
+/// memory above the start the process took meanwhile (None where /proc does not say).
+#[derive(Clone, Debug)]
+pub struct CompileStat {
+    pub entry: &'static str,
+    pub variant: String,
+    pub seconds: f64,
+    pub peak_bytes: Option<u64>,
+}
+
 /// The guard zones' state and the canary their fills copy from.
 struct Guard {
     state: SharedGuard,
@@ -197,6 +208,9 @@ pub struct Gpu {
     device_error: std::sync::Arc<std::sync::Mutex<Option<String>>>,
     /// Guard zones after every tensor, where the device was opened with them.
     guard: Option<Guard>,
+    /// Whether each new pipeline's compile is measured (and reported on stderr as it happens).
+    compile_watch: Cell<bool>,
+    compiles: RefCell<Vec<CompileStat>>,
 }
 
 struct Pipeline {
@@ -229,6 +243,12 @@ fn instance() -> wgpu::Instance {
     let backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
     let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
     desc.backends = wgpu::Backends::from_env().unwrap_or(backends);
+    // No shader debug info unless WGPU_DEBUG=1 asks for it: naga then names WGSL as the SPIR-V
+    // source language, which Debian 12's validation layer (1.3.239) rejects as invalid SPIR-V in
+    // every shader; the validation itself (debug builds, WGPU_VALIDATION=1) is unaffected.
+    if std::env::var_os("WGPU_DEBUG").is_none() {
+        desc.flags.remove(wgpu::InstanceFlags::DEBUG);
+    }
     wgpu::Instance::new(desc)
 }
 
@@ -446,6 +466,8 @@ impl Gpu {
             profile: RefCell::new(None),
             device_error,
             guard,
+            compile_watch: Cell::new(false),
+            compiles: RefCell::new(Vec::new()),
             binding_limit: Cell::new(None),
             band_budget: Cell::new(DEFAULT_BAND_BYTES),
             device,
@@ -698,6 +720,8 @@ impl Gpu {
             }
         }
         let access: Vec<(u32, Access)> = binds.iter().map(|b| (b.binding, b.access)).collect();
+        let watch = self.compile_watch.get() && !self.pipelines.borrow().contains_key(key);
+        let compile = if watch { Some(self.start_compile_watch(key)?) } else { None };
         let pipeline = self.pipeline(key, &access);
         let profiling = self.profile.borrow().is_some();
         if profiling {
@@ -759,6 +783,9 @@ impl Gpu {
         if full {
             self.flush();
         }
+        if let Some(started) = compile {
+            self.finish_compile_watch(key, started)?;
+        }
         if profiling {
             self.sync()?;
             let secs = started.elapsed().as_secs_f64();
@@ -768,6 +795,45 @@ impl Gpu {
                 e.1 += secs;
             }
         }
+        Ok(())
+    }
+
+    /// Measures (or stops measuring) each new pipeline's compile: the time to create it and run
+    /// its first dispatch, waited for alone, and the peak resident memory meanwhile. Each is
+    /// reported on stderr as it happens, the kernel's name before the compile starts, so that a
+    /// driver that runs out of memory on one shows which.
+    pub fn set_compile_watch(&self, on: bool) {
+        self.compile_watch.set(on);
+    }
+
+    /// The compiles measured so far, in order.
+    pub fn compiles(&self) -> Vec<CompileStat> {
+        self.compiles.borrow().clone()
+    }
+
+    fn start_compile_watch(&self, key: &KernelKey) -> Result<(std::time::Instant, Option<super::rss::RssWatch>)> {
+        self.sync()?;
+        eprint!("  compiling {} [{}] ... ", key.entry, key.variant());
+        Ok((std::time::Instant::now(), super::rss::RssWatch::start()))
+    }
+
+    fn finish_compile_watch(
+        &self,
+        key: &KernelKey,
+        (started, rss): (std::time::Instant, Option<super::rss::RssWatch>),
+    ) -> Result<()> {
+        self.sync()?;
+        let stat = CompileStat {
+            entry: key.entry,
+            variant: key.variant(),
+            seconds: started.elapsed().as_secs_f64(),
+            peak_bytes: rss.map(|w| w.stop()),
+        };
+        match stat.peak_bytes {
+            Some(b) => eprintln!("{:.2} s, +{} MB resident", stat.seconds, b >> 20),
+            None => eprintln!("{:.2} s", stat.seconds),
+        }
+        self.compiles.borrow_mut().push(stat);
         Ok(())
     }
 
@@ -808,6 +874,9 @@ impl Gpu {
         self.recorder.borrow_mut().staged_write_bytes = 0;
         if let Some(e) = self.device_error.lock().ok().and_then(|mut first| first.take()) {
             bail!("{e}");
+        }
+        if let Some(e) = crate::logging::take_validation_error() {
+            bail!("the Vulkan validation layer reported an error: {e}");
         }
         self.check_copied_guard_zones()
     }

@@ -3,6 +3,7 @@
 pub mod context;
 pub mod guard;
 pub mod pool;
+pub mod rss;
 pub mod shaders;
 pub mod tensor;
 pub mod texture;

@@ -107,6 +107,25 @@ impl KernelKey {
         self
     }
 
+    /// The specialisation in a few words: its constants (`SG=4 ROWS=16`) and the generator's
+    /// arguments, for compile reports.
+    pub fn variant(&self) -> String {
+        let mut parts: Vec<String> = self
+            .consts
+            .lines()
+            .filter_map(|l| {
+                let l = l.trim().strip_prefix("const ")?;
+                let (name, rest) = l.split_once(':')?;
+                let value = rest.split_once('=')?.1.trim().trim_end_matches(';').trim_end_matches('u');
+                Some(format!("{}={value}", name.trim()))
+            })
+            .collect();
+        if let Some(g) = &self.generated {
+            parts.push(format!("generated {:?}", g.args));
+        }
+        parts.join(" ")
+    }
+
     pub fn source(&self) -> ShaderSource {
         let body = shader_text(self.file);
         // A file with one generated entry point marks its body `//@GENERATED`; a file with
