@@ -175,7 +175,7 @@ fn conv2d_chain_matches_reference() {
         ([1, 7, 6, 16], Some(ResizeFirst::whole(13, 11, true)), vec![(3, 8, 1, 1, false), (1, 4, 1, 0, true)], false),
         (
             [1, 7, 6, 16],
-            Some(ResizeFirst { out_h: 13, out_w: 11, row0: 4, rows: 5, align_corners: true }),
+            Some(ResizeFirst { out_h: 13, out_w: 11, row0: 4, rows: 5, align_corners: true, input: None }),
             vec![(3, 8, 1, 1, false), (1, 4, 1, 0, true)],
             false,
         ),

@@ -160,6 +160,33 @@ fn banded_output_head_matches_the_whole_one() {
 }
 
 #[test]
+fn the_banded_tail_reads_rows_of_a_map_too_large_to_bind() {
+    // vitl at 1036x1036: output_conv1's 592x592x128 map (171 MiB) is over a 128 MiB binding, so
+    // each band of the tail resizes a copy of the rows it reads. Here the tiny preset at 518x518
+    // (a 296x296x16 map, 5.6 MB) under a 4 MiB binding limit, against the whole head.
+    use odgpu::model::{DepthAnything, ModelConfig, OutputKind};
+    with_each_gpu(|gpu| {
+        let cfg = ModelConfig::preset("tiny", OutputKind::Metric { max_depth: 80.0 }).unwrap();
+        let model = DepthAnything::random(gpu, &cfg, 3).unwrap();
+        let x: Vec<f32> = (0..3 * 518 * 518usize).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
+        let run = || {
+            let g = Graph::no_grad(gpu);
+            let out = model.forward(&g, &g.constant(gpu.upload(&[1, 3, 518, 518], &x).unwrap())).unwrap();
+            gpu.to_vec(&out.depth.value).unwrap()
+        };
+        let default_budget = gpu.band_bytes();
+        gpu.set_band_bytes(u64::MAX);
+        let whole = run();
+        gpu.set_band_bytes(default_budget);
+        gpu.set_binding_limit(Some(4 << 20));
+        let rows = run();
+        gpu.set_binding_limit(None);
+        let want: Vec<f64> = whole.iter().map(|&v| v as f64).collect();
+        assert_close("tail from rows of output_conv1's map", &rows, &want, 1e-4, 1e-6);
+    });
+}
+
+#[test]
 fn weights_held_as_textures_give_the_same_depth() {
     // A predictor frees the buffers of the encoder's GEMM weights once they are staged into the
     // textures the subgroup GEMMs read (before its first forward pass): the depth must be that

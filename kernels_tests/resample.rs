@@ -61,7 +61,7 @@ fn bilinear_rows_forward_writes_only_its_band() {
                 let n: usize = dims.iter().product();
                 let x = rounded(&rand_vec(n, 90 + i as u64));
                 let t = upload(gpu, &dims, &x);
-                let y = k::resize_bilinear_rows_forward(gpu, &t, oh, ow, row0, rows, align).unwrap();
+                let y = k::resize_bilinear_rows_forward(gpu, &t, None, oh, ow, row0, rows, align).unwrap();
                 let whole = cpu::resize_bilinear_forward(dims, &x, oh, ow, align);
                 let c = dims[3];
                 let want = &whole[row0 * ow * c..(row0 + rows) * ow * c];
@@ -69,6 +69,20 @@ fn bilinear_rows_forward_writes_only_its_band() {
                     "resize_bilinear_rows_forward {dims:?} -> rows {row0}+{rows} of {oh}x{ow} align_corners={align}"
                 );
                 assert_close(&what, &read(gpu, &y), want, 1e-6, 1e-5);
+                // From only the input rows the band reads (an input too large for one binding).
+                let (first, end) = k::bilinear_input_rows(dims[1], oh, row0, rows, align);
+                let row = dims[2] * c;
+                let band = upload(gpu, &[1, end - first, dims[2], c], &x[first * row..end * row]);
+                let input = Some(k::InputRows { height: dims[1], first });
+                let y = k::resize_bilinear_rows_forward(gpu, &band, input, oh, ow, row0, rows, align).unwrap();
+                assert_close(&format!("{what}, from input rows {first}..{end}"), &read(gpu, &y), want, 1e-6, 1e-5);
+                if end - first > 1 && end < dims[1] {
+                    // One row short of what the band reads: refused, not read past.
+                    let short = upload(gpu, &[1, end - first - 1, dims[2], c], &x[first * row..(end - 1) * row]);
+                    let err =
+                        k::resize_bilinear_rows_forward(gpu, &short, input, oh, ow, row0, rows, align).unwrap_err();
+                    assert!(err.to_string().contains("x holds rows"), "{err}");
+                }
             }
         }
         gpu.sync().unwrap();

@@ -20,8 +20,11 @@ struct Params {
     // (a band of a resize too large for one buffer); row0 = 0, out_rows = out_h otherwise.
     row0: u32,
     out_rows: u32,
-    _pad0: u32,
-    _pad1: u32,
+    // The bilinear forwards' x holds input rows in_row0 .. in_row0 + in_rows of the in_h-row
+    // input (the rows a band reads, from an input too large for one binding); 0 and in_h
+    // otherwise.
+    in_row0: u32,
+    in_rows: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -66,8 +69,8 @@ fn resize_bilinear_forward(@builtin(global_invocation_id) gid: vec3<u32>, @built
     let b = pix / (p.out_w * p.out_rows);
     let ty = linear_taps(oy, p.in_h, linear_scale(p.in_h, p.out_h));
     let tx = linear_taps(ox, p.in_w, linear_scale(p.in_w, p.out_w));
-    let row0 = (b * p.in_h + ty.i0) * p.in_w;
-    let row1 = (b * p.in_h + ty.i1) * p.in_w;
+    let row0 = (b * p.in_rows + ty.i0 - p.in_row0) * p.in_w;
+    let row1 = (b * p.in_rows + ty.i1 - p.in_row0) * p.in_w;
     let v00 = x[(row0 + tx.i0) * p.channels + c];
     let v01 = x[(row0 + tx.i1) * p.channels + c];
     let v10 = x[(row1 + tx.i0) * p.channels + c];
@@ -92,8 +95,8 @@ fn bilinear4(idx: u32) -> vec4<f32> {
     let b = pix / (p.out_w * p.out_rows);
     let ty = linear_taps(oy, p.in_h, linear_scale(p.in_h, p.out_h));
     let tx = linear_taps(ox, p.in_w, linear_scale(p.in_w, p.out_w));
-    let row0 = (b * p.in_h + ty.i0) * p.in_w;
-    let row1 = (b * p.in_h + ty.i1) * p.in_w;
+    let row0 = (b * p.in_rows + ty.i0 - p.in_row0) * p.in_w;
+    let row1 = (b * p.in_rows + ty.i1 - p.in_row0) * p.in_w;
     let v00 = x4[(row0 + tx.i0) * c4s + c];
     let v01 = x4[(row0 + tx.i1) * c4s + c];
     let v10 = x4[(row1 + tx.i0) * c4s + c];

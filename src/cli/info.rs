@@ -3,7 +3,21 @@
 
 use anyhow::Result;
 
-use odgpu::gpu::{context::ADAPTER_ENV, list_adapters, Gpu};
+use odgpu::gpu::context::{limit_needs, ADAPTER_ENV};
+use odgpu::gpu::{list_adapters, Gpu};
+
+fn wgpu_defaults() -> odgpu::gpu::context::WgpuLimits {
+    odgpu::gpu::context::WgpuLimits::default()
+}
+
+/// A limit's value, in MiB where it is a byte count of a MiB or more.
+fn show(v: u64) -> String {
+    if v >= 1 << 20 && v.is_multiple_of(1 << 20) {
+        format!("{} MiB", v >> 20)
+    } else {
+        v.to_string()
+    }
+}
 
 /// Lists the adapters before opening the chosen one, so the list shows even when that fails.
 pub fn run(open_gpu: impl FnOnce() -> Result<Gpu>) -> Result<()> {
@@ -18,14 +32,16 @@ pub fn run(open_gpu: impl FnOnce() -> Result<Gpu>) -> Result<()> {
     let gpu = open_gpu()?;
     let r = &gpu.report;
     println!("chosen: [{}] {}", r.index, r.name);
-    let l = &gpu.limits;
-    println!("limits:");
-    println!("  max_buffer_size                      {} MiB", l.max_buffer_size >> 20);
-    println!("  max_storage_buffer_binding_size      {} MiB", l.max_storage_buffer_binding_size >> 20);
-    println!("  max_storage_buffers_per_shader_stage {}", l.max_storage_buffers_per_shader_stage);
-    println!("  max_compute_workgroup_storage_size   {} KiB", l.max_compute_workgroup_storage_size >> 10);
-    println!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
-    println!("  max_compute_workgroups_per_dimension {}", l.max_compute_workgroups_per_dimension);
+    let webgpu = gpu.limits == wgpu_defaults();
+    println!(
+        "limits ({}):",
+        if webgpu { "the WebGPU defaults, ODGPU_LIMITS=webgpu or --limits webgpu" } else { "all the adapter offers" }
+    );
+    println!("  {:<40} {:>12} {:>12} {:>12}", "", "odgpu needs", "offered", "in use");
+    let in_use = limit_needs(&gpu.limits);
+    for (need, used) in limit_needs(&gpu.adapter_limits).iter().zip(&in_use) {
+        println!("  {:<40} {:>12} {:>12} {:>12}", need.name, show(need.needed), show(need.offered), show(used.offered));
+    }
     println!("  subgroup size                        {}..{}", r.subgroup_min_size, r.subgroup_max_size);
     println!("features in use:");
     println!(

@@ -14,7 +14,8 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 use odgpu::dist::Comm;
-use odgpu::gpu::Gpu;
+use odgpu::gpu::context::{LimitsChoice, ADAPTER_ENV};
+use odgpu::gpu::{DeviceOptions, Gpu};
 
 #[derive(Parser)]
 #[command(name = "odgpu", version, about = "Metric monocular depth for orchards and vineyards, on any Vulkan GPU")]
@@ -22,6 +23,10 @@ struct Cli {
     /// GPU adapter: an index from `odgpu info` or part of its name (also ODGPU_ADAPTER).
     #[arg(long, global = true)]
     adapter: Option<String>,
+    /// Device limits: `adapter` (all it offers) or `webgpu` (only the WebGPU defaults, what
+    /// embedded GPUs and browsers guarantee); also ODGPU_LIMITS.
+    #[arg(long, global = true, value_parser = parse_limits)]
+    limits: Option<LimitsChoice>,
     #[command(subcommand)]
     command: Command,
 }
@@ -48,11 +53,28 @@ enum Command {
     Bench(bench::BenchArgs),
 }
 
+/// The global options that choose and open the device.
+struct DeviceArgs {
+    adapter: Option<String>,
+    limits: Option<LimitsChoice>,
+}
+
+fn parse_limits(s: &str) -> std::result::Result<LimitsChoice, String> {
+    LimitsChoice::parse(s).map_err(|e| e.to_string())
+}
+
 /// The adapter: --adapter (or ODGPU_ADAPTER) when given; one of several ranks of a job on a
-/// machine takes the machine's adapters round-robin by its local rank, and says which.
-fn open_gpu(adapter: &Option<String>, comm: &Comm) -> Result<Gpu> {
+/// machine takes the machine's adapters round-robin by its local rank, and says which. The
+/// environment's device options (`ODGPU_KERNELS`, `ODGPU_LIMITS`, `ODGPU_GUARD`), with --limits
+/// over ODGPU_LIMITS.
+fn open_gpu(device: &DeviceArgs, comm: &Comm) -> Result<Gpu> {
+    let adapter = &device.adapter;
+    let mut options = DeviceOptions::from_env()?;
+    if let Some(l) = device.limits {
+        options.limits = l;
+    }
     if comm.is_distributed() {
-        let gpu = Gpu::for_rank(adapter.as_deref(), comm.local_rank())?;
+        let gpu = Gpu::for_rank(adapter.as_deref(), comm.local_rank(), &options)?;
         let r = &gpu.report;
         eprintln!(
             "{}adapter [{}] {} (local rank {} of {})",
@@ -64,10 +86,8 @@ fn open_gpu(adapter: &Option<String>, comm: &Comm) -> Result<Gpu> {
         );
         return Ok(gpu);
     }
-    match adapter {
-        Some(a) => Gpu::with_adapter(Some(a)),
-        None => Gpu::new(),
-    }
+    let wanted = adapter.clone().or_else(|| std::env::var(ADAPTER_ENV).ok()).filter(|s| !s.trim().is_empty());
+    Gpu::with_options(wanted.as_deref(), &options)
 }
 
 /// The commands that do not split their work over ranks refuse to run as several.
@@ -83,16 +103,17 @@ fn alone(comm: &Comm, what: &str) -> Result<()> {
 }
 
 pub fn run(comm: &Comm) -> Result<()> {
-    let cli = Cli::parse();
-    match cli.command {
-        Command::Info => info::run(|| open_gpu(&cli.adapter, comm)),
-        Command::Infer(args) => infer::run(&open_gpu(&cli.adapter, comm)?, comm, &args),
+    let Cli { adapter, limits, command } = Cli::parse();
+    let device = DeviceArgs { adapter, limits };
+    match command {
+        Command::Info => info::run(|| open_gpu(&device, comm)),
+        Command::Infer(args) => infer::run(&open_gpu(&device, comm)?, comm, &args),
         Command::Project(args) => project::run(comm, &args),
-        Command::Eval(args) => alone(comm, "eval").and_then(|_| eval::run(|| open_gpu(&cli.adapter, comm), &args)),
-        Command::Train(args) => train::run(&open_gpu(&cli.adapter, comm)?, comm, &args),
-        Command::Demo(args) => alone(comm, "demo").and_then(|_| demo::run(&open_gpu(&cli.adapter, comm)?, &args)),
-        Command::Stereo(args) => stereo::run(&open_gpu(&cli.adapter, comm)?, comm, &args),
-        Command::Synth(args) => alone(comm, "synth").and_then(|_| synth::run(|| open_gpu(&cli.adapter, comm), &args)),
-        Command::Bench(args) => alone(comm, "bench").and_then(|_| bench::run(&open_gpu(&cli.adapter, comm)?, args)),
+        Command::Eval(args) => alone(comm, "eval").and_then(|_| eval::run(|| open_gpu(&device, comm), &args)),
+        Command::Train(args) => train::run(&open_gpu(&device, comm)?, comm, &args),
+        Command::Demo(args) => alone(comm, "demo").and_then(|_| demo::run(&open_gpu(&device, comm)?, &args)),
+        Command::Stereo(args) => stereo::run(&open_gpu(&device, comm)?, comm, &args),
+        Command::Synth(args) => alone(comm, "synth").and_then(|_| synth::run(|| open_gpu(&device, comm), &args)),
+        Command::Bench(args) => alone(comm, "bench").and_then(|_| bench::run(&open_gpu(&device, comm)?, args)),
     }
 }

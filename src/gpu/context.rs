@@ -44,24 +44,142 @@ impl KernelChoice {
     }
 }
 
-/// How a device is opened: the kernel families allowed and the guard zones (`gpu::guard`).
+/// wgpu's limits type, for callers that do not depend on wgpu themselves.
+pub type WgpuLimits = wgpu::Limits;
+
+/// Which limits the device is opened with (`ODGPU_LIMITS`, `--limits`).
+pub const LIMITS_ENV: &str = "ODGPU_LIMITS";
+
+/// The limits asked of the device.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LimitsChoice {
+    /// Everything the adapter offers (the default).
+    Adapter,
+    /// Only the WebGPU specification's defaults (`wgpu::Limits::default()`): what every WebGPU
+    /// implementation guarantees, and about what embedded GPUs (Mali, Adreno, V3D, PowerVR)
+    /// offer. wgpu's validation then holds odgpu to them.
+    WebGpu,
+}
+
+impl LimitsChoice {
+    pub fn parse(text: &str) -> Result<LimitsChoice> {
+        match text.trim() {
+            "" | "adapter" => Ok(LimitsChoice::Adapter),
+            "webgpu" => Ok(LimitsChoice::WebGpu),
+            other => bail!("limits '{other}' are not one of adapter, webgpu"),
+        }
+    }
+
+    /// Reads `ODGPU_LIMITS` (unset or empty: the adapter's).
+    pub fn from_env() -> Result<LimitsChoice> {
+        LimitsChoice::parse(&std::env::var(LIMITS_ENV).unwrap_or_default())
+            .with_context(|| format!("reading {LIMITS_ENV}"))
+    }
+}
+
+/// How a device is opened: the kernel families allowed, the limits and the guard zones
+/// (`gpu::guard`).
 #[derive(Clone, Copy, Debug)]
 pub struct DeviceOptions {
     /// false runs the portable kernels even where the adapter has subgroups.
     pub subgroups: bool,
+    /// Refuse an adapter without a fixed subgroup size (`ODGPU_KERNELS=subgroup`).
+    pub require_subgroups: bool,
+    pub limits: LimitsChoice,
     /// Guard zones after every tensor (`ODGPU_GUARD=1`).
     pub guard: bool,
 }
 
 impl DeviceOptions {
-    /// What the environment asks for: `ODGPU_KERNELS=portable` leaves subgroups off, and
-    /// `ODGPU_GUARD` turns the guard zones on.
+    /// What the environment asks for: `ODGPU_KERNELS` the family, `ODGPU_LIMITS` the limits and
+    /// `ODGPU_GUARD` the guard zones.
     pub fn from_env() -> Result<DeviceOptions> {
+        let family = KernelChoice::from_env()?;
         Ok(DeviceOptions {
-            subgroups: KernelChoice::from_env()? != KernelChoice::Portable,
+            subgroups: family != KernelChoice::Portable,
+            require_subgroups: family == KernelChoice::Subgroup,
+            limits: LimitsChoice::from_env()?,
             guard: guard::guard_from_env()?,
         })
     }
+}
+
+/// One limit odgpu's kernels depend on: its name, what odgpu needs (the WebGPU default, which
+/// every kernel keeps within) and what the adapter offers.
+pub struct LimitNeed {
+    pub name: &'static str,
+    pub needed: u64,
+    pub offered: u64,
+}
+
+/// The limits odgpu's kernels depend on, needed against offered (`odgpu info` prints them).
+pub fn limit_needs(offered: &wgpu::Limits) -> Vec<LimitNeed> {
+    let need = wgpu::Limits::default();
+    let row = |name, needed: u64, offered: u64| LimitNeed { name, needed, offered };
+    vec![
+        row(
+            "max_storage_buffers_per_shader_stage",
+            need.max_storage_buffers_per_shader_stage as u64,
+            offered.max_storage_buffers_per_shader_stage as u64,
+        ),
+        row(
+            "max_storage_textures_per_shader_stage",
+            need.max_storage_textures_per_shader_stage as u64,
+            offered.max_storage_textures_per_shader_stage as u64,
+        ),
+        row(
+            "max_sampled_textures_per_shader_stage",
+            need.max_sampled_textures_per_shader_stage as u64,
+            offered.max_sampled_textures_per_shader_stage as u64,
+        ),
+        row(
+            "max_compute_workgroup_storage_size",
+            need.max_compute_workgroup_storage_size as u64,
+            offered.max_compute_workgroup_storage_size as u64,
+        ),
+        row(
+            "max_compute_invocations_per_workgroup",
+            need.max_compute_invocations_per_workgroup as u64,
+            offered.max_compute_invocations_per_workgroup as u64,
+        ),
+        row(
+            "max_compute_workgroup_size_x",
+            need.max_compute_workgroup_size_x as u64,
+            offered.max_compute_workgroup_size_x as u64,
+        ),
+        row(
+            "max_compute_workgroups_per_dimension",
+            need.max_compute_workgroups_per_dimension as u64,
+            offered.max_compute_workgroups_per_dimension as u64,
+        ),
+        row(
+            "max_storage_buffer_binding_size",
+            need.max_storage_buffer_binding_size,
+            offered.max_storage_buffer_binding_size,
+        ),
+        row("max_buffer_size", need.max_buffer_size, offered.max_buffer_size),
+        row("max_texture_dimension_2d", need.max_texture_dimension_2d as u64, offered.max_texture_dimension_2d as u64),
+        row(
+            "max_uniform_buffer_binding_size",
+            need.max_uniform_buffer_binding_size as u64,
+            offered.max_uniform_buffer_binding_size as u64,
+        ),
+    ]
+}
+
+/// An error naming every limit of `offered` below what odgpu needs, None where all suffice.
+fn below_baseline(adapter: &str, offered: &wgpu::Limits) -> Option<String> {
+    let short: Vec<String> = limit_needs(offered)
+        .into_iter()
+        .filter(|l| l.offered < l.needed)
+        .map(|l| format!("{} is {} (odgpu needs {})", l.name, l.offered, l.needed))
+        .collect();
+    (!short.is_empty()).then(|| {
+        format!(
+            "adapter '{adapter}' is below the WebGPU baseline odgpu's kernels are written for: {}",
+            short.join("; ")
+        )
+    })
 }
 
 /// What compiling one pipeline cost: the driver's time to create it and run its first dispatch
@@ -181,7 +299,10 @@ pub struct Gpu {
     device: wgpu::Device,
     queue: wgpu::Queue,
     pub report: AdapterReport,
+    /// The limits the device was opened with, which wgpu holds odgpu to.
     pub limits: wgpu::Limits,
+    /// Everything the adapter offers (`limits` is these or the WebGPU defaults).
+    pub adapter_limits: wgpu::Limits,
     pub features: FeaturesInUse,
     /// Subgroup size the subgroup kernels are specialised for; `None` where subgroups are off or
     /// the adapter's size is not fixed (then the portable kernels run).
@@ -316,11 +437,11 @@ impl Gpu {
     /// (MPI): `wanted` (--adapter or `ODGPU_ADAPTER`, which a launcher may set per rank) when
     /// given, else the `local_rank`-th of the best adapters, round-robin, so ranks spread over a
     /// machine's GPUs (several ranks share a GPU, or lavapipe, when there are fewer).
-    pub fn for_rank(wanted: Option<&str>, local_rank: usize) -> Result<Gpu> {
+    pub fn for_rank(wanted: Option<&str>, local_rank: usize, options: &DeviceOptions) -> Result<Gpu> {
         let wanted =
             wanted.map(str::to_string).or_else(|| std::env::var(ADAPTER_ENV).ok()).filter(|s| !s.trim().is_empty());
         if wanted.is_some() {
-            return Gpu::with_adapter(wanted.as_deref());
+            return Gpu::with_options(wanted.as_deref(), options);
         }
         let infos: Vec<wgpu::AdapterInfo> = pollster::block_on(instance().enumerate_adapters(wgpu::Backends::all()))
             .iter()
@@ -328,8 +449,8 @@ impl Gpu {
             .collect();
         let best = best_of(&infos);
         match best.get(local_rank % best.len().max(1)) {
-            Some(i) => Gpu::with_adapter(Some(&i.to_string())),
-            None => Gpu::with_adapter(None),
+            Some(i) => Gpu::with_options(Some(&i.to_string()), options),
+            None => Gpu::with_options(None, options),
         }
     }
 
@@ -340,20 +461,9 @@ impl Gpu {
         Gpu::with_adapter(wanted.as_deref())
     }
 
-    /// Opens the adapter `wanted`, with the kernel family `ODGPU_KERNELS` asks for.
+    /// Opens the adapter `wanted` as the environment asks (`DeviceOptions::from_env`).
     pub fn with_adapter(wanted: Option<&str>) -> Result<Gpu> {
-        let choice = KernelChoice::from_env()?;
-        let gpu = Gpu::with_options(wanted, &DeviceOptions::from_env()?)?;
-        if choice == KernelChoice::Subgroup && gpu.subgroup_size.is_none() {
-            bail!(
-                "{KERNELS_ENV}=subgroup, but adapter '{}' has no fixed subgroup size (it reports {}..{}); \
-                 use {KERNELS_ENV}=auto or portable",
-                gpu.report.name,
-                gpu.report.subgroup_min_size,
-                gpu.report.subgroup_max_size
-            );
-        }
-        Ok(gpu)
+        Gpu::with_options(wanted, &DeviceOptions::from_env()?)
     }
 
     /// Opens the adapter `wanted` as `options` say.
@@ -379,6 +489,10 @@ impl Gpu {
         };
         let adapter = &adapters[index];
         let info = adapter.get_info();
+        let offered = adapter.limits();
+        if let Some(e) = below_baseline(&info.name, &offered) {
+            bail!(e);
+        }
         let available = adapter.features();
         let mut features = wgpu::Features::empty();
         let subgroups = available.contains(wgpu::Features::SUBGROUP) && allow_subgroups;
@@ -389,9 +503,12 @@ impl Gpu {
         if timestamps {
             features |= wgpu::Features::TIMESTAMP_QUERY;
         }
-        // Ask for everything the adapter has: wgpu's defaults (256 MiB buffers, 8 storage buffers
-        // per stage, 16 KiB of workgroup memory) are far below a real device's.
-        let limits = adapter.limits();
+        // Everything the adapter has by default: the WebGPU defaults (256 MiB buffers, 8 storage
+        // buffers per stage, 16 KiB of workgroup memory) are far below a desktop device's.
+        let limits = match options.limits {
+            LimitsChoice::Adapter => offered.clone(),
+            LimitsChoice::WebGpu => wgpu::Limits::default(),
+        };
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("odgpu"),
             required_features: features,
@@ -417,6 +534,17 @@ impl Gpu {
         let fixed_subgroup = info.subgroup_min_size == info.subgroup_max_size;
         let subgroup_size =
             (subgroups && fixed_subgroup && info.subgroup_min_size >= 4).then_some(info.subgroup_min_size);
+        if options.require_subgroups && subgroup_size.is_none() {
+            bail!(
+                "{KERNELS_ENV}=subgroup, but adapter '{}' has no fixed subgroup size (it reports {}..{}); \
+                 use {KERNELS_ENV}=auto or portable",
+                info.name,
+                info.subgroup_min_size,
+                info.subgroup_max_size
+            );
+        }
+        // What the device holds odgpu to: the limits asked for.
+        let limits = device.limits();
         let guard = options.guard.then(|| Guard {
             state: SharedGuard::default(),
             canary: {
@@ -445,6 +573,7 @@ impl Gpu {
                 f16_available: available.contains(wgpu::Features::SHADER_F16),
             },
             subgroup_size,
+            adapter_limits: offered,
             plan: KernelPlan::for_adapter(&info.name, &info.driver, subgroup_size),
             limits,
             pipelines: RefCell::new(HashMap::new()),

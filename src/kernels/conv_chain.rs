@@ -9,7 +9,8 @@ use std::rc::Rc;
 use anyhow::{bail, Result};
 
 use super::conv2d::{self, Conv2dShape, ConvOut};
-use super::{ensure_numel, ensure_shape, resample};
+use super::resample::{self, InputRows};
+use super::{ensure_numel, ensure_shape};
 use crate::gpu::{Gpu, Tensor};
 
 /// One convolution of a chain: conv2d(relu?(input), weight) + bias.
@@ -23,7 +24,8 @@ pub struct ConvStep<'a> {
 }
 
 /// Output rows row0 .. row0 + rows of a bilinear resize of the chain's input to (out_h, out_w)
-/// (all rows, or one band of them).
+/// (all rows, or one band of them). The chain's input is the resize's whole input, or the rows
+/// of it that `input` says (`resample::InputRows`).
 #[derive(Clone, Copy, Debug)]
 pub struct ResizeFirst {
     pub out_h: usize,
@@ -31,12 +33,13 @@ pub struct ResizeFirst {
     pub row0: usize,
     pub rows: usize,
     pub align_corners: bool,
+    pub input: Option<InputRows>,
 }
 
 impl ResizeFirst {
     /// All rows of a resize to (out_h, out_w).
     pub fn whole(out_h: usize, out_w: usize, align_corners: bool) -> ResizeFirst {
-        ResizeFirst { out_h, out_w, row0: 0, rows: out_h, align_corners }
+        ResizeFirst { out_h, out_w, row0: 0, rows: out_h, align_corners, input: None }
     }
 }
 
@@ -73,9 +76,16 @@ pub fn conv2d_chain_forward(
     let Some(sg) = sg else {
         // Separate passes: the resize into a buffer, each convolution reading the one before.
         let mut y = match resize {
-            Some(r) => {
-                resample::resize_bilinear_rows_forward(gpu, x, r.out_h, r.out_w, r.row0, r.rows, r.align_corners)?
-            }
+            Some(r) => resample::resize_bilinear_rows_forward(
+                gpu,
+                x,
+                r.input,
+                r.out_h,
+                r.out_w,
+                r.row0,
+                r.rows,
+                r.align_corners,
+            )?,
             None => x.clone(),
         };
         for (i, st) in steps.iter().enumerate() {
@@ -90,7 +100,7 @@ pub fn conv2d_chain_forward(
             let (w, h) = conv2d::staged_size(s0.batch, s0.in_h, s0.in_w, s0.cin);
             let t = gpu.texture(w, h)?;
             let (rh, rw, a) = (r.out_h, r.out_w, r.align_corners);
-            resample::resize_bilinear_rows_into_texture(gpu, x, rh, rw, r.row0, r.rows, a, &t)?;
+            resample::resize_bilinear_rows_into_texture(gpu, x, r.input, rh, rw, r.row0, r.rows, a, &t)?;
             Rc::new(t)
         }
         None => match conv2d::stage_input(gpu, s0, x)? {

@@ -22,7 +22,36 @@ struct Params {
     inv_scale_w: f32,
     row0: u32,
     out_rows: u32,
-    _pad: [u32; 2],
+    in_row0: u32,
+    in_rows: u32,
+}
+
+/// The rows of a resize's input that a tensor holds where it is not the whole input: rows
+/// `first` .. `first` + the tensor's height of an input `height` rows tall (the rows one band of
+/// the output reads, where the whole input would exceed a buffer binding).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct InputRows {
+    pub height: usize,
+    pub first: usize,
+}
+
+/// Input rows [first, end) that output rows row0 .. row0 + rows of an in_h -> out_h bilinear
+/// resize read, with a row of margin either side for the f32 rounding of the source coordinate.
+pub fn bilinear_input_rows(in_h: usize, out_h: usize, row0: usize, rows: usize, align_corners: bool) -> (usize, usize) {
+    let src = |y: usize| {
+        if align_corners {
+            if out_h <= 1 {
+                0.0
+            } else {
+                y as f64 * (in_h - 1) as f64 / (out_h - 1) as f64
+            }
+        } else {
+            (in_h as f64 / out_h as f64 * (y as f64 + 0.5) - 0.5).max(0.0)
+        }
+    };
+    let first = (src(row0).floor() as usize).saturating_sub(1);
+    let last = src(row0 + rows.max(1) - 1).floor() as usize + 2;
+    (first.min(in_h - 1), (last + 1).min(in_h))
 }
 
 fn nhwc(what: &str, x: &Tensor) -> Result<[usize; 4]> {
@@ -59,7 +88,48 @@ fn params(
         inv_scale_w: inv.1,
         row0: 0,
         out_rows: oh as u32,
-        _pad: [0; 2],
+        in_row0: 0,
+        in_rows: i[1] as u32,
+    })
+}
+
+/// The forward's parameters for output rows row0 .. row0 + rows, from x holding `input`'s rows
+/// (the whole input where None); an error where x does not hold every row the band reads.
+#[allow(clippy::too_many_arguments)]
+fn band_params(
+    x: &Tensor,
+    input: Option<InputRows>,
+    out_h: usize,
+    out_w: usize,
+    row0: usize,
+    rows: usize,
+    align_corners: bool,
+    total: usize,
+) -> Result<Params> {
+    let i = nhwc("resize_bilinear", x)?;
+    if out_h == 0 || out_w == 0 || rows == 0 || row0 + rows > out_h {
+        bail!("resize_bilinear: rows {row0}..{} of an output of size {out_h}x{out_w}", row0 + rows);
+    }
+    let band = input.unwrap_or(InputRows { height: i[1], first: 0 });
+    let (need0, need1) = bilinear_input_rows(band.height, out_h, row0, rows, align_corners);
+    let holds = band.first..band.first + i[1];
+    // Whole inputs hold every row; a band must hold what its output rows read.
+    if band.first + i[1] > band.height || (input.is_some() && (need0 < holds.start || need1 > holds.end)) {
+        bail!(
+            "resize_bilinear: output rows {row0}..{} read input rows {need0}..{need1}, but x holds rows {}..{} of {}",
+            row0 + rows,
+            holds.start,
+            holds.end,
+            band.height
+        );
+    }
+    let full = [i[0], band.height, i[2], i[3]];
+    Ok(Params {
+        row0: row0 as u32,
+        out_rows: rows as u32,
+        in_row0: band.first as u32,
+        in_rows: i[1] as u32,
+        ..params(full, out_h, out_w, align_corners, false, total, (0.0, 0.0))?
     })
 }
 
@@ -71,14 +141,17 @@ pub fn resize_bilinear_forward(
     out_w: usize,
     align_corners: bool,
 ) -> Result<Tensor> {
-    resize_bilinear_rows_forward(gpu, x, out_h, out_w, 0, out_h, align_corners)
+    resize_bilinear_rows_forward(gpu, x, None, out_h, out_w, 0, out_h, align_corners)
 }
 
 /// Rows row0 .. row0 + rows of the (out_h, out_w) bilinear resize, [B, rows, out_w, C]: one band
-/// of a resize whose whole output would not fit one buffer binding.
+/// of a resize whose whole output would not fit one buffer binding. x is the whole input, or
+/// the rows `input` says of it (which must hold every row the band reads).
+#[allow(clippy::too_many_arguments)]
 pub fn resize_bilinear_rows_forward(
     gpu: &Gpu,
     x: &Tensor,
+    input: Option<InputRows>,
     out_h: usize,
     out_w: usize,
     row0: usize,
@@ -86,15 +159,9 @@ pub fn resize_bilinear_rows_forward(
     align_corners: bool,
 ) -> Result<Tensor> {
     let i = nhwc("resize_bilinear", x)?;
-    if out_h == 0 || out_w == 0 || rows == 0 || row0 + rows > out_h {
-        bail!("resize_bilinear: rows {row0}..{} of an output of size {out_h}x{out_w}", row0 + rows);
-    }
+    let total = i[0] * rows * out_w * i[3];
+    let p = band_params(x, input, out_h, out_w, row0, rows, align_corners, total)?;
     let y = gpu.empty(&[i[0], rows, out_w, i[3]])?;
-    let p = Params {
-        row0: row0 as u32,
-        out_rows: rows as u32,
-        ..params(i, out_h, out_w, align_corners, false, y.numel(), (0.0, 0.0))?
-    };
     if i[3].is_multiple_of(4) {
         gpu.dispatch(
             &KernelKey::new("resample", "resize_bilinear_forward_vec4"),
@@ -115,11 +182,13 @@ pub fn resize_bilinear_rows_forward(
 
 /// Rows row0 .. row0 + rows of the (out_h, out_w) bilinear resize stored into `tex` as a
 /// convolution's staged input (texel (x*C/4 + c4, b*rows + y) = channels 4c4.. of output pixel
-/// (b, y, x)); C a multiple of 4, and `tex` exactly that size.
+/// (b, y, x)); C a multiple of 4, and `tex` exactly that size. x as for
+/// `resize_bilinear_rows_forward`.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn resize_bilinear_rows_into_texture(
     gpu: &Gpu,
     x: &Tensor,
+    input: Option<InputRows>,
     out_h: usize,
     out_w: usize,
     row0: usize,
@@ -138,11 +207,7 @@ pub(crate) fn resize_bilinear_rows_into_texture(
         );
     }
     let total = i[0] * rows * out_w * i[3];
-    let p = Params {
-        row0: row0 as u32,
-        out_rows: rows as u32,
-        ..params(i, out_h, out_w, align_corners, false, total, (0.0, 0.0))?
-    };
+    let p = band_params(x, input, out_h, out_w, row0, rows, align_corners, total)?;
     gpu.dispatch(
         &KernelKey::new("resample", "resize_bilinear_forward_texture"),
         bytemuck::bytes_of(&p),

@@ -7,6 +7,7 @@ use super::config::{HeadConfig, OutputKind};
 use super::params::{Conv2d, ConvTranspose2d, Vb};
 use crate::autograd::{Graph, Var};
 use crate::kernels::conv_chain::ResizeFirst;
+use crate::kernels::resample::{bilinear_input_rows, InputRows};
 
 /// `resConfUnit{1,2}`: conv2(relu(conv1(relu(x)))) + x, no BatchNorm.
 pub struct ResidualConvUnit {
@@ -66,6 +67,25 @@ fn bands(h: usize, max_rows: usize) -> impl Iterator<Item = (usize, usize, usize
     let band = h.div_ceil(h.div_ceil(max_rows - 2));
     let window = (band + 2).min(h);
     (0..h).step_by(band).map(move |r0| (r0, (r0 + band).min(h), r0.saturating_sub(1).min(h - window), window))
+}
+
+/// The input of a band's resize (align_corners, to `out_h` rows; output rows row0 .. row0 +
+/// rows): `x` itself where it fits one buffer binding, else a copy of the rows of it the band
+/// reads (vitl at 1036x1036: output_conv1's 592x592x128 map, 171 MiB, is over the 128 MiB of a
+/// binding on lavapipe and in the WebGPU defaults). Nothing records here.
+fn resize_input(g: &Graph, x: &Var, out_h: usize, row0: usize, rows: usize) -> Result<(Var, Option<InputRows>)> {
+    let t = &x.value;
+    if t.bytes() <= g.gpu.max_binding_bytes() {
+        return Ok((x.clone(), None));
+    }
+    let (b, h, w, c) = (t.shape()[0], t.shape()[1], t.shape()[2], t.shape()[3]);
+    if b != 1 {
+        bail!("banded inference takes one image at a time (batch {b})");
+    }
+    let (first, end) = bilinear_input_rows(h, out_h, row0, rows, true);
+    let band = g.gpu.empty(&[1, end - first, w, c])?;
+    g.gpu.copy_elements(t, first * w * c, &band, 0, (end - first) * w * c)?;
+    Ok((g.constant(band), Some(InputRows { height: h, first })))
 }
 
 /// `resize_layers.{i}`: ConvTranspose k4 s4, k2 s2, identity, Conv2d k3 s2 p1.
@@ -197,8 +217,9 @@ impl DptHead {
         let c_out = oc1.weight.value.shape()[3];
         let out = g.gpu.empty(&[1, h, w, c_out])?;
         for (r0, r1, a, window) in bands(h, (budget / row_bytes) as usize) {
-            let rows = ResizeFirst { out_h: h, out_w: w, row0: a, rows: window, align_corners: true };
-            let x = g.conv2d_chain(fused, Some(rows), &steps, None)?;
+            let (x, input) = resize_input(g, fused, h, a, window)?;
+            let rows = ResizeFirst { out_h: h, out_w: w, row0: a, rows: window, align_corners: true, input };
+            let x = g.conv2d_chain(&x, Some(rows), &steps, None)?;
             // Rows of the band that are its own (the others only fed the 3x3 convolution).
             g.gpu.copy_elements(&x.value, (r0 - a) * w * c_out, &out, r0 * w * c_out, (r1 - r0) * w * c_out)?;
         }
@@ -237,8 +258,9 @@ impl DptHead {
         }
         let depth = g.gpu.empty(&[1, h, w, 1])?;
         for (r0, r1, a, window) in bands(h, max_rows) {
-            let rows = ResizeFirst { out_h: h, out_w: w, row0: a, rows: window, align_corners: true };
-            let x = g.conv2d_chain(out, Some(rows), &steps, None)?;
+            let (x, input) = resize_input(g, out, h, a, window)?;
+            let rows = ResizeFirst { out_h: h, out_w: w, row0: a, rows: window, align_corners: true, input };
+            let x = g.conv2d_chain(&x, Some(rows), &steps, None)?;
             let x = self.activate(g, &x)?;
             // Rows of the band that are its own (the others only fed the 3x3 convolution).
             g.gpu.copy_elements(&x.value, (r0 - a) * w, &depth, r0 * w, (r1 - r0) * w)?;
