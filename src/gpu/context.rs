@@ -161,8 +161,8 @@ pub fn limit_needs(offered: &wgpu::Limits) -> Vec<LimitNeed> {
         row("max_texture_dimension_2d", need.max_texture_dimension_2d as u64, offered.max_texture_dimension_2d as u64),
         row(
             "max_uniform_buffer_binding_size",
-            need.max_uniform_buffer_binding_size as u64,
-            offered.max_uniform_buffer_binding_size as u64,
+            need.max_uniform_buffer_binding_size,
+            offered.max_uniform_buffer_binding_size,
         ),
     ]
 }
