@@ -233,3 +233,23 @@ fn weights_held_as_textures_give_the_same_depth() {
         assert_close("second image of a batch of two", &two[want.len()..], &want, 1e-5, 1e-5);
     });
 }
+
+#[test]
+fn every_pipeline_a_model_runs_is_in_the_catalog() {
+    // The shader test translates the catalog's pipelines for every back end; a launcher that
+    // makes a specialisation the catalog lacks would escape it. A tiny model's inference and
+    // training step (frozen and one block unfrozen), and whatever else this thread's device ran.
+    use odgpu::kernels::catalog::{every_kernel, SUBGROUP_SIZES};
+    let catalog: std::collections::HashSet<_> = every_kernel(&SUBGROUP_SIZES).into_iter().collect();
+    with_each_gpu(|gpu| {
+        odgpu::bench::infer::bench_infer(gpu, "tiny", 70, 98, 1, false).unwrap();
+        odgpu::bench::train::bench_train(gpu, "tiny", (70, 84), 2, 1, 1, false).unwrap();
+        let missing: Vec<String> = gpu
+            .pipeline_keys()
+            .iter()
+            .filter(|k| !catalog.contains(k))
+            .map(|k| format!("{} [{}]", k.entry, k.variant()))
+            .collect();
+        assert!(missing.is_empty(), "{} ran pipelines the catalog lacks: {missing:?}", gpu.kernel_family());
+    });
+}

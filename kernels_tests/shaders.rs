@@ -131,3 +131,110 @@ fn subgroup_matmul_needs_the_subgroup_capability() {
         .validate(&module);
     assert!(r.is_err());
 }
+
+/// One pipeline's WGSL through naga to SPIR-V (Vulkan 1.1's SPIR-V 1.3, for subgroups), MSL 2.4
+/// (Metal, simdgroup functions) and HLSL shader model 6.0 (DX12, wave intrinsics): the SPIR-V
+/// words, or the first error, naming the back end. The SPIR-V is read back by naga and
+/// validated again; the MSL and HLSL must hold the entry point, and the subgroup kernels their
+/// broadcasts as simd_broadcast and WaveReadLaneAt.
+fn translate(key: &odgpu::gpu::KernelKey) -> Result<Vec<u32>, String> {
+    use naga::back::{hlsl, msl, spv};
+    let text = key.source().text;
+    let module = naga::front::wgsl::parse_str(&text).map_err(|e| format!("WGSL: {}", e.emit_to_string(&text)))?;
+    let subgroups = odgpu::kernels::catalog::needs_subgroups(key);
+    let validate = |module: &naga::Module| {
+        let caps = if subgroups { naga::valid::Capabilities::SUBGROUP } else { naga::valid::Capabilities::empty() };
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps)
+            .subgroup_stages(naga::valid::ShaderStages::COMPUTE)
+            .subgroup_operations(naga::valid::SubgroupOperationSet::all())
+            .validate(module)
+    };
+    let info = validate(&module).map_err(|e| format!("validation: {}", e.emit_to_string(&text)))?;
+    let entry = Some((naga::ShaderStage::Compute, key.entry.to_string()));
+    // No debug info: it names WGSL as the source language, which spirv-val 2023.1 rejects.
+    let spv_options = spv::Options { lang_version: (1, 3), flags: spv::WriterFlags::empty(), ..Default::default() };
+    let spv_pipeline = spv::PipelineOptions { shader_stage: naga::ShaderStage::Compute, entry_point: key.entry.into() };
+    let words =
+        spv::write_vec(&module, &info, &spv_options, Some(&spv_pipeline)).map_err(|e| format!("SPIR-V: {e}"))?;
+    let back = naga::front::spv::parse_u8_slice(bytemuck_words(&words), &Default::default())
+        .map_err(|e| format!("SPIR-V read back: {e}"))?;
+    validate(&back).map_err(|e| format!("SPIR-V read back, validation: {e}"))?;
+    let msl_options = msl::Options { lang_version: (2, 4), ..Default::default() };
+    let msl_pipeline = msl::PipelineOptions { entry_point: entry.clone(), ..Default::default() };
+    let (msl_text, _) =
+        msl::write_string(&module, &info, &msl_options, &msl_pipeline).map_err(|e| format!("MSL: {e}"))?;
+    let hlsl_options = hlsl::Options { shader_model: hlsl::ShaderModel::V6_0, ..Default::default() };
+    let hlsl_pipeline = hlsl::PipelineOptions { entry_point: entry };
+    let mut hlsl_text = String::new();
+    hlsl::Writer::new(&mut hlsl_text, &hlsl_options, &hlsl_pipeline)
+        .write(&module, &info, None)
+        .map_err(|e| format!("HLSL: {e}"))?;
+    for (lang, out, broadcast) in [("MSL", &msl_text, "simd_broadcast"), ("HLSL", &hlsl_text, "WaveReadLaneAt")] {
+        if !out.contains(key.entry) {
+            return Err(format!("{lang}: no entry point {}", key.entry));
+        }
+        if subgroups && text.contains("subgroupBroadcast(") && !out.contains(broadcast) {
+            return Err(format!("{lang}: the subgroup broadcasts are not {broadcast}"));
+        }
+    }
+    Ok(words)
+}
+
+fn bytemuck_words(words: &[u32]) -> &[u8] {
+    // SAFETY: u32 has no padding and u8 no alignment requirement.
+    unsafe { std::slice::from_raw_parts(words.as_ptr().cast::<u8>(), words.len() * 4) }
+}
+
+/// Khronos' SPIR-V validator on each module, for Vulkan 1.1 (SPIRV-Tools' spirv-val, Debian's
+/// spirv-tools). Where it is not installed the check fails under CI=true and is said to be left
+/// out elsewhere.
+fn spirv_val_all(modules: &[(String, Vec<u32>)]) {
+    if std::process::Command::new("spirv-val").arg("--version").output().is_err() {
+        let ci = std::env::var("CI").is_ok_and(|v| v == "true");
+        assert!(!ci, "spirv-val is not installed (apt-get install spirv-tools); CI runs it on every pipeline");
+        eprintln!("spirv-val is not installed (apt-get install spirv-tools): the SPIR-V was not validated by it");
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("odgpu-spirv-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut bad = Vec::new();
+    for (i, (name, words)) in modules.iter().enumerate() {
+        let path = dir.join(format!("{i}.spv"));
+        std::fs::write(&path, bytemuck_words(words)).unwrap();
+        let out =
+            std::process::Command::new("spirv-val").args(["--target-env", "vulkan1.1"]).arg(&path).output().unwrap();
+        if !out.status.success() {
+            bad.push(format!("{name}: {}", String::from_utf8_lossy(&out.stderr).trim()));
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+    for b in bad.iter().take(5) {
+        eprintln!("{b}");
+    }
+    assert!(bad.is_empty(), "spirv-val rejected {} of {} pipelines", bad.len(), modules.len());
+}
+
+#[test]
+fn every_pipeline_translates_for_vulkan_metal_and_dx12() {
+    // What wgpu does with odgpu's WGSL on each native API, for every specialisation odgpu can
+    // build (both families, every subgroup width adapters report, every plan's tiles, fused
+    // variants). Translating is not running: the README says which adapters odgpu ran on.
+    use odgpu::kernels::catalog::{every_kernel, files_not_covered, SUBGROUP_SIZES};
+    let keys = every_kernel(&SUBGROUP_SIZES);
+    assert!(files_not_covered(&keys).is_empty(), "no key builds {:?}", files_not_covered(&keys));
+    assert!(keys.len() > 300, "only {} pipelines in the catalog", keys.len());
+    let mut failures = Vec::new();
+    let mut modules = Vec::new();
+    for k in &keys {
+        let name = format!("{} [{}]", k.entry, k.variant());
+        match translate(k) {
+            Ok(words) => modules.push((name, words)),
+            Err(e) => failures.push(format!("{name}: {e}")),
+        }
+    }
+    for f in failures.iter().take(5) {
+        eprintln!("{f}");
+    }
+    assert!(failures.is_empty(), "{} of {} pipelines failed to translate", failures.len(), keys.len());
+    spirv_val_all(&modules);
+}

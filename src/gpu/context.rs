@@ -628,6 +628,12 @@ impl Gpu {
         self.pipelines.borrow().len()
     }
 
+    /// The keys of the pipelines created so far (the catalog test checks them against
+    /// `kernels::catalog`).
+    pub fn pipeline_keys(&self) -> Vec<KernelKey> {
+        self.pipelines.borrow().keys().cloned().collect()
+    }
+
     /// Pipelines created so far from one shader file (`shaders/<file>.wgsl`).
     pub fn pipeline_count_of(&self, file: &str) -> usize {
         self.pipelines.borrow().keys().filter(|k| k.file == file).count()

@@ -5,6 +5,7 @@
 
 pub mod attention;
 pub mod attention_subgroup_backward;
+pub mod catalog;
 pub mod conv2d;
 pub mod conv_chain;
 pub mod conv_transpose2d;

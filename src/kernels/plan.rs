@@ -106,6 +106,18 @@ impl KernelPlan {
         }
     }
 
+    /// Every plan of the table and the default, bounded for `subgroup` lanes: what some adapter
+    /// may run (`kernels::catalog` builds their pipelines' keys).
+    pub fn every(subgroup: Option<u32>) -> Vec<KernelPlan> {
+        [LAVAPIPE, SWIFTSHADER, SAFE_DEFAULT]
+            .into_iter()
+            .map(|p| match subgroup {
+                Some(sg) => p.bounded(sg),
+                None => p,
+            })
+            .collect()
+    }
+
     /// The plan with every subgroup tile's rows halved until one K chunk's unrolled updates
     /// (rows x column groups x lanes; attention: rows x head column groups x lanes, at its widest
     /// head of 64 dims) fit `MAX_UNROLLED_UPDATES`.
