@@ -148,8 +148,9 @@ fn translate(key: &odgpu::gpu::KernelKey) -> Result<Vec<u32>, String> {
             .subgroup_stages(naga::valid::ShaderStages::COMPUTE)
             .subgroup_operations(naga::valid::SubgroupOperationSet::all())
             .validate(module)
+            .map_err(|e| e.into_inner().to_string())
     };
-    let info = validate(&module).map_err(|e| format!("validation: {}", e.emit_to_string(&text)))?;
+    let info = validate(&module).map_err(|e| format!("validation: {e}"))?;
     let entry = Some((naga::ShaderStage::Compute, key.entry.to_string()));
     // No debug info: it names WGSL as the source language, which spirv-val 2023.1 rejects.
     let spv_options = spv::Options { lang_version: (1, 3), flags: spv::WriterFlags::empty(), ..Default::default() };
