@@ -69,6 +69,13 @@ pub fn with_each_gpu(mut f: impl FnMut(&Gpu)) {
     }
 }
 
+/// Says past the test harness's capture that part of a test did not run (where CI=true it
+/// fails instead, before this is reached).
+pub fn not_run(what: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "NOT RUN: {what}");
+}
+
 /// Deterministic values in [-1, 1).
 pub fn rand_vec(n: usize, seed: u64) -> Vec<f64> {
     let mut s = seed.wrapping_mul(0x9E3779B97F4A7C15).wrapping_add(0x632BE59BD9B4E019);

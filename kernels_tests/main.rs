@@ -15,6 +15,7 @@ mod context;
 mod conv2d;
 mod conv_transpose2d;
 mod data;
+mod drivers;
 mod elementwise;
 mod eval;
 mod fuzz_corpora;

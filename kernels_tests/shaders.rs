@@ -193,7 +193,7 @@ fn spirv_val_all(modules: &[(String, Vec<u32>)]) {
     if std::process::Command::new("spirv-val").arg("--version").output().is_err() {
         let ci = std::env::var("CI").is_ok_and(|v| v == "true");
         assert!(!ci, "spirv-val is not installed (apt-get install spirv-tools); CI runs it on every pipeline");
-        eprintln!("spirv-val is not installed (apt-get install spirv-tools): the SPIR-V was not validated by it");
+        crate::common::not_run("spirv-val on every pipeline: it is not installed (apt-get install spirv-tools)");
         return;
     }
     let dir = std::env::temp_dir().join(format!("odgpu-spirv-{}", std::process::id()));
