@@ -35,3 +35,4 @@ mod synth;
 mod tokens;
 mod train;
 mod train_parity;
+mod tune;

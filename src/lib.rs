@@ -28,6 +28,7 @@ pub mod rng;
 pub mod stereo;
 pub mod synth;
 pub mod train;
+pub mod tune;
 
 #[cfg(test)]
 mod layout_tests {

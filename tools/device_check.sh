@@ -2,8 +2,10 @@
 # The prepared check for a real GPU, in two stages (the device machine has no Rust):
 #
 #   bash tools/device_check.sh build        # here: stripped release odgpu and test binaries into .device/
-#   bash tools/device_check.sh run [DIR]    # there: info, bench kernels, bench infer 518 and 1036,
-#                                           # and the GPU tests, on each kernel family; logs to DIR
+#   bash tools/device_check.sh run [DIR]    # there: info, odgpu tune (vits 518) and vits 518
+#                                           # untuned and tuned, bench kernels, bench infer 518 and
+#                                           # 1036, and the GPU tests, on each kernel family; logs
+#                                           # and the tuning file to DIR
 #
 # `run` needs the Vulkan loader where the machine has none: carry .gl/ (see the device README)
 # and it is unpacked first. The test binary was built here, so the paths cargo baked into it
@@ -56,6 +58,16 @@ run)
         echo "== odgpu info"
         $odgpu info 2>&1
     } | tee "$out/info.log"
+    # The tuning file lands in $out/cache, so it comes back with the logs.
+    export XDG_CACHE_HOME="$PWD/$out/cache"
+    for family in auto portable; do
+        {
+            echo "== ODGPU_KERNELS=$family: odgpu tune (vits 518, inference), then vits 518 untuned and tuned"
+            ODGPU_KERNELS=$family timeout 200 $odgpu tune --preset vits --size 518 --budget-s 150 2>&1
+            ODGPU_KERNELS=$family ODGPU_TUNE=off timeout 120 $odgpu bench infer --size 518 --reps 5 2>&1 | grep -E "total|peak"
+            ODGPU_KERNELS=$family timeout 120 $odgpu bench infer --size 518 --reps 5 2>&1 | grep -E "total|peak"
+        } | tee "$out/tune_$family.log"
+    done
     for family in auto portable; do
         {
             echo "== ODGPU_KERNELS=$family: bench kernels"

@@ -45,6 +45,9 @@ pub struct InferBench {
     pub compiles: Vec<CompileStat>,
     /// With `profile`: (kernel, dispatches, seconds) of one more run, each dispatch waited for.
     pub kernels: Vec<(&'static str, u32, f64)>,
+    /// With `profile`: the configuration each tuned kernel ran at (kernel, shape key, tile and
+    /// where it came from: the tuning file or the plan).
+    pub tiles: Vec<(crate::tune::TunedKernel, usize, String)>,
     /// What one whole forward pass and the depth's readback asked of the host (no timing syncs
     /// in between, as `odgpu infer` runs it).
     pub host: HostCounts,
@@ -120,12 +123,14 @@ pub fn bench_infer(
     }
     let host = gpu.host_counts().since(&before);
     let mut kernels = Vec::new();
+    let mut tiles = Vec::new();
     if profile {
         gpu.set_profiling(true);
         let g = Graph::no_grad(gpu);
         let out = model.forward(&g, &g.constant(x.clone()))?;
         gpu.to_vec(&out.depth.value)?;
         kernels = gpu.profile();
+        tiles = gpu.tiles_used();
         gpu.set_profiling(false);
     }
     Ok(InferBench {
@@ -150,6 +155,7 @@ pub fn bench_infer(
         pipelines: gpu.pipeline_count(),
         compiles: gpu.compiles(),
         kernels,
+        tiles,
         host,
     })
 }

@@ -28,6 +28,9 @@ pub struct TrainBench {
     pub weights_bytes: u64,
     /// With `profile`: (kernel, dispatches, seconds) of one more step, each dispatch waited for.
     pub kernels: Vec<(&'static str, u32, f64)>,
+    /// With `profile`: the configuration each tuned kernel ran at (kernel, shape key, tile and
+    /// where it came from: the tuning file or the plan).
+    pub tiles: Vec<(crate::tune::TunedKernel, usize, String)>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -142,6 +145,7 @@ pub fn bench_train(
         }
     }
     let mut kernels = Vec::new();
+    let mut tiles = Vec::new();
     if profile {
         gpu.set_profiling(true);
         let g = Graph::new(gpu);
@@ -151,6 +155,7 @@ pub fn bench_train(
         t.optimizer_step(1e-5)?;
         gpu.sync()?;
         kernels = gpu.profile();
+        tiles = gpu.tiles_used();
         gpu.set_profiling(false);
     }
     Ok(TrainBench {
@@ -165,5 +170,6 @@ pub fn bench_train(
         peak,
         weights_bytes,
         kernels,
+        tiles,
     })
 }

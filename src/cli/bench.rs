@@ -205,6 +205,7 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
             );
             print_compiles(&b.compiles);
             print_kernel_profile(&b.kernels);
+            print_tiles(&b.tiles);
             Ok(())
         }
         BenchWhat::Train { preset, crop, micro_batch, unfreeze_last, reps, profile, gemm_tile } => {
@@ -235,6 +236,7 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
                 mib(b.weights_bytes)
             );
             print_kernel_profile(&b.kernels);
+            print_tiles(&b.tiles);
             Ok(())
         }
         BenchWhat::Kernels { reps, filter, gemm_tile, tiled_tile } => {
@@ -250,6 +252,17 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
             }
             Ok(())
         }
+    }
+}
+
+/// With `--profile`: the tile each tuned kernel ran at, by shape key, and where it came from.
+fn print_tiles(tiles: &[(odgpu::tune::TunedKernel, usize, String)]) {
+    if tiles.is_empty() {
+        return;
+    }
+    println!("tiles (one profiled run):");
+    for (kernel, key, config) in tiles {
+        println!("  {:<20} {:<14} {config}", kernel.name(), format!("{}={key}", kernel.key_name()));
     }
 }
 

@@ -74,5 +74,56 @@ pub fn run(open_gpu: impl FnOnce() -> Result<Gpu>) -> Result<()> {
         }
     );
     println!("tiles: {}", gpu.plan().describe());
+    print_tuning(&gpu);
     Ok(())
+}
+
+/// The tuning file: where it is, whether it is used, and its table.
+fn print_tuning(gpu: &Gpu) {
+    use odgpu::tune::{TuningFile, TuningStatus};
+    match gpu.tuning_status() {
+        TuningStatus::Off => println!("tuning: off (ODGPU_TUNE=off); the tiles above run"),
+        TuningStatus::NoCacheDir => {
+            println!("tuning: no cache folder (set XDG_CACHE_HOME or HOME); the tiles above run")
+        }
+        TuningStatus::Missing(p) => {
+            println!("tuning: none for this device ({}); `odgpu tune` measures its kernels", p.display())
+        }
+        TuningStatus::Ignored(p, why) => println!("tuning: {} ignored: {why}", p.display()),
+        TuningStatus::Set => println!("tuning: set by the program"),
+        TuningStatus::Loaded(p) => {
+            println!("tuning: {} (over the tiles above)", p.display());
+            if let Ok(Some(file)) = TuningFile::read(&p) {
+                for run in &file.runs {
+                    println!("  tuned for {} in {:.0} s ({} candidates)", run.what, run.seconds, run.candidates_tried);
+                }
+                print_choices(&file.choices);
+            }
+        }
+    }
+}
+
+/// kernel, shape key, winner and its time against the plan's.
+pub fn print_choices(choices: &[odgpu::tune::Choice]) {
+    println!(
+        "  {:<20} {:<14} {:>10} {:>11} {:>10} {:>11} {:>8}",
+        "kernel", "shape", "tuned", "ms/pass", "default", "ms/pass", "speedup"
+    );
+    for c in choices {
+        let shape = c.shape.map_or("any".to_string(), |k| format!("{}={k}", c.kernel.key_name()));
+        let (dms, speed) = match c.default_ms {
+            Some(d) => (format!("{d:.2}"), format!("{:.2}x", d / c.ms.max(1e-9))),
+            None => ("-".into(), "-".into()),
+        };
+        println!(
+            "  {:<20} {:<14} {:>10} {:>11.2} {:>10} {:>11} {:>8}",
+            c.kernel.name(),
+            shape,
+            c.config,
+            c.ms,
+            c.default_config,
+            dms,
+            speed
+        );
+    }
 }

@@ -9,6 +9,7 @@ mod project;
 mod stereo;
 mod synth;
 mod train;
+mod tune;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -51,12 +52,30 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Benchmarks.
     Bench(bench::BenchArgs),
+    /// Measure the tiled kernels on this device and keep the fastest per shape (its tuning file).
+    Tune(tune::TuneArgs),
+    /// One candidate of `odgpu tune`, checked and timed (the tuner's child process).
+    #[command(hide = true)]
+    TuneCandidate(tune::TuneCandidateArgs),
 }
 
 /// The global options that choose and open the device.
 struct DeviceArgs {
     adapter: Option<String>,
     limits: Option<LimitsChoice>,
+}
+
+impl DeviceArgs {
+    /// The arguments that open the same device as `gpu` in a child process (the tuner's).
+    fn for_child(&self, gpu: &Gpu) -> Vec<String> {
+        let mut v = vec!["--adapter".to_string(), gpu.report.index.to_string()];
+        match self.limits {
+            Some(LimitsChoice::WebGpu) => v.extend(["--limits".to_string(), "webgpu".to_string()]),
+            Some(LimitsChoice::Adapter) => v.extend(["--limits".to_string(), "adapter".to_string()]),
+            None => {}
+        }
+        v
+    }
 }
 
 fn parse_limits(s: &str) -> std::result::Result<LimitsChoice, String> {
@@ -90,6 +109,21 @@ fn open_gpu(device: &DeviceArgs, comm: &Comm) -> Result<Gpu> {
     Gpu::with_options(wanted.as_deref(), &options)
 }
 
+/// One line from `infer` and `train` on a device without a tuning file: the defaults run, and
+/// how to tune (rank 0 only).
+fn note_untuned(gpu: &Gpu, comm: &Comm) {
+    if let odgpu::tune::TuningStatus::Missing(path) = gpu.tuning_status() {
+        if comm.rank() == 0 {
+            eprintln!(
+                "odgpu: no tuning file for {} ({}): the default tiles run; `odgpu tune` measures this device's \
+                 kernels (a few minutes)",
+                gpu.report.name,
+                path.display()
+            );
+        }
+    }
+}
+
 /// The commands that do not split their work over ranks refuse to run as several.
 fn alone(comm: &Comm, what: &str) -> Result<()> {
     if comm.is_distributed() {
@@ -107,13 +141,26 @@ pub fn run(comm: &Comm) -> Result<()> {
     let device = DeviceArgs { adapter, limits };
     match command {
         Command::Info => info::run(|| open_gpu(&device, comm)),
-        Command::Infer(args) => infer::run(&open_gpu(&device, comm)?, comm, &args),
+        Command::Infer(args) => {
+            let gpu = open_gpu(&device, comm)?;
+            note_untuned(&gpu, comm);
+            infer::run(&gpu, comm, &args)
+        }
         Command::Project(args) => project::run(comm, &args),
         Command::Eval(args) => alone(comm, "eval").and_then(|_| eval::run(|| open_gpu(&device, comm), &args)),
-        Command::Train(args) => train::run(&open_gpu(&device, comm)?, comm, &args),
+        Command::Train(args) => {
+            let gpu = open_gpu(&device, comm)?;
+            note_untuned(&gpu, comm);
+            train::run(&gpu, comm, &args)
+        }
         Command::Demo(args) => alone(comm, "demo").and_then(|_| demo::run(&open_gpu(&device, comm)?, &args)),
         Command::Stereo(args) => stereo::run(&open_gpu(&device, comm)?, comm, &args),
         Command::Synth(args) => alone(comm, "synth").and_then(|_| synth::run(|| open_gpu(&device, comm), &args)),
         Command::Bench(args) => alone(comm, "bench").and_then(|_| bench::run(&open_gpu(&device, comm)?, args)),
+        Command::Tune(args) => alone(comm, "tune").and_then(|_| {
+            let gpu = open_gpu(&device, comm)?;
+            tune::run(&gpu, device.for_child(&gpu), &args)
+        }),
+        Command::TuneCandidate(args) => tune::run_child(&open_gpu(&device, comm)?, &args),
     }
 }

@@ -309,6 +309,15 @@ pub struct Gpu {
     pub subgroup_size: Option<u32>,
     /// The tiles the kernels run at on this adapter.
     plan: KernelPlan,
+    /// What the tuning file for this device says, over the plan (`crate::tune`).
+    pub(crate) tuned: RefCell<crate::tune::TunedTiles>,
+    pub(crate) tuning_status: RefCell<crate::tune::TuningStatus>,
+    /// The device as a tuning file names it.
+    pub identity: crate::tune::DeviceIdentity,
+    /// While recording (`odgpu tune`): the shapes of every tunable kernel launched.
+    pub(crate) tunables: RefCell<Option<Vec<crate::tune::Tunable>>>,
+    /// While profiling: the configuration each tuned kernel ran at, by kernel and shape key.
+    pub(crate) tiles_used: RefCell<Option<std::collections::BTreeMap<(crate::tune::TunedKernel, usize), String>>>,
     pipelines: RefCell<HashMap<KernelKey, Rc<Pipeline>>>,
     layouts: RefCell<HashMap<Vec<(u32, Access)>, Rc<wgpu::BindGroupLayout>>>,
     pub(crate) pool: Rc<RefCell<BufferPool>>,
@@ -558,6 +567,22 @@ impl Gpu {
                 b
             },
         });
+        let identity = crate::tune::DeviceIdentity {
+            name: info.name.clone(),
+            driver: info.driver.clone(),
+            driver_info: info.driver_info.clone(),
+            backend: format!("{:?}", info.backend),
+            vendor: info.vendor,
+            device: info.device,
+            subgroup_size,
+        };
+        let (tuned, tuning_status) = crate::tune::load_for(&identity, subgroup_size, &limits);
+        if let crate::tune::TuningStatus::Ignored(path, why) = &tuning_status {
+            match path.as_os_str().is_empty() {
+                true => eprintln!("odgpu: {why}; the default tiles run"),
+                false => eprintln!("odgpu: ignoring the tuning file {}: {why}; the default tiles run", path.display()),
+            }
+        }
         let uniform_align = limits.min_uniform_buffer_offset_alignment as u64;
         let uniform_ring = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("uniform ring"),
@@ -575,6 +600,11 @@ impl Gpu {
             subgroup_size,
             adapter_limits: offered,
             plan: KernelPlan::for_adapter(&info.name, &info.driver, subgroup_size),
+            tuned: RefCell::new(tuned),
+            tuning_status: RefCell::new(tuning_status),
+            identity,
+            tunables: RefCell::new(None),
+            tiles_used: RefCell::new(None),
             limits,
             pipelines: RefCell::new(HashMap::new()),
             layouts: RefCell::new(HashMap::new()),
@@ -976,6 +1006,7 @@ impl Gpu {
     /// waited for alone, so the totals are exact per kernel but the whole runs slower.
     pub fn set_profiling(&self, on: bool) {
         self.profile.replace(on.then(HashMap::new));
+        self.tiles_used.replace(on.then(Default::default));
     }
 
     /// (entry point, dispatches, seconds) since profiling started, slowest first.

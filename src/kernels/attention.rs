@@ -13,6 +13,7 @@ use super::matmul_tiled::{matmul_tiled_into, BatchLayout, OperandA, TiledGemm};
 use super::softmax::{self, LsePlacement};
 use super::{ensure_shape, ensure_u32, flag};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
+use crate::tune::{Config, Tunable, TunedKernel};
 
 /// The Params of the attention shaders (shaders/common/attention_params.wgsl).
 #[repr(C)]
@@ -137,8 +138,13 @@ impl AttentionShape {
 
 /// Query rows per workgroup of the subgroup forward: more rows amortise each lane's key and
 /// value texel loads (the adapter's kernel plan, `kernels::plan`).
-fn subgroup_rows(gpu: &Gpu) -> u32 {
-    gpu.plan().attention_rows
+fn subgroup_rows(gpu: &Gpu, head_dim: usize) -> u32 {
+    let (rows, from) = match gpu.tuned.borrow().attention.get(head_dim) {
+        Some((r, exact)) => (r, if exact { "tuned" } else { "tuned, any shape" }),
+        None => (gpu.plan().attention_rows, "plan"),
+    };
+    gpu.note_tile(TunedKernel::Attention, head_dim, Config::Rows(rows), from);
+    rows
 }
 
 /// The subgroup forward's body, unrolled over rows, broadcast lanes and column groups.
@@ -246,7 +252,7 @@ enum AttnOut<'a> {
 pub(crate) fn subgroup_fits(gpu: &Gpu, s: &AttentionShape) -> Option<u32> {
     let sg = gpu.subgroup_size?;
     let side = gpu.max_texture_side() as usize;
-    let (sg_us, rows) = (sg as usize, subgroup_rows(gpu) as usize);
+    let (sg_us, rows) = (sg as usize, subgroup_rows(gpu, s.head_dim) as usize);
     let keys_pad = s.tokens.div_ceil(4 * sg_us) * 4 * sg_us;
     let fits = (s.head_dim / 4).is_multiple_of(sg_us) && keys_pad.max(s.dim()) <= side;
     (fits && s.tokens.div_ceil(rows) * rows <= side).then_some(sg)
@@ -276,8 +282,9 @@ pub(crate) fn attention_into_texture(gpu: &Gpu, qkv: &Tensor, heads: usize, tex:
 /// The forward on the subgroup path, where the head dim splits evenly over the lanes.
 fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: AttnOut) -> Result<bool> {
     let Some(sg) = subgroup_fits(gpu, s) else { return Ok(false) };
+    gpu.note_tunable(Tunable::Attention { batch: s.batch, tokens: s.tokens, heads: s.heads, head_dim: s.head_dim });
     let hd4 = (s.head_dim / 4) as u32;
-    let (sg_us, rows) = (sg as usize, subgroup_rows(gpu) as usize);
+    let (sg_us, rows) = (sg as usize, subgroup_rows(gpu, s.head_dim) as usize);
     let keys_pad = s.tokens.div_ceil(4 * sg_us) * 4 * sg_us;
     let (d, ld) = (s.dim(), 3 * s.dim());
     let key = subgroup_key(sg, rows as u32, hd4, matches!(out, AttnOut::Texture(_)));

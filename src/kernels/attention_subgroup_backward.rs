@@ -6,12 +6,18 @@ use anyhow::Result;
 
 use super::attention::{subgroup_fits, AttentionShape, Params};
 use crate::gpu::{Gpu, KernelKey, Tensor};
+use crate::tune::{Config, Tunable, TunedKernel};
 
 /// Held rows per workgroup. More rows amortise each lane's texel loads over more products, at
 /// the price of registers and code: each row holds four (query) or six (key) vec4 per column
 /// group, so the adapter's kernel plan bounds rows x column groups (`kernels::plan`).
-fn backward_rows(gpu: &Gpu, groups: u32) -> u32 {
-    gpu.plan().attention_backward_rows(groups)
+fn backward_rows(gpu: &Gpu, head_dim: usize, groups: u32) -> u32 {
+    let (rows, from) = match gpu.tuned.borrow().attention_backward.get(head_dim) {
+        Some((r, exact)) => (r, if exact { "tuned" } else { "tuned, any shape" }),
+        None => (gpu.plan().attention_backward_rows(groups), "plan"),
+    };
+    gpu.note_tile(TunedKernel::AttentionBackward, head_dim, Config::Rows(rows), from);
+    rows
 }
 
 /// Which of the two kernels.
@@ -168,8 +174,14 @@ pub(crate) fn attention_subgroup_backward(
     accumulate: bool,
 ) -> Result<bool> {
     let Some(sg) = subgroup_fits(gpu, s) else { return Ok(false) };
+    gpu.note_tunable(Tunable::AttentionBackward {
+        batch: s.batch,
+        tokens: s.tokens,
+        heads: s.heads,
+        head_dim: s.head_dim,
+    });
     let hd4 = (s.head_dim / 4) as u32;
-    let rows = backward_rows(gpu, hd4 / sg);
+    let rows = backward_rows(gpu, s.head_dim, hd4 / sg);
     let pad = s.tokens.div_ceil(4 * sg as usize) * 4 * sg as usize;
     let (d, ld) = (s.dim(), 3 * s.dim());
     let delta = gpu.empty(&[s.batch, s.heads, s.tokens])?;

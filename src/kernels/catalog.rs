@@ -10,6 +10,8 @@ use super::matmul_tiled::{tiled_key, TiledTile};
 use super::plan::KernelPlan;
 use super::{conv2d, layernorm, matmul};
 use crate::gpu::shaders::{shader_text, KernelKey, SHADER_FILES};
+use crate::tune::candidate::candidates;
+use crate::tune::{Config, TunedKernel};
 
 /// The subgroup widths adapters report: 4 to 16 on CPU drivers and mobile GPUs, 32 on NVIDIA,
 /// Apple and RDNA in wave32, 64 on GCN and RDNA in wave64, 128 on some Adreno.
@@ -88,7 +90,14 @@ fn portable_keys() -> Vec<KernelKey> {
         }
     }
     let mut tiles: Vec<TiledTile> = KernelPlan::every(None).iter().map(|p| p.tiled_tile).collect();
-    tiles.dedup();
+    // And every tile `odgpu tune` may pick.
+    for c in candidates(TunedKernel::PortableGemm, None, &wgpu::Limits::default()) {
+        if let Config::Tiled(t) = c {
+            tiles.push(t);
+        }
+    }
+    let mut seen = std::collections::HashSet::new();
+    tiles.retain(|t| seen.insert((t.wg, t.rm, t.cn, t.bk)));
     for t in tiles {
         for a_mode in 0..3 {
             for flags in 0..8u32 {
@@ -99,9 +108,40 @@ fn portable_keys() -> Vec<KernelKey> {
     keys
 }
 
-/// The subgroup family's keys at `sg` lanes, for the tiles of every plan.
+/// The subgroup family's keys at `sg` lanes, for the tiles of every plan and every candidate
+/// `odgpu tune` may pick.
 fn subgroup_keys(sg: u32) -> Vec<KernelKey> {
     let mut keys = vec![layernorm::subgroup_key(sg), layernorm::packed_subgroup_key(sg)];
+    let limits = wgpu::Limits::default();
+    for c in candidates(TunedKernel::Gemm, Some(sg), &limits) {
+        if let Config::Tile(rows, c) = c {
+            keys.push(matmul::scaled_subgroup_key(sg, rows, c, false));
+            keys.push(matmul::scaled_subgroup_key(sg, rows, c, true));
+            keys.push(matmul::texture_out_subgroup_key(sg, rows, c, false));
+            keys.push(matmul::texture_out_subgroup_key(sg, rows, c, true));
+            keys.push(conv2d::weight_grad_key(sg, rows, c));
+        }
+    }
+    for c in candidates(TunedKernel::Conv, Some(sg), &limits) {
+        if let Config::Tile(rows, c) = c {
+            keys.push(conv2d::implicit_key(sg, rows, c));
+        }
+    }
+    for hd4 in HEAD_DIMS4.into_iter().filter(|h| h.is_multiple_of(sg)) {
+        for c in candidates(TunedKernel::Attention, Some(sg), &limits) {
+            if let Config::Rows(rows) = c {
+                for texture_out in [false, true] {
+                    keys.push(attention_subgroup_key(sg, rows, hd4, texture_out));
+                }
+            }
+        }
+        for c in candidates(TunedKernel::AttentionBackward, Some(sg), &limits) {
+            if let Config::Rows(rows) = c {
+                keys.push(subgroup_backward_key(Side::Query, sg, rows, hd4));
+                keys.push(subgroup_backward_key(Side::Key, sg, rows, hd4));
+            }
+        }
+    }
     for plan in KernelPlan::every(Some(sg)) {
         let (rows, cols) = plan.gemm_tile;
         // `gemm_tile_for` narrows to one column group where two would leave columns idle.

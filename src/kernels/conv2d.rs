@@ -9,6 +9,7 @@ use super::matmul::{self, Operands, PackParams};
 use super::matmul_tiled::{matmul_tiled_into, Geometry, OperandA, TiledGemm};
 use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
+use crate::tune::Tunable;
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -506,7 +507,17 @@ pub(crate) fn conv2d_implicit_staged(
     relu_input: bool,
 ) -> Result<()> {
     let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
-    let (rows, cols) = matmul::conv_tile(gpu);
+    gpu.note_tunable(Tunable::Conv {
+        batch: s.batch,
+        h: s.in_h,
+        w: s.in_w,
+        cin: s.cin,
+        cout: s.cout,
+        size: s.kh,
+        stride: s.stride,
+        pad: s.pad,
+    });
+    let (rows, cols) = matmul::conv_tile_for(gpu, s.cout);
     let (sg_us, rows_us, cols_us) = (sg as usize, rows as usize, cols as usize);
     let kpad = k.div_ceil(4 * sg_us).max(1) * 4 * sg_us;
     if tx.size() != staged_size(s.batch, s.in_h, s.in_w, s.cin) || weight.numel() != s.weight_len() {

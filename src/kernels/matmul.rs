@@ -10,6 +10,7 @@ use bytemuck::{Pod, Zeroable};
 use super::matmul_tiled::{matmul_tiled_into, BatchLayout, OperandA, TiledGemm};
 use super::{attention, ensure_u32, flag, layernorm};
 use crate::gpu::{Bind, Gpu, KernelKey, Tensor, Texture};
+use crate::tune::{Config, Tunable, TunedKernel};
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -98,23 +99,50 @@ pub fn gemm_tile(gpu: &Gpu) -> (u32, u32) {
     gpu.gemm_tile_override().unwrap_or(gpu.plan().gemm_tile)
 }
 
-/// Tile of the implicit-im2col convolution (forward and input gradient), where M is the output
-/// pixels and N the output channels (32 to 256 in the DPT head): the plan's, one tile for every
-/// Cout; under the override (`Gpu::set_gemm_tile`) it is `gemm_tile`.
-pub fn conv_tile(gpu: &Gpu) -> (u32, u32) {
-    match gpu.gemm_tile_override() {
-        None => gpu.plan().conv_tile,
-        Some(t) => t,
+/// Tile of the implicit-im2col convolution (forward and input gradient) with `cout` output
+/// channels (M is the output pixels): under the override (`Gpu::set_gemm_tile`) `gemm_tile`,
+/// else the tuning file's for this Cout or for any, else the plan's.
+pub fn conv_tile_for(gpu: &Gpu, cout: usize) -> (u32, u32) {
+    if let Some(t) = gpu.gemm_tile_override() {
+        return t;
     }
+    let (tile, from) = match gpu.tuned.borrow().conv.get(cout) {
+        Some((t, exact)) => (t, if exact { "tuned" } else { "tuned, any shape" }),
+        None => (gpu.plan().conv_tile, "plan"),
+    };
+    gpu.note_tile(TunedKernel::Conv, cout, Config::Tile(tile.0, tile.1), from);
+    tile
 }
 
-/// The tile for an output `n` columns wide: the adapter's default, narrowed to one column group
-/// per lane where two would leave more than a quarter of the columns empty (Cout 32 or 48 in
-/// the DPT head ran half idle at 32x2).
+/// The tile for an output `n` columns wide: the override; the tuning file's for this N as
+/// measured; else the tuning file's for any N or the plan's, narrowed to one column group per
+/// lane where two would leave more than a quarter of the columns empty (Cout 32 or 48 in the
+/// DPT head ran half idle at 32x2). Every packer of an operand asks with its consumer's N, so
+/// operand and GEMM agree on the rows.
 pub fn gemm_tile_for(gpu: &Gpu, n: usize) -> (u32, u32) {
-    let (rows, cols) = gemm_tile(gpu);
+    if let Some(t) = gpu.gemm_tile_override() {
+        return t;
+    }
+    let tuned = gpu.tuned.borrow().gemm.get(n);
+    let (tile, from) = match tuned {
+        Some((t, true)) => (t, "tuned"),
+        Some((t, false)) => (narrowed(gpu, t, n), "tuned, any shape"),
+        None => (narrowed(gpu, gpu.plan().gemm_tile, n), "plan"),
+    };
+    gpu.note_tile(TunedKernel::Gemm, n, Config::Tile(tile.0, tile.1), from);
+    tile
+}
+
+/// The plan's tile for N, narrowed: what runs without a tuning file or override.
+pub fn plan_gemm_tile_for(gpu: &Gpu, n: usize) -> (u32, u32) {
+    narrowed(gpu, gpu.plan().gemm_tile, n)
+}
+
+/// `(rows, cols)` narrowed to one column group for N where two would leave over a quarter of
+/// the columns idle.
+pub fn narrowed(gpu: &Gpu, (rows, cols): (u32, u32), n: usize) -> (u32, u32) {
     let Some(sg) = gpu.subgroup_size else { return (rows, cols) };
-    if gpu.gemm_tile_override().is_some() || cols == 1 {
+    if cols == 1 {
         return (rows, cols);
     }
     let width = 4 * sg as usize * cols as usize;
@@ -583,6 +611,7 @@ pub(crate) fn gemm_tiles(
         // The store writes vec4s of C (subgroup_gemm_fits routes other widths elsewhere).
         bail!("matmul: the subgroup GEMM needs N and the C offset a multiple of 4 (N {n}, offset {c_base})");
     }
+    gpu.note_tunable(Tunable::Gemm { m, n, k });
     let (rows, cols) = gemm_tile_for(gpu, n);
     let (sg_us, rows, cols) = (sg as usize, rows as usize, cols as usize);
     let side = gpu.max_texture_side() as usize;

@@ -7,6 +7,7 @@ use bytemuck::{Pod, Zeroable};
 
 use super::{ensure_u32, flag};
 use crate::gpu::{Gpu, KernelKey, Tensor};
+use crate::tune::{Config, Tunable, TunedKernel};
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable, Default)]
@@ -167,6 +168,20 @@ pub fn tiled_tile(gpu: &Gpu) -> TiledTile {
     gpu.tiled_tile_override().unwrap_or(gpu.plan().tiled_tile)
 }
 
+/// The tile for a GEMM `n` columns wide: the override, the tuning file's for this N or for any,
+/// the plan's.
+pub fn tiled_tile_for(gpu: &Gpu, n: usize) -> TiledTile {
+    if let Some(t) = gpu.tiled_tile_override() {
+        return t;
+    }
+    let (tile, from) = match gpu.tuned.borrow().portable_gemm.get(n) {
+        Some((t, exact)) => (t, if exact { "tuned" } else { "tuned, any shape" }),
+        None => (gpu.plan().tiled_tile, "plan"),
+    };
+    gpu.note_tile(TunedKernel::PortableGemm, n, Config::Tiled(tile), from);
+    tile
+}
+
 /// Parses `WGxRMxCNxBK` (e.g. `16x1x1x16`).
 pub fn parse_tiled_tile(text: &str) -> Result<TiledTile> {
     let parts: Vec<u32> = text.split('x').map(|p| p.trim().parse::<u32>()).collect::<Result<_, _>>().map_err(|_| {
@@ -194,7 +209,8 @@ pub fn tiled_key(t: TiledTile, a_mode: u32, gelu_a: bool, relu_a: bool, scale_co
 
 /// Runs one portable GEMM.
 pub fn matmul_tiled_into(gpu: &Gpu, g: &TiledGemm) -> Result<()> {
-    let t = tiled_tile(gpu);
+    gpu.note_tunable(Tunable::PortableGemm { m: g.m, n: g.n, k: g.k });
+    let t = tiled_tile_for(gpu, g.n);
     if t.shared_bytes() > gpu.limits.max_compute_workgroup_storage_size
         || t.wg * t.wg > gpu.limits.max_compute_invocations_per_workgroup
     {
