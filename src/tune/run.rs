@@ -210,6 +210,9 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
         if o.train { ", inference and a training step" } else { ", inference" }
     );
     let counted = record_shapes(gpu, o)?;
+    // The budget is for the candidates: recording (a cold compile of the model's pipelines)
+    // does not count against it.
+    let candidates_start = Instant::now();
     let shapes: Vec<Tunable> = counted.iter().map(|(s, _)| *s).collect();
     // Times weigh by how often a pass launches each shape (the 12 blocks' GEMMs twelve times).
     let launches = |s: &Tunable| counted.iter().find(|(t, _)| t == s).map_or(1, |(_, n)| *n) as f64;
@@ -257,7 +260,7 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
         pb.set_message(format!("{} {text}", kernel.name()));
         let outcome = if let Some(r) = file.refused(*kernel, &text).filter(|_| !o.retry_refused) {
             Outcome::Skipped(format!("refused before on this driver: {} (--retry-refused tries it)", r.why))
-        } else if start.elapsed().as_secs_f64() > o.budget_s {
+        } else if candidates_start.elapsed().as_secs_f64() > o.budget_s {
             Outcome::Skipped(format!("over the budget of {:.0} s", o.budget_s))
         } else {
             tried += 1;
