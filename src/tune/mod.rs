@@ -73,10 +73,6 @@ impl Gpu {
         self.tuning_status.replace(TuningStatus::Set);
     }
 
-    pub fn tuned_tiles(&self) -> TunedTiles {
-        self.tuned.borrow().clone()
-    }
-
     /// What became of this device's tuning file when it opened.
     pub fn tuning_status(&self) -> TuningStatus {
         self.tuning_status.borrow().clone()

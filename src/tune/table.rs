@@ -349,19 +349,6 @@ pub struct TunedTiles {
 }
 
 impl TunedTiles {
-    pub fn is_empty(&self) -> bool {
-        self.gemm.any.is_none()
-            && self.gemm.by_shape.is_empty()
-            && self.conv.any.is_none()
-            && self.conv.by_shape.is_empty()
-            && self.attention.any.is_none()
-            && self.attention.by_shape.is_empty()
-            && self.attention_backward.any.is_none()
-            && self.attention_backward.by_shape.is_empty()
-            && self.portable_gemm.any.is_none()
-            && self.portable_gemm.by_shape.is_empty()
-    }
-
     /// Sets one kernel's configuration for a shape key (None: every shape without its own).
     pub fn insert(&mut self, kernel: TunedKernel, shape: Option<usize>, config: Config) -> Result<()> {
         fn put<T>(t: &mut Tuned<T>, shape: Option<usize>, v: T) {
