@@ -1,25 +1,100 @@
 //! Shared test helpers: the per-thread GPU, seeded random data, tolerance checks that print the
 //! first mismatches, and central finite differences.
 
+use std::cell::RefCell;
+use std::rc::Rc;
+
 use odgpu::gpu::context::KernelChoice;
-use odgpu::gpu::{DeviceOptions, Gpu, Tensor};
+use odgpu::gpu::{DeviceOptions, Gpu, Precision, Tensor};
+
+/// The devices a test uses, opened on first use within its outermost `with_*gpu` call and
+/// dropped when that call returns. The harness runs each test on a thread of its own, so a
+/// device kept in a thread-local would live until the thread's locals are destroyed, where
+/// dropping it panics (wgpu-core's lock tracing reads a thread-local of its own that is already
+/// gone), and leaking it instead held every test's device, pipelines and pooled memory: 5.5 GB
+/// and 200 threads at the end of a kernel-test run.
+#[derive(Default)]
+struct Devices {
+    depth: usize,
+    default: Option<Rc<Gpu>>,
+    portable: Option<Rc<Gpu>>,
+    guarded: Option<Rc<Gpu>>,
+    f16: Option<Rc<Result<Gpu, String>>>,
+}
 
 thread_local! {
-    // Leaked on purpose: wgpu's buffer drops touch thread-local state that is already gone when
-    // a test thread's locals are destroyed.
-    static GPU: &'static Gpu = open(None);
-    static GPU_PORTABLE: &'static Gpu = open(Some(false));
-    static GPU_GUARDED: &'static Gpu = open_guarded();
+    static DEVICES: RefCell<Devices> = RefCell::new(Devices::default());
+}
+
+/// Ends a `with_*gpu` call: the outermost one drops the thread's devices, after a panic too.
+struct Scope;
+
+impl Scope {
+    fn enter() -> Scope {
+        DEVICES.with(|d| d.borrow_mut().depth += 1);
+        Scope
+    }
+}
+
+impl Drop for Scope {
+    fn drop(&mut self) {
+        let gone = DEVICES.with(|d| {
+            let mut d = d.borrow_mut();
+            d.depth -= 1;
+            if d.depth > 0 {
+                return None;
+            }
+            Some((d.default.take(), d.portable.take(), d.guarded.take(), d.f16.take()))
+        });
+        drop(gone);
+    }
+}
+
+/// This thread's device of one kind, opened if the scope has none yet.
+fn device<T>(slot: fn(&mut Devices) -> &mut Option<Rc<T>>, open: fn() -> T) -> Rc<T> {
+    if let Some(g) = DEVICES.with(|d| slot(&mut d.borrow_mut()).clone()) {
+        return g;
+    }
+    // Opened outside the borrow: opening may run other tests' helpers, never this cell's.
+    let g = Rc::new(open());
+    DEVICES.with(|d| *slot(&mut d.borrow_mut()) = Some(g.clone()));
+    g
+}
+
+/// The default device at `--precision f16`, or why it cannot be opened (the portable family).
+fn open_f16() -> Result<Gpu, String> {
+    odgpu::logging::init_for_tests();
+    let adapter = std::env::var("ODGPU_ADAPTER").ok();
+    DeviceOptions::from_env()
+        .and_then(|o| Gpu::with_options(adapter.as_deref(), &DeviceOptions { precision: Precision::F16, ..o }))
+        .map_err(|e| format!("{e:#}"))
+}
+
+/// Runs `f` with this thread's default device at f32 and at f16 (the subgroup family); on the
+/// portable family (`ODGPU_KERNELS=portable`, or no fixed subgroup size), checks that f16 is
+/// refused with a message saying why, and runs nothing else.
+pub fn with_gpu_at_f32_and_f16(f: impl FnOnce(&Gpu, &Gpu)) {
+    let _scope = Scope::enter();
+    let g = device(|d| &mut d.default, || open(None));
+    let h = device(|d| &mut d.f16, open_f16);
+    match (g.subgroup_size, h.as_ref()) {
+        (Some(_), Ok(h)) => {
+            assert_eq!(Some(g.subgroup_size), Some(h.subgroup_size));
+            f(&g, h)
+        }
+        (None, Err(e)) => assert!(e.contains("--precision f16 needs the subgroup kernels"), "{e}"),
+        (sg, h) => panic!("f32 device subgroups {sg:?}, f16 device {:?}", h.as_ref().map(|h| h.subgroup_size)),
+    }
 }
 
 /// The default device with guard zones after every tensor (`odgpu::gpu::guard`).
-fn open_guarded() -> &'static Gpu {
+fn open_guarded() -> Gpu {
     odgpu::logging::init_for_tests();
     let adapter = std::env::var("ODGPU_ADAPTER").ok();
     match DeviceOptions::from_env()
         .and_then(|o| Gpu::with_options(adapter.as_deref(), &DeviceOptions { guard: true, ..o }))
     {
-        Ok(g) => Box::leak(Box::new(g)),
+        Ok(g) => g,
         Err(e) => panic!("kernel tests need a GPU adapter (CI={}): {e:#}", std::env::var("CI").unwrap_or_default()),
     }
 }
@@ -27,12 +102,13 @@ fn open_guarded() -> &'static Gpu {
 /// Runs `f` with this thread's device with guard zones: a kernel that reads past a tensor's end
 /// reads NaN, and one that writes past it fails the next readback or sync.
 pub fn with_guarded_gpu<R>(f: impl FnOnce(&Gpu) -> R) -> R {
-    GPU_GUARDED.with(|g| f(g))
+    let _scope = Scope::enter();
+    f(&device(|d| &mut d.guarded, open_guarded))
 }
 
 /// The default device as `odgpu` opens it (`ODGPU_ADAPTER`, `ODGPU_KERNELS`), or with subgroups
 /// allowed or not.
-fn open(subgroups: Option<bool>) -> &'static Gpu {
+fn open(subgroups: Option<bool>) -> Gpu {
     odgpu::logging::init_for_tests();
     let adapter = std::env::var("ODGPU_ADAPTER").ok();
     let opened = match subgroups {
@@ -41,31 +117,30 @@ fn open(subgroups: Option<bool>) -> &'static Gpu {
             .and_then(|o| Gpu::with_options(adapter.as_deref(), &DeviceOptions { subgroups: allow, ..o })),
     };
     match opened {
-        Ok(g) => Box::leak(Box::new(g)),
+        Ok(g) => g,
         // Never a skip: without an adapter every GPU test fails (CI installs lavapipe).
         Err(e) => panic!("kernel tests need a GPU adapter (CI={}): {e:#}", std::env::var("CI").unwrap_or_default()),
     }
 }
 
-/// Runs `f` with this thread's GPU (pipelines stay cached across the thread's tests).
+/// Runs `f` with this thread's GPU (its pipelines stay cached for the rest of the call).
 pub fn with_gpu<R>(f: impl FnOnce(&Gpu) -> R) -> R {
-    GPU.with(|g| f(g))
+    let _scope = Scope::enter();
+    f(&device(|d| &mut d.default, || open(None)))
 }
 
 /// Runs `f` on the default device and, where that runs the subgroup kernels, again with the
 /// portable ones; only on the default device when `ODGPU_KERNELS` names a family (CI runs the
 /// kernel tests once per family and subgroup width).
 pub fn with_each_gpu(mut f: impl FnMut(&Gpu)) {
-    let subgroups = GPU.with(|g| {
-        f(g);
-        g.subgroup_size.is_some()
-    });
+    let _scope = Scope::enter();
+    let g = device(|d| &mut d.default, || open(None));
+    f(&g);
     let auto = KernelChoice::from_env().expect("ODGPU_KERNELS") == KernelChoice::Auto;
-    if subgroups && auto {
-        GPU_PORTABLE.with(|g| {
-            assert!(g.subgroup_size.is_none());
-            f(g)
-        });
+    if g.subgroup_size.is_some() && auto {
+        let p = device(|d| &mut d.portable, || open(Some(false)));
+        assert!(p.subgroup_size.is_none());
+        f(&p)
     }
 }
 

@@ -64,6 +64,7 @@ fn tiny_data(root: &Path) -> Vec<DataSpec> {
         width: 128,
         height: 96,
         seed: 11,
+        lidar_faults: odgpu::synth::lidar::LidarFaults::REAL,
     };
     let info = generate(&sc, &|_, _| {}).unwrap();
     with_gpu(|gpu| {

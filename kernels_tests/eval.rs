@@ -109,6 +109,7 @@ fn eval_runs_a_model_on_datasets() {
             width: 96,
             height: 72,
             seed: 2,
+            lidar_faults: odgpu::synth::lidar::LidarFaults::REAL,
         };
         let info = generate(&sc, &|_, _| {}).unwrap();
         for s in &info.sequences {

@@ -136,10 +136,11 @@ fn subgroup_matmul_needs_the_subgroup_capability() {
 /// (Metal, simdgroup functions) and HLSL shader model 6.0 (DX12, wave intrinsics): the SPIR-V
 /// words, or the first error, naming the back end. The SPIR-V is read back by naga and
 /// validated again; the MSL and HLSL must hold the entry point, and the subgroup kernels their
-/// broadcasts as simd_broadcast and WaveReadLaneAt.
-fn translate(key: &odgpu::gpu::KernelKey) -> Result<Vec<u32>, String> {
+/// broadcasts as simd_broadcast and WaveReadLaneAt. At `precision` (a device's: f16 declares the
+/// storage textures rgba16float).
+fn translate(key: &odgpu::gpu::KernelKey, precision: odgpu::gpu::Precision) -> Result<Vec<u32>, String> {
     use naga::back::{hlsl, msl, spv};
-    let text = key.source().text;
+    let text = precision.shader_text(key.source().text);
     let module = naga::front::wgsl::parse_str(&text).map_err(|e| format!("WGSL: {}", e.emit_to_string(&text)))?;
     let subgroups = odgpu::kernels::catalog::needs_subgroups(key);
     let validate = |module: &naga::Module| {
@@ -217,6 +218,7 @@ fn spirv_val_all(modules: &[(String, Vec<u32>)]) {
 
 #[test]
 fn every_pipeline_translates_for_vulkan_metal_and_dx12() {
+    use odgpu::gpu::Precision;
     // What wgpu does with odgpu's WGSL on each native API, for every specialisation odgpu can
     // build (both families, every subgroup width adapters report, every plan's tiles, fused
     // variants). Translating is not running: the README says which adapters odgpu ran on.
@@ -226,16 +228,28 @@ fn every_pipeline_translates_for_vulkan_metal_and_dx12() {
     assert!(keys.len() > 300, "only {} pipelines in the catalog", keys.len());
     let mut failures = Vec::new();
     let mut modules = Vec::new();
+    let mut at_f16 = 0;
     for k in &keys {
-        let name = format!("{} [{}]", k.entry, k.variant());
-        match translate(k) {
-            Ok(words) => modules.push((name, words)),
-            Err(e) => failures.push(format!("{name}: {e}")),
+        // Pipelines that write a staging texture are built again at --precision f16.
+        let f16 = k.source().text.contains("texture_storage_2d<rgba32float,");
+        at_f16 += f16 as usize;
+        for precision in [Precision::F32, Precision::F16].into_iter().take(1 + f16 as usize) {
+            let name = format!("{} [{}] at {}", k.entry, k.variant(), precision.name());
+            match translate(k, precision) {
+                Ok(words) => modules.push((name, words)),
+                Err(e) => failures.push(format!("{name}: {e}")),
+            }
         }
     }
+    assert!(at_f16 > 50, "only {at_f16} pipelines write a staging texture");
     for f in failures.iter().take(5) {
         eprintln!("{f}");
     }
-    assert!(failures.is_empty(), "{} of {} pipelines failed to translate", failures.len(), keys.len());
+    assert!(
+        failures.is_empty(),
+        "{} of {} pipelines failed to translate",
+        failures.len(),
+        modules.len() + failures.len()
+    );
     spirv_val_all(&modules);
 }

@@ -7,14 +7,24 @@ use odgpu::bench::prep::bench_prep;
 use odgpu::data::calib::{KittiCalib, Rig};
 use odgpu::io::depth_files::read_png16;
 use odgpu::lidar::velodyne::read_bin;
-use odgpu::synth::{generate, read_info, Domain, SynthConfig};
+use odgpu::synth::lidar::LidarFaults;
+use odgpu::synth::{generate, read_info, rescan, Domain, SynthConfig};
 
 use crate::common::with_gpu;
 
 fn cfg(name: &str, seed: u64) -> SynthConfig {
     let out = std::env::temp_dir().join(format!("odgpu-synth-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
-    SynthConfig { out, street_sequences: 1, orchard_sequences: 1, frames: 2, width: 128, height: 96, seed }
+    SynthConfig {
+        out,
+        street_sequences: 1,
+        orchard_sequences: 1,
+        frames: 2,
+        width: 128,
+        height: 96,
+        seed,
+        lidar_faults: LidarFaults::REAL,
+    }
 }
 
 fn files(dir: &PathBuf) -> Vec<(PathBuf, Vec<u8>)> {
@@ -76,7 +86,9 @@ fn synth_is_deterministic_and_writes_the_kitti_layout() {
 #[test]
 fn synth_round_trips_through_stereo_and_projection() {
     with_gpu(|gpu| {
-        let c = SynthConfig { frames: 2, width: 192, height: 144, ..cfg("prep", 3) };
+        // Perfect LiDARs: what is left is the projection's own error (and what the side units see
+        // behind occluders, for the filter to catch).
+        let c = SynthConfig { frames: 2, width: 192, height: 144, lidar_faults: LidarFaults::NONE, ..cfg("prep", 3) };
         generate(&c, &|_, _| {}).unwrap();
         let s = bench_prep(gpu, &c.out, 48, 2).unwrap();
         eprintln!("synth round trip: {s:?}");
@@ -91,6 +103,104 @@ fn synth_round_trips_through_stereo_and_projection() {
         let [near, _, _, far] = s.stereo_abs_rel_by_range;
         assert!(near < far, "stereo AbsRel by range: {:?}", s.stereo_abs_rel_by_range);
     });
+}
+
+#[test]
+fn synth_lidar_faults_are_recorded_rescanned_alike_and_each_does_what_it_says() {
+    let c = cfg("faults", 6);
+    let info = generate(&c, &|_, _| {}).unwrap();
+    assert_eq!(read_info(&c.out).unwrap().lidar_faults, Some(LidarFaults::REAL));
+    for (k, seq) in info.sequences.iter().enumerate() {
+        // Each unit's drawn calibration error is recorded, of the size asked for.
+        let errs = &seq.lidar_calibration_error;
+        assert_eq!(
+            errs.iter().map(|e| e.lidar.as_str()).collect::<Vec<_>>(),
+            ["lidar_left", "lidar_top", "lidar_right"]
+        );
+        for e in errs {
+            let deg = e.rotation_deg.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let m = e.translation_m.iter().map(|v| v * v).sum::<f64>().sqrt();
+            assert!(deg > 0.0 && deg < 1.5 && m > 0.0 && m < 0.15, "{e:?}");
+        }
+        // Scanned again with the data's faults: the files' points, bit for bit.
+        for frame in 0..seq.frames {
+            for (name, pts) in rescan(&info, k, frame, &LidarFaults::REAL).unwrap() {
+                let file = c.out.join(&seq.name).join(format!("velodyne/{name}/{frame:010}.bin"));
+                assert!(read_bin(&file).unwrap() == pts, "{}: rescanned points differ", file.display());
+            }
+        }
+        // One fault at a time, against perfect units, on the top unit of frame 0.
+        let top = |f: LidarFaults| rescan(&info, k, 0, &f).unwrap().swap_remove(1).1;
+        let exact = top(LidarFaults::NONE);
+        let noisy = top(LidarFaults::REAL.noise_only());
+        assert_eq!(noisy.len(), exact.len(), "noise moves returns, it loses none");
+        let range = |p: &[f32; 4]| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() as f64;
+        let dr: Vec<f64> = noisy.iter().zip(&exact).map(|(a, b)| range(a) - range(b)).collect();
+        let rms = (dr.iter().map(|d| d * d).sum::<f64>() / dr.len() as f64).sqrt();
+        assert!(rms > 0.015 && rms < 0.04, "range noise rms {rms} m for 1.5 cm + 0.05 % of the range");
+        let kept = top(LidarFaults::REAL.dropout_only()).len() as f64 / exact.len() as f64;
+        assert!(kept > 0.7 && kept < 0.95, "{kept} of the returns kept at 5 % dropout near");
+        let moved = top(LidarFaults::REAL.calibration_only());
+        assert!(moved != exact, "a calibration error changes where the unit looks");
+    }
+    // The faults draw from their own streams: without them the same seed makes the same images
+    // and exact depth, and other scans.
+    let perfect = SynthConfig { lidar_faults: LidarFaults::NONE, ..cfg("faults-none", 6) };
+    generate(&perfect, &|_, _| {}).unwrap();
+    let (faulty, clean) = (files(&c.out), files(&perfect.out));
+    let layer = |f: &[(PathBuf, Vec<u8>)], part: &str| -> Vec<(PathBuf, Vec<u8>)> {
+        f.iter().filter(|(p, _)| p.to_string_lossy().contains(part)).cloned().collect()
+    };
+    for part in ["image_02", "image_03", "groundtruth"] {
+        assert!(!layer(&faulty, part).is_empty() && layer(&faulty, part) == layer(&clean, part), "{part} differs");
+    }
+    assert!(layer(&faulty, "velodyne") != layer(&clean, "velodyne"));
+    // Refused settings name themselves.
+    let bad = SynthConfig { lidar_faults: LidarFaults { dropout: 1.0, ..LidarFaults::REAL }, ..cfg("faults-bad", 6) };
+    assert!(generate(&bad, &|_, _| {}).unwrap_err().to_string().contains("dropout 1 must be below 1"));
+    let bad =
+        SynthConfig { lidar_faults: LidarFaults { calib_deg: -0.1, ..LidarFaults::REAL }, ..cfg("faults-bad", 6) };
+    assert!(generate(&bad, &|_, _| {}).unwrap_err().to_string().contains("calibration rotation -0.1"));
+}
+
+#[test]
+fn bench_prep_scores_each_lidar_fault_alone_and_the_calibration_error_shows_at_edges() {
+    let c = SynthConfig { frames: 2, width: 192, height: 144, ..cfg("by-fault", 3) };
+    generate(&c, &|_, _| {}).unwrap();
+    let f = odgpu::bench::prep::bench_faults(&c.out, 2).unwrap();
+    let names: Vec<&str> = f.iter().map(|f| f.name).collect();
+    assert_eq!(names, ["none", "calibration error", "range noise", "dropout", "all (as in the data)"]);
+    let by = |n: &str| f.iter().find(|f| f.name == n).unwrap();
+    let (none, calib, all) = (by("none"), by("calibration error"), by("all (as in the data)"));
+    eprintln!("label error by fault: {f:#?}");
+    assert_eq!(none.faults, LidarFaults::NONE);
+    // Points land off what they hit, the most at depth edges; the filter still helps.
+    assert!(calib.filtered.abs_rel > none.filtered.abs_rel, "{calib:?} vs {none:?}");
+    assert!(all.filtered.edge_abs_rel > all.filtered.abs_rel, "{all:?}");
+    assert!(all.filtered.wrong < all.raw.wrong, "{all:?}");
+    assert!(by("dropout").raw.pixels < none.raw.pixels * 0.97, "{:?}", by("dropout"));
+    // The data's own labels are the last variant's.
+    with_gpu(|gpu| {
+        let s = bench_prep(gpu, &c.out, 48, 2).unwrap();
+        assert!((s.lidar_filtered.abs_rel - all.filtered.abs_rel).abs() < 1e-12, "{s:?} vs {all:?}");
+    });
+    // The same from the command line.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
+        .args(["bench", "prep", "--data", c.out.to_str().unwrap(), "--frames", "1", "--by-fault", "--max-disp", "48"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for line in
+        ["LiDAR faults in the data: calibration error 0.2 deg", "occlusion filter on ", "calibration error, filter on"]
+    {
+        assert!(stdout.contains(line), "{line:?} not in\n{stdout}");
+    }
+    // Data made without faults has none to take apart.
+    let n = SynthConfig { frames: 1, lidar_faults: LidarFaults::NONE, ..cfg("by-fault-none", 3) };
+    generate(&n, &|_, _| {}).unwrap();
+    let e = odgpu::bench::prep::bench_faults(&n.out, 1).unwrap_err().to_string();
+    assert!(e.contains("--lidar-faults none"), "{e}");
 }
 
 #[test]

@@ -27,6 +27,24 @@ fn silog_forms_are_the_paper_s_and_depth_anything_v2_s() {
 }
 
 #[test]
+fn loss_names_say_what_each_arm_trains_on_and_old_runs_still_read() {
+    for name in LossKind::NAMES {
+        let kind = LossKind::parse(name).unwrap();
+        assert_eq!(kind.name(), name);
+        assert_eq!(serde_json::to_string(&kind).unwrap(), format!("\"{name}\""));
+    }
+    // odgpu's old "silog" trained on both depths: a config.json saved with it resumes as the
+    // sparse+dense control, while --loss silog is refused with the two names it became.
+    let mut v = serde_json::to_value(tiny_config(Vec::new())).unwrap();
+    v["loss"] = "silog".into();
+    assert_eq!(serde_json::from_value::<TrainConfig>(v).unwrap().loss, LossKind::SparseDense);
+    let e = LossKind::parse("silog").unwrap_err().to_string();
+    assert!(e.contains("`sparse`") && e.contains("`sparse+dense`"), "{e}");
+    let e = LossKind::parse("dense").unwrap_err().to_string();
+    assert!(e.contains("sparse, sparse+dense, consistency"), "{e}");
+}
+
+#[test]
 fn cosine_schedule_matches_pytorch() {
     // torch.optim.lr_scheduler.CosineAnnealingLR(T_max=35, eta_min=1e-8) from lr 1e-5.
     assert!((cosine_lr(1e-5, 1e-8, 35.0, 0) - 1e-5).abs() < 1e-15);
@@ -74,6 +92,7 @@ fn tiny_data(gpu: &odgpu::gpu::Gpu, root: &std::path::Path) -> (Vec<DataSpec>, f
         width: 128,
         height: 96,
         seed: 4,
+        lidar_faults: odgpu::synth::lidar::LidarFaults::REAL,
     };
     let info = generate(&sc, &|_, _| {}).unwrap();
     let mut specs = Vec::new();
@@ -113,6 +132,7 @@ fn tiny_config(specs: Vec<DataSpec>) -> TrainConfig {
         unfreeze_last: 1,
         threads: 2,
         save_every: 0,
+        train_files: Vec::new(),
     }
 }
 
@@ -184,8 +204,8 @@ fn train_writes_a_run_resumes_it_and_refuses_another_model() {
         assert!(said.borrow().iter().any(|m| m.contains("no saved step yet")), "{:?}", said.borrow());
         assert_eq!(recs.len(), 2);
         assert_eq!(std::fs::read_to_string(killed.join("metrics.jsonl")).unwrap().lines().count(), 2);
-        // The baseline loss runs with fixed weights 1, 1, 0.
-        let base = TrainConfig { loss: LossKind::Silog, ..cfg.clone() };
+        // The control (SiLog on both depths, no L_con) runs with fixed weights 1, 1, 0.
+        let base = TrainConfig { loss: LossKind::SparseDense, ..cfg.clone() };
         let recs = train(gpu, &Comm::solo(), &base, &root.join("baseline"), false, &no_stop(), &|_| {}).unwrap();
         assert_eq!((recs[1].alpha, recs[1].beta, recs[1].gamma), (1.0, 1.0, 0.0));
         // Bad settings.
@@ -474,14 +494,31 @@ fn demo_trains_three_arms_per_seed_and_writes_mean_and_spread() {
     let (stdout, stderr) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
     assert!(o.status.success(), "{stderr}");
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
-    for row in ["| consistency |", "| consistency-capped |", "| silog |", "orchard vs exact depth, near", " +- "] {
+    for row in [
+        "| consistency |",
+        "| sparse+dense |",
+        "| sparse |",
+        "| orchard gaps |",
+        " +- ",
+        "| sparse+dense - sparse (what the stereo maps add) |",
+        "Paired differences of d1",
+    ] {
         assert!(table.contains(row), "{row} not in\n{table}");
     }
     assert!(stdout.contains("2 seed(s) (0, 1)"), "{stdout}");
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("table.json")).unwrap()).unwrap();
     assert_eq!(v["seeds"], serde_json::json!([0, 1]));
-    for arm in ["silog", "consistency", "consistency-capped"] {
-        for e in ["street_stereo", "orchard_lidar", "orchard_exact", "orchard_near"] {
+    let evals = [
+        "street_stereo",
+        "street_exact",
+        "orchard_lidar",
+        "orchard_exact",
+        "orchard_gaps",
+        "orchard_edges",
+        "orchard_near",
+    ];
+    for arm in ["sparse", "sparse+dense", "consistency"] {
+        for e in evals {
             let s = &v["arms"][arm][e]["abs_rel"];
             let values = s["values"].as_array().unwrap_or_else(|| panic!("{arm} {e}: {v}"));
             assert_eq!(values.len(), 2, "one value per seed: {s}");
@@ -490,22 +527,44 @@ fn demo_trains_three_arms_per_seed_and_writes_mean_and_spread() {
             assert!((s["std"].as_f64().unwrap() - (a - b).abs() / 2f64.sqrt()).abs() < 1e-12, "{s}");
         }
     }
+    // Paired differences: per seed, one arm's figure minus the other's, with a 95 % t interval
+    // (t = 12.706 for two seeds).
+    let pairs = v["paired"].as_array().unwrap();
+    assert_eq!(pairs.len(), 3, "{v}");
+    assert_eq!((&pairs[0]["a"], &pairs[0]["b"]), (&"sparse+dense".into(), &"sparse".into()));
+    for e in evals {
+        let d = &pairs[0]["a_minus_b"][e]["abs_rel"]["difference"];
+        let value = |arm: &str, s: usize| v["arms"][arm][e]["abs_rel"]["values"][s].as_f64().unwrap();
+        let want: Vec<f64> = (0..2).map(|s| value("sparse+dense", s) - value("sparse", s)).collect();
+        let got: Vec<f64> = d["values"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        assert_eq!(got, want, "{e}: {d}");
+        let (lo, hi) = (d["interval"][0].as_f64().unwrap(), d["interval"][1].as_f64().unwrap());
+        let half = 12.706 * (want[0] - want[1]).abs() / 2f64.sqrt() / 2f64.sqrt();
+        assert!((hi - lo - 2.0 * half).abs() < 1e-9, "{e}: {d}");
+    }
+    // One validation frame per domain: image, exact depth, LiDAR points, the three arms.
+    let frames = image::open(out.join("frames.png")).expect("frames.png");
+    assert_eq!((frames.width(), frames.height()), (6 * 384 + 7 * 6, 2 * (26 + 22 + 288 + 56) + 6));
     // The seeds train on their own scenes.
     let frame = |s: u64| {
         std::fs::read(out.join(format!("data/seed{s}/train/street/00_street/image_02/data/0000000000.png"))).unwrap()
     };
     assert_ne!(frame(0), frame(1));
-    for f in ["street_rgb.png", "street_silog.png", "orchard_consistency-capped.png"] {
+    for f in ["street_rgb.png", "street_sparse.png", "orchard_sparse+dense.png", "orchard_consistency.png"] {
         assert!(out.join("predictions").join(f).is_file(), "{f}");
     }
     // The chart of the table: three panels of bars.
     let chart = image::open(out.join("comparison.png")).expect("comparison.png");
     assert_eq!((chart.width(), chart.height()), (1100, 3 * 360 + 50));
-    let capped: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("runs/seed1/consistency-capped/config.json")).unwrap())
-            .unwrap();
-    assert_eq!(capped["con_max_depth"], v["con_max_depth"]);
-    assert!(capped["model"] == "tiny-synth", "the demo fine-tunes heads on the embedded encoder: {capped}");
+    let config = |seed: u64, arm: &str| -> serde_json::Value {
+        let p = out.join(format!("runs/seed{seed}/{arm}/config.json"));
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    for arm in ["sparse", "sparse+dense", "consistency"] {
+        let c = config(1, arm);
+        assert_eq!(c["loss"], arm, "{c}");
+        assert!(c["model"] == "tiny-synth", "the demo fine-tunes heads on the embedded encoder: {c}");
+    }
     // Run again into the same folder: the finished arms are reused, not retrained, and the table
     // is the same; other epochs or another data layout are refused, naming the folder.
     let demo = |extra: &[&str]| {
@@ -519,23 +578,24 @@ fn demo_trains_three_arms_per_seed_and_writes_mean_and_spread() {
     assert!(o.status.success(), "{stderr}");
     assert_eq!(stderr.matches("finished run; reusing it").count(), 6, "{stderr}");
     assert_eq!(std::fs::read_to_string(out.join("table.md")).unwrap(), table);
-    // The weighting rules as arms: silog is reused, the uncertainty arm trains with its rule, and
-    // the table holds the arms asked for.
-    let o = demo(&["--epochs", "1", "--arms", "silog,consistency-uncertainty"]);
+    // The capped arm and a weighting rule as arms: sparse is reused, the others train with their
+    // settings, and the table holds the arms asked for.
+    let o = demo(&["--epochs", "1", "--arms", "sparse,consistency-capped,consistency-uncertainty"]);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{stderr}");
     assert_eq!(stderr.matches("finished run; reusing it").count(), 2, "{stderr}");
     assert_eq!(stderr.matches("training the consistency-uncertainty arm").count(), 2, "{stderr}");
     let rows = std::fs::read_to_string(out.join("table.md")).unwrap();
-    assert!(rows.contains("| consistency-uncertainty |") && !rows.contains("| consistency-capped |"), "{rows}");
-    let unc: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(out.join("runs/seed0/consistency-uncertainty/config.json")).unwrap(),
-    )
-    .unwrap();
+    assert!(rows.contains("| consistency-uncertainty |") && !rows.contains("| sparse+dense |"), "{rows}");
+    let unc = config(0, "consistency-uncertainty");
     assert_eq!((&unc["loss"], &unc["loss_weights"]), (&"consistency".into(), &"uncertainty".into()), "{unc}");
-    for (arms, says) in
-        [("silog,nope", "no arm \"nope\"; the arms are silog, consistency"), ("silog,silog", "names silog twice")]
-    {
+    let capped = config(1, "consistency-capped");
+    assert_eq!(capped["con_max_depth"], v["con_max_depth"]);
+    for (arms, says) in [
+        ("sparse,nope", "no arm \"nope\"; the arms are sparse, sparse+dense, consistency"),
+        ("sparse,sparse", "names sparse twice"),
+        ("silog", "`sparse` (the LiDAR points alone, the paper's baseline)"),
+    ] {
         let o = demo(&["--epochs", "1", "--arms", arms]);
         let stderr = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && stderr.contains(says), "{arms}: {stderr}");
@@ -544,7 +604,7 @@ fn demo_trains_three_arms_per_seed_and_writes_mean_and_spread() {
     let o = demo(&[]);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(
-        !o.status.success() && stderr.contains("seed0/silog") && stderr.contains("epochs 1 there, 4 here"),
+        !o.status.success() && stderr.contains("seed0/sparse") && stderr.contains("epochs 1 there, 4 here"),
         "{stderr}"
     );
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
@@ -658,4 +718,105 @@ fn the_default_model_is_the_embedded_encoder_frozen_under_a_fresh_head() {
             }
         }
     });
+}
+
+/// Copies the folder `from` to `to`, files and subfolders.
+fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let target = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_tree(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), &target).unwrap();
+        }
+    }
+}
+
+#[test]
+fn a_default_run_folder_moved_elsewhere_resumes_to_the_same_weights() {
+    // The default run (synthetic data generated into the run's own data/, a small layout), one
+    // epoch; a copy of the folder in another place, the original removed, resumes to the very
+    // weights the original's own resume gave: config.json names the run's data relative to it.
+    let root = std::env::temp_dir().join(format!("odgpu-moved-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let (run, moved) = (root.join("here/run"), root.join("elsewhere/run-copy"));
+    let odgpu = |args: &[&str]| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu")).args(args).output().unwrap();
+        assert!(o.status.success(), "odgpu {args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    };
+    let small = ["--sequences", "1", "--frames", "2", "--val-sequences", "1", "--val-frames", "1"];
+    let first = [&["train", "--out", run.to_str().unwrap(), "--epochs", "1", "--crop", "84x112"][..], &small].concat();
+    odgpu(&first);
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    for spec in config["train"].as_array().unwrap().iter().chain(config["val"].as_array().unwrap()) {
+        let path = spec["path"].as_str().unwrap();
+        assert!(path.starts_with("data/"), "config.json stores {path}, not a path relative to the run");
+    }
+    copy_tree(&run, &moved);
+    odgpu(&["train", "--out", run.to_str().unwrap(), "--resume", "--epochs", "2"]);
+    let weights = |p: &std::path::Path| {
+        let opt = odgpu::model::weights::read_safetensors(&p.join("optimizer.safetensors")).unwrap();
+        assert_eq!(opt.metadata["epoch"], "2", "{:?}", opt.metadata);
+        let sd = odgpu::model::weights::read_safetensors(&p.join("checkpoint.safetensors")).unwrap();
+        sd.tensors.into_iter().map(|(k, t)| (k, t.data)).collect::<Vec<_>>()
+    };
+    let unmoved = weights(&run);
+    std::fs::remove_dir_all(root.join("here")).unwrap();
+    odgpu(&["train", "--out", moved.to_str().unwrap(), "--resume", "--epochs", "2"]);
+    assert!(weights(&moved) == unmoved, "the moved run's weights differ from the unmoved run's");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+#[test]
+fn a_resume_finds_its_training_data_at_a_new_path_and_refuses_other_files() {
+    // A run on data outside its folder; the data moved: --resume with the same command and the
+    // new --data paths continues, checked against config.json's listing of the files (names,
+    // sizes, focal lengths), and refuses the moved data once one of its files has changed.
+    let root = std::env::temp_dir().join(format!("odgpu-data-moved-{}", std::process::id()));
+    let specs = with_gpu(|gpu| tiny_data(gpu, &root).0);
+    let run = root.join("run");
+    let args = |data_root: &std::path::Path, epochs: &str| {
+        let mut v: Vec<String> =
+            ["train", "--out", run.to_str().unwrap(), "--model", "tiny", "--crop", "84x112", "--batch", "2"]
+                .iter()
+                .map(|s| s.to_string())
+                .collect();
+        for s in &specs {
+            let moved = data_root.join(s.path.file_name().unwrap());
+            v.extend(["--data".into(), format!("{}:{}", moved.display(), s.supervision)]);
+            v.extend(["--val".into(), format!("{}:{}", moved.display(), s.supervision)]);
+        }
+        v.extend(["--micro-batch", "1", "--epochs", epochs].iter().map(|s| s.to_string()));
+        v
+    };
+    let odgpu = |a: Vec<String>| std::process::Command::new(env!("CARGO_BIN_EXE_odgpu")).args(a).output().unwrap();
+    let (old_place, new_place) = (root.join("data"), root.join("moved/data"));
+    let o = odgpu(args(&old_place, "1"));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["train_files"].as_array().unwrap().len(), specs.len(), "{config}");
+    copy_tree(&old_place, &new_place);
+    std::fs::remove_dir_all(&old_place).unwrap();
+    // One image changed (a byte more): not the data the run was trained on.
+    let seq = new_place.join(specs[1].path.file_name().unwrap());
+    let image = std::fs::read_dir(seq.join("image_02/data")).unwrap().next().unwrap().unwrap().path();
+    let bytes = std::fs::read(&image).unwrap();
+    std::fs::write(&image, [&bytes[..], &[0u8]].concat()).unwrap();
+    let mut resume = args(&new_place, "2");
+    resume.push("--resume".into());
+    let o = odgpu(resume.clone());
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && stderr.contains("its files differ from those"), "{stderr}");
+    assert!(stderr.contains(&specs[1].path.file_name().unwrap().to_string_lossy().to_string()), "{stderr}");
+    std::fs::write(&image, &bytes).unwrap();
+    let o = odgpu(resume);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(lines.lines().last().unwrap()).unwrap();
+    assert_eq!(last["epoch"], 2);
+    std::fs::remove_dir_all(&root).ok();
 }

@@ -45,6 +45,7 @@ fn config(unfreeze_last: usize) -> TrainConfig {
         unfreeze_last,
         threads: 1,
         save_every: 0,
+        train_files: Vec::new(),
     }
 }
 
@@ -163,7 +164,7 @@ fn one_training_step_equals_pytorch_s() {
 #[test]
 fn the_head_fits_one_fixed_batch() {
     with_gpu(|gpu| {
-        let cfg = TrainConfig { loss: LossKind::Silog, ..config(0) };
+        let cfg = TrainConfig { loss: LossKind::SparseDense, ..config(0) };
         let (b, f_mean) = batch(&cfg);
         let mut t = Trainer::new(gpu, &cfg, f_mean, None).unwrap();
         let mut losses = Vec::new();
@@ -179,3 +180,27 @@ fn the_head_fits_one_fixed_batch() {
 
 const STEPS: usize = 60;
 const FRACTION: f64 = 0.05;
+
+/// The sparse arm (the paper's baseline) never reads the stereo maps: its loss on the fixture's
+/// batch stays the same when the street sample's dense labels change, and the sparse+dense
+/// control's loss moves with them.
+#[test]
+fn the_sparse_arm_never_reads_the_stereo_maps() {
+    with_gpu(|gpu| {
+        let (mut b, f_mean) = batch(&config(0));
+        let loss = |kind: LossKind, b: &Batch| {
+            let t = Trainer::new(gpu, &TrainConfig { loss: kind, ..config(0) }, f_mean, None).unwrap();
+            let g = odgpu::autograd::Graph::new(gpu);
+            gpu.to_vec(&t.loss(&g, b, 1.0).unwrap().value).unwrap()[0]
+        };
+        let (sparse, both) = (loss(LossKind::Sparse, &b), loss(LossKind::SparseDense, &b));
+        assert!(sparse.is_finite() && both.is_finite() && sparse != both, "sparse {sparse}, sparse+dense {both}");
+        // The street sample's stereo labels, halved where they are set.
+        let n = b.height * b.width;
+        assert!(b.dense[..n].iter().any(|d| *d > 0.0), "the fixture's street sample has no dense label");
+        b.dense[..n].iter_mut().for_each(|d| *d *= 0.5);
+        assert_eq!(loss(LossKind::Sparse, &b), sparse);
+        let moved = loss(LossKind::SparseDense, &b);
+        assert!((moved - both).abs() > 1e-3 * both.abs(), "sparse+dense {both} -> {moved} with other dense labels");
+    });
+}

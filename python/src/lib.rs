@@ -75,9 +75,10 @@ impl Model {
     /// Loads `path` (a .safetensors or .pth checkpoint, or a Hugging Face folder) onto `adapter`
     /// (an index or part of a name, as `odgpu info` lists them; default: ODGPU_ADAPTER or the
     /// first GPU). `input_size` is the network input's lower bound (default: the short side of
-    /// the crop an odgpu checkpoint was trained on, else 518, as `odgpu infer`).
+    /// the crop an odgpu checkpoint was trained on, else 518, as `odgpu infer`). `precision`
+    /// "f16" holds the weights and staged operands in 16 bits, as `odgpu infer --precision f16`.
     #[new]
-    #[pyo3(signature = (path, adapter=None, input_size=None, max_depth=None, relative=false, f_mean=None, preset=None))]
+    #[pyo3(signature = (path, adapter=None, input_size=None, max_depth=None, relative=false, f_mean=None, preset=None, precision="f32"))]
     fn new(
         py: Python<'_>,
         path: PathBuf,
@@ -87,8 +88,10 @@ impl Model {
         relative: bool,
         f_mean: Option<f64>,
         preset: Option<String>,
+        precision: &str,
     ) -> PyResult<Model> {
-        let worker = Worker::for_adapter(py, adapter)?;
+        let precision = odgpu::gpu::Precision::parse(precision).map_err(|e| PyValueError::new_err(format!("{e:#}")))?;
+        let worker = Worker::for_adapter(py, adapter, precision)?;
         let opts = LoadOptions { preset, max_depth, relative, f_mean, head_seed: 0 };
         let file = path.clone();
         let (id, metric, input_size, f_mean, description) = worker.run(py, move |gpu, models| {
@@ -230,7 +233,7 @@ fn stereo<'py>(
         _ => return Err(PyValueError::new_err("give focal (pixels) and baseline (metres) together, both positive")),
     };
     let params = SgmParams { max_disp, p1, p2, paths, uniqueness, subpixel, lr_check, median };
-    let worker = Worker::for_adapter(py, adapter)?;
+    let worker = Worker::for_adapter(py, adapter, odgpu::gpu::Precision::F32)?;
     let d = worker.run(py, move |gpu, _| {
         let disp = sgm(gpu, &grey(&l), &grey(&r), l.width, l.height, &params)?;
         Ok(match calib {
@@ -328,10 +331,19 @@ fn metrics<'py>(
     Ok(d)
 }
 
-/// An image file (PNG or JPEG, any bit depth) as odgpu reads it: HxWx3 float32 RGB in [0, 1].
+/// An image file (PNG or JPEG, any bit depth) as odgpu reads it: HxWx3 float32 RGB in [0, 1],
+/// turned by its EXIF orientation as a viewer shows it (and OpenCV's imread reads it), unless
+/// `ignore_orientation`.
 #[pyfunction]
-fn read_image<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, numpy::PyArray3<f32>>> {
-    let img = odgpu::io::image::load_rgb(&path).map_err(engine_error)?;
+#[pyo3(signature = (path, ignore_orientation=false))]
+fn read_image<'py>(
+    py: Python<'py>,
+    path: PathBuf,
+    ignore_orientation: bool,
+) -> PyResult<Bound<'py, numpy::PyArray3<f32>>> {
+    use odgpu::io::image::Orientation;
+    let orientation = if ignore_orientation { Orientation::AsStored } else { Orientation::AsShown };
+    let img = odgpu::io::image::load_rgb_oriented(&path, orientation).map_err(engine_error)?;
     let a = numpy::PyArray1::from_vec(py, img.data);
     Ok(a.reshape([img.height, img.width, 3])?)
 }

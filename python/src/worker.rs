@@ -11,7 +11,8 @@ use std::sync::{Arc, Mutex, OnceLock};
 use anyhow::{anyhow, Result};
 use pyo3::prelude::*;
 
-use odgpu::gpu::Gpu;
+use odgpu::gpu::context::ADAPTER_ENV;
+use odgpu::gpu::{DeviceOptions, Gpu, Precision};
 use odgpu::infer::Predictor;
 
 use crate::{engine_error, OdgpuError};
@@ -52,9 +53,10 @@ fn workers() -> &'static Mutex<HashMap<String, Arc<Worker>>> {
 
 impl Worker {
     /// The worker of `adapter` (an index or part of a name; None: ODGPU_ADAPTER or the first
-    /// GPU), started on first use. Opening the adapter fails here, with the engine's message.
-    pub fn for_adapter(py: Python<'_>, adapter: Option<String>) -> PyResult<Arc<Worker>> {
-        let key = adapter.clone().unwrap_or_default();
+    /// GPU) at `precision` (a device is opened at one precision, so each has its worker),
+    /// started on first use. Opening the adapter fails here, with the engine's message.
+    pub fn for_adapter(py: Python<'_>, adapter: Option<String>, precision: Precision) -> PyResult<Arc<Worker>> {
+        let key = format!("{}@{}", adapter.clone().unwrap_or_default(), precision.name());
         if let Some(w) = workers().lock().unwrap().get(&key) {
             return Ok(w.clone());
         }
@@ -65,10 +67,9 @@ impl Worker {
             .spawn(move || {
                 // wgpu's warnings and the validation layer's errors on stderr, as the CLI has them.
                 odgpu::logging::init();
-                let gpu = match adapter {
-                    Some(a) => Gpu::with_adapter(Some(&a)),
-                    None => Gpu::new(),
-                };
+                let wanted = adapter.or_else(|| std::env::var(ADAPTER_ENV).ok()).filter(|s| !s.trim().is_empty());
+                let gpu = DeviceOptions::from_env()
+                    .and_then(|o| Gpu::with_options(wanted.as_deref(), &DeviceOptions { precision, ..o }));
                 let gpu = match gpu {
                     Ok(g) => g,
                     Err(e) => {

@@ -86,6 +86,22 @@ def test_depth_equals_the_cli_with_and_without_a_focal_length(model, tmp_path):
     np.testing.assert_array_equal(plain.infer(frame, focal=500.0), plain.infer(frame))
 
 
+def test_f16_equals_the_cli_at_f16_and_is_close_to_f32(model, tmp_path):
+    image = FIXTURES / "odd.png"
+    frame = rgb_uint8(image)
+    out = tmp_path / "cli-f16.npy"
+    args = ["infer", "--model", MODEL, "--f-mean", F_MEAN, "--input-size", SIZE, "--input", image, "--output", out]
+    cli_ok(*args, "--precision", "f16")
+    half = odgpu.Model(MODEL, f_mean=F_MEAN, input_size=SIZE, precision="f16")
+    ours = half.infer(frame)
+    np.testing.assert_array_equal(ours, np.load(out))
+    full = model.infer(frame)
+    rel = np.abs(ours / full - 1)
+    assert 0 < rel.max() < 1e-2 and np.median(rel) < 1e-3, (np.median(rel), rel.max())
+    with pytest.raises(ValueError, match="f32, f16"):
+        odgpu.Model(MODEL, precision="f8")
+
+
 def test_an_opencv_bgr_frame_float_and_grey_images(model):
     frame = rgb_uint8(FIXTURES / "square.png")
     reference = model.infer(frame)
@@ -256,3 +272,16 @@ def test_images_read_as_the_cli_reads_them():
     assert img.dtype == np.float32 and img.shape == rgb_uint8(FIXTURES / "odd.png").shape
     np.testing.assert_array_equal(img, rgb_uint8(FIXTURES / "odd.png").astype(np.float32) / 255)
     assert any(name for _, name, _, _ in odgpu.adapters())
+
+
+def test_a_phone_photo_is_read_the_way_it_is_shown():
+    # Orientation 6 (a portrait phone photo): stored 32x48 on its side, shown as the 48x32 upright
+    # picture (tools/make_orientation_fixtures.py), as PIL's exif_transpose and OpenCV show it.
+    from PIL import ImageOps
+
+    path = ROOT / "kernels_tests" / "fixtures" / "orientation" / "orientation-6.jpg"
+    shown = odgpu.read_image(path)
+    assert shown.shape == (32, 48, 3)
+    pil = np.asarray(ImageOps.exif_transpose(Image.open(path)).convert("RGB"), np.float32) / 255
+    assert np.abs(shown - pil).mean() < 0.01
+    assert odgpu.read_image(path, ignore_orientation=True).shape == (48, 32, 3)

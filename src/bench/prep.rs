@@ -7,13 +7,16 @@ use std::path::Path;
 use anyhow::{Context, Result};
 
 use crate::data::calib::Rig;
+use crate::eval::regions::{depth_edges, EDGE_RADIUS, EDGE_STEP};
 use crate::gpu::Gpu;
 use crate::io::depth_files::read_png16;
+use crate::io::depth_files::DepthMap;
 use crate::io::image::load_rgb;
 use crate::lidar::occlusion::OcclusionFilter;
-use crate::lidar::project::{project_rig_frame, ProjectOptions};
+use crate::lidar::project::{project_rig_frame, project_rig_scans, ProjectOptions};
 use crate::stereo::{disparity_to_depth, grey, score, sgm, SgmParams};
-use crate::synth::read_info;
+use crate::synth::lidar::LidarFaults;
+use crate::synth::{read_info, rescan};
 
 #[derive(Clone, Copy, Debug, Default)]
 pub struct PrepScore {
@@ -32,6 +35,131 @@ pub struct PrepScore {
     pub filter_removed: f64,
     pub filter_removed_right: f64,
     pub lidar_abs_rel: f64,
+    /// The LiDAR labels against the exact depth, overall and at its depth edges, before and
+    /// after the occlusion filter.
+    pub lidar: LabelError,
+    pub lidar_filtered: LabelError,
+}
+
+/// Projected LiDAR labels against the exact depth, per frame: overall and at the exact depth's
+/// edges (`eval::regions::depth_edges`).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LabelError {
+    /// Labelled pixels per frame, and those of them at depth edges.
+    pub pixels: f64,
+    pub edge_pixels: f64,
+    /// AbsRel over the labelled pixels, and the % of them off by more than 5 %.
+    pub abs_rel: f64,
+    pub wrong: f64,
+    /// The same at depth edges.
+    pub edge_abs_rel: f64,
+    pub edge_wrong: f64,
+}
+
+/// Sums behind a `LabelError`: (AbsRel sum, labels, labels off by > 5 %), overall and at edges.
+#[derive(Default)]
+struct LabelSums {
+    frames: usize,
+    all: (f64, usize, usize),
+    edges: (f64, usize, usize),
+}
+
+impl LabelSums {
+    fn add(&mut self, labels: &DepthMap, truth: &DepthMap, edges: &[bool]) {
+        self.frames += 1;
+        for ((&e, &g), &at_edge) in labels.data.iter().zip(&truth.data).zip(edges) {
+            if e > 0.0 && g > 0.0 {
+                let r = ((e - g).abs() / g) as f64;
+                for s in [Some(&mut self.all), at_edge.then_some(&mut self.edges)].into_iter().flatten() {
+                    s.0 += r;
+                    s.1 += 1;
+                    s.2 += (r > 0.05) as usize;
+                }
+            }
+        }
+    }
+
+    fn finish(&self) -> LabelError {
+        let frames = self.frames.max(1) as f64;
+        let ratio = |a: f64, n: usize| if n > 0 { a / n as f64 } else { f64::NAN };
+        LabelError {
+            pixels: self.all.1 as f64 / frames,
+            edge_pixels: self.edges.1 as f64 / frames,
+            abs_rel: ratio(self.all.0, self.all.1),
+            wrong: 100.0 * ratio(self.all.2 as f64, self.all.1),
+            edge_abs_rel: ratio(self.edges.0, self.edges.1),
+            edge_wrong: 100.0 * ratio(self.edges.2 as f64, self.edges.1),
+        }
+    }
+}
+
+/// One fault of synth's LiDARs alone, re-scanned over the same frames, and its labels' error.
+#[derive(Clone, Debug)]
+pub struct FaultScore {
+    pub name: &'static str,
+    pub faults: LidarFaults,
+    pub raw: LabelError,
+    pub filtered: LabelError,
+}
+
+/// Each LiDAR fault of the data in `dir` alone, then none and all of them: every frame (or the
+/// first `max_frames` of each sequence) scanned again with those faults from the same poses,
+/// projected through the rig's nominal calibration and scored against the exact depth, before
+/// and after the occlusion filter.
+pub fn bench_faults(dir: &Path, max_frames: usize) -> Result<Vec<FaultScore>> {
+    let info = read_info(dir)?;
+    let data = info.lidar_faults.with_context(|| {
+        format!("{}: made by an odgpu from before the LiDAR faults; generate it again", dir.display())
+    })?;
+    if data == LidarFaults::NONE {
+        anyhow::bail!("{}: made with --lidar-faults none, so there is no fault to take apart", dir.display());
+    }
+    let variants: [(&str, LidarFaults); 5] = [
+        ("none", LidarFaults::NONE),
+        ("calibration error", data.calibration_only()),
+        ("range noise", data.noise_only()),
+        ("dropout", data.dropout_only()),
+        ("all (as in the data)", data),
+    ];
+    let filter = OcclusionFilter::default();
+    let mut sums: Vec<(LabelSums, LabelSums)> = variants.iter().map(|_| Default::default()).collect();
+    for (k, seq) in info.sequences.iter().enumerate() {
+        let sd = dir.join(&seq.name);
+        let rig = Rig::read(&sd.join("rig.txt"))?;
+        for frame in 0..seq.frames.min(max_frames) {
+            let f = format!("{frame:010}");
+            let truth = read_png16(&sd.join(format!("proj_depth/groundtruth/image_02/{f}.png")))?;
+            let edges = depth_edges(&truth.data, truth.width, truth.height, EDGE_STEP, EDGE_RADIUS);
+            for ((_, faults), (raw, filtered)) in variants.iter().zip(&mut sums) {
+                let mut named = rescan(&info, k, frame, faults)?;
+                // In the rig file's order.
+                let scans = rig
+                    .lidars
+                    .iter()
+                    .map(|(name, _)| {
+                        let i = named.iter().position(|(n, _)| n == name).with_context(|| {
+                            format!("{}: LiDAR {name} is not one that synth scans", sd.join("rig.txt").display())
+                        })?;
+                        Ok(named.swap_remove(i).1)
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                let (mut labels, _) = project_rig_scans(&rig, &scans, &ProjectOptions::default());
+                raw.add(&labels, &truth, &edges);
+                filter.apply(&mut labels);
+                filtered.add(&labels, &truth, &edges);
+            }
+        }
+    }
+    Ok(variants
+        .iter()
+        .zip(&sums)
+        .map(|(&(name, faults), (raw, filtered))| FaultScore {
+            name,
+            faults,
+            raw: raw.finish(),
+            filtered: filtered.finish(),
+        })
+        .collect())
 }
 
 /// The truth-depth bins (m) of `PrepScore::stereo_abs_rel_by_range`.
@@ -55,6 +183,7 @@ pub fn bench_prep(gpu: &Gpu, dir: &Path, max_disp: usize, max_frames: usize) -> 
     let (mut st_ar, mut st_n, mut li_ar, mut li_n) = (0.0, 0usize, 0.0, 0usize);
     let mut by_range = [(0.0, 0usize); 4];
     let filter = OcclusionFilter::default();
+    let (mut raw, mut filtered) = (LabelSums::default(), LabelSums::default());
     for seq in &info.sequences {
         let sd = dir.join(&seq.name);
         let rig = Rig::read(&sd.join("rig.txt"))?;
@@ -101,8 +230,11 @@ pub fn bench_prep(gpu: &Gpu, dir: &Path, max_disp: usize, max_frames: usize) -> 
                 (px, bad)
             };
             let (px0, bad0) = wrong(&sparse.data);
+            let edges = depth_edges(&truth.data, truth.width, truth.height, EDGE_STEP, EDGE_RADIUS);
+            raw.add(&sparse, &truth, &edges);
             let before = sparse.data.clone();
             let removed = filter.apply(&mut sparse);
+            filtered.add(&sparse, &truth, &edges);
             let (px1, bad1) = wrong(&sparse.data);
             let removed_right = (0..before.len())
                 .filter(|&i| before[i] > 0.0 && sparse.data[i] == 0.0 && truth.data[i] > 0.0)
@@ -130,5 +262,6 @@ pub fn bench_prep(gpu: &Gpu, dir: &Path, max_disp: usize, max_frames: usize) -> 
     t.stereo_abs_rel = st_ar / st_n.max(1) as f64;
     t.stereo_abs_rel_by_range = by_range.map(|(a, n)| if n > 0 { a / n as f64 } else { f64::NAN });
     t.lidar_abs_rel = li_ar / li_n.max(1) as f64;
+    (t.lidar, t.lidar_filtered) = (raw.finish(), filtered.finish());
     Ok(t)
 }

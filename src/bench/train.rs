@@ -107,6 +107,7 @@ pub fn bench_train(
         unfreeze_last,
         threads: 1,
         save_every: 0,
+        train_files: Vec::new(),
     };
     if !crate::model::config::PRESETS.contains(&preset) {
         bail!("bench train: '{preset}' is not a preset ({})", crate::model::config::PRESETS.join(", "));

@@ -27,6 +27,10 @@ enum BenchWhat {
         /// At most this many frames per sequence.
         #[arg(long, default_value_t = usize::MAX)]
         frames: usize,
+        /// Also each LiDAR fault of the data alone (calibration error, range noise, dropout),
+        /// none and all: the frames scanned again from the same poses, their labels scored.
+        #[arg(long)]
+        by_fault: bool,
     },
     /// Time per image and peak GPU memory of a random model, encoder and head separately.
     Infer {
@@ -48,6 +52,9 @@ enum BenchWhat {
         /// of the adapter's default; for tuning on a new adapter (see `bench kernels`).
         #[arg(long, value_parser = parse_tile)]
         gemm_tile: Option<(u32, u32)>,
+        /// Storage of the weights and staged operands: f32 or f16 (as `odgpu infer --precision`).
+        #[arg(long, default_value = "f32", value_parser = super::parse_precision)]
+        precision: odgpu::gpu::Precision,
     },
     /// Time of one training step of a random model on a synthetic batch: forward, backward and
     /// optimiser update, and the peak GPU memory.
@@ -128,9 +135,19 @@ fn parse_tile(s: &str) -> std::result::Result<(u32, u32), String> {
     }
 }
 
+impl BenchArgs {
+    /// The precision the device opens with (only `bench infer` takes one).
+    pub fn precision(&self) -> odgpu::gpu::Precision {
+        match &self.what {
+            BenchWhat::Infer { precision, .. } => *precision,
+            _ => odgpu::gpu::Precision::F32,
+        }
+    }
+}
+
 pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
     match a.what {
-        BenchWhat::Prep { data, max_disp, frames } => {
+        BenchWhat::Prep { data, max_disp, frames, by_fault } => {
             print_adapter_line(gpu);
             let t = std::time::Instant::now();
             let s = odgpu::bench::prep::bench_prep(gpu, &data, max_disp, frames)?;
@@ -146,16 +163,36 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
                 .collect();
             println!("stereo depth AbsRel by true depth: {}", bins.join(", "));
             println!(
-                "LiDAR (3 units via the rig): {:.0} pixels per frame, AbsRel {:.4}, {:.2} % off the truth by > 5 %",
-                s.lidar_pixels, s.lidar_abs_rel, s.lidar_wrong
+                "occlusion filter: removed {:.0} LiDAR labels per frame, {:.0} of them right (within 5 % of the exact depth)",
+                s.filter_removed, s.filter_removed_right
             );
-            println!(
-                "occlusion filter: {:.2} % wrong after it; removed {:.0} pixels per frame, {:.0} of them right",
-                s.lidar_wrong_filtered, s.filter_removed, s.filter_removed_right
-            );
+            if let Some(f) = odgpu::synth::read_info(&data)?.lidar_faults {
+                println!("LiDAR faults in the data: {}", f.describe());
+            }
+            println!("LiDAR labels against the exact depth (AbsRel, % off by > 5 %; at depth edges: a step over 10 %, +-2 px):");
+            let line = |what: &str, e: &odgpu::bench::prep::LabelError| {
+                println!(
+                    "  {what:<34} {:>6.0} px/frame  AbsRel {:.4}  {:>5.2} %  | edges {:>5.0} px  AbsRel {:.4}  {:>5.2} %",
+                    e.pixels, e.abs_rel, e.wrong, e.edge_pixels, e.edge_abs_rel, e.edge_wrong
+                )
+            };
+            line("occlusion filter off", &s.lidar);
+            line("occlusion filter on", &s.lidar_filtered);
+            if by_fault {
+                let t = std::time::Instant::now();
+                let faults = odgpu::bench::prep::bench_faults(&data, frames)?;
+                println!(
+                    "each fault alone (the same frames scanned again), occlusion filter off / on, in {:.1} s:",
+                    t.elapsed().as_secs_f64()
+                );
+                for f in &faults {
+                    line(&format!("{}, filter off", f.name), &f.raw);
+                    line(&format!("{}, filter on", f.name), &f.filtered);
+                }
+            }
             Ok(())
         }
-        BenchWhat::Infer { preset, size, width, reps, profile, gemm_tile } => {
+        BenchWhat::Infer { preset, size, width, reps, profile, gemm_tile, precision: _ } => {
             gpu.set_gemm_tile(gemm_tile);
             print_adapter_line(gpu);
             let b = odgpu::bench::infer::bench_infer(gpu, &preset, size, width.unwrap_or(size), reps.max(1), profile)?;
@@ -282,11 +319,12 @@ fn print_adapter_line(gpu: &Gpu) {
     let r = &gpu.report;
     let stamps = if gpu.features.timestamps { "yes" } else { "no" };
     println!(
-        "adapter [{}] {} ({}, {}), kernels {}, GPU timestamps {stamps}",
+        "adapter [{}] {} ({}, {}), kernels {}, staged operands {}, GPU timestamps {stamps}",
         r.index,
         r.name,
         r.backend,
         r.device_type,
-        gpu.kernel_family()
+        gpu.kernel_family(),
+        gpu.precision.name()
     );
 }

@@ -11,7 +11,7 @@ use odgpu::gpu::Gpu;
 use odgpu::infer::{prepare_input, Prediction, Predictor, Prepared};
 use odgpu::io::colormap::{parse_range, write_preview, Colormap, Preview, Values};
 use odgpu::io::depth_files::{ply_bytes, write_npy, write_pfm, write_png16, DepthFormat, Intrinsics};
-use odgpu::io::image::{load_rgb, RgbImage};
+use odgpu::io::image::{load_rgb_oriented, Orientation, RgbImage};
 use odgpu::io::write_atomic;
 use odgpu::model::load::{open, LoadOptions};
 
@@ -75,6 +75,25 @@ pub struct InferArgs {
     /// keeps a GPU busier; on a CPU device 1 is as fast.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
     batch: u32,
+    /// Storage of the weights and the operands the GEMMs, convolutions and attention read: f32,
+    /// or f16 (16-bit textures, arithmetic still in f32; half their memory, on any adapter).
+    #[arg(long, default_value = "f32", value_parser = super::parse_precision)]
+    pub precision: odgpu::gpu::Precision,
+    /// Read the images' pixels as stored, not turned by their EXIF orientation (by default a
+    /// portrait phone photo is turned upright first, as OpenCV's imread does, so the depth map
+    /// lies as the photo is shown).
+    #[arg(long)]
+    ignore_orientation: bool,
+}
+
+impl InferArgs {
+    fn orientation(&self) -> Orientation {
+        if self.ignore_orientation {
+            Orientation::AsStored
+        } else {
+            Orientation::AsShown
+        }
+    }
 }
 
 fn is_image(p: &Path) -> bool {
@@ -210,7 +229,7 @@ pub fn run(gpu: &Gpu, comm: &Comm, args: &InferArgs) -> Result<()> {
     }
     let writer = Writer { args, values, range: shown };
     if !folder {
-        let img = load_rgb(&args.input)?;
+        let img = load_rgb_oriented(&args.input, args.orientation())?;
         let t = Instant::now();
         let pred = predictor.predict(&img, args.focal)?;
         let secs = t.elapsed().as_secs_f64();
@@ -287,9 +306,10 @@ fn run_folder(
         let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<(usize, Result<(RgbImage, Prepared)>)>(2 * batch);
         let (done_tx, done_rx) = std::sync::mpsc::sync_channel::<(usize, RgbImage, Prediction)>(2 * batch);
         let images = &images;
+        let orientation = args.orientation();
         scope.spawn(move || {
             for (i, path) in images.iter().enumerate() {
-                let item = load_rgb(path).map(|img| {
+                let item = load_rgb_oriented(path, orientation).map(|img| {
                     let prepared = prepare_input(&img, input_size, patch);
                     (img, prepared)
                 });

@@ -16,7 +16,7 @@ use clap::{Parser, Subcommand};
 
 use odgpu::dist::Comm;
 use odgpu::gpu::context::{LimitsChoice, ADAPTER_ENV};
-use odgpu::gpu::{DeviceOptions, Gpu};
+use odgpu::gpu::{DeviceOptions, Gpu, Precision};
 
 #[derive(Parser)]
 #[command(name = "odgpu", version, about = "Metric monocular depth for orchards and vineyards, on any Vulkan GPU")]
@@ -63,6 +63,8 @@ enum Command {
 struct DeviceArgs {
     adapter: Option<String>,
     limits: Option<LimitsChoice>,
+    /// `--precision` of infer and bench infer (every other command runs at f32).
+    precision: Precision,
 }
 
 impl DeviceArgs {
@@ -82,6 +84,10 @@ fn parse_limits(s: &str) -> std::result::Result<LimitsChoice, String> {
     LimitsChoice::parse(s).map_err(|e| e.to_string())
 }
 
+fn parse_precision(s: &str) -> std::result::Result<Precision, String> {
+    Precision::parse(s).map_err(|e| e.to_string())
+}
+
 /// The adapter: --adapter (or ODGPU_ADAPTER) when given; one of several ranks of a job on a
 /// machine takes the machine's adapters round-robin by its local rank, and says which. The
 /// environment's device options (`ODGPU_KERNELS`, `ODGPU_LIMITS`, `ODGPU_GUARD`), with --limits
@@ -92,6 +98,7 @@ fn open_gpu(device: &DeviceArgs, comm: &Comm) -> Result<Gpu> {
     if let Some(l) = device.limits {
         options.limits = l;
     }
+    options.precision = device.precision;
     if comm.is_distributed() {
         let gpu = Gpu::for_rank(adapter.as_deref(), comm.local_rank(), &options)?;
         let r = &gpu.report;
@@ -138,7 +145,12 @@ fn alone(comm: &Comm, what: &str) -> Result<()> {
 
 pub fn run(comm: &Comm) -> Result<()> {
     let Cli { adapter, limits, command } = Cli::parse();
-    let device = DeviceArgs { adapter, limits };
+    let precision = match &command {
+        Command::Infer(args) => args.precision,
+        Command::Bench(args) => args.precision(),
+        _ => Precision::F32,
+    };
+    let device = DeviceArgs { adapter, limits, precision };
     match command {
         Command::Info => info::run(|| open_gpu(&device, comm)),
         Command::Infer(args) => {

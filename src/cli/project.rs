@@ -40,7 +40,7 @@ pub struct ProjectArgs {
     /// Keep points at most this far from their LiDAR (metres).
     #[arg(long)]
     max_range: Option<f64>,
-    /// Remove points the camera cannot see (hidden behind nearer surfaces; see README).
+    /// Remove points the camera cannot see (hidden behind nearer surfaces; see docs/data.md).
     #[arg(long)]
     occlusion_filter: bool,
     /// Neighbourhood half-width of the occlusion filter, pixels.

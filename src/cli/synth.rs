@@ -7,6 +7,7 @@ use anyhow::Result;
 use clap::Args;
 
 use odgpu::gpu::Gpu;
+use odgpu::synth::lidar::LidarFaults;
 
 #[derive(Args)]
 pub struct SynthArgs {
@@ -28,6 +29,27 @@ pub struct SynthArgs {
     height: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// The LiDARs' faults: `real` (a rig calibrated in the field with 32-line units: 0.2 degrees
+    /// and 2 cm of calibration error per axis and unit, range noise 1.5 cm + 0.05 % of the range,
+    /// 5 % of returns lost near and up to 35 % at 80 m) or `none` (exact ranges at the nominal
+    /// calibration, every return kept). The --lidar-* settings below change one of them.
+    #[arg(long, default_value = "real", value_parser = ["real", "none"])]
+    lidar_faults: String,
+    /// Each unit's calibration rotation error per axis, standard deviation in degrees (0: off).
+    #[arg(long)]
+    lidar_calib_deg: Option<f64>,
+    /// Each unit's calibration translation error per axis, standard deviation in metres (0: off).
+    #[arg(long)]
+    lidar_calib_m: Option<f64>,
+    /// Range noise (standard deviation, m) at zero range (0 with --lidar-noise-per-m 0: off).
+    #[arg(long)]
+    lidar_noise_m: Option<f64>,
+    /// Range noise growth per metre of range.
+    #[arg(long)]
+    lidar_noise_per_m: Option<f64>,
+    /// The share of returns lost near the unit (0: off); it grows with range and on dark surfaces.
+    #[arg(long)]
+    lidar_dropout: Option<f64>,
     /// Only render: skip writing the training layers (sparse depth from the LiDARs, dense
     /// depth from stereo for the street sequences).
     #[arg(long)]
@@ -37,6 +59,13 @@ pub struct SynthArgs {
 /// Renders the data; the GPU is opened only to prepare the training layers (stereo).
 pub fn run(open_gpu: impl FnOnce() -> Result<Gpu>, a: &SynthArgs) -> Result<()> {
     let SynthArgs { street, orchard, frames, width, height, seed, no_prepare, .. } = *a;
+    let mut f = if a.lidar_faults == "none" { LidarFaults::NONE } else { LidarFaults::REAL };
+    f.calib_deg = a.lidar_calib_deg.unwrap_or(f.calib_deg);
+    f.calib_m = a.lidar_calib_m.unwrap_or(f.calib_m);
+    f.noise_m = a.lidar_noise_m.unwrap_or(f.noise_m);
+    f.noise_per_m = a.lidar_noise_per_m.unwrap_or(f.noise_per_m);
+    f.dropout = a.lidar_dropout.unwrap_or(f.dropout);
+    f.check()?;
     let cfg = odgpu::synth::SynthConfig {
         out: a.out.clone(),
         street_sequences: street,
@@ -45,6 +74,7 @@ pub fn run(open_gpu: impl FnOnce() -> Result<Gpu>, a: &SynthArgs) -> Result<()> 
         width,
         height,
         seed,
+        lidar_faults: f,
     };
     let bar = indicatif::ProgressBar::new(((street + orchard) * frames) as u64);
     let t = std::time::Instant::now();
@@ -62,6 +92,7 @@ pub fn run(open_gpu: impl FnOnce() -> Result<Gpu>, a: &SynthArgs) -> Result<()> 
     for s in &info.sequences {
         println!("  {:<12} {:?}, focal {} px, baseline {:.3} m, {}", s.name, s.domain, s.focal, s.baseline, s.lighting);
     }
+    println!("LiDAR faults: {} (each unit's calibration error is in synth.json)", f.describe());
     if !no_prepare {
         let gpu = open_gpu()?;
         let t = std::time::Instant::now();

@@ -28,7 +28,11 @@ pub struct TrainArgs {
     /// preset with random weights (vits, vitb, vitl, tiny).
     #[arg(long)]
     model: Option<String>,
-    #[arg(long, default_value = "consistency", value_parser = ["consistency", "silog"])]
+    /// What trains the model: `consistency` (the paper's method: SiLog on the LiDAR points and on
+    /// the stereo maps, and the consistency loss between them), `sparse` (the paper's baseline:
+    /// SiLog on the LiDAR points alone, stereo maps unused) or `sparse+dense` (SiLog on both, no
+    /// consistency loss: the control the paper did not run).
+    #[arg(long, default_value = "consistency")]
     loss: String,
     /// The SiLog formula: the paper's (sum d^2 / 2N - 0.3 (sum d)^2 / 2N^2) or Depth Anything V2's
     /// (sqrt(mean d^2 - 0.5 mean(d)^2)).
@@ -178,6 +182,7 @@ pub(crate) fn default_data(
                     width: 384,
                     height: 288,
                     seed: split_seed + offset,
+                    lidar_faults: odgpu::synth::lidar::LidarFaults::REAL,
                 };
                 let info = odgpu::synth::generate(&cfg, &|_, _| {})?;
                 for q in &info.sequences {
@@ -234,6 +239,7 @@ fn default_micro_batch(batch: usize, ranks: usize) -> usize {
 }
 
 pub fn run(gpu: &Gpu, comm: &Comm, a: &TrainArgs) -> Result<()> {
+    let loss = LossKind::parse(&a.loss)?;
     let config = a.out.join("config.json");
     if a.resume && !config.is_file() {
         bail!("--resume: {} is not an odgpu run (it has no config.json)", a.out.display());
@@ -277,7 +283,6 @@ pub fn run(gpu: &Gpu, comm: &Comm, a: &TrainArgs) -> Result<()> {
     if val_specs.is_empty() {
         bail!("give validation data with --val PATH:dense|sparse (metrics.jsonl records validation)");
     }
-    let loss = if a.loss == "silog" { LossKind::Silog } else { LossKind::Consistency };
     let epochs = a.epochs.unwrap_or(if synthetic { SYNTHETIC_EPOCHS } else { 35 });
     let mut cfg = if synthetic {
         synthetic_config(train_specs, val_specs, loss, epochs, a.seed)
@@ -438,5 +443,6 @@ pub(crate) fn synthetic_config(
         unfreeze_last: 0,
         threads: 2,
         save_every: 0,
+        train_files: Vec::new(),
     }
 }

@@ -3,6 +3,7 @@
 //! clipped to [min_depth, max_depth], per image, then averaged over images.
 
 pub mod gt_disparity;
+pub mod regions;
 
 use serde::{Deserialize, Serialize};
 

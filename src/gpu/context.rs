@@ -11,6 +11,7 @@ use anyhow::{anyhow, bail, Context, Result};
 
 use super::guard::{self, SharedGuard, Zone, GUARD_BYTES};
 use super::pool::BufferPool;
+use super::precision::Precision;
 use super::shaders::{KernelKey, ShaderSource};
 use super::texture::TexturePool;
 use crate::kernels::matmul_tiled::TiledTile;
@@ -88,6 +89,8 @@ pub struct DeviceOptions {
     pub limits: LimitsChoice,
     /// Guard zones after every tensor (`ODGPU_GUARD=1`).
     pub guard: bool,
+    /// The staged operands' storage (`--precision` of infer and bench infer).
+    pub precision: Precision,
 }
 
 impl DeviceOptions {
@@ -100,6 +103,7 @@ impl DeviceOptions {
             require_subgroups: family == KernelChoice::Subgroup,
             limits: LimitsChoice::from_env()?,
             guard: guard::guard_from_env()?,
+            precision: Precision::F32,
         })
     }
 }
@@ -309,6 +313,8 @@ pub struct Gpu {
     pub subgroup_size: Option<u32>,
     /// The tiles the kernels run at on this adapter.
     plan: KernelPlan,
+    /// The format of the staging textures (`gpu::precision`).
+    pub precision: Precision,
     /// What the tuning file for this device says, over the plan (`crate::tune`).
     pub(crate) tuned: RefCell<crate::tune::TunedTiles>,
     pub(crate) tuning_status: RefCell<crate::tune::TuningStatus>,
@@ -367,7 +373,16 @@ pub fn disable_device_select_layer() {
     }
 }
 
+/// The process's one instance, made on first use and never dropped. A new one per device made
+/// lavapipe build a new screen (its own threads, shader cache and JIT) for every device the
+/// kernel tests open, one per test, and destroying one (a device refused before it was made)
+/// while another thread compiled on its own device crashed the process.
 fn instance() -> wgpu::Instance {
+    static INSTANCE: std::sync::OnceLock<wgpu::Instance> = std::sync::OnceLock::new();
+    INSTANCE.get_or_init(new_instance).clone()
+}
+
+fn new_instance() -> wgpu::Instance {
     // Vulkan first (every Linux GPU and lavapipe), Metal and DX12 where they are the native API.
     // GL is left out: on llvmpipe it shadows the Vulkan device and has no compute subgroups.
     let backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
@@ -477,6 +492,11 @@ impl Gpu {
 
     /// Opens the adapter `wanted` as `options` say.
     pub fn with_options(wanted: Option<&str>, options: &DeviceOptions) -> Result<Gpu> {
+        // One device is opened at a time in a process: the Khronos validation layer (Debian's
+        // 1.3.239) crashed on a null dispatch pointer in a new device's first command while
+        // another thread was opening its own device (the tests open one per thread).
+        static OPENING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _one_at_a_time = OPENING.lock().unwrap_or_else(|e| e.into_inner());
         let allow_subgroups = options.subgroups;
         let inst = instance();
         let adapters = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
@@ -507,6 +527,35 @@ impl Gpu {
         let subgroups = available.contains(wgpu::Features::SUBGROUP) && allow_subgroups;
         if subgroups {
             features |= wgpu::Features::SUBGROUP;
+        }
+        // Refused before a device is opened. (Dropping a lavapipe device while another thread
+        // compiled on its own crashed the test process, SIGSEGV, when each device had its own
+        // instance: the instance took lavapipe's screen with it. There is one instance now.)
+        let fixed_subgroup = info.subgroup_min_size == info.subgroup_max_size;
+        let subgroup_size =
+            (subgroups && fixed_subgroup && info.subgroup_min_size >= 4).then_some(info.subgroup_min_size);
+        if options.require_subgroups && subgroup_size.is_none() {
+            bail!(
+                "{KERNELS_ENV}=subgroup, but adapter '{}' has no fixed subgroup size (it reports {}..{}); \
+                 use {KERNELS_ENV}=auto or portable",
+                info.name,
+                info.subgroup_min_size,
+                info.subgroup_max_size
+            );
+        }
+        if options.precision == Precision::F16 && subgroup_size.is_none() {
+            // The portable kernels read their operands from f32 buffers, not from the staging
+            // textures that hold them in 16 bits: at f16 they would run at f32, unasked.
+            bail!(
+                "--precision f16 needs the subgroup kernels, and adapter '{}' runs the portable ones ({}); \
+                 use --precision f32",
+                info.name,
+                if !subgroups {
+                    format!("{KERNELS_ENV}=portable")
+                } else {
+                    format!("no fixed subgroup size: it reports {}..{}", info.subgroup_min_size, info.subgroup_max_size)
+                }
+            );
         }
         let timestamps = available.contains(wgpu::Features::TIMESTAMP_QUERY);
         if timestamps {
@@ -540,18 +589,6 @@ impl Gpu {
                 first.get_or_insert(message);
             }
         }));
-        let fixed_subgroup = info.subgroup_min_size == info.subgroup_max_size;
-        let subgroup_size =
-            (subgroups && fixed_subgroup && info.subgroup_min_size >= 4).then_some(info.subgroup_min_size);
-        if options.require_subgroups && subgroup_size.is_none() {
-            bail!(
-                "{KERNELS_ENV}=subgroup, but adapter '{}' has no fixed subgroup size (it reports {}..{}); \
-                 use {KERNELS_ENV}=auto or portable",
-                info.name,
-                info.subgroup_min_size,
-                info.subgroup_max_size
-            );
-        }
         // What the device holds odgpu to: the limits asked for.
         let limits = device.limits();
         let guard = options.guard.then(|| Guard {
@@ -600,6 +637,7 @@ impl Gpu {
             subgroup_size,
             adapter_limits: offered,
             plan: KernelPlan::for_adapter(&info.name, &info.driver, subgroup_size),
+            precision: options.precision,
             tuned: RefCell::new(tuned),
             tuning_status: RefCell::new(tuning_status),
             identity,
@@ -609,7 +647,7 @@ impl Gpu {
             pipelines: RefCell::new(HashMap::new()),
             layouts: RefCell::new(HashMap::new()),
             pool: Rc::new(RefCell::new(BufferPool::default())),
-            textures: Rc::new(RefCell::new(TexturePool::default())),
+            textures: Rc::new(RefCell::new(TexturePool::new(options.precision.texel_bytes()))),
             uniform_ring,
             uniform_align,
             recorder: RefCell::new(Recorder {
@@ -734,7 +772,7 @@ impl Gpu {
         self.band_budget.set(bytes);
     }
 
-    /// A new rgba32float texture that kernels read with textureLoad and write as a storage
+    /// A new rgba32float (at f16: rgba16float) texture that kernels read with textureLoad and write as a storage
     /// texture, or that a buffer is copied into (used by the texture pool). Its sides are
     /// `allocated_side`s: at least width x height, never a power of two where that fits.
     pub(crate) fn create_texture(&self, width: u32, height: u32) -> (wgpu::Texture, wgpu::TextureView) {
@@ -749,7 +787,7 @@ impl Gpu {
             mip_level_count: 1,
             sample_count: 1,
             dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::Rgba32Float,
+            format: self.precision.texture_format(),
             usage: wgpu::TextureUsages::TEXTURE_BINDING
                 | wgpu::TextureUsages::STORAGE_BINDING
                 | wgpu::TextureUsages::COPY_DST,
@@ -803,7 +841,7 @@ impl Gpu {
                 },
                 Access::TextureWrite => wgpu::BindingType::StorageTexture {
                     access: wgpu::StorageTextureAccess::WriteOnly,
-                    format: wgpu::TextureFormat::Rgba32Float,
+                    format: self.precision.texture_format(),
                     view_dimension: wgpu::TextureViewDimension::D2,
                 },
             };
@@ -828,7 +866,7 @@ impl Gpu {
         let source: ShaderSource = key.source();
         let desc = wgpu::ShaderModuleDescriptor {
             label: Some(key.entry),
-            source: wgpu::ShaderSource::Wgsl(source.text.into()),
+            source: wgpu::ShaderSource::Wgsl(self.precision.shader_text(source.text).into()),
         };
         let module = self.device.create_shader_module(desc);
         let layout = self.layout_for(access);

@@ -3,6 +3,7 @@
 pub mod context;
 pub mod guard;
 pub mod pool;
+pub mod precision;
 pub mod rss;
 pub mod shaders;
 pub mod tensor;
@@ -11,6 +12,7 @@ pub mod texture;
 pub use context::{
     disable_device_select_layer, list_adapters, Access, AdapterReport, Bind, DeviceOptions, Gpu, HostCounts,
 };
+pub use precision::Precision;
 pub use shaders::KernelKey;
 pub use tensor::Tensor;
 pub use texture::Texture;

@@ -1,4 +1,4 @@
-//! Pooled rgba32float textures. Kernels that read a large operand many times (the matmul) stage
+//! Pooled rgba32float textures (rgba16float at `--precision f16`, `gpu::precision`). Kernels that read a large operand many times (the matmul) stage
 //! it into a texture first: on llvmpipe a texture load is vectorised, while a storage-buffer load
 //! whose address differs between lanes becomes a per-lane scalar loop (5x slower GEMM here).
 
@@ -11,15 +11,22 @@ use anyhow::{bail, Result};
 use super::context::{Access, Bind, Gpu, Resource};
 use super::Tensor;
 
-#[derive(Default)]
 pub(crate) struct TexturePool {
     free: HashMap<(u32, u32), Vec<(wgpu::Texture, wgpu::TextureView)>>,
+    /// Bytes per texel of the pool's format.
+    texel_bytes: u64,
     /// Bytes of every texture created (textures are kept for reuse, never released).
     pub held_bytes: u64,
     /// Bytes of the textures in use now (staged operands, weights' textures).
     pub live_bytes: u64,
     /// The most bytes of textures in use at once.
     pub peak_live_bytes: u64,
+}
+
+impl TexturePool {
+    pub(crate) fn new(texel_bytes: u64) -> TexturePool {
+        TexturePool { free: HashMap::new(), texel_bytes, held_bytes: 0, live_bytes: 0, peak_live_bytes: 0 }
+    }
 }
 
 struct TextureStorage {
@@ -32,7 +39,7 @@ impl Drop for TextureStorage {
     fn drop(&mut self) {
         if let Some(t) = self.inner.take() {
             let mut pool = self.pool.borrow_mut();
-            pool.live_bytes -= self.size.0 as u64 * self.size.1 as u64 * 16;
+            pool.live_bytes -= self.size.0 as u64 * self.size.1 as u64 * pool.texel_bytes;
             pool.free.entry(self.size).or_default().push(t);
         }
     }
@@ -83,14 +90,23 @@ impl Gpu {
 
     /// A texture of `t`'s elements as they lie, rows of `width` texels (`width` a multiple of 16
     /// and the tensor exactly width x height vec4s): a copy, where a pack kernel would be a
-    /// per-texel store (on lavapipe a copy moves rows with memcpy, several times faster).
+    /// per-texel store (on lavapipe a copy moves rows with memcpy, several times faster). Only
+    /// at f32: a copy cannot convert to rgba16float (`can_copy_rows_to_texture`).
     pub fn texture_of_rows(&self, t: &Tensor, width: u32, height: u32) -> Result<Texture> {
+        if !self.can_copy_rows_to_texture() {
+            bail!("a {:?} tensor cannot be copied into an {} texture (only packed)", t.shape(), self.precision.name());
+        }
         if !width.is_multiple_of(16) || t.numel() as u64 != width as u64 * height as u64 * 4 {
             bail!("a {:?} tensor cannot be copied into a {width}x{height} texture as rows", t.shape());
         }
         let tex = self.texture(width, height)?;
         self.copy_buffer_rows_to_texture(t.buffer(), tex.raw(), width, height);
         Ok(tex)
+    }
+
+    /// Whether an f32 tensor's bytes can be copied into a staging texture as they are (at f32).
+    pub fn can_copy_rows_to_texture(&self) -> bool {
+        self.precision == super::Precision::F32
     }
 
     /// A texture of width x height texels with undefined contents, from the pool.
@@ -100,13 +116,14 @@ impl Gpu {
             bail!("a {width}x{height} texture is outside this device's 1..{max} texture size");
         }
         let reused = self.textures.borrow_mut().free.get_mut(&(width, height)).and_then(|v| v.pop());
-        let bytes = width as u64 * height as u64 * 16;
+        let texel = self.precision.texel_bytes();
+        let bytes = width as u64 * height as u64 * texel;
         let inner = match reused {
             Some(t) => t,
             None => {
                 let t = self.create_texture(width, height);
                 // What was allocated, which may be larger than asked (`allocated_side`).
-                self.textures.borrow_mut().held_bytes += t.0.width() as u64 * t.0.height() as u64 * 16;
+                self.textures.borrow_mut().held_bytes += t.0.width() as u64 * t.0.height() as u64 * texel;
                 t
             }
         };

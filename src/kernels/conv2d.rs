@@ -324,7 +324,7 @@ pub(crate) fn stage_input(gpu: &Gpu, s: &Conv2dShape, x: &Tensor) -> Result<Opti
     if !s.cin.is_multiple_of(4) || x_w > side || x_h > side {
         return Ok(None);
     }
-    if x_w.is_multiple_of(16) {
+    if x_w.is_multiple_of(16) && gpu.can_copy_rows_to_texture() {
         return Ok(Some(Rc::new(gpu.texture_of_rows(x, x_w as u32, x_h as u32)?)));
     }
     let row = PackParams {

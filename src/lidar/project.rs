@@ -116,11 +116,17 @@ pub fn project_rig_frame(
         .iter()
         .map(|(name, _)| super::velodyne::read_bin(&velodyne.join(name).join(format!("{frame}.bin"))))
         .collect::<Result<_>>()?;
+    Ok(project_rig_scans(rig, &scans, opts))
+}
+
+/// One frame of a rig from scans in memory (one per LiDAR of the rig, in its order).
+pub fn project_rig_scans(rig: &Rig, scans: &[Vec<[f32; 4]>], opts: &ProjectOptions) -> (DepthMap, ProjectStats) {
+    assert_eq!(rig.lidars.len(), scans.len(), "project_rig_scans: a scan per LiDAR of the rig");
     let clouds: Vec<Cloud> = rig
         .lidars
         .iter()
-        .zip(&scans)
+        .zip(scans)
         .map(|((_, t), pts)| Cloud { points: pts, proj: rig.cam.p_rect * *t, front_only: false })
         .collect();
-    Ok(project(&clouds, rig.cam.width, rig.cam.height, opts))
+    project(&clouds, rig.cam.width, rig.cam.height, opts)
 }

@@ -3,7 +3,7 @@
 //! weights can be downloaded where odgpu is built. `odgpu train` without `--model` freezes it and
 //! trains a fresh DPT head on it, as the paper does with DINOv2. It is not a real-world model.
 //! How it was made (the command, its time, its validation) is in the file's metadata
-//! (`odgpu_provenance`) and in the README; `tools/pack_pretrained.py` packs a run into it.
+//! (`odgpu_provenance`) and in docs/training.md; `tools/pack_pretrained.py` packs a run into it.
 
 use std::path::Path;
 

@@ -3,6 +3,7 @@
 //! 32-line LiDAR scans (each in its own frame) and the calibration, in two domains: street-like
 //! sequences (the KITTI role, dense depth kept) and orchard rows (sparse depth only in training).
 
+pub mod lidar;
 pub mod scene;
 
 use std::path::{Path, PathBuf};
@@ -16,6 +17,7 @@ use crate::io::depth_files::{write_png, write_png16, DepthMap};
 use crate::io::write_atomic;
 use crate::lidar::velodyne::write_bin;
 use crate::rng::Rng;
+use lidar::{rig_lidars, scan, CalibrationError, LidarFaults};
 use scene::{Group, Material, Prim, Scene, Shape};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -36,6 +38,8 @@ pub struct SynthConfig {
     pub width: usize,
     pub height: usize,
     pub seed: u64,
+    /// The faults the LiDAR scans carry (`LidarFaults::REAL` by default in `odgpu synth`).
+    pub lidar_faults: LidarFaults,
 }
 
 /// What `synth.json` records about each sequence.
@@ -47,6 +51,9 @@ pub struct SequenceInfo {
     pub focal: f64,
     pub baseline: f64,
     pub lighting: String,
+    /// Each LiDAR's calibration error in this sequence (absent in data from before the faults).
+    #[serde(default)]
+    pub lidar_calibration_error: Vec<CalibrationError>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -54,6 +61,10 @@ pub struct SynthInfo {
     pub seed: u64,
     pub width: usize,
     pub height: usize,
+    /// The faults of the LiDAR scans; None in data from before odgpu simulated them (1 cm of
+    /// uniform range noise at the nominal calibration).
+    #[serde(default)]
+    pub lidar_faults: Option<LidarFaults>,
     pub sequences: Vec<SequenceInfo>,
 }
 
@@ -211,7 +222,7 @@ fn street(rng: &mut Rng, length: f64) -> Vec<Group> {
 
 /// Camera pose: origin and the rotation whose columns are the camera's x (right), y (down) and
 /// z (forward) axes in the world.
-struct Pose {
+pub(crate) struct Pose {
     origin: DVec3,
     rot: DMat3,
 }
@@ -286,60 +297,6 @@ fn render(
     (rgb, depth)
 }
 
-/// A LiDAR mounted on the camera rig: name and its pose in the camera frame.
-struct Lidar {
-    name: &'static str,
-    /// LiDAR frame -> camera frame (x forward, y left, z up -> x right, y down, z forward).
-    t_cam_lidar: DMat4,
-}
-
-/// The paper's rig: three 32-line units, two side-mounted (yawed outward) and one on top.
-fn rig_lidars() -> Vec<Lidar> {
-    let unit = |name, t: DVec3, yaw_deg: f64| {
-        // Axes of the LiDAR in camera coordinates before yaw: forward = +z, left = -x, up = -y.
-        let base = DMat3::from_cols(DVec3::Z, -DVec3::X, -DVec3::Y);
-        let rot = DMat3::from_rotation_y(-yaw_deg.to_radians()) * base;
-        Lidar {
-            name,
-            t_cam_lidar: DMat4::from_cols(
-                rot.x_axis.extend(0.0),
-                rot.y_axis.extend(0.0),
-                rot.z_axis.extend(0.0),
-                t.extend(1.0),
-            ),
-        }
-    };
-    vec![
-        unit("lidar_left", DVec3::new(-0.75, 0.15, -0.1), 25.0),
-        unit("lidar_top", DVec3::new(0.0, -0.45, -0.3), 0.0),
-        unit("lidar_right", DVec3::new(0.75, 0.15, -0.1), -25.0),
-    ]
-}
-
-/// One 32-line, 360-degree scan in the LiDAR's own frame: elevation -25 .. +15 degrees,
-/// 0.4-degree azimuth steps, returns within 80 m, 1 cm range noise.
-fn scan(scene: &Scene, cam: &Pose, lidar: &Lidar, rng: &mut Rng) -> Vec<[f32; 4]> {
-    let to_cam = lidar.t_cam_lidar;
-    let origin_cam = to_cam.w_axis.truncate();
-    let origin = cam.to_world(origin_cam);
-    let mut pts = Vec::new();
-    for line in 0..32 {
-        let el = (-25.0 + 40.0 * line as f64 / 31.0).to_radians();
-        for step in 0..900 {
-            let az = (step as f64 * 0.4).to_radians();
-            let dl = DVec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
-            let dw = (cam.rot * to_cam.transform_vector3(dl)).normalize();
-            if let Some(h) = scene.trace(origin, dw, MAX_RANGE) {
-                let r = h.t + (rng.uniform() - 0.5) * 0.02;
-                let p = dl * r;
-                let reflect = (h.albedo.element_sum() / 3.0) as f32;
-                pts.push([p.x as f32, p.y as f32, p.z as f32, reflect]);
-            }
-        }
-    }
-    pts
-}
-
 fn kitti_cam_to_cam(cam: &RectCamera, baseline: f64) -> String {
     let f = cam.focal();
     let p3 = {
@@ -356,6 +313,90 @@ fn kitti_cam_to_cam(cam: &RectCamera, baseline: f64) -> String {
     )
 }
 
+/// A random stream for one part of the data, from the seed and the part's indices: the scenes
+/// and poses, the calibration errors and each scan draw from their own, so that a fault's
+/// setting changes nothing else.
+fn stream(parts: &[u64]) -> Rng {
+    let mut h = 0x5eed_u64;
+    for p in parts {
+        h = Rng::new(h ^ p.wrapping_mul(0x2545_f491_4f6c_dd1d)).next_u64();
+    }
+    Rng::new(h)
+}
+
+/// Which stream (`stream`'s second index) each part of a sequence draws from.
+const CALIBRATION_STREAM: u64 = 1;
+const SCAN_STREAM: u64 = 2;
+
+/// Everything a sequence's frames are made from, rebuilt the same from the seed and its index.
+struct SequenceWorld {
+    domain: Domain,
+    scene: Scene,
+    light: Lighting,
+    focal: f64,
+    baseline: f64,
+    cam: RectCamera,
+    poses: Vec<Pose>,
+}
+
+fn sequence_world(seed: u64, k: usize, domain: Domain, frames: usize, w: usize, h: usize) -> SequenceWorld {
+    let mut rng = Rng::new(seed.wrapping_mul(1_000_003).wrapping_add(k as u64));
+    let step = range(&mut rng, 0.4, 0.8);
+    let length = frames as f64 * step + MAX_RANGE;
+    let light = lighting(k);
+    let groups = match domain {
+        Domain::Street => street(&mut rng, length),
+        Domain::Orchard => orchard(&mut rng, length),
+    };
+    let scene = Scene {
+        ground: if domain == Domain::Street { Material::Road } else { Material::Dirt },
+        grass_half_width: if domain == Domain::Orchard { range(&mut rng, 0.4, 0.8) } else { 0.0 },
+        groups,
+        sky_top: light.sky_top,
+        sky_horizon: light.sky_horizon,
+    };
+    // Focal lengths differ between sequences, so that the mean canonical camera matters.
+    let focal = (w as f64 * range(&mut rng, 0.55, 0.95)).round();
+    let baseline = range(&mut rng, 0.2, 0.3);
+    let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+    let p_rect = DMat4::from_cols(
+        DVec4::new(focal, 0.0, 0.0, 0.0),
+        DVec4::new(0.0, focal, 0.0, 0.0),
+        DVec4::new(cx, cy, 1.0, 0.0),
+        DVec4::new(0.0, 0.0, 0.0, 1.0),
+    );
+    let cam = RectCamera { p_rect, width: w, height: h };
+    let poses = (0..frames).map(|f| pose(&mut rng, f as f64 * step)).collect();
+    SequenceWorld { domain, scene, light, focal, baseline, cam, poses }
+}
+
+impl SequenceWorld {
+    /// The scans of one frame, one per unit of the rig, each from its true pose under `calib`.
+    fn scans(
+        &self,
+        seed: u64,
+        k: usize,
+        frame: usize,
+        calib: &[CalibrationError],
+        faults: &LidarFaults,
+    ) -> Vec<Vec<[f32; 4]>> {
+        rig_lidars()
+            .iter()
+            .zip(calib)
+            .enumerate()
+            .map(|(u, (l, e))| {
+                let mut rng = stream(&[seed, SCAN_STREAM, k as u64, frame as u64, u as u64]);
+                scan(&self.scene, &self.poses[frame], &e.true_pose(&l.t_cam_lidar), faults, &mut rng)
+            })
+            .collect()
+    }
+}
+
+/// Each unit's calibration error in sequence `k` at the settings of `faults`.
+fn calibration_errors(seed: u64, k: usize, faults: &LidarFaults) -> Vec<CalibrationError> {
+    CalibrationError::draw(&rig_lidars(), faults, &mut stream(&[seed, CALIBRATION_STREAM, k as u64]))
+}
+
 /// Generates every sequence under `cfg.out` and writes `synth.json` last.
 pub fn generate(cfg: &SynthConfig, progress: &dyn Fn(usize, usize)) -> Result<SynthInfo> {
     if cfg.width < 32 || cfg.height < 32 || cfg.width > 4096 || cfg.height > 4096 {
@@ -364,6 +405,7 @@ pub fn generate(cfg: &SynthConfig, progress: &dyn Fn(usize, usize)) -> Result<Sy
     if cfg.frames == 0 || cfg.street_sequences + cfg.orchard_sequences == 0 {
         bail!("synth: need at least one frame and one sequence");
     }
+    cfg.lidar_faults.check()?;
     if cfg.out.exists() && !cfg.out.is_dir() {
         bail!("{} exists and is not a folder", cfg.out.display());
     }
@@ -375,34 +417,12 @@ pub fn generate(cfg: &SynthConfig, progress: &dyn Fn(usize, usize)) -> Result<Sy
     let domains = std::iter::repeat_n(Domain::Street, cfg.street_sequences)
         .chain(std::iter::repeat_n(Domain::Orchard, cfg.orchard_sequences));
     for (k, domain) in domains.enumerate() {
-        let mut rng = Rng::new(cfg.seed.wrapping_mul(1_000_003).wrapping_add(k as u64));
         let name = format!("{:02}_{}", k, if domain == Domain::Street { "street" } else { "orchard" });
         let dir = cfg.out.join(&name);
-        let step = range(&mut rng, 0.4, 0.8);
-        let length = cfg.frames as f64 * step + MAX_RANGE;
-        let light = lighting(k);
-        let groups = match domain {
-            Domain::Street => street(&mut rng, length),
-            Domain::Orchard => orchard(&mut rng, length),
-        };
-        let scene = Scene {
-            ground: if domain == Domain::Street { Material::Road } else { Material::Dirt },
-            grass_half_width: if domain == Domain::Orchard { range(&mut rng, 0.4, 0.8) } else { 0.0 },
-            groups,
-            sky_top: light.sky_top,
-            sky_horizon: light.sky_horizon,
-        };
-        // Focal lengths differ between sequences, so that the mean canonical camera matters.
-        let focal = (w as f64 * range(&mut rng, 0.55, 0.95)).round();
-        let baseline = range(&mut rng, 0.2, 0.3);
+        let world = sequence_world(cfg.seed, k, domain, cfg.frames, w, h);
+        let calib = calibration_errors(cfg.seed, k, &cfg.lidar_faults);
+        let (focal, baseline, light) = (world.focal, world.baseline, &world.light);
         let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
-        let p_rect = DMat4::from_cols(
-            DVec4::new(focal, 0.0, 0.0, 0.0),
-            DVec4::new(0.0, focal, 0.0, 0.0),
-            DVec4::new(cx, cy, 1.0, 0.0),
-            DVec4::new(0.0, 0.0, 0.0, 1.0),
-        );
-        let cam = RectCamera { p_rect, width: w, height: h };
         let lidars = rig_lidars();
         for sub in ["image_02/data", "image_03/data", "proj_depth/groundtruth/image_02"] {
             std::fs::create_dir_all(dir.join(sub))
@@ -411,35 +431,57 @@ pub fn generate(cfg: &SynthConfig, progress: &dyn Fn(usize, usize)) -> Result<Sy
         for l in &lidars {
             std::fs::create_dir_all(dir.join("velodyne").join(l.name))?;
         }
-        write_atomic(&dir.join("calib_cam_to_cam.txt"), kitti_cam_to_cam(&cam, baseline).as_bytes())?;
-        let rig = Rig { cam, lidars: lidars.iter().map(|l| (l.name.to_string(), l.t_cam_lidar)).collect() };
+        write_atomic(&dir.join("calib_cam_to_cam.txt"), kitti_cam_to_cam(&world.cam, baseline).as_bytes())?;
+        // The nominal calibration: what the rig was measured to be, not where its units are.
+        let rig = Rig { cam: world.cam, lidars: lidars.iter().map(|l| (l.name.to_string(), l.t_cam_lidar)).collect() };
         write_atomic(&dir.join("rig.txt"), rig.to_text().as_bytes())?;
-        for frame in 0..cfg.frames {
-            let pose = pose(&mut rng, frame as f64 * step);
+        for (frame, pose) in world.poses.iter().enumerate() {
             let file = format!("{frame:010}");
-            let (left, depth) = render(&scene, &light, &pose, focal, cx, cy, w, h);
+            let (left, depth) = render(&world.scene, light, pose, focal, cx, cy, w, h);
             let right_pose = Pose { origin: pose.to_world(DVec3::new(baseline, 0.0, 0.0)), rot: pose.rot };
-            let (right, _) = render(&scene, &light, &right_pose, focal, cx, cy, w, h);
+            let (right, _) = render(&world.scene, light, &right_pose, focal, cx, cy, w, h);
             write_png(&dir.join(format!("image_02/data/{file}.png")), w, h, image::ExtendedColorType::Rgb8, &left)?;
             write_png(&dir.join(format!("image_03/data/{file}.png")), w, h, image::ExtendedColorType::Rgb8, &right)?;
             write_png16(
                 &dir.join(format!("proj_depth/groundtruth/image_02/{file}.png")),
                 &DepthMap { width: w, height: h, data: depth },
             )?;
-            for l in &lidars {
-                write_bin(
-                    &dir.join("velodyne").join(l.name).join(format!("{file}.bin")),
-                    &scan(&scene, &pose, l, &mut rng),
-                )?;
+            for (l, pts) in lidars.iter().zip(world.scans(cfg.seed, k, frame, &calib, &cfg.lidar_faults)) {
+                write_bin(&dir.join("velodyne").join(l.name).join(format!("{file}.bin")), &pts)?;
             }
             done += 1;
             progress(done, total);
         }
-        sequences.push(SequenceInfo { name, domain, frames: cfg.frames, focal, baseline, lighting: light.name.into() });
+        sequences.push(SequenceInfo {
+            name,
+            domain: world.domain,
+            frames: cfg.frames,
+            focal,
+            baseline,
+            lighting: light.name.into(),
+            lidar_calibration_error: calib,
+        });
     }
-    let info = SynthInfo { seed: cfg.seed, width: w, height: h, sequences };
+    let info = SynthInfo { seed: cfg.seed, width: w, height: h, lidar_faults: Some(cfg.lidar_faults), sequences };
     write_atomic(&cfg.out.join("synth.json"), serde_json::to_string_pretty(&info)?.as_bytes())?;
     Ok(info)
+}
+
+/// The scans (one per unit of the rig, with its name) of `frame` of the `k`-th sequence of generated data,
+/// taken again with other faults: the same scene, pose and calibration-error directions, so
+/// `bench prep` can score each fault alone. With the data's own faults they are its files'.
+pub fn rescan(info: &SynthInfo, k: usize, frame: usize, faults: &LidarFaults) -> Result<Vec<(String, Vec<[f32; 4]>)>> {
+    let seq = info.sequences.get(k).with_context(|| format!("synth.json has no sequence {k}"))?;
+    if info.lidar_faults.is_none() {
+        bail!("{}: made by an odgpu from before the LiDAR faults; generate it again to rescan it", seq.name);
+    }
+    if frame >= seq.frames {
+        bail!("{}: no frame {frame} (it has {})", seq.name, seq.frames);
+    }
+    faults.check()?;
+    let world = sequence_world(info.seed, k, seq.domain, seq.frames, info.width, info.height);
+    let scans = world.scans(info.seed, k, frame, &calibration_errors(info.seed, k, faults), faults);
+    Ok(rig_lidars().iter().map(|l| l.name.to_string()).zip(scans).collect())
 }
 
 /// Reads the `synth.json` of a generated tree.

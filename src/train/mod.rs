@@ -33,13 +33,50 @@ use crate::model::load::{open, Checkpoint, LoadOptions};
 use crate::model::preprocess::normalise_chw;
 use crate::model::{DepthAnything, ModelConfig, OutputKind};
 
+/// What a run is supervised by: the arms of the paper's ablation and the control it did not run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
 pub enum LossKind {
-    /// alpha L_silog(sparse) + beta L_silog(dense) + gamma L_con (the paper's).
+    /// alpha L_silog(sparse) + beta L_silog(dense) + gamma L_con (the paper's method).
+    #[serde(rename = "consistency")]
     Consistency,
-    /// SiLog on whatever depth each sample has, unweighted (the paper's baseline).
-    Silog,
+    /// SiLog on the LiDAR points alone in every domain, the stereo maps unused (the paper's
+    /// baseline, "SiLog" in its Table 1).
+    #[serde(rename = "sparse")]
+    Sparse,
+    /// SiLog on the LiDAR points plus SiLog on the stereo maps where a sample has them, no L_con:
+    /// the control that separates the gain of the stereo maps from that of L_con. Saved runs of
+    /// odgpu before the rename call it "silog".
+    #[serde(rename = "sparse+dense", alias = "silog")]
+    SparseDense,
+}
+
+impl LossKind {
+    /// The names `--loss` and the demo's arms use.
+    pub const NAMES: [&'static str; 3] = ["sparse", "sparse+dense", "consistency"];
+
+    /// The kind a `--loss` name means; the old name `silog` is refused with what it became,
+    /// since the paper's "SiLog" is the sparse arm and odgpu's was the sparse+dense one.
+    pub fn parse(name: &str) -> Result<LossKind> {
+        match name {
+            "sparse" => Ok(LossKind::Sparse),
+            "sparse+dense" => Ok(LossKind::SparseDense),
+            "consistency" => Ok(LossKind::Consistency),
+            "silog" => bail!(
+                "--loss silog is now two names: `sparse` trains on the LiDAR points alone (the paper's SiLog \
+                 baseline), `sparse+dense` on the points and the stereo maps (what --loss silog trained)"
+            ),
+            _ => bail!("--loss {name:?}: the losses are {}", LossKind::NAMES.join(", ")),
+        }
+    }
+
+    /// The name `--loss` takes for it.
+    pub fn name(self) -> &'static str {
+        match self {
+            LossKind::Sparse => "sparse",
+            LossKind::SparseDense => "sparse+dense",
+            LossKind::Consistency => "consistency",
+        }
+    }
 }
 
 /// Which SiLog formula the training losses use.
@@ -155,6 +192,43 @@ impl DataSpec {
     }
 }
 
+/// What a training set's files are, to know it again at another path: its samples, their files
+/// by name (relative to the dataset) and size, and their focal lengths, hashed.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DataListing {
+    pub samples: usize,
+    pub bytes: u64,
+    /// FNV-1a (64 bits, hex) over every sample's file names, sizes and focal length, in order.
+    pub hash: String,
+}
+
+impl DataSpec {
+    /// The listing of the dataset's files (as `load` finds them).
+    pub fn listing(&self) -> Result<DataListing> {
+        let ds = self.load(&mut Vec::new())?;
+        let root = if self.path.is_file() { self.path.parent().unwrap_or(Path::new("")) } else { &self.path };
+        let mut hash = 0xcbf2_9ce4_8422_2325u64;
+        let mut eat = |bytes: &[u8]| {
+            for &b in bytes {
+                hash = (hash ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+            }
+        };
+        let mut total = 0u64;
+        for s in &ds.samples {
+            for file in [Some(&s.image), Some(&s.sparse), s.dense.as_ref()].into_iter().flatten() {
+                let size = std::fs::metadata(file).with_context(|| format!("cannot read {}", file.display()))?.len();
+                let name = file.strip_prefix(root).unwrap_or(file);
+                eat(name.to_string_lossy().as_bytes());
+                eat(&[0]);
+                eat(&size.to_le_bytes());
+                total += size;
+            }
+            eat(&s.focal.to_bits().to_le_bytes());
+        }
+        Ok(DataListing { samples: ds.samples.len(), bytes: total, hash: format!("{hash:016x}") })
+    }
+}
+
 /// Everything a run is, written to `config.json` in the run folder.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -199,12 +273,59 @@ pub struct TrainConfig {
     /// Also save the run every this many optimiser steps (0: at the end of each epoch only).
     #[serde(default)]
     pub save_every: usize,
+    /// The listing of each training set's files when the run was started (config.json: a
+    /// resume with the data at another path is checked against it; older runs have none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub train_files: Vec<DataListing>,
 }
 
 impl TrainConfig {
-    /// A run's config.json. One written before `loss_weights` existed says `fixed_weights`
+    /// A run's config.json, its relative paths (the run folder's own data) resolved against the
+    /// folder it lies in. One written before `loss_weights` existed says `fixed_weights`
     /// instead, which is read as `fixed` or `learned`.
     pub fn read(path: &Path) -> Result<TrainConfig> {
+        let folder = absolute_lexical(path.parent().unwrap_or(Path::new(".")));
+        Ok(TrainConfig::read_stored(path)?.resolved_in(&folder))
+    }
+
+    /// The config as config.json in run folder `out` stores it: a path inside the folder (its
+    /// `data/`, say) relative to it, so the folder can be copied or moved and resumed there;
+    /// any other path absolute, as it must be found from wherever the run is resumed.
+    pub fn stored_in(&self, out: &Path) -> TrainConfig {
+        let out = absolute_lexical(out);
+        let store = |p: &Path| {
+            let p = absolute_lexical(p);
+            match p.strip_prefix(&out) {
+                Ok(inside) if !inside.as_os_str().is_empty() => inside.to_path_buf(),
+                _ => p,
+            }
+        };
+        let mut c = self.clone();
+        for d in c.train.iter_mut().chain(c.val.iter_mut()) {
+            d.path = store(&d.path);
+        }
+        if Path::new(&c.model).is_file() {
+            c.model = store(Path::new(&c.model)).to_string_lossy().into_owned();
+        }
+        c
+    }
+
+    /// A stored config's relative paths joined to its run folder `out` (absolute).
+    fn resolved_in(mut self, out: &Path) -> TrainConfig {
+        for d in self.train.iter_mut().chain(self.val.iter_mut()) {
+            if d.path.is_relative() {
+                d.path = out.join(&d.path);
+            }
+        }
+        let model = Path::new(&self.model);
+        if model.is_relative() && out.join(model).is_file() {
+            self.model = out.join(model).to_string_lossy().into_owned();
+        }
+        self
+    }
+
+    /// config.json as it is written, paths untouched.
+    fn read_stored(path: &Path) -> Result<TrainConfig> {
         let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
         let mut v: serde_json::Value =
             serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
@@ -216,6 +337,25 @@ impl TrainConfig {
         }
         serde_json::from_value(v).with_context(|| format!("{}: not an odgpu run config", path.display()))
     }
+}
+
+/// `p` made absolute against the working directory, with `.` and `..` folded away (without
+/// touching the file system: the folder may not exist yet), so that two spellings of one folder
+/// compare equal.
+pub fn absolute_lexical(p: &Path) -> PathBuf {
+    use std::path::Component;
+    let p = std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
+    let mut out = PathBuf::new();
+    for c in p.components() {
+        match c {
+            Component::CurDir => {}
+            Component::ParentDir => {
+                out.pop();
+            }
+            other => out.push(other),
+        }
+    }
+    out
 }
 
 /// One line of metrics.jsonl.
@@ -285,10 +425,11 @@ impl<'g> Trainer<'g> {
     pub fn new(gpu: &'g Gpu, cfg: &TrainConfig, f_mean: f64, saved: Option<&Checkpoint>) -> Result<Trainer<'g>> {
         let (model, fresh_head) = build_model(gpu, cfg, f_mean, saved)?;
         let start = match (cfg.loss, cfg.loss_weights) {
-            (LossKind::Silog, LossWeights::Learned | LossWeights::Fixed) => [1.0, 1.0, 0.0],
-            (LossKind::Silog, LossWeights::Uncertainty) => {
-                bail!("--loss silog has no loss weights to learn: --loss-weights uncertainty needs --loss consistency")
-            }
+            (LossKind::Sparse | LossKind::SparseDense, LossWeights::Learned | LossWeights::Fixed) => [1.0, 1.0, 0.0],
+            (LossKind::Sparse | LossKind::SparseDense, LossWeights::Uncertainty) => bail!(
+                "--loss {} has no loss weights to learn: --loss-weights uncertainty needs --loss consistency",
+                cfg.loss.name()
+            ),
             // s_i = -ln(w_i): exp(-s_i) starts at the paper's 1.2, 1.2, 0.5.
             (LossKind::Consistency, LossWeights::Uncertainty) => [-(1.2f32.ln()), -(1.2f32.ln()), 2f32.ln()],
             (LossKind::Consistency, _) => [1.2, 1.2, 0.5],
@@ -361,8 +502,9 @@ impl<'g> Trainer<'g> {
         let sparse = self.gpu.upload(&[b.size, b.height, b.width, 1], &b.sparse)?;
         let ls = g.silog(&pred, &sparse, &cfg)?;
         // Sparse-only (orchard) samples carry an empty dense placeholder: loss_combine reads their
-        // zero valid-pixel count and gives them the alpha term alone.
-        let total = if b.has_dense.iter().any(|d| *d) {
+        // zero valid-pixel count and gives them the alpha term alone. The sparse arm never reads
+        // the stereo maps.
+        let total = if self.cfg.loss != LossKind::Sparse && b.has_dense.iter().any(|d| *d) {
             let dense = self.gpu.upload(&[b.size, b.height, b.width, 1], &b.dense)?;
             let ld = g.silog(&pred, &dense, &cfg)?;
             // The range-capped pair L_con is then computed from.

@@ -12,7 +12,7 @@ use anyhow::{bail, Context, Result};
 
 use super::head_init;
 use super::loader::{epoch_batches, micro_batches_per_epoch, LoaderConfig};
-use super::{scheduled_lr, Record, StepTally, TrainConfig, Trainer};
+use super::{scheduled_lr, DataListing, Record, StepTally, TrainConfig, Trainer};
 use crate::data::dataset::{mean_focal, Dataset};
 use crate::dist::Comm;
 use crate::eval::Metrics;
@@ -165,14 +165,18 @@ fn open_folder(cfg: &TrainConfig, out: &Path, files: &RunFiles, resume: bool, re
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let config_path = out.join("config.json");
+    // Paths inside the run folder are stored relative to it (the folder can move).
+    let mut stored = cfg.stored_in(out);
+    stored.train_files = cfg.train.iter().map(|d| d.listing()).collect::<Result<_>>()?;
     if resume {
-        let saved = TrainConfig::read(&config_path)?;
-        if saved.model != cfg.model {
-            bail!("--resume: {} was trained with model {}, not {}", out.display(), saved.model, cfg.model);
+        let saved = TrainConfig::read(&config_path)?.stored_in(out);
+        check_same_training_data(&saved, &stored, out)?;
+        if saved.model != stored.model {
+            bail!("--resume: {} was trained with model {}, not {}", out.display(), saved.model, stored.model);
         }
         // What the epochs, the schedule and the learning rate may change, these may not: the
         // continuation would not be the same run.
-        let (old, new) = (serde_json::to_value(&saved)?, serde_json::to_value(cfg)?);
+        let (old, new) = (serde_json::to_value(&saved)?, serde_json::to_value(&stored)?);
         let changed: Vec<&str> = FIXED_ON_RESUME.iter().copied().filter(|k| old[*k] != new[*k]).collect();
         if !changed.is_empty() {
             bail!(
@@ -182,8 +186,47 @@ fn open_folder(cfg: &TrainConfig, out: &Path, files: &RunFiles, resume: bool, re
             );
         }
     }
-    write_atomic(&config_path, serde_json::to_string_pretty(cfg)?.as_bytes())?;
+    write_atomic(&config_path, serde_json::to_string_pretty(&stored)?.as_bytes())?;
     Ok(resume)
+}
+
+/// A resume trains on the saved run's training sets: the same supervision in the same order,
+/// and the same files (by the listing config.json keeps), wherever they now lie; a run saved
+/// without listings must name the same paths.
+fn check_same_training_data(saved: &TrainConfig, new: &TrainConfig, out: &Path) -> Result<()> {
+    let listed = |d: &DataListing| format!("{} samples, {} bytes", d.samples, d.bytes);
+    if saved.train.len() != new.train.len() {
+        bail!(
+            "--resume: {} was trained on {} training set(s), not {} (see its config.json)",
+            out.display(),
+            saved.train.len(),
+            new.train.len()
+        );
+    }
+    for (i, (a, b)) in saved.train.iter().zip(&new.train).enumerate() {
+        let spec = format!("--data {}:{}", b.path.display(), b.supervision);
+        if a.supervision != b.supervision {
+            bail!("--resume: {spec}: the run trained its set {} with {} supervision", i + 1, a.supervision);
+        }
+        match (saved.train_files.get(i), new.train_files.get(i)) {
+            (Some(was), Some(now)) if was != now => bail!(
+                "--resume: {spec}: its files differ from those {} was trained on ({} there, by name, size and \
+                 focal length; {} here)",
+                out.display(),
+                listed(was),
+                listed(now)
+            ),
+            (Some(_), Some(_)) => {}
+            _ if a.path != b.path => bail!(
+                "--resume: {} was trained on {}, not {} (it keeps no listing of its files to know them elsewhere)",
+                out.display(),
+                a.path.display(),
+                b.path.display()
+            ),
+            _ => {}
+        }
+    }
+    Ok(())
 }
 
 /// The training and validation sets, and how many samples could not be read (each reported).
@@ -650,8 +693,7 @@ pub fn read_records(path: &Path) -> Result<Vec<Record>> {
 }
 
 /// The settings a resumed run must share with the saved one (config.json's keys).
-const FIXED_ON_RESUME: [&str; 13] = [
-    "train",
+const FIXED_ON_RESUME: [&str; 12] = [
     "max_depth",
     "loss",
     "silog",

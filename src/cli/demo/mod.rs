@@ -1,12 +1,13 @@
 //! `odgpu demo`: the paper's ablation on the embedded synthetic data, over several seeds. Per seed
 //! (its own generated scenes and head initialisation), the same data, model and budget trained as
-//! three arms: `--loss silog` (the paper's baseline), the consistency loss, and the consistency
-//! loss with L_con range-capped (the paper's suggested future work). Each arm is evaluated as the
+//! three arms: `sparse` (the paper's baseline: SiLog on the LiDAR points alone), `sparse+dense`
+//! (SiLog on the points and the stereo maps: the control the paper did not run) and `consistency`
+//! (the paper's method); `--arms` adds the consistency loss with L_con range-capped (the paper's
+//! suggested future work) and the other weighting rules. Each arm is evaluated as the
 //! paper does (street frames against dense stereo depth, orchard frames against sparse LiDAR) and
 //! beyond it, against the exact depth synth renders for the orchard frames, overall and near the
 //! camera, where the LiDARs see little ground. `table.md` and `table.json` hold mean +- standard
-//! deviation over the seeds; `predictions/` colour-mapped depth of the first seed's models. `--arms`
-//! adds the other loss weighting rules as arms (`consistency-fixed`, `consistency-uncertainty`).
+//! deviation over the seeds; `predictions/` colour-mapped depth of the first seed's models.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -17,6 +18,7 @@ use serde::Serialize;
 
 use odgpu::data::dataset::{Dataset, Supervision};
 use odgpu::dist::Comm;
+use odgpu::eval::regions::{depth_edges, gaps, EDGE_RADIUS, EDGE_STEP};
 use odgpu::eval::{evaluate, Crop, Metrics};
 use odgpu::gpu::Gpu;
 use odgpu::infer::Predictor;
@@ -27,6 +29,12 @@ use odgpu::io::write_atomic;
 use odgpu::model::load::open;
 use odgpu::train::{read_records, DataSpec, LossKind, LossWeights, TrainConfig};
 
+mod frames;
+mod stats;
+
+use frames::{write_frames, Frame};
+use stats::{spread, Paired};
+
 use super::train::{default_data, run_config, synthetic_config, DataLayout, DEFAULT_LAYOUT, SYNTHETIC_EPOCHS};
 
 #[derive(Args)]
@@ -35,7 +43,8 @@ pub struct DemoArgs {
     #[arg(long)]
     out: PathBuf,
     /// How many seeds (each its own scenes and head initialisation); one seed is three default
-    /// training runs, about 30 minutes on two CPU cores with lavapipe.
+    /// training runs, about 8 minutes on two CPU cores with lavapipe. The paired 95 % intervals
+    /// need at least 2; 5 is a finding.
     #[arg(long, default_value_t = 1)]
     seeds: usize,
     /// The first seed (seeds are FIRST, FIRST + 1, ...).
@@ -64,15 +73,23 @@ pub struct DemoArgs {
     /// The near range of the exact-depth evaluation (m).
     #[arg(long, default_value_t = 10.0)]
     near: f64,
-    /// The arms to train, comma-separated: the paper's three (default) and, to compare the loss
-    /// weighting rules, `consistency-fixed` and `consistency-uncertainty` (the consistency loss
-    /// with `--loss-weights fixed` or `uncertainty`; `consistency` is the paper's learned rule).
+    /// The gaps of the exact-depth evaluation: pixels farther than this (px, in every direction)
+    /// from every LiDAR label of the frame. At 384x288 the LiDAR rows lie 5-8 px apart, and
+    /// none reaches above their top beam's +15 degrees.
+    #[arg(long, default_value_t = 4)]
+    gap: usize,
+    /// The arms to train, comma-separated: `sparse` (the paper's baseline, the LiDAR points alone),
+    /// `sparse+dense` (the points and the stereo maps, no L_con: the control the paper did not
+    /// run) and `consistency` (the paper's method), the default; `consistency-capped` (L_con
+    /// below --con-max-depth, the paper's future work); and, to compare the loss weighting rules,
+    /// `consistency-fixed` and `consistency-uncertainty` (`--loss-weights fixed` or
+    /// `uncertainty`; `consistency` is the paper's learned rule).
     #[arg(long, value_delimiter = ',', default_values_t = PAPER_ARMS.map(String::from))]
     arms: Vec<String>,
 }
 
 /// The arms of the paper's ablation, the default of `--arms`.
-const PAPER_ARMS: [&str; 3] = ["silog", "consistency", "consistency-capped"];
+const PAPER_ARMS: [&str; 3] = ["sparse", "sparse+dense", "consistency"];
 
 /// The default cap: past 20 m the default data's stereo depth error grows with depth (above).
 const CON_CAP: f32 = 20.0;
@@ -89,7 +106,8 @@ fn known_arms(cap: f32) -> Vec<(&'static str, ArmChange)> {
         })
     };
     vec![
-        ("silog", Box::new(|c: &mut TrainConfig| c.loss = LossKind::Silog)),
+        ("sparse", Box::new(|c: &mut TrainConfig| c.loss = LossKind::Sparse)),
+        ("sparse+dense", Box::new(|c: &mut TrainConfig| c.loss = LossKind::SparseDense)),
         ("consistency", consistency(LossWeights::Learned)),
         (
             "consistency-capped",
@@ -109,6 +127,9 @@ fn chosen_arms(names: &[String], cap: f32) -> Result<Vec<(&'static str, ArmChang
     let all: Vec<&str> = known.iter().map(|a| a.0).collect();
     let mut chosen = Vec::new();
     for name in names {
+        if name == "silog" {
+            bail!("--arms: the arm silog is now two: `sparse` (the LiDAR points alone, the paper's baseline) and `sparse+dense` (what the silog arm trained on)");
+        }
         let Some(i) = known.iter().position(|a| a.0 == name) else {
             if chosen.iter().any(|a: &(&str, ArmChange)| a.0 == name) {
                 bail!("--arms names {name} twice");
@@ -123,12 +144,39 @@ fn chosen_arms(names: &[String], cap: f32) -> Result<Vec<(&'static str, ArmChang
     Ok(chosen)
 }
 
-/// The evaluations of each arm, as (key, what it is).
-const EVALS: [(&str, &str); 4] = [
-    ("street_stereo", "street vs dense stereo"),
-    ("orchard_lidar", "orchard vs sparse LiDAR"),
-    ("orchard_exact", "orchard vs exact depth"),
-    ("orchard_near", "orchard vs exact depth, near"),
+/// Which pixels of a frame an evaluation scores.
+#[derive(Clone, Copy, PartialEq)]
+enum Region {
+    All,
+    /// Exact depth up to `--near` metres.
+    Near,
+    /// Farther than `--gap` pixels from every LiDAR label.
+    Gaps,
+    /// At the exact depth's edges (`eval::regions::depth_edges`).
+    Edges,
+}
+
+/// One evaluation: its key, what it is, the domain, against the exact depth or the frame's own
+/// labels (stereo for the street, LiDAR for the orchard), and where.
+struct Eval {
+    key: &'static str,
+    title: &'static str,
+    street: bool,
+    exact: bool,
+    region: Region,
+}
+
+/// The evaluations of each arm: the paper's (street frames against their stereo maps, orchard
+/// frames against their LiDAR points), then against the exact depth synth renders, overall and
+/// where the paper says the gain is: in the gaps between LiDAR points, at depth edges, near.
+const EVALS: [Eval; 7] = [
+    Eval { key: "street_stereo", title: "street vs stereo", street: true, exact: false, region: Region::All },
+    Eval { key: "street_exact", title: "street vs exact", street: true, exact: true, region: Region::All },
+    Eval { key: "orchard_lidar", title: "orchard vs LiDAR", street: false, exact: false, region: Region::All },
+    Eval { key: "orchard_exact", title: "orchard vs exact", street: false, exact: true, region: Region::All },
+    Eval { key: "orchard_gaps", title: "orchard gaps", street: false, exact: true, region: Region::Gaps },
+    Eval { key: "orchard_edges", title: "orchard edges", street: false, exact: true, region: Region::Edges },
+    Eval { key: "orchard_near", title: "orchard near", street: false, exact: true, region: Region::Near },
 ];
 
 /// One evaluation's figures for one model.
@@ -145,21 +193,46 @@ impl From<Metrics> for Figures {
     }
 }
 
-/// The ground truth of one evaluation for one sample, kept to `max` metres.
-fn truth(ds: &Dataset, s: &odgpu::data::dataset::Sample, exact: bool, max: Option<f64>) -> Result<DepthMap> {
-    let path = if exact {
+/// The ground truth of one evaluation for one sample: zero outside its region.
+/// `read` gives a depth file's map (the caller keeps each frame's files read once).
+fn truth(
+    ds: &Dataset,
+    s: &odgpu::data::dataset::Sample,
+    e: &Eval,
+    a: &DemoArgs,
+    read: &mut dyn FnMut(&Path) -> Result<DepthMap>,
+) -> Result<DepthMap> {
+    let path = if e.exact {
         exact_depth_path(&s.image).with_context(|| format!("{}: no exact depth beside it", s.image.display()))?
     } else {
-        match ds.supervision {
-            Supervision::Dense => s.dense.clone().unwrap_or(s.sparse.clone()),
-            Supervision::Sparse => s.sparse.clone(),
+        labels_path(ds, s)
+    };
+    let mut gt = read(&path)?;
+    let (w, h) = (gt.width, gt.height);
+    let keep: Option<Vec<bool>> = match e.region {
+        Region::All => None,
+        Region::Near => Some(gt.data.iter().map(|&v| v as f64 <= a.near).collect()),
+        Region::Edges => Some(depth_edges(&gt.data, w, h, EDGE_STEP, EDGE_RADIUS)),
+        Region::Gaps => {
+            let points = read(&s.sparse)?;
+            if (points.width, points.height) != (w, h) {
+                bail!("{}: {}x{}, its exact depth {w}x{h}", s.sparse.display(), points.width, points.height);
+            }
+            Some(gaps(&points.data, w, h, a.gap))
         }
     };
-    let mut gt = read_png16(&path)?;
-    if let Some(m) = max {
-        gt.data.iter_mut().filter(|v| **v as f64 > m).for_each(|v| *v = 0.0);
+    if let Some(keep) = keep {
+        gt.data.iter_mut().zip(keep).filter(|(_, k)| !k).for_each(|(v, _)| *v = 0.0);
     }
     Ok(gt)
+}
+
+/// A sample's own labels: the stereo map of a dense (street) set, else its LiDAR points.
+fn labels_path(ds: &Dataset, s: &odgpu::data::dataset::Sample) -> PathBuf {
+    match ds.supervision {
+        Supervision::Dense => s.dense.clone().unwrap_or(s.sparse.clone()),
+        Supervision::Sparse => s.sparse.clone(),
+    }
 }
 
 /// synth's exact depth of a frame: SEQ/proj_depth/groundtruth/image_02/NAME beside SEQ/image_02/data/NAME.
@@ -169,21 +242,30 @@ fn exact_depth_path(image: &Path) -> Option<PathBuf> {
     p.is_file().then_some(p)
 }
 
-/// Mean metrics of `p` over a dataset's frames against each of `truths` (exact depth or not, a
-/// range cap): every frame is predicted once and scored against all of them.
-fn score(p: &Predictor, ds: &Dataset, truths: &[(bool, Option<f64>)]) -> Result<Vec<Metrics>> {
-    let mut ms = vec![Vec::new(); truths.len()];
+/// Mean metrics of `p` over a dataset's frames for each of `evals`: every frame is predicted
+/// once and scored against all of them.
+fn score(p: &Predictor, ds: &Dataset, evals: &[&Eval], a: &DemoArgs) -> Result<Vec<Metrics>> {
+    let mut ms = vec![Vec::new(); evals.len()];
     for s in &ds.samples {
         let img = load_rgb(&s.image)?;
         let pred = p.predict(&img, Some(s.focal))?;
-        for (m, &(exact, max)) in ms.iter_mut().zip(truths) {
-            m.extend(evaluate(&pred.depth, &truth(ds, s, exact, max)?, 1e-3, 80.0, Crop::None));
+        // The frame's depth files, each read once for all the evaluations that use it.
+        let mut files: BTreeMap<PathBuf, DepthMap> = BTreeMap::new();
+        let mut read = |path: &Path| -> Result<DepthMap> {
+            if !files.contains_key(path) {
+                files.insert(path.to_path_buf(), read_png16(path)?);
+            }
+            Ok(files[path].clone())
+        };
+        for (m, e) in ms.iter_mut().zip(evals) {
+            m.extend(evaluate(&pred.depth, &truth(ds, s, e, a, &mut read)?, 1e-3, 80.0, Crop::None));
         }
     }
     ms.iter()
-        .map(|m| {
+        .zip(evals)
+        .map(|(m, e)| {
             if m.is_empty() {
-                bail!("{}: no frame with valid ground truth", ds.name);
+                bail!("{}: no frame with valid ground truth for {}", ds.name, e.title);
             }
             Ok(Metrics::mean(m))
         })
@@ -203,8 +285,9 @@ fn earlier_run(run: &Path, cfg: &TrainConfig) -> Result<Earlier> {
     if !config.is_file() {
         return Ok(Earlier::None);
     }
-    let saved = TrainConfig::read(&config)?;
-    let (there, here) = (serde_json::to_value(&saved)?, serde_json::to_value(cfg)?);
+    // The listing of the data's files is the run's record, not a setting.
+    let saved = TrainConfig { train_files: Vec::new(), ..TrainConfig::read(&config)?.stored_in(run) };
+    let (there, here) = (serde_json::to_value(&saved)?, serde_json::to_value(cfg.stored_in(run))?);
     let differ: Vec<String> = here
         .as_object()
         .into_iter()
@@ -253,13 +336,13 @@ fn comparison_chart(
         .iter()
         .map(|&(metric, pick)| odgpu::plot::Bars {
             metric: metric.into(),
-            groups: EVALS.iter().map(|e| e.1.to_string()).collect(),
+            groups: EVALS.iter().map(|e| e.title.to_string()).collect(),
             series: figures
                 .iter()
                 .map(|(arm, by_eval)| {
                     let values = EVALS
                         .iter()
-                        .map(|(key, _)| match by_eval.get(key) {
+                        .map(|e| match by_eval.get(e.key) {
                             Some(fs) if !fs.is_empty() => {
                                 let s = spread(fs.iter().map(pick).collect());
                                 (s.mean, s.std)
@@ -277,21 +360,6 @@ fn comparison_chart(
         seeds.len()
     );
     odgpu::plot::grouped_bars(path, &title, &panels)
-}
-
-/// mean +- sample standard deviation (0 with one value).
-#[derive(Serialize)]
-struct Spread {
-    mean: f64,
-    std: f64,
-    values: Vec<f64>,
-}
-
-fn spread(values: Vec<f64>) -> Spread {
-    let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    let var = if values.len() > 1 { values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
-    Spread { mean, std: var.sqrt(), values }
 }
 
 pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
@@ -313,6 +381,8 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
     // figures[arm][eval] = one entry per seed.
     let mut figures: BTreeMap<&str, BTreeMap<&str, Vec<Figures>>> = BTreeMap::new();
     let mut epochs = 0;
+    // The first validation frame of each set, with each arm's depth of it (the first seed's).
+    let mut frames: Vec<Frame> = Vec::new();
     let layout = DataLayout {
         train_sequences: a.sequences,
         train_frames: a.frames,
@@ -355,30 +425,31 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
             // of 280 (20x27 tokens), against 0.24 and 0.25 at 224, its own grid: the tiny encoder
             // has seen one resolution only.
             let p = Predictor::new(gpu, ck.build(gpu)?, cfg.crop.0.min(cfg.crop.1))?;
-            let by_eval = figures.entry(name).or_default();
-            for (spec, ds) in &sets {
+            // Each evaluation's metrics over the validation sets of its domain, one entry per seed.
+            let mut this_seed: BTreeMap<&str, Vec<Metrics>> = BTreeMap::new();
+            for (k, (spec, ds)) in sets.iter().enumerate() {
                 let street = spec.supervision == "dense";
-                let runs: Vec<(&str, bool, Option<f64>)> = if street {
-                    vec![("street_stereo", false, None)]
-                } else {
-                    vec![
-                        ("orchard_lidar", false, None),
-                        ("orchard_exact", true, None),
-                        ("orchard_near", true, Some(a.near)),
-                    ]
-                };
-                let truths: Vec<(bool, Option<f64>)> = runs.iter().map(|&(_, e, m)| (e, m)).collect();
-                for ((key, _, _), m) in runs.iter().zip(score(&p, ds, &truths)?) {
-                    by_eval.entry(key).or_default().push(m.into());
+                let evals: Vec<&Eval> = EVALS.iter().filter(|e| e.street == street).collect();
+                for (e, m) in evals.iter().zip(score(&p, ds, &evals, a)?) {
+                    this_seed.entry(e.key).or_default().push(m);
                 }
                 if seed == a.seed {
-                    write_prediction(&p, ds, &a.out.join("predictions"), name)?;
+                    let depth = write_prediction(&p, ds, &a.out.join("predictions"), name)?;
+                    if frames.len() <= k {
+                        frames.push(frame_of(ds, street)?);
+                    }
+                    frames[k].arms.push((name.to_string(), depth));
                 }
+            }
+            let by_eval = figures.entry(name).or_default();
+            for (key, ms) in this_seed {
+                by_eval.entry(key).or_default().push(Metrics::mean(&ms).into());
             }
         }
     }
     let seeds: Vec<u64> = (a.seed..a.seed + a.seeds as u64).collect();
-    let md = render_table(&figures, &seeds, epochs, a);
+    let pairs = pairs(&figures);
+    let md = render_table(&figures, &pairs, &seeds, epochs, a);
     print!("{md}");
     write_atomic(&a.out.join("table.md"), md.as_bytes())?;
     let mut json = serde_json::Map::new();
@@ -386,6 +457,8 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
     json.insert("epochs".into(), epochs.into());
     json.insert("con_max_depth".into(), serde_json::to_value(a.con_max_depth)?);
     json.insert("near".into(), a.near.into());
+    json.insert("gap_px".into(), a.gap.into());
+    json.insert("edges".into(), serde_json::json!({"step": EDGE_STEP, "radius_px": EDGE_RADIUS}));
     let mut arms_json = serde_json::Map::new();
     for (arm, by_eval) in &figures {
         let mut e = serde_json::Map::new();
@@ -403,73 +476,179 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
         arms_json.insert(arm.to_string(), serde_json::Value::Object(e));
     }
     json.insert("arms".into(), serde_json::Value::Object(arms_json));
+    let mut paired_json = Vec::new();
+    for (x, y, what) in &pairs {
+        let mut e = serde_json::Map::new();
+        for ev in &EVALS {
+            let d = |f: fn(&Figures) -> f64| paired(&figures, x, y, ev.key, f);
+            e.insert(
+                ev.key.into(),
+                serde_json::json!({
+                    "abs_rel": d(|f| f.abs_rel).map(|p| serde_json::json!({"verdict": p.verdict(true), "difference": p})),
+                    "d1": d(|f| f.d1).map(|p| serde_json::json!({"verdict": p.verdict(false), "difference": p})),
+                    "rmse": d(|f| f.rmse).map(|p| serde_json::json!({"verdict": p.verdict(true), "difference": p})),
+                }),
+            );
+        }
+        paired_json.push(serde_json::json!({"a": x, "b": y, "measures": what, "a_minus_b": e}));
+    }
+    json.insert("paired".into(), paired_json.into());
     write_atomic(&a.out.join("table.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
     comparison_chart(&a.out.join("comparison.png"), &figures, &seeds, epochs)?;
+    write_frames(&a.out.join("frames.png"), &frames)?;
     println!(
-        "demo in {:.0} s: {} and {} (tables), {} (chart), {} (colour-mapped predictions of seed {})",
+        "demo in {:.0} s: {} and {} (tables), {} (chart), {} (one frame per domain by each arm), {} \
+         (colour-mapped predictions of seed {})",
         t.elapsed().as_secs_f64(),
         a.out.join("table.md").display(),
         a.out.join("table.json").display(),
         a.out.join("comparison.png").display(),
+        a.out.join("frames.png").display(),
         a.out.join("predictions").display(),
         a.seed
     );
     Ok(())
 }
 
+/// The paired comparisons to report, (a, b, what a - b measures), of the arms that ran: the
+/// paper's question in three differences, and each other arm against the paper's method.
+fn pairs(figures: &BTreeMap<&str, BTreeMap<&str, Vec<Figures>>>) -> Vec<(String, String, String)> {
+    let mut out: Vec<(String, String, String)> = [
+        ("sparse+dense", "sparse", "what the stereo maps add"),
+        ("consistency", "sparse+dense", "what L_con adds beyond them"),
+        ("consistency", "sparse", "the paper's method against its baseline"),
+    ]
+    .iter()
+    .filter(|(x, y, _)| figures.contains_key(x) && figures.contains_key(y))
+    .map(|(x, y, w)| (x.to_string(), y.to_string(), w.to_string()))
+    .collect();
+    if figures.contains_key("consistency") {
+        for arm in figures.keys().filter(|k| k.starts_with("consistency-")) {
+            out.push((arm.to_string(), "consistency".into(), format!("{arm} against the paper's method")));
+        }
+    }
+    out
+}
+
+/// a - b of one figure over the seeds (None when either has no value for the evaluation).
+fn paired(
+    figures: &BTreeMap<&str, BTreeMap<&str, Vec<Figures>>>,
+    a: &str,
+    b: &str,
+    key: &str,
+    pick: fn(&Figures) -> f64,
+) -> Option<Paired> {
+    let (x, y) = (figures.get(a)?.get(key)?, figures.get(b)?.get(key)?);
+    (!x.is_empty() && x.len() == y.len())
+        .then(|| Paired::of(&x.iter().map(pick).collect::<Vec<_>>(), &y.iter().map(pick).collect::<Vec<_>>()))
+}
+
+/// The first validation frame of a set, with its exact depth and LiDAR labels, for frames.png.
+fn frame_of(ds: &Dataset, street: bool) -> Result<Frame> {
+    let first = ds.samples.first().with_context(|| format!("{}: no validation frame", ds.name))?;
+    let exact = exact_depth_path(&first.image)
+        .with_context(|| format!("{}: no exact depth beside it", first.image.display()))?;
+    let name = first.image.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    Ok(Frame {
+        title: format!("{} validation frame {name} ({})", ds.name, if street { "street" } else { "orchard" }),
+        image: load_rgb(&first.image)?,
+        exact: read_png16(&exact)?.data,
+        lidar: read_png16(&first.sparse)?.data,
+        arms: Vec::new(),
+    })
+}
+
 fn render_table(
     figures: &BTreeMap<&str, BTreeMap<&str, Vec<Figures>>>,
+    pairs: &[(String, String, String)],
     seeds: &[u64],
     epochs: usize,
     a: &DemoArgs,
 ) -> String {
     let mut md = format!(
-        "{} seed(s) ({}), {epochs} epochs per arm; mean +- std over seeds; L_con capped at {} m in the \
-         capped arm; near = exact depth up to {} m\n\n| arm |",
+        "{} seed(s) ({}), {epochs} epochs per arm. Street frames against their stereo maps and the \
+         exact depth; orchard frames against their LiDAR points and the exact depth: overall, in the \
+         gaps (farther than {} px from every LiDAR label), at depth edges (a step over {} %, +-{} px) \
+         and near (up to {} m). L_con capped at {} m in the capped arm.\n",
         seeds.len(),
         seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", "),
+        a.gap,
+        EDGE_STEP * 100.0,
+        EDGE_RADIUS,
+        a.near,
         a.con_max_depth,
-        a.near
     );
-    for (_, title) in EVALS {
-        md.push_str(&format!(" {title}: AbsRel | d1 | RMSE |"));
-    }
-    md.push_str("\n|---|");
-    md.push_str(&"---|---|---|".repeat(EVALS.len()));
-    md.push('\n');
-    let cell = |v: Vec<f64>, digits: usize| {
-        let s = spread(v);
-        if seeds.len() > 1 {
-            format!(" {:.d$} +- {:.d$} |", s.mean, s.std, d = digits)
-        } else {
-            format!(" {:.d$} |", s.mean, d = digits)
+    let header = |first: &str| {
+        let mut h = format!("\n| {first} |");
+        for e in &EVALS {
+            h.push_str(&format!(" {} |", e.title));
         }
+        h.push_str("\n|---|");
+        h.push_str(&"---|".repeat(EVALS.len()));
+        h.push('\n');
+        h
     };
-    for (arm, by_eval) in figures {
-        md.push_str(&format!("| {arm} |"));
-        for (key, _) in EVALS {
-            let fs = &by_eval[key];
-            md.push_str(&cell(fs.iter().map(|f| f.abs_rel).collect(), 3));
-            md.push_str(&cell(fs.iter().map(|f| f.d1).collect(), 3));
-            md.push_str(&cell(fs.iter().map(|f| f.rmse).collect(), 2));
+    type Metric = (&'static str, fn(&Figures) -> f64, usize, bool);
+    let metrics: [Metric; 3] = [
+        ("AbsRel (lower is better)", |f| f.abs_rel, 3, true),
+        ("d1 (higher is better)", |f| f.d1, 3, false),
+        ("RMSE, m (lower is better)", |f| f.rmse, 2, true),
+    ];
+    for (title, pick, d, _) in metrics {
+        md.push_str(&format!("\n{title}, {}:\n", if seeds.len() > 1 { "mean +- std over seeds" } else { "one seed" }));
+        md.push_str(&header("arm"));
+        for (arm, by_eval) in figures {
+            md.push_str(&format!("| {arm} |"));
+            for e in &EVALS {
+                let s = spread(by_eval.get(e.key).map(|fs| fs.iter().map(pick).collect()).unwrap_or_default());
+                if seeds.len() > 1 {
+                    md.push_str(&format!(" {:.d$} +- {:.d$} |", s.mean, s.std));
+                } else {
+                    md.push_str(&format!(" {:.d$} |", s.mean));
+                }
+            }
+            md.push('\n');
         }
-        md.push('\n');
+    }
+    if pairs.is_empty() {
+        return md;
+    }
+    for (title, pick, d, lower_is_better) in metrics.into_iter().take(2) {
+        md.push_str(&format!(
+            "\nPaired differences of {title}: a - b on the same scenes and initialisation, mean [95 % t \
+             interval over seeds]; the verdict where the interval excludes 0:\n"
+        ));
+        md.push_str(&header("a - b"));
+        for (x, y, what) in pairs {
+            md.push_str(&format!("| {x} - {y} ({what}) |"));
+            for e in &EVALS {
+                match paired(figures, x, y, e.key, pick) {
+                    Some(p) => {
+                        let v = p.verdict(lower_is_better);
+                        let v = if v == "better" || v == "worse" { format!(" {v}") } else { String::new() };
+                        md.push_str(&format!(" {}{v} |", p.cell(d + 1)));
+                    }
+                    None => md.push_str(" - |"),
+                }
+            }
+            md.push('\n');
+        }
     }
     md
 }
 
 /// The first frame of `ds` by the model of `arm`, colour-mapped beside its image, with a colour
-/// bar over the range of the frame's labels.
-fn write_prediction(p: &Predictor, ds: &Dataset, dir: &Path, arm: &str) -> Result<()> {
+/// bar over the range of the frame's labels; returns the depth.
+fn write_prediction(p: &Predictor, ds: &Dataset, dir: &Path, arm: &str) -> Result<Vec<f32>> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let first = ds.samples.first().with_context(|| format!("{}: no validation frame", ds.name))?;
     let img = load_rgb(&first.image)?;
     let d = p.predict(&img, Some(first.focal))?;
     // One range for every arm's preview of a frame (from its labels), so colours compare.
-    let range = robust_range(&truth(ds, first, false, None)?.data, Values::Metres);
+    let range = robust_range(&read_png16(&labels_path(ds, first))?.data, Values::Metres);
     let preview = Preview { map: Colormap::Turbo, values: Values::Metres, range, beside: Some(&img), colour_bar: true };
     write_preview(&dir.join(format!("{}_{arm}.png", ds.name)), &d.depth.data, img.width, img.height, &preview)?;
     std::fs::copy(&first.image, dir.join(format!("{}_rgb.png", ds.name)))
         .with_context(|| format!("cannot copy {}", first.image.display()))?;
-    Ok(())
+    Ok(d.depth.data)
 }
