@@ -8,7 +8,7 @@ use odgpu::infer::{FocalScaling, Predictor};
 use odgpu::io::image::load_rgb;
 use odgpu::model::load::{open, LoadOptions};
 use odgpu::model::weights::{
-    expected_tensors, parameter_count, read_safetensors, write_safetensors, HostTensor, Layout,
+    expected_tensors, parameter_count, parse_safetensors, read_safetensors, write_safetensors, HostTensor, Layout,
 };
 use odgpu::model::{ModelConfig, OutputKind};
 
@@ -116,6 +116,58 @@ fn bad_paths_and_files_are_named() {
         &LoadOptions { preset: Some("vits".into()), ..Default::default() },
     ));
     assert!(e.contains("wrong shape") && e.contains("pos_embed"), "{e}");
+}
+
+/// The tensors as bits (NaN equals NaN), for comparing two reads.
+fn bits_of(sd: &odgpu::model::weights::StateDict) -> (Vec<(String, Vec<usize>, Vec<u32>)>, Vec<(String, String)>) {
+    let t = sd.tensors.iter().map(|(k, v)| (k.clone(), v.shape.clone(), v.data.iter().map(|x| x.to_bits()).collect()));
+    let mut m: Vec<(String, String)> = sd.metadata.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    m.sort();
+    (t.collect(), m)
+}
+
+#[test]
+fn reading_tensor_by_tensor_agrees_with_the_safetensors_crate() {
+    // read_safetensors checks the header itself and reads one tensor at a time; the crate checks
+    // a whole file in memory. On every fuzz-corpus file and fixture, and on a file cut short,
+    // one byte long and with a header past its end, both must load the same tensors or both refuse.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut files: Vec<PathBuf> =
+        std::fs::read_dir(root.join("fuzz/corpus/safetensors")).unwrap().map(|e| e.unwrap().path()).collect();
+    files.push(fixtures().join("original.safetensors"));
+    files.push(fixtures().join("hf/model.safetensors"));
+    let dir = scratch("stream-read");
+    let whole = std::fs::read(fixtures().join("original.safetensors")).unwrap();
+    for (name, bytes) in [
+        ("short.safetensors", whole[..whole.len() - 1].to_vec()),
+        ("long.safetensors", [whole.as_slice(), &[0]].concat()),
+        ("header-past-end.safetensors", [&(whole.len() as u64).to_le_bytes()[..], &whole[8..]].concat()),
+        ("tiny.safetensors", vec![7]),
+    ] {
+        std::fs::write(dir.join(name), bytes).unwrap();
+        files.push(dir.join(name));
+    }
+    let (mut loaded, mut refused) = (0, 0);
+    for f in &files {
+        let bytes = std::fs::read(f).unwrap();
+        match (read_safetensors(f), parse_safetensors(&bytes, f)) {
+            (Ok(a), Ok(b)) => {
+                assert!(bits_of(&a) == bits_of(&b), "{}: the two reads differ", f.display());
+                loaded += 1;
+            }
+            (Err(a), Err(_)) => {
+                let a = format!("{a:#}");
+                assert!(a.contains(&*f.to_string_lossy()), "{}: the error does not name the file: {a}", f.display());
+                refused += 1;
+            }
+            (a, b) => panic!("{}: read tensor by tensor {:?}, by the crate {:?}", f.display(), a.err(), b.err()),
+        }
+    }
+    // The corpus holds both kinds, and the four made here are refused.
+    assert!(loaded > 10 && refused > 10, "{loaded} loaded, {refused} refused");
+    for name in ["short", "long", "header-past-end", "tiny"] {
+        assert!(read_safetensors(&dir.join(format!("{name}.safetensors"))).is_err(), "{name} was read");
+    }
 }
 
 #[test]

@@ -231,6 +231,15 @@ fn weights_held_as_textures_give_the_same_depth() {
         assert_close("depth with the weights as textures", &run(&model, 1), &want, 1e-6, 1e-6);
         let two = run(&model, 2);
         assert_close("second image of a batch of two", &two[want.len()..], &want, 1e-5, 1e-5);
+        // Built for inference (`odgpu infer`, Python, eval): the checkpoint's tensors taken as
+        // they are uploaded and each block staged as it is built: the same weights released,
+        // the same depth.
+        let built = ck.into_inference_model(gpu).unwrap();
+        let (all, released) = built.store.bytes();
+        assert_eq!((all, released), model.store.bytes(), "parameter bytes, and those held only as textures");
+        assert_eq!(released, freed);
+        assert_eq!(built.pretrained.hold_weights_as_textures(gpu).unwrap(), 0, "staged while built");
+        assert_close("depth of the model built for inference", &run(&built, 1), &want, 1e-6, 1e-6);
     });
 }
 

@@ -101,7 +101,7 @@ impl Model {
                 description.push_str(" (the depth is meaningless until the head is trained)");
             }
             let (size, _) = ck.input_size(input_size);
-            let p = odgpu::infer::Predictor::new(gpu, ck.build(gpu)?, size)?;
+            let p = odgpu::infer::Predictor::new(gpu, ck.into_inference_model(gpu)?, size)?;
             let (metric, f_mean) = (p.is_metric(), p.model.cfg.f_mean);
             Ok((models.insert(p), metric, size, f_mean, description))
         })?;

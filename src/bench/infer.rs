@@ -37,6 +37,9 @@ pub struct InferBench {
     /// Peak resident memory of the process before the model was built and after the runs.
     pub rss_before: Option<u64>,
     pub rss_peak: Option<u64>,
+    /// The peak by the end of loading: the model built and its weights staged, before a pass
+    /// (what `odgpu infer` holds before its first image; before it, the weights' host copy).
+    pub rss_loaded: Option<u64>,
     /// The first (compiling) run's total.
     pub first_s: f64,
     /// Pipelines the device made by the end (every one the runs used).
@@ -74,11 +77,11 @@ pub fn bench_infer(
     let rss_before = super::peak_rss_bytes();
     // Every pipeline the model's building and first run make, measured one by one.
     gpu.set_compile_watch(true);
-    let model = DepthAnything::random(gpu, &cfg, 1)?;
+    // As `odgpu infer` builds a checkpoint (`Checkpoint::into_inference_model`).
+    let model = DepthAnything::random_with(gpu, &cfg, 1, true)?;
     gpu.sync()?;
-    let weights_bytes = gpu.memory().1;
-    // As `odgpu infer` holds them (Predictor::new).
-    let released_bytes = model.pretrained.hold_weights_as_textures(gpu)?;
+    let (weights_bytes, released_bytes) = model.store.bytes();
+    let rss_loaded = super::peak_rss_bytes();
     let image: Vec<f32> = (0..3 * height * width).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
     let x = gpu.upload(&[1, 3, height, width], &image)?;
     let (ph, pw) = (height / p, width / p);
@@ -151,6 +154,7 @@ pub fn bench_infer(
         allocator: gpu.allocator_bytes(),
         rss_before,
         rss_peak: super::peak_rss_bytes(),
+        rss_loaded,
         first_s,
         pipelines: gpu.pipeline_count(),
         compiles: gpu.compiles(),

@@ -209,7 +209,7 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
             println!("  head     {:>8.3} s   peak {:>8.1} MiB of activations", b.head_s, mib(b.head_peak));
             println!("  total    {:>8.3} s per image", b.encoder_s + b.head_s);
             println!(
-                "  weights {:.1} MiB ({:.1} of them held only as the GEMMs' textures), staging textures held {:.1} MiB \
+                "  weights {:.1} MiB ({:.1} of them held only as the GEMMs' textures or 16-bit words), staging textures held {:.1} MiB \
                  ({:.1} of them the weights', at most {:.1} in use at once), buffers held {:.1} MiB; \
                  first run (compiling) {:.2} s, {} pipelines made in all",
                 mib(b.weights_bytes),
@@ -228,11 +228,12 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
                     mib(reserved)
                 );
             }
-            if let (Some(before), Some(peak)) = (b.rss_before, b.rss_peak) {
+            if let (Some(before), Some(loaded), Some(peak)) = (b.rss_before, b.rss_loaded, b.rss_peak) {
                 println!(
-                    "  peak resident memory {:.0} MB ({:.0} MB before the model was built)",
+                    "  peak resident memory {:.0} MB ({:.0} MB before the model was built, {:.0} MB by the end of its loading)",
                     peak as f64 / 1e6,
-                    before as f64 / 1e6
+                    before as f64 / 1e6,
+                    loaded as f64 / 1e6
                 );
             }
             let h = b.host;

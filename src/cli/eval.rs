@@ -78,7 +78,7 @@ fn run_model(gpu: &odgpu::gpu::Gpu, a: &EvalArgs, model: &Path, max_depth: f64) 
     eprintln!("model {}", ck.describe());
     let (input_size, why) = ck.input_size(a.input_size);
     eprintln!("network input lower bound {input_size} ({why})");
-    let p = odgpu::infer::Predictor::new(gpu, ck.build(gpu)?, input_size)?;
+    let p = odgpu::infer::Predictor::new(gpu, ck.into_inference_model(gpu)?, input_size)?;
     let mut rows = Vec::new();
     let mut all = Vec::new();
     let mut json = serde_json::Map::new();

@@ -204,9 +204,8 @@ pub fn run(gpu: &Gpu, comm: &Comm, args: &InferArgs) -> Result<()> {
     if root {
         eprintln!("network input lower bound {input_size} ({why})");
     }
-    let model = ck.build(gpu)?;
-    // The host copy of the weights is not needed once they are on the device (vits: 99 MB).
-    drop(ck);
+    // The host copy of each weight goes as it is uploaded (vits: 99 MB; vitl: 1.3 GB).
+    let model = ck.into_inference_model(gpu)?;
     let predictor = Predictor::new(gpu, model, input_size)?;
     if root {
         eprintln!("loaded in {:.2} s", t0.elapsed().as_secs_f64());

@@ -48,6 +48,12 @@ impl Checkpoint {
     pub fn build(&self, gpu: &Gpu) -> Result<DepthAnything> {
         DepthAnything::from_tensors(gpu, &self.cfg, &self.tensors)
     }
+    /// The model for inference only (`infer`, `eval`, Python's `Model`): the checkpoint's tensors
+    /// taken as they are uploaded and the encoder's GEMM weights held as textures block by block
+    /// (`DepthAnything::from_tensors_taken`), so no weight is held twice. It cannot be trained.
+    pub fn into_inference_model(self, gpu: &Gpu) -> Result<DepthAnything> {
+        DepthAnything::from_tensors_taken(gpu, &self.cfg, self.tensors, true)
+    }
     /// The short side of the crop odgpu trained this checkpoint on (its `train_crop` metadata),
     /// the network input it does best at: a ViT's features change with its token grid, and a
     /// model whose encoder saw one resolution (tiny-synth) scores clearly worse at another.

@@ -44,22 +44,53 @@ pub struct DepthAnything {
     pub store: ParamStore,
 }
 
+/// The encoder and the head, built from `vb`'s tensors.
+/// With `infer_only` the encoder's GEMM weights are held as textures block by block.
+fn modules(vb: &Vb, cfg: &ModelConfig, has_mask: bool, infer_only: bool) -> Result<(DinoVisionTransformer, DptHead)> {
+    let pretrained = DinoVisionTransformer::new(&vb.pp("pretrained"), &cfg.encoder, has_mask, infer_only)?;
+    let depth_head = DptHead::new(&vb.pp("depth_head"), &cfg.head, cfg.output)?;
+    Ok((pretrained, depth_head))
+}
+
 impl DepthAnything {
     /// Builds the model from canonical tensors (see `weights::expected_tensors`).
     pub fn from_tensors(gpu: &Gpu, cfg: &ModelConfig, tensors: &BTreeMap<String, HostTensor>) -> Result<DepthAnything> {
         cfg.validate()?;
         let store = ParamStore::default();
-        let vb = Vb::new(gpu, tensors, &store);
         let has_mask = tensors.contains_key("pretrained.mask_token");
-        let pretrained = DinoVisionTransformer::new(&vb.pp("pretrained"), &cfg.encoder, has_mask)?;
-        let depth_head = DptHead::new(&vb.pp("depth_head"), &cfg.head, cfg.output)?;
+        let (pretrained, depth_head) = modules(&Vb::new(gpu, tensors, &store), cfg, has_mask, false)?;
         Ok(DepthAnything { cfg: cfg.clone(), pretrained, depth_head, store })
     }
 
-    /// A randomly initialised model (benchmarks, tests), deterministic in `seed`.
-    pub fn random(gpu: &Gpu, cfg: &ModelConfig, seed: u64) -> Result<DepthAnything> {
+    /// Builds the model from canonical tensors as `from_tensors` does, taking each out of
+    /// `tensors` as it is uploaded: the host copy and the device's are never both whole (the
+    /// host copy is not needed after; vitl: 1.3 GB less at its peak). With `infer_only` each
+    /// block's GEMM weights are then held as textures as soon as the block is built
+    /// (`Block::hold_weights_as_textures`): a model that will only infer.
+    pub fn from_tensors_taken(
+        gpu: &Gpu,
+        cfg: &ModelConfig,
+        tensors: BTreeMap<String, HostTensor>,
+        infer_only: bool,
+    ) -> Result<DepthAnything> {
+        cfg.validate()?;
+        let store = ParamStore::default();
+        let has_mask = tensors.contains_key("pretrained.mask_token");
+        let tensors = std::cell::RefCell::new(tensors);
+        let (pretrained, depth_head) = modules(&Vb::taking(gpu, &tensors, &store), cfg, has_mask, infer_only)?;
+        Ok(DepthAnything { cfg: cfg.clone(), pretrained, depth_head, store })
+    }
+
+    /// A randomly initialised model (benchmarks, tests), deterministic in `seed`; with
+    /// `infer_only` built as `from_tensors_taken` says, as `odgpu infer` builds a checkpoint.
+    pub fn random_with(gpu: &Gpu, cfg: &ModelConfig, seed: u64, infer_only: bool) -> Result<DepthAnything> {
         let tensors = init::random_tensors(cfg, seed, init::InitScope::All);
-        DepthAnything::from_tensors(gpu, cfg, &tensors)
+        DepthAnything::from_tensors_taken(gpu, cfg, tensors, infer_only)
+    }
+
+    /// A randomly initialised model that may be trained.
+    pub fn random(gpu: &Gpu, cfg: &ModelConfig, seed: u64) -> Result<DepthAnything> {
+        DepthAnything::random_with(gpu, cfg, seed, false)
     }
 
     /// image: normalised [B, 3, H, W], H and W multiples of the patch size.

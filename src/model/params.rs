@@ -82,6 +82,17 @@ impl GpuLayout {
             }
         }
     }
+    /// PyTorch layout -> GPU layout, taking `t` (no copy where the layouts agree).
+    pub fn into_gpu(self, t: HostTensor) -> Result<HostTensor> {
+        match self {
+            GpuLayout::Same => Ok(t),
+            GpuLayout::PatchLinear => {
+                let o = t.shape[0];
+                Ok(HostTensor { shape: vec![o, t.data.len() / o], data: t.data })
+            }
+            _ => self.to_gpu(&t),
+        }
+    }
     /// GPU layout -> PyTorch layout of `torch_shape`.
     pub fn to_torch(self, data: Vec<f32>, gpu_shape: &[usize], torch_shape: &[usize]) -> HostTensor {
         match self.perm() {
@@ -103,6 +114,14 @@ impl ParamStore {
     }
     pub fn len(&self) -> usize {
         self.entries.borrow().len()
+    }
+    /// Bytes of every parameter as f32, and of those whose buffer was released (held only as
+    /// a GEMM's texture, `Block::hold_weights_as_textures`).
+    pub fn bytes(&self) -> (u64, u64) {
+        self.entries.borrow().iter().fold((0, 0), |(all, released), (p, _, _)| {
+            let b = p.value.bytes();
+            (all + b, released + if p.value.is_released() { b } else { 0 })
+        })
     }
     pub fn is_empty(&self) -> bool {
         self.entries.borrow().is_empty()
@@ -142,18 +161,32 @@ impl ParamStore {
     }
 }
 
+/// Where a model's builder finds its canonical tensors.
+#[derive(Clone, Copy)]
+enum Source<'a> {
+    /// Read and left in place (training keeps its checkpoint's tensors).
+    Borrowed(&'a BTreeMap<String, HostTensor>),
+    /// Taken out as each is uploaded, so the host copy of the weights shrinks as the device's
+    /// grows and the two are never held whole together (`DepthAnything::from_tensors_taken`).
+    Taken(&'a RefCell<BTreeMap<String, HostTensor>>),
+}
+
 /// A view of the canonical tensors under a name prefix.
 #[derive(Clone)]
 pub struct Vb<'a> {
     pub gpu: &'a Gpu,
-    tensors: &'a BTreeMap<String, HostTensor>,
+    tensors: Source<'a>,
     store: &'a ParamStore,
     prefix: String,
 }
 
 impl<'a> Vb<'a> {
     pub fn new(gpu: &'a Gpu, tensors: &'a BTreeMap<String, HostTensor>, store: &'a ParamStore) -> Vb<'a> {
-        Vb { gpu, tensors, store, prefix: String::new() }
+        Vb { gpu, tensors: Source::Borrowed(tensors), store, prefix: String::new() }
+    }
+    /// A builder that takes each tensor out of `tensors` as it uploads it.
+    pub fn taking(gpu: &'a Gpu, tensors: &'a RefCell<BTreeMap<String, HostTensor>>, store: &'a ParamStore) -> Vb<'a> {
+        Vb { gpu, tensors: Source::Taken(tensors), store, prefix: String::new() }
     }
     /// The builder one level down: `vb.pp("blocks").pp(3)`.
     pub fn pp(&self, s: impl Display) -> Vb<'a> {
@@ -170,11 +203,22 @@ impl<'a> Vb<'a> {
     /// Uploads tensor `name` under this prefix in `layout`.
     pub fn get(&self, name: &str, layout: GpuLayout) -> Result<Rc<Param>> {
         let full = self.full(name);
-        let t = self.tensors.get(&full).with_context(|| format!("the checkpoint has no tensor {full}"))?;
-        let g = layout.to_gpu(t).with_context(|| format!("tensor {full}"))?;
+        let missing = || format!("the checkpoint has no tensor {full}");
+        let (torch_shape, g) = match self.tensors {
+            Source::Borrowed(map) => {
+                let t = map.get(&full).with_context(missing)?;
+                (t.shape.clone(), layout.to_gpu(t))
+            }
+            Source::Taken(map) => {
+                let t = map.borrow_mut().remove(&full).with_context(missing)?;
+                (t.shape.clone(), layout.into_gpu(t))
+            }
+        };
+        let g = g.with_context(|| format!("tensor {full}"))?;
         let value = self.gpu.upload(&g.shape, &g.data)?;
+        drop(g);
         let p = Param::new(full, value);
-        self.store.entries.borrow_mut().push((p.clone(), t.shape.clone(), layout));
+        self.store.entries.borrow_mut().push((p.clone(), torch_shape, layout));
         Ok(p)
     }
 }

@@ -106,6 +106,41 @@ impl Block {
             &x,
         )
     }
+    /// For a model that only infers: stages the block's Linear weights into the textures its
+    /// GEMMs read and frees their buffers, so that those weights are held once, not twice (81 of
+    /// vits' 96 MiB). Training never calls it: gradients and the optimiser need the buffers.
+    /// Weights no subgroup GEMM reads from a texture (the portable kernels) keep their buffers.
+    /// Returns the bytes of buffer freed.
+    pub fn hold_weights_as_textures(&self, gpu: &Gpu) -> Result<u64> {
+        let mut freed = 0;
+        // The projection and fc2 with the LayerScale after them folded in (into the bias too).
+        let layers = [
+            (&self.attn.qkv, None),
+            (&self.attn.proj, Some(&self.ls1)),
+            (&self.mlp.fc1, None),
+            (&self.mlp.fc2, Some(&self.ls2)),
+        ];
+        for (l, gamma) in layers {
+            let w = &l.weight.value;
+            if w.is_released() {
+                continue;
+            }
+            let staged = match gamma {
+                Some(g) => matmul::stage_scaled_linear(gpu, w, &l.bias.value, &g.value)?,
+                None => matmul::stage_linear_weight(gpu, w)?,
+            };
+            if !staged {
+                continue;
+            }
+            // One weight at a time, its pack finished before its buffer goes: the next
+            // weight's texture then takes the memory this buffer leaves (staging them all
+            // first and freeing after left the allocator's blocks full of holes).
+            gpu.sync()?;
+            w.release_buffer()?;
+            freed += w.bytes();
+        }
+        Ok(freed)
+    }
     pub fn params(&self) -> Vec<&Rc<Param>> {
         vec![
             &self.norm1.weight,
@@ -139,41 +174,30 @@ pub struct DinoVisionTransformer {
 
 impl DinoVisionTransformer {
     /// For a model that only infers: stages every block's Linear weights into the textures its
-    /// GEMMs read and frees their buffers, so that those weights are held once, not twice (81 of
-    /// vits' 96 MiB). Training never calls it: gradients and the optimiser need the buffers.
-    /// Weights no subgroup GEMM reads from a texture (the portable kernels) keep their buffers.
-    /// Returns the bytes of buffer freed.
+    /// GEMMs read and frees their buffers (`Block::hold_weights_as_textures`). Returns the bytes
+    /// of buffer freed.
     pub fn hold_weights_as_textures(&self, gpu: &Gpu) -> Result<u64> {
-        let mut freed = 0;
-        for b in &self.blocks {
-            // The projection and fc2 with the LayerScale after them folded in (into the bias too).
-            let layers =
-                [(&b.attn.qkv, None), (&b.attn.proj, Some(&b.ls1)), (&b.mlp.fc1, None), (&b.mlp.fc2, Some(&b.ls2))];
-            for (l, gamma) in layers {
-                let w = &l.weight.value;
-                if w.is_released() {
-                    continue;
-                }
-                let staged = match gamma {
-                    Some(g) => matmul::stage_scaled_linear(gpu, w, &l.bias.value, &g.value)?,
-                    None => matmul::stage_linear_weight(gpu, w)?,
-                };
-                if !staged {
-                    continue;
-                }
-                // One weight at a time, its pack finished before its buffer goes: the next
-                // weight's texture then takes the memory this buffer leaves (staging them all
-                // first and freeing after left the allocator's blocks full of holes).
-                gpu.sync()?;
-                w.release_buffer()?;
-                freed += w.bytes();
-            }
-        }
-        Ok(freed)
+        self.blocks.iter().map(|b| b.hold_weights_as_textures(gpu)).sum()
     }
 
-    pub fn new(vb: &Vb, cfg: &EncoderConfig, has_mask_token: bool) -> Result<DinoVisionTransformer> {
-        let blocks = (0..cfg.depth).map(|i| Block::new(&vb.pp("blocks").pp(i), cfg)).collect::<Result<Vec<_>>>()?;
+    /// The encoder from `vb`'s tensors; with `hold_as_textures` (a model that only infers) each
+    /// block's weights are staged as soon as the block is built, so that no more than one
+    /// block's GEMM weights are ever held as buffers (vitl: the allocator's blocks kept 386 MiB
+    /// of freed buffers when every block was uploaded before the first was staged).
+    pub fn new(
+        vb: &Vb,
+        cfg: &EncoderConfig,
+        has_mask_token: bool,
+        hold_as_textures: bool,
+    ) -> Result<DinoVisionTransformer> {
+        let block = |i: usize| {
+            let b = Block::new(&vb.pp("blocks").pp(i), cfg)?;
+            if hold_as_textures {
+                b.hold_weights_as_textures(vb.gpu)?;
+            }
+            Ok(b)
+        };
+        let blocks = (0..cfg.depth).map(block).collect::<Result<Vec<_>>>()?;
         Ok(DinoVisionTransformer {
             cfg: cfg.clone(),
             cls_token: vb.get("cls_token", GpuLayout::Same)?,

@@ -89,13 +89,87 @@ fn f16_to_f32(h: u16) -> f32 {
     f32::from_bits(bits)
 }
 
-/// Reads a `.safetensors` file, converting F32, F16, BF16 and F64 tensors to f32.
+/// Reads a `.safetensors` file, converting F32, F16, BF16 and F64 tensors to f32. The header
+/// first, then one tensor at a time straight into its f32 vector: reading the whole file and
+/// converting it after held every weight twice (a vitl checkpoint: 2.7 GB for 1.3 GB of weights).
+/// The header is checked as the safetensors crate checks it (`parse_safetensors`, which the test
+/// holds this to on the fuzz corpus) before anything sized by it is allocated.
 pub fn read_safetensors(path: &Path) -> Result<StateDict> {
-    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    parse_safetensors(&bytes, path)
+    use std::io::{Read, Seek, SeekFrom};
+    let invalid = |why: String| anyhow::anyhow!("{}: not a valid safetensors file ({why})", path.display());
+    let mut file = std::fs::File::open(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let file_len = file.metadata().with_context(|| format!("cannot read {}", path.display()))?.len();
+    let mut len_bytes = [0u8; 8];
+    file.read_exact(&mut len_bytes).map_err(|_| invalid("shorter than its header's length".into()))?;
+    let n = u64::from_le_bytes(len_bytes);
+    if n > MAX_HEADER_BYTES || 8 + n > file_len {
+        return Err(invalid(format!("a header of {n} bytes in a file of {file_len}")));
+    }
+    let mut header = vec![0u8; n as usize];
+    file.read_exact(&mut header).with_context(|| format!("cannot read {}", path.display()))?;
+    let text = std::str::from_utf8(&header).map_err(|e| invalid(format!("the header is not UTF-8: {e}")))?;
+    let meta: safetensors::tensor::Metadata =
+        serde_json::from_str(text).map_err(|e| invalid(format!("the header: {e}")))?;
+    // The tensors in the order of their bytes, which must tile the data exactly.
+    let mut infos: Vec<(String, &safetensors::tensor::TensorInfo)> = meta.tensors().into_iter().collect();
+    infos.sort_by_key(|(_, i)| i.data_offsets);
+    let mut end = 0usize;
+    for (name, info) in &infos {
+        let (s, e) = info.data_offsets;
+        let bits = info
+            .shape
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .and_then(|n| n.checked_mul(info.dtype.bitsize()));
+        let bytes = bits.filter(|b| b % 8 == 0).map(|b| b / 8);
+        if s != end || e < s || bytes != Some(e - s) {
+            return Err(invalid(format!(
+                "tensor {name}'s bytes {s}..{e} do not follow on at {end} as its shape needs"
+            )));
+        }
+        end = e;
+    }
+    if 8 + n + end as u64 != file_len {
+        return Err(invalid(format!(
+            "its tensors take {end} bytes after the header, the file has {}",
+            file_len - 8 - n
+        )));
+    }
+    let mut tensors = BTreeMap::new();
+    let mut raw = Vec::new();
+    file.seek(SeekFrom::Start(8 + n)).with_context(|| format!("cannot read {}", path.display()))?;
+    for (name, info) in infos {
+        raw.resize(info.data_offsets.1 - info.data_offsets.0, 0);
+        file.read_exact(&mut raw).with_context(|| format!("cannot read {}", path.display()))?;
+        let data = floats_of(&raw, info.dtype).map_err(|other| {
+            anyhow::anyhow!(
+                "{}: tensor {name} has dtype {other:?}; only float tensors can be model weights",
+                path.display()
+            )
+        })?;
+        tensors.insert(name, HostTensor { shape: info.shape.clone(), data });
+    }
+    Ok(StateDict { tensors, metadata: meta.metadata().clone().unwrap_or_default() })
 }
 
-/// The tensors (as f32) and metadata of safetensors `bytes`; `path` names them in errors.
+/// The safetensors crate's bound on a header (100 MB).
+const MAX_HEADER_BYTES: u64 = 100_000_000;
+
+/// A tensor's little-endian bytes as f32, or the dtype where it is not a float.
+fn floats_of(raw: &[u8], dtype: Dtype) -> std::result::Result<Vec<f32>, Dtype> {
+    Ok(match dtype {
+        Dtype::F32 => raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        Dtype::F16 => raw.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
+        Dtype::BF16 => {
+            raw.chunks_exact(2).map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16)).collect()
+        }
+        Dtype::F64 => raw.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
+        other => return Err(other),
+    })
+}
+
+/// The tensors (as f32) and metadata of safetensors `bytes` already in memory, through the
+/// safetensors crate; `path` names them in errors.
 pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<StateDict> {
     let st = SafeTensors::deserialize(bytes)
         .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file ({e})", path.display()))?;
@@ -103,18 +177,12 @@ pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<StateDict> {
         .map_err(|e| anyhow::anyhow!("{}: bad safetensors header ({e})", path.display()))?;
     let mut tensors = BTreeMap::new();
     for (name, view) in st.iter() {
-        let raw = view.data();
-        let data: Vec<f32> = match view.dtype() {
-            Dtype::F32 => raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-            Dtype::F16 => raw.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
-            Dtype::BF16 => {
-                raw.chunks_exact(2).map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16)).collect()
-            }
-            Dtype::F64 => raw.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
-            other => {
-                bail!("{}: tensor {name} has dtype {other:?}; only float tensors can be model weights", path.display())
-            }
-        };
+        let data = floats_of(view.data(), view.dtype()).map_err(|other| {
+            anyhow::anyhow!(
+                "{}: tensor {name} has dtype {other:?}; only float tensors can be model weights",
+                path.display()
+            )
+        })?;
         tensors.insert(name.to_string(), HostTensor { shape: view.shape().to_vec(), data });
     }
     Ok(StateDict { tensors, metadata: meta.metadata().clone().unwrap_or_default() })

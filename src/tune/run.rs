@@ -60,8 +60,7 @@ pub fn record_shapes(gpu: &Gpu, o: &TuneOptions) -> Result<Vec<(Tunable, usize)>
             bail!("--size/--width must be positive multiples of {p}, got {}x{}", o.height, o.width);
         }
         {
-            let model = DepthAnything::random(gpu, &cfg, 1)?;
-            model.pretrained.hold_weights_as_textures(gpu)?;
+            let model = DepthAnything::random_with(gpu, &cfg, 1, true)?;
             let image: Vec<f32> =
                 (0..3 * o.height * o.width).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
             let g = Graph::no_grad(gpu);

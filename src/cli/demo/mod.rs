@@ -424,7 +424,7 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
             // trained on 224x294 crops scored AbsRel 0.34 (orchard) and 0.31 (street) at an input
             // of 280 (20x27 tokens), against 0.24 and 0.25 at 224, its own grid: the tiny encoder
             // has seen one resolution only.
-            let p = Predictor::new(gpu, ck.build(gpu)?, cfg.crop.0.min(cfg.crop.1))?;
+            let p = Predictor::new(gpu, ck.into_inference_model(gpu)?, cfg.crop.0.min(cfg.crop.1))?;
             // Each evaluation's metrics over the validation sets of its domain, one entry per seed.
             let mut this_seed: BTreeMap<&str, Vec<Metrics>> = BTreeMap::new();
             for (k, (spec, ds)) in sets.iter().enumerate() {
