@@ -70,20 +70,17 @@ fn open_f16() -> Result<Gpu, String> {
         .map_err(|e| format!("{e:#}"))
 }
 
-/// Runs `f` with this thread's default device at f32 and at f16 (the subgroup family); on the
-/// portable family (`ODGPU_KERNELS=portable`, or no fixed subgroup size), checks that f16 is
-/// refused with a message saying why, and runs nothing else.
+/// Runs `f` with this thread's default device at f32 and at f16, both of the same kernel family.
 pub fn with_gpu_at_f32_and_f16(f: impl FnOnce(&Gpu, &Gpu)) {
     let _scope = Scope::enter();
     let g = device(|d| &mut d.default, || open(None));
     let h = device(|d| &mut d.f16, open_f16);
-    match (g.subgroup_size, h.as_ref()) {
-        (Some(_), Ok(h)) => {
-            assert_eq!(Some(g.subgroup_size), Some(h.subgroup_size));
+    match h.as_ref() {
+        Ok(h) => {
+            assert_eq!(g.subgroup_size, h.subgroup_size, "the f32 and f16 devices' kernel families");
             f(&g, h)
         }
-        (None, Err(e)) => assert!(e.contains("--precision f16 needs the subgroup kernels"), "{e}"),
-        (sg, h) => panic!("f32 device subgroups {sg:?}, f16 device {:?}", h.as_ref().map(|h| h.subgroup_size)),
+        Err(e) => panic!("no f16 device: {e}"),
     }
 }
 

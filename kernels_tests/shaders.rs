@@ -54,10 +54,14 @@ fn tiled_matmul_validates_for_every_tile_and_operand() {
     use odgpu::kernels::matmul_tiled::{tiled_key, TiledTile};
     for (wg, rm, cn, bk) in [(16, 1, 1, 16), (8, 2, 2, 16), (4, 1, 2, 8), (16, 2, 2, 8)] {
         let t = TiledTile { wg, rm, cn, bk };
-        for (a_mode, gelu, relu, scale) in
-            [(0, false, false, false), (0, true, false, true), (1, false, true, false), (2, false, false, false)]
-        {
-            let text = tiled_key(t, a_mode, gelu, relu, scale).source().text;
+        for (a_mode, gelu, relu, scale, half) in [
+            (0, false, false, false, false),
+            (0, true, false, true, false),
+            (0, false, false, true, true),
+            (1, false, true, false, false),
+            (2, false, false, false, false),
+        ] {
+            let text = tiled_key(t, a_mode, gelu, relu, scale, half).source().text;
             let m = validate(&format!("matmul_tiled {t:?} mode {a_mode}"), &text, false);
             assert_eq!(m.entry_points[0].workgroup_size, [wg, wg, 1]);
         }

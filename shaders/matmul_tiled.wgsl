@@ -20,8 +20,11 @@
 // of BK stages both operand tiles in workgroup memory as vec4s (four rows of A, four columns of
 // B), then every staged value is reused 4*CN (A) or 4*RM (B) times from registers.
 //
+// B's words are f32 bits, or with B_HALF two 16-bit floats each (a weight held at --precision
+// f16: element i in word i / 2, the low half first; shaders/half.wgsl packs them).
+//
 // Prepended by src/kernels/matmul_tiled.rs: const WG, RM, CN, BK, A_MODE, GELU_A, RELU_A,
-// SCALE_COLS.
+// SCALE_COLS, B_HALF.
 
 struct Params {
     m: u32,
@@ -60,7 +63,7 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<f32>;
-@group(0) @binding(2) var<storage, read> b: array<f32>;
+@group(0) @binding(2) var<storage, read> b: array<u32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
 @group(0) @binding(5) var<storage, read> col_scale: array<f32>;
@@ -73,6 +76,7 @@ var<workgroup> tile_a: array<vec4<f32>, BK * BM4>;  // [kk][row group]
 var<workgroup> tile_b: array<vec4<f32>, BK * BN4>;  // [kk][column group]
 
 //@INCLUDE erf
+//@INCLUDE half_bits
 
 // x[pixel(b, iy, ix), ci] for im2col element (output pixel q, column kk = (ky, kx, ci)); zero in
 // the padding.
@@ -108,10 +112,15 @@ fn load_a(base: u32, row: u32, kk: u32) -> f32 {
     return v;
 }
 
+fn b_at(i: u32) -> f32 {
+    if (B_HALF) { return half_to_f32(b[i >> 1u] >> (16u * (i & 1u))); }
+    return bitcast<f32>(b[i]);
+}
+
 fn load_b(base: u32, kk: u32, col: u32) -> f32 {
     if (col >= p.n || kk >= p.k) { return 0.0; }
-    if (p.trans_b == 1u) { return b[base + col * p.ldb + kk]; }
-    return b[base + kk * p.ldb + col];
+    if (p.trans_b == 1u) { return b_at(base + col * p.ldb + kk); }
+    return b_at(base + kk * p.ldb + col);
 }
 
 fn store(base: u32, row: u32, col: u32, v: f32) {

@@ -543,20 +543,6 @@ impl Gpu {
                 info.subgroup_max_size
             );
         }
-        if options.precision == Precision::F16 && subgroup_size.is_none() {
-            // The portable kernels read their operands from f32 buffers, not from the staging
-            // textures that hold them in 16 bits: at f16 they would run at f32, unasked.
-            bail!(
-                "--precision f16 needs the subgroup kernels, and adapter '{}' runs the portable ones ({}); \
-                 use --precision f32",
-                info.name,
-                if !subgroups {
-                    format!("{KERNELS_ENV}=portable")
-                } else {
-                    format!("no fixed subgroup size: it reports {}..{}", info.subgroup_min_size, info.subgroup_max_size)
-                }
-            );
-        }
         let timestamps = available.contains(wgpu::Features::TIMESTAMP_QUERY);
         if timestamps {
             features |= wgpu::Features::TIMESTAMP_QUERY;

@@ -1,10 +1,13 @@
 //! Storage precision of the staged operands (`--precision`).
 //!
-//! The GEMMs, convolutions and attention read their operands (the weights, and the activations
-//! they multiply) from textures, and several of them write their outputs into textures for the
-//! next one. At `f16` those textures are rgba16float: half the bytes, on every adapter (a core
-//! WebGPU storage and sampled format, no `shader-f16` needed), while the kernels load texels as
-//! f32 and accumulate in f32 as before. The storage buffers between kernels stay f32.
+//! The subgroup family's GEMMs, convolutions and attention read their operands (the weights, and
+//! the activations they multiply) from textures, and several of them write their outputs into
+//! textures for the next one. At `f16` those textures are rgba16float: half the bytes, on every
+//! adapter (a core WebGPU storage and sampled format, no `shader-f16` needed), while the kernels
+//! load texels as f32 and accumulate in f32 as before. The portable family reads its operands
+//! from buffers: at `f16` its Linear weights are held as 16-bit words instead (two to a u32,
+//! `kernels::half`), which its GEMM unpacks as it stages them. The storage buffers between
+//! kernels stay f32 on both.
 
 use anyhow::{bail, Result};
 
@@ -13,7 +16,8 @@ pub enum Precision {
     /// Everything in f32.
     #[default]
     F32,
-    /// The staged operands (textures) in 16-bit floats, arithmetic in f32. Inference only.
+    /// The staged operands (textures) or the portable GEMM's weights in 16-bit floats,
+    /// arithmetic in f32. Inference only.
     F16,
 }
 

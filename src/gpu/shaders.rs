@@ -11,6 +11,7 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("conv2d_subgroup_weight", include_str!("../../shaders/conv2d_subgroup_weight.wgsl")),
     ("conv_transpose2d", include_str!("../../shaders/conv_transpose2d.wgsl")),
     ("elementwise", include_str!("../../shaders/elementwise.wgsl")),
+    ("half", include_str!("../../shaders/half.wgsl")),
     ("layernorm", include_str!("../../shaders/layernorm.wgsl")),
     ("layernorm_subgroup", include_str!("../../shaders/layernorm_subgroup.wgsl")),
     ("loss", include_str!("../../shaders/loss.wgsl")),
@@ -31,6 +32,7 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
 pub const SHARED_SNIPPETS: &[(&str, &str)] = &[
     ("attention_params", include_str!("../../shaders/common/attention_params.wgsl")),
     ("erf", include_str!("../../shaders/common/erf.wgsl")),
+    ("half_bits", include_str!("../../shaders/common/half_bits.wgsl")),
     ("im2col_load", include_str!("../../shaders/common/im2col_load.wgsl")),
 ];
 

@@ -19,7 +19,11 @@ struct Storage {
     /// The last texture this tensor was staged into, with the staging parameters and the
     /// version it was made from: a weight is packed for the matmul once, not every call.
     staged: RefCell<Option<(Vec<u8>, u64, Rc<Texture>)>>,
-    /// The buffer was destroyed and the staged texture is all that is left (`release_buffer`).
+    /// A copy in 16-bit floats, two to a word, with the version it was made from: a weight the
+    /// portable GEMM reads at `--precision f16` (`matmul::stage_linear_weight`).
+    half: RefCell<Option<(u64, Tensor)>>,
+    /// The buffer was destroyed and the staged texture (or the 16-bit copy) is all that is left
+    /// (`release_buffer`).
     released: Cell<bool>,
     /// With guard zones on (`gpu::guard`): the zone after the tensor's bytes, and the shared
     /// state that checks it when the tensor is dropped.
@@ -90,6 +94,18 @@ impl Tensor {
     fn touch(&self) {
         self.storage.version.set(self.storage.version.get() + 1);
         self.storage.staged.replace(None);
+        self.storage.half.replace(None);
+    }
+    /// The 16-bit copy of this tensor (`set_half_copy`), if its contents have not changed since.
+    pub(crate) fn half_copy(&self) -> Option<Tensor> {
+        match &*self.storage.half.borrow() {
+            Some((v, t)) if *v == self.storage.version.get() => Some(t.clone()),
+            _ => None,
+        }
+    }
+    /// Keeps `words` (this tensor's elements as 16-bit floats, two to a word) as its copy.
+    pub(crate) fn set_half_copy(&self, words: Tensor) {
+        self.storage.half.replace(Some((self.storage.version.get(), words)));
     }
     /// The texture this tensor was last staged into with `key`, if its contents have not changed.
     pub(crate) fn staged(&self, key: &[u8]) -> Option<Rc<Texture>> {
@@ -112,8 +128,8 @@ impl Tensor {
     /// (`Gpu::flush`). Afterwards, staging the tensor anew or reading it back is an error, and
     /// binding it a device error.
     pub(crate) fn release_buffer(&self) -> Result<()> {
-        if self.storage.staged.borrow().is_none() {
-            bail!("a {:?} tensor that was not staged into a texture cannot give up its buffer", self.shape);
+        if self.storage.staged.borrow().is_none() && self.half_copy().is_none() {
+            bail!("a {:?} tensor that was not staged into a texture or 16 bits cannot give up its buffer", self.shape);
         }
         if !self.storage.released.replace(true) {
             self.buffer().destroy();
@@ -189,6 +205,7 @@ impl Gpu {
                 pool: self.pool.clone(),
                 version: Cell::new(0),
                 staged: RefCell::new(None),
+                half: RefCell::new(None),
                 released: Cell::new(false),
                 guard,
             }),
@@ -232,7 +249,7 @@ impl Gpu {
             return Ok(Vec::new());
         }
         if t.is_released() {
-            bail!("a {:?} tensor held only as a GEMM's texture cannot be read back", t.shape());
+            bail!("a {:?} tensor held only as a GEMM's texture (or its 16-bit copy) cannot be read back", t.shape());
         }
         let Some(zone) = t.guard_zone() else {
             return Ok(bytemuck::pod_collect_to_vec(&self.read(t.buffer(), t.bytes())?));

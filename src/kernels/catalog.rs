@@ -26,10 +26,11 @@ pub const HEAD_DIMS4: [u32; 2] = [16, 8];
 pub const STEREO_DISPARITIES: [u32; 4] = [64, 128, 192, 256];
 
 /// Files whose kernels take no specialisation: every entry point as it is.
-const PLAIN_FILES: [&str; 13] = [
+const PLAIN_FILES: [&str; 14] = [
     "conv2d",
     "conv_transpose2d",
     "elementwise",
+    "half",
     "layernorm",
     "loss",
     "matmul",
@@ -100,8 +101,12 @@ fn portable_keys() -> Vec<KernelKey> {
     tiles.retain(|t| seen.insert((t.wg, t.rm, t.cn, t.bk)));
     for t in tiles {
         for a_mode in 0..3 {
+            // B in 16 bits only for a matrix A: the Linear weights at --precision f16.
+            let halves: &[bool] = if a_mode == 0 { &[false, true] } else { &[false] };
             for flags in 0..8u32 {
-                keys.push(tiled_key(t, a_mode, flags & 1 != 0, flags & 2 != 0, flags & 4 != 0));
+                for &half in halves {
+                    keys.push(tiled_key(t, a_mode, flags & 1 != 0, flags & 2 != 0, flags & 4 != 0, half));
+                }
             }
         }
     }

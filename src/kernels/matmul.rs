@@ -483,7 +483,7 @@ fn whole_linear_weight_region(gpu: &Gpu, w: &Tensor, what: &str) -> Result<Optio
 /// buffers (`Tensor::release_buffer`).
 pub fn stage_linear_weight(gpu: &Gpu, w: &Tensor) -> Result<bool> {
     let Some(p) = whole_linear_weight_region(gpu, w, "stage_linear_weight")? else {
-        return Ok(false);
+        return stage_half_weight(gpu, w);
     };
     pack_matrix_cached(gpu, w, p)?;
     Ok(true)
@@ -499,7 +499,8 @@ pub fn stage_linear_weight(gpu: &Gpu, w: &Tensor) -> Result<bool> {
 /// be trained.
 pub fn stage_scaled_linear(gpu: &Gpu, w: &Tensor, b: &Tensor, gamma: &Tensor) -> Result<bool> {
     let Some(p) = whole_linear_weight_region(gpu, w, "stage_scaled_linear")? else {
-        return Ok(false);
+        // The portable GEMM scales its columns itself: nothing to fold.
+        return stage_half_weight(gpu, w);
     };
     let n = w.shape()[0];
     if gamma.numel() != n || b.numel() != n {
@@ -515,6 +516,19 @@ pub fn stage_scaled_linear(gpu: &Gpu, w: &Tensor, b: &Tensor, gamma: &Tensor) ->
     // vits forward).
     let folded = super::elementwise::mul_forward(gpu, b, gamma)?;
     gpu.copy_elements(&folded, 0, b, 0, n)?;
+    Ok(true)
+}
+
+/// On the portable kernels at `--precision f16`: keeps a Linear weight's 16-bit copy, which the
+/// portable GEMM then reads in its place (`matmul_tiled_into`), so that its buffer can be
+/// released; whether it did (anywhere else it does nothing).
+fn stage_half_weight(gpu: &Gpu, w: &Tensor) -> Result<bool> {
+    if gpu.subgroup_size.is_some() || gpu.precision != crate::gpu::Precision::F16 {
+        return Ok(false);
+    }
+    if w.half_copy().is_none() {
+        w.set_half_copy(super::half::pack_half_forward(gpu, w)?);
+    }
     Ok(true)
 }
 

@@ -198,11 +198,11 @@ pub fn parse_tiled_tile(text: &str) -> Result<TiledTile> {
 
 /// The kernel's key for one tile and one set of specialisations (public for the shader
 /// validation test).
-pub fn tiled_key(t: TiledTile, a_mode: u32, gelu_a: bool, relu_a: bool, scale_cols: bool) -> KernelKey {
+pub fn tiled_key(t: TiledTile, a_mode: u32, gelu_a: bool, relu_a: bool, scale_cols: bool, b_half: bool) -> KernelKey {
     KernelKey::new("matmul_tiled", "matmul_tiled_forward").with_consts(format!(
         "const WG: u32 = {}u;\nconst RM: u32 = {}u;\nconst CN: u32 = {}u;\nconst BK: u32 = {}u;\n\
          const A_MODE: u32 = {a_mode}u;\nconst GELU_A: bool = {gelu_a};\nconst RELU_A: bool = {relu_a};\n\
-         const SCALE_COLS: bool = {scale_cols};\n",
+         const SCALE_COLS: bool = {scale_cols};\nconst B_HALF: bool = {b_half};\n",
         t.wg, t.rm, t.cn, t.bk
     ))
 }
@@ -265,7 +265,10 @@ pub fn matmul_tiled_into(gpu: &Gpu, g: &TiledGemm) -> Result<()> {
         b_base: g.b_base as u32,
         _pad: 0,
     };
-    let key = tiled_key(t, a_mode, g.gelu_a, g.relu_a, g.col_scale.is_some());
+    // A weight held in 16 bits (`matmul::stage_linear_weight` at f16) is read from its words.
+    let half = g.b.half_copy();
+    let b = half.as_ref().unwrap_or(g.b);
+    let key = tiled_key(t, a_mode, g.gelu_a, g.relu_a, g.col_scale.is_some(), half.is_some());
     let groups =
         [g.n.div_ceil(t.cols()) as u32, g.m.div_ceil(t.rows()) as u32, ensure_u32("matmul_tiled batch", entries)?];
     // K runs in chunks, each accumulating onto the last (bias only in the first; alpha and the
@@ -287,7 +290,7 @@ pub fn matmul_tiled_into(gpu: &Gpu, g: &TiledGemm) -> Result<()> {
         gpu.dispatch(
             &key,
             bytemuck::bytes_of(&p),
-            &[g.a.ro(1), g.b.ro(2), g.bias.unwrap_or(g.a).ro(3), g.c.rw(4), g.col_scale.unwrap_or(g.a).ro(5)],
+            &[g.a.ro(1), b.ro(2), g.bias.unwrap_or(g.a).ro(3), g.c.rw(4), g.col_scale.unwrap_or(g.a).ro(5)],
             groups,
         )?;
     }

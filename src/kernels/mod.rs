@@ -10,6 +10,7 @@ pub mod conv2d;
 pub mod conv_chain;
 pub mod conv_transpose2d;
 pub mod elementwise;
+pub mod half;
 pub mod layernorm;
 pub mod loss;
 pub mod matmul;

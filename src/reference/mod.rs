@@ -6,6 +6,7 @@
 pub mod attention;
 pub mod conv;
 pub mod elementwise;
+pub mod half;
 pub mod layernorm;
 pub mod loss;
 pub mod matmul;
