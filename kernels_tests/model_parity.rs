@@ -262,3 +262,39 @@ fn every_pipeline_a_model_runs_is_in_the_catalog() {
         assert!(missing.is_empty(), "{} ran pipelines the catalog lacks: {missing:?}", gpu.kernel_family());
     });
 }
+
+#[test]
+fn predict_frees_each_map_once_read_and_gives_the_depth_of_forward() {
+    // `DepthAnything::predict` (what infer, the Python Model, eval and tune run) drops the taps
+    // and the fusion outputs as soon as the next stage has read them: the same kernels on the
+    // same inputs, so the same depth bit for bit, with a lower peak of live maps.
+    use odgpu::model::{DepthAnything, ModelConfig, OutputKind};
+    with_gpu(|gpu| {
+        let cfg = ModelConfig::preset("tiny", OutputKind::Metric { max_depth: 80.0 }).unwrap();
+        let model = DepthAnything::random_with(gpu, &cfg, 5, true).unwrap();
+        let x: Vec<f32> = (0..3 * 518 * 518usize).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
+        let x = gpu.upload(&[1, 3, 518, 518], &x).unwrap();
+        gpu.sync().unwrap();
+        let g = Graph::no_grad(gpu);
+        gpu.reset_peak_memory();
+        let out = model.forward(&g, &g.constant(x.clone())).unwrap();
+        let taps_bytes: u64 = out.taps.iter().map(|t| t.value.bytes()).sum();
+        let by_forward = gpu.to_vec(&out.depth.value).unwrap();
+        let forward_peak = gpu.memory().1;
+        drop(out);
+        gpu.sync().unwrap();
+        gpu.reset_peak_memory();
+        let depth = model.predict(&g, &g.constant(x.clone())).unwrap();
+        let by_predict = gpu.to_vec(&depth.value).unwrap();
+        let predict_peak = gpu.memory().1;
+        drop(depth);
+        assert!(by_predict == by_forward, "predict's depth differs from forward's");
+        assert!(
+            predict_peak + taps_bytes <= forward_peak,
+            "predict's peak of live bytes {predict_peak} is not below forward's {forward_peak} by the taps' {taps_bytes}"
+        );
+        // A second image runs as the first did.
+        let again = gpu.to_vec(&model.predict(&g, &g.constant(x)).unwrap().value).unwrap();
+        assert!(again == by_forward, "predict's second run differs");
+    });
+}

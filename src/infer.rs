@@ -98,10 +98,7 @@ impl<'g> Predictor<'g> {
         }
         let x = self.gpu.upload(&[n, 3, h, w], &input)?;
         let g = Graph::no_grad(self.gpu);
-        let out = self.model.forward(&g, &g.constant(x))?;
-        let net = out.depth.value;
-        drop(out.taps);
-        drop(out.paths);
+        let net = self.model.predict(&g, &g.constant(x))?.value;
         let back = resample::resize_bilinear_forward(self.gpu, &net, height, width, true)?;
         let all = self.gpu.to_vec(&back)?;
         let scaling = match (focal, self.model.cfg.f_mean) {

@@ -102,9 +102,9 @@ pub fn bench_infer(
         encoder_peak = encoder_peak.max(gpu.memory().1 - base);
         gpu.reset_peak_memory();
         let base = gpu.memory().1;
-        let out = model.depth_head.forward(&g, &taps, ph, pw, p)?;
-        drop(taps);
-        let depth = gpu.to_vec(&out.depth.value)?;
+        // As `odgpu infer` runs it (`DepthAnything::predict`).
+        let depth = model.depth_head.forward_depth(&g, taps, ph, pw, p)?;
+        let depth = gpu.to_vec(&depth.value)?;
         let t2 = Instant::now();
         head_peak = head_peak.max(gpu.memory().1 - base);
         if depth.iter().any(|v| !v.is_finite()) {
@@ -121,8 +121,8 @@ pub fn bench_infer(
     let before = gpu.host_counts();
     {
         let g = Graph::no_grad(gpu);
-        let out = model.forward(&g, &g.constant(x.clone()))?;
-        gpu.to_vec(&out.depth.value)?;
+        let depth = model.predict(&g, &g.constant(x.clone()))?;
+        gpu.to_vec(&depth.value)?;
     }
     let host = gpu.host_counts().since(&before);
     let mut kernels = Vec::new();
@@ -130,8 +130,8 @@ pub fn bench_infer(
     if profile {
         gpu.set_profiling(true);
         let g = Graph::no_grad(gpu);
-        let out = model.forward(&g, &g.constant(x.clone()))?;
-        gpu.to_vec(&out.depth.value)?;
+        let depth = model.predict(&g, &g.constant(x.clone()))?;
+        gpu.to_vec(&depth.value)?;
         kernels = gpu.profile();
         tiles = gpu.tiles_used();
         gpu.set_profiling(false);

@@ -159,24 +159,51 @@ impl DptHead {
         })
     }
 
-    /// taps: four [B, ph*pw, D] token maps; returns depth at (patch ph, patch pw).
+    /// taps: four [B, ph*pw, D] token maps; returns depth at (patch ph, patch pw), with the
+    /// fusion outputs.
     pub fn forward(&self, g: &Graph, taps: &[Var], ph: usize, pw: usize, patch: usize) -> Result<HeadOutput> {
+        self.run(g, taps.to_vec(), ph, pw, patch, true)
+    }
+
+    /// The depth alone, from taps the head may free: each map is dropped as soon as the next
+    /// stage has read it, so that where nothing records its buffer goes back to the pool for
+    /// the maps after it (vits at 518x518: the head's peak of live maps falls from 36.5 to
+    /// 24.5 MiB). What `odgpu infer` runs.
+    pub fn forward_depth(&self, g: &Graph, taps: Vec<Var>, ph: usize, pw: usize, patch: usize) -> Result<Var> {
+        Ok(self.run(g, taps, ph, pw, patch, false)?.depth)
+    }
+
+    fn run(&self, g: &Graph, taps: Vec<Var>, ph: usize, pw: usize, patch: usize, keep: bool) -> Result<HeadOutput> {
         let mut rn = Vec::with_capacity(4);
-        for (i, t) in taps.iter().enumerate() {
+        for (i, t) in taps.into_iter().enumerate() {
             let b = t.shape()[0];
             let d = t.shape()[2];
-            let x = g.reshape(t, &[b, ph, pw, d])?;
+            let x = g.reshape(&t, &[b, ph, pw, d])?;
+            drop(t);
             let x = self.projects[i].forward(g, &x)?;
             let x = self.resize_layers[i].forward(g, &x)?;
-            rn.push(self.layer_rn[i].forward(g, &x)?);
+            rn.push(Some(self.layer_rn[i].forward(g, &x)?));
         }
+        let mut take = |i: usize| rn[i].take().expect("each reassembled map is read once");
         let size = |v: &Var| Some((v.shape()[1], v.shape()[2]));
         let r = &self.refinenet;
-        let path4 = r[3].forward(g, &rn[3], None, size(&rn[2]))?;
-        let path3 = r[2].forward(g, &path4, Some(&rn[2]), size(&rn[1]))?;
-        let path2 = r[1].forward(g, &path3, Some(&rn[1]), size(&rn[0]))?;
-        let fused = r[0].fuse(g, &path2, Some(&rn[0]))?;
-        let mut paths = vec![path4, path3, path2];
+        let mut paths = Vec::new();
+        let (rn3, rn2) = (take(3), take(2));
+        let path4 = r[3].forward(g, &rn3, None, size(&rn2))?;
+        drop(rn3);
+        let rn1 = take(1);
+        let path3 = r[2].forward(g, &path4, Some(&rn2), size(&rn1))?;
+        drop(rn2);
+        let rn0 = take(0);
+        let path2 = r[1].forward(g, &path3, Some(&rn1), size(&rn0))?;
+        drop(rn1);
+        let fused = r[0].fuse(g, &path2, Some(&rn0))?;
+        drop(rn0);
+        if keep {
+            paths.extend([path4, path3, path2]);
+        } else {
+            drop((path4, path3, path2));
+        }
         let out = match self.stage1_in_bands(g, &fused)? {
             Some(out) => out,
             None => {
@@ -187,8 +214,11 @@ impl DptHead {
                     &[r[0].out_conv.step(g, false)],
                     None,
                 )?;
+                drop(fused);
                 let out = self.output_conv1.forward(g, &path1)?;
-                paths.push(path1);
+                if keep {
+                    paths.push(path1);
+                }
                 out
             }
         };

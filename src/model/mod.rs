@@ -102,6 +102,19 @@ impl DepthAnything {
         Ok(ModelOutput { depth: head.depth, taps, paths: head.paths })
     }
 
+    /// The depth alone ([B, patch ph, patch pw, 1]), each map freed as soon as it has been read
+    /// (`DptHead::forward_depth`): what inference runs, with a lower peak than `forward`'s,
+    /// which keeps the taps and fusion outputs for parity checks. (The pools keep the freed
+    /// buffers: destroying the encoder's free ones before the head, so that wgpu's allocator
+    /// would place the head's maps in their memory, placed them in untouched memory instead,
+    /// vits 518 at f32 on lavapipe 438 -> 488 MB.)
+    pub fn predict(&self, g: &Graph, image: &Var) -> Result<Var> {
+        let taps = self.pretrained.forward_taps(g, image)?;
+        let p = self.cfg.encoder.patch;
+        let (ph, pw) = (image.shape()[2] / p, image.shape()[3] / p);
+        self.depth_head.forward_depth(g, taps, ph, pw, p)
+    }
+
     /// Writes the weights in the original DAv2 names and PyTorch layout, with the config (and its
     /// f_mean) in the metadata, through a temporary file.
     pub fn save(&self, gpu: &Gpu, path: &Path, extra: &[(&str, String)]) -> Result<()> {

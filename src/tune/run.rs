@@ -65,8 +65,8 @@ pub fn record_shapes(gpu: &Gpu, o: &TuneOptions) -> Result<Vec<(Tunable, usize)>
                 (0..3 * o.height * o.width).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
             let g = Graph::no_grad(gpu);
             let x = g.constant(gpu.upload(&[1, 3, o.height, o.width], &image)?);
-            let out = model.forward(&g, &x)?;
-            gpu.to_vec(&out.depth.value)?;
+            let depth = model.predict(&g, &x)?;
+            gpu.to_vec(&depth.value)?;
         }
         if o.train {
             crate::bench::train::bench_train(gpu, &o.preset, (o.height, o.width), 1, 1, 1, false)?;
