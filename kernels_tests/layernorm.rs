@@ -8,7 +8,8 @@ use crate::common::*;
 #[test]
 fn layernorm_forward_and_backward_match_reference() {
     // Both forwards: the subgroup kernel (cols % 4 == 0) and the workgroup one (the rest, and
-    // adapters without subgroups).
+    // adapters without subgroups). The subgroup kernel keeps a row in registers up to 4 x lanes x
+    // 32 columns; 1028 columns are wider at 4 and 8 lanes, where it reads x again in each pass.
     with_each_gpu(|gpu| {
         for &(rows, cols) in &[(1, 1), (1, 3), (5, 64), (9, 65), (300, 384), (2, 1025), (3, 4), (7, 36), (2, 1028)] {
             // A large row mean checks that the variance is computed without cancellation.

@@ -200,7 +200,9 @@ fn linear_of_a_layernorm_matches_reference() {
     // and a NaN-filled pooled texture of the operand's size; and a plain input alike.
     use odgpu::reference::layernorm as ln;
     with_each_gpu(|gpu| {
-        for (i, &(m, k, n)) in [(1, 4, 4), (37, 20, 70), (130, 384, 96)].iter().enumerate() {
+        // 1032 columns: wider than the LayerNorm keeps in registers at 4 and 8 lanes (it reads
+        // x again in each pass there), within it at 16.
+        for (i, &(m, k, n)) in [(1, 4, 4), (37, 20, 70), (130, 384, 96), (3, 1032, 8)].iter().enumerate() {
             let seed = 1300 + 10 * i as u64;
             let x = rounded(&rand_vec(m * k, seed));
             let w = rounded(&rand_vec(n * k, seed + 1));

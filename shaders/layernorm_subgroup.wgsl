@@ -30,6 +30,34 @@ fn row_stats(base: u32, c4: u32, lane: u32) -> vec2<f32> {
     return vec2<f32>(mu, inverseSqrt(subgroupAdd(v.x + v.y + v.z + v.w) / f32(p.cols) + p.eps));
 }
 
+// Vec4s of a row each lane keeps in private memory (rows up to 4 * SG * CACHED columns: vitl's
+// 1024 at 8 lanes, vits' 384 at 4); wider rows read x again in each pass. 64 compiled for 1.2 s
+// and 25 MB more at 8 lanes, for no faster a kernel.
+const CACHED: u32 = 32u;
+
+// row_stats, with the lane's vec4s of the row (c = lane + SG j) left in `xs`: the variance and
+// the normalisation then read them from private memory instead of x. On llvmpipe a storage
+// load whose address differs between lanes is a per-lane scalar loop, and each row was read
+// three times. j counts the same in every lane, so xs is indexed uniformly; the sums are those
+// of row_stats, in the same order.
+fn cached_row_stats(base: u32, c4: u32, lane: u32, xs: ptr<function, array<vec4<f32>, CACHED>>) -> vec2<f32> {
+    let n = (c4 + SG - 1u) / SG;
+    var s = vec4<f32>(0.0);
+    for (var j = 0u; j < n; j = j + 1u) {
+        let c = lane + j * SG;
+        var v = vec4<f32>(0.0);
+        if (c < c4) { v = x[base + c]; }
+        (*xs)[j] = v;
+        s = s + v;
+    }
+    let mu = subgroupAdd(s.x + s.y + s.z + s.w) / f32(p.cols);
+    var v = vec4<f32>(0.0);
+    for (var j = 0u; j < n; j = j + 1u) {
+        if (lane + j * SG < c4) { let d = (*xs)[j] - mu; v = v + d * d; }
+    }
+    return vec2<f32>(mu, inverseSqrt(subgroupAdd(v.x + v.y + v.z + v.w) / f32(p.cols) + p.eps));
+}
+
 @compute @workgroup_size(SG)
 fn layernorm_subgroup_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                               @builtin(subgroup_invocation_id) lane: u32) {
@@ -37,6 +65,19 @@ fn layernorm_subgroup_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(nu
     if (row >= p.rows) { return; }
     let c4 = p.cols / 4u;
     let base = row * c4;
+    if (c4 <= SG * CACHED) {
+        var xs: array<vec4<f32>, CACHED>;
+        let st = cached_row_stats(base, c4, lane, &xs);
+        for (var j = 0u; j * SG + lane < c4; j = j + 1u) {
+            let c = lane + j * SG;
+            y[base + c] = (xs[j] - st.x) * st.y * weight[c] + bias[c];
+        }
+        if (lane == 0u) {
+            mean[row] = st.x;
+            rstd[row] = st.y;
+        }
+        return;
+    }
     let st = row_stats(base, c4, lane);
     for (var c = lane; c < c4; c = c + SG) {
         y[base + c] = (x[base + c] - st.x) * st.y * weight[c] + bias[c];
@@ -60,9 +101,18 @@ fn layernorm_subgroup_forward_packed(@builtin(workgroup_id) wid: vec3<u32>, @bui
     if (row >= p.rows) { return; }
     let c4 = p.cols / 4u;
     let base = row * c4;
-    let st = row_stats(base, c4, lane);
-    for (var c = lane; c < c4; c = c + SG) {
-        textureStore(packed, vec2<u32>(c, row), (x[base + c] - st.x) * st.y * weight[c] + bias[c]);
+    if (c4 <= SG * CACHED) {
+        var xs: array<vec4<f32>, CACHED>;
+        let st = cached_row_stats(base, c4, lane, &xs);
+        for (var j = 0u; j * SG + lane < c4; j = j + 1u) {
+            let c = lane + j * SG;
+            textureStore(packed, vec2<u32>(c, row), (xs[j] - st.x) * st.y * weight[c] + bias[c]);
+        }
+    } else {
+        let st = row_stats(base, c4, lane);
+        for (var c = lane; c < c4; c = c + SG) {
+            textureStore(packed, vec2<u32>(c, row), (x[base + c] - st.x) * st.y * weight[c] + bias[c]);
+        }
     }
     for (var c = c4 + lane; c < textureDimensions(packed).x; c = c + SG) {
         textureStore(packed, vec2<u32>(c, row), vec4<f32>(0.0));
