@@ -92,6 +92,7 @@ fn store_out(row: u32, col0: u32, v: vec4<f32>, t: ColTerms) {
 }
 
 //@INCLUDE im2col_load
+//@INCLUDE udiv
 
 @compute @workgroup_size(SG)
 fn conv2d_subgroup_forward(@builtin(workgroup_id) wid: vec3<u32>,

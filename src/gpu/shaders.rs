@@ -34,6 +34,7 @@ pub const SHARED_SNIPPETS: &[(&str, &str)] = &[
     ("erf", include_str!("../../shaders/common/erf.wgsl")),
     ("half_bits", include_str!("../../shaders/common/half_bits.wgsl")),
     ("im2col_load", include_str!("../../shaders/common/im2col_load.wgsl")),
+    ("udiv", include_str!("../../shaders/common/udiv.wgsl")),
 ];
 
 /// A shader file's text with its `//@INCLUDE` lines replaced by the snippets they name.

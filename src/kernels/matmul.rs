@@ -211,8 +211,11 @@ pub(crate) fn subgroup_body(
     match operands {
         Operands::ImplicitA => {
             s.push_str(
-                "        let k4 = k0 / 4u + lane; let k_ok = k4 < p.k4; let c4 = i32(k4 % p.cin4); \
-                 let tk = k4 / p.cin4; let kx = i32(tk % p.kw); let ky = i32(tk / p.kw);\n",
+                // k4 < kpad / 4, a quarter of the texture side at most (`implicit_fits`): within
+                // div_small's range.
+                "        let k4 = k0 / 4u + lane; let k_ok = k4 < p.k4; let tk = div_small(k4, p.cin4); \
+                 let c4 = i32(k4 - tk * p.cin4); let tky = div_small(tk, p.kw); let kx = i32(tk - tky * p.kw); \
+                 let ky = i32(tky);\n",
             );
             for r in 0..rows {
                 s.push_str(&format!("        let a{r} = load_im2col(k_ok, brow{r}, by{r}, bx{r}, ky, kx, c4);\n"));
