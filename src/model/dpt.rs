@@ -168,7 +168,7 @@ impl DptHead {
     /// The depth alone, from taps the head may free: each map is dropped as soon as the next
     /// stage has read it, so that where nothing records its buffer goes back to the pool for
     /// the maps after it (vits at 518x518: the head's peak of live maps falls from 36.5 to
-    /// 24.5 MiB). What `odgpu infer` runs.
+    /// 16.8 MiB). What `odgpu infer` runs.
     pub fn forward_depth(&self, g: &Graph, taps: Vec<Var>, ph: usize, pw: usize, patch: usize) -> Result<Var> {
         Ok(self.run(g, taps, ph, pw, patch, false)?.depth)
     }
