@@ -296,3 +296,43 @@ fn convolutions_with_and_without_relu_and_into_either_output_share_one_pipeline(
         assert_eq!(gpu.pipeline_count_of("conv2d_subgroup"), pipelines, "a texture output made a pipeline of its own");
     });
 }
+
+#[test]
+fn a_weight_held_only_as_its_texture_runs_on_every_path() {
+    // A model that only infers frees its head's convolution weights once they are staged for the
+    // implicit-im2col kernel. An input past the texture side then runs the im2col GEMM (Cout a
+    // multiple of 4), reading the same texture where its tile is the convolution's (Cout 12) and
+    // packing from the buffer given back from it where not (Cout 96 at 8 lanes: the GEMM's two
+    // column groups a lane pad it to 128 columns, the convolution's one to 96), or the direct
+    // kernel (Cout 1, the head's last convolution, and 6), which reads that buffer
+    // (matmul_unpack): the output must be that of the same weight kept, bit for bit, and the
+    // reference's.
+    with_each_gpu(|gpu| {
+        let side = gpu.max_texture_side() as usize;
+        for (i, (cin, cout, kh, pad)) in
+            [(8usize, 12usize, 3usize, 1usize), (8, 96, 3, 1), (8, 1, 1, 0), (12, 6, 3, 1)].into_iter().enumerate()
+        {
+            let fits = ConvDims { batch: 1, in_h: 5, in_w: 6, cin, cout, kh, kw: kh, stride: 1, pad };
+            // x staged as a texture would be side * 4 / cin + 1 pixels wide: past the side.
+            let wide = ConvDims { in_h: kh, in_w: side * 4 / cin + 1, ..fits };
+            let w = rounded(&rand_vec(kh * kh * cin * cout, 40 + i as u64));
+            let b = rounded(&rand_vec(cout, 50 + i as u64));
+            let shape = [kh, kh, cin, cout];
+            let kept = upload(gpu, &shape, &w);
+            let held = upload(gpu, &shape, &w);
+            let bias = upload(gpu, &[cout], &b);
+            let released = k::hold_weight_as_texture(gpu, &held).unwrap();
+            assert_eq!(released, gpu.subgroup_size.is_some(), "held as a texture where the subgroup kernels run");
+            assert_eq!(held.is_released(), released);
+            for (what, d) in [("an input that fits", fits), ("an input past the texture side", wide)] {
+                let xs = rounded(&rand_vec(d.batch * d.in_h * d.in_w * cin, 60 + i as u64));
+                let x = upload(gpu, &[d.batch, d.in_h, d.in_w, cin], &xs);
+                let want = read(gpu, &k::conv2d_forward(gpu, &x, &kept, Some(&bias), 1, pad).unwrap());
+                let got = read(gpu, &k::conv2d_forward(gpu, &x, &held, Some(&bias), 1, pad).unwrap());
+                assert!(got == want, "{cin}->{cout} {kh}x{kh}, {what}: differs from the kept weight's");
+                let reference = cpu::conv2d_forward(&d, &xs, &w, Some(&b));
+                assert_close(&format!("{cin}->{cout} {kh}x{kh}, {what}"), &got, &reference, 1e-5, 1e-5);
+            }
+        }
+    });
+}

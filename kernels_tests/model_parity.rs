@@ -210,6 +210,21 @@ fn weights_held_as_textures_give_the_same_depth() {
             .collect();
         let held = gpu.memory().0;
         let freed = model.pretrained.hold_weights_as_textures(gpu).unwrap();
+        // And the head's convolution weights, transposed ones too.
+        let head_freed = model.depth_head.hold_weights_as_textures(gpu).unwrap();
+        let head_convs: Vec<_> = (model.store.params().into_iter())
+            .filter(|p| p.name.starts_with("depth_head.") && p.name.ends_with(".weight") && p.value.shape().len() == 4)
+            .collect();
+        let released: Vec<&str> =
+            head_convs.iter().filter(|p| p.value.is_released()).map(|p| p.name.as_str()).collect();
+        if gpu.subgroup_size.is_some() {
+            let bytes: u64 = head_convs.iter().filter(|p| p.value.is_released()).map(|p| p.value.bytes()).sum();
+            assert_eq!(head_freed, bytes, "the head's freed bytes are its released weights'");
+            assert_eq!(released.len(), head_convs.len(), "every convolution weight of the head, transposed ones too");
+        } else {
+            assert!(released.is_empty() && head_freed == 0, "the portable kernels read the head's weight buffers");
+        }
+        let freed_both = freed + head_freed;
         if gpu.subgroup_size.is_some() {
             assert_eq!(freed, linear.iter().map(|t| t.bytes()).sum::<u64>(), "every block's Linear weights");
             assert!(linear.iter().all(|t| t.is_released()));
@@ -226,8 +241,16 @@ fn weights_held_as_textures_give_the_same_depth() {
             assert_eq!(freed, 0);
             assert!(linear.iter().all(|t| !t.is_released()));
         }
-        assert_eq!(gpu.memory().0, held - freed, "the pool holds the freed buffers no more");
+        // The pool holds whole size classes: a buffer of a weight smaller than 64 KiB is
+        // rounded up to 256 bytes.
+        let dropped = held - gpu.memory().0;
+        let slack = 256 * released.len() as u64;
+        assert!(
+            (freed_both..=freed_both + slack).contains(&dropped),
+            "the pool holds the freed buffers no more: {dropped} bytes fewer for {freed_both} freed"
+        );
         assert_eq!(model.pretrained.hold_weights_as_textures(gpu).unwrap(), 0, "a second call frees nothing");
+        assert_eq!(model.depth_head.hold_weights_as_textures(gpu).unwrap(), 0, "nor for the head");
         assert_close("depth with the weights as textures", &run(&model, 1), &want, 1e-6, 1e-6);
         let two = run(&model, 2);
         assert_close("second image of a batch of two", &two[want.len()..], &want, 1e-5, 1e-5);
@@ -237,8 +260,9 @@ fn weights_held_as_textures_give_the_same_depth() {
         let built = ck.into_inference_model(gpu).unwrap();
         let (all, released) = built.store.bytes();
         assert_eq!((all, released), model.store.bytes(), "parameter bytes, and those held only as textures");
-        assert_eq!(released, freed);
+        assert_eq!(released, freed_both);
         assert_eq!(built.pretrained.hold_weights_as_textures(gpu).unwrap(), 0, "staged while built");
+        assert_eq!(built.depth_head.hold_weights_as_textures(gpu).unwrap(), 0, "the head too");
         assert_close("depth of the model built for inference", &run(&built, 1), &want, 1e-6, 1e-6);
     });
 }

@@ -154,3 +154,27 @@ fn matmul_pack_im2col_t(@builtin(global_invocation_id) gid: vec3<u32>) {
     let j = p.col0 + 4u * gid.x;
     textureStore(packed, vec2<u32>(gid.x, gid.y), vec4<f32>(conv_elem_t(i, j), conv_elem_t(i, j + 1u), conv_elem_t(i, j + 2u), conv_elem_t(i, j + 3u)));
 }
+
+// matmul_unpack, the inverse of matmul_pack over a whole matrix (base, row0 and col0 zero, the
+// region all of it): each texel's four elements written back to dst where matmul_pack read
+// them. It gives back the buffer of a weight a model that only infers held only as its staged
+// texture (`release_buffer`), for a kernel that reads the weight some other way (a fallback
+// for an input past the texture side); rgba16float textures give the 16-bit values.
+@group(0) @binding(5) var staged: texture_2d<f32>;
+@group(0) @binding(6) var<storage, read_write> dst: array<f32>;
+
+fn unpack_elem(i: u32, j: u32, v: f32) {
+    if (i >= p.rows_end || j >= p.cols_end) { return; }
+    if (p.trans == 1u) { dst[j * p.ld + i] = v; } else { dst[i * p.ld + j] = v; }
+}
+
+@compute @workgroup_size(16, 16)
+fn matmul_unpack(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x >= p.tex_w || gid.y >= p.tex_h) { return; }
+    let v = textureLoad(staged, vec2<u32>(gid.x, gid.y), 0);
+    let j = 4u * gid.x;
+    unpack_elem(gid.y, j, v.x);
+    unpack_elem(gid.y, j + 1u, v.y);
+    unpack_elem(gid.y, j + 2u, v.z);
+    unpack_elem(gid.y, j + 3u, v.w);
+}

@@ -61,8 +61,10 @@ impl<'g> Predictor<'g> {
         if input_size < p || !input_size.is_multiple_of(p) {
             bail!("--input-size {input_size} must be a positive multiple of the patch size {p}");
         }
-        // A predictor only infers: the encoder's GEMM weights need not be held twice.
+        // A predictor only infers: the encoder's GEMM weights and the head's convolution
+        // weights need not be held twice.
         model.pretrained.hold_weights_as_textures(gpu)?;
+        model.depth_head.hold_weights_as_textures(gpu)?;
         Ok(Predictor { gpu, model, input_size })
     }
 

@@ -119,6 +119,13 @@ impl Tensor {
     pub(crate) fn staged_key_ends_with(&self, suffix: &[u8]) -> bool {
         matches!(&*self.storage.staged.borrow(), Some((k, v, _)) if k.ends_with(suffix) && *v == self.storage.version.get())
     }
+    /// The key and texture this tensor was last staged into, if its contents have not changed.
+    pub(crate) fn last_staged(&self) -> Option<(Vec<u8>, Rc<Texture>)> {
+        match &*self.storage.staged.borrow() {
+            Some((k, v, t)) if *v == self.storage.version.get() => Some((k.clone(), t.clone())),
+            _ => None,
+        }
+    }
     pub(crate) fn set_staged(&self, key: Vec<u8>, texture: Rc<Texture>) {
         self.storage.staged.replace(Some((key, self.storage.version.get(), texture)));
     }

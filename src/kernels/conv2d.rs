@@ -254,6 +254,7 @@ fn conv2d_portable_into(
     relu_input: bool,
     residual: Option<&Tensor>,
 ) -> Result<()> {
+    let weight = &matmul::restored(gpu, weight)?;
     if let Some(r) = residual {
         gpu.copy(r.buffer(), y.buffer(), r.bytes());
     }
@@ -493,6 +494,45 @@ fn conv2d_implicit_into(
     Ok(true)
 }
 
+/// The texture the implicit-im2col kernel reads an HWIO weight [KH*KW*Cin = k, Cout = n] from
+/// as its B operand: whole, columns padded to the tile, rows to whole broadcast chunks. It
+/// depends on the weight and the tile only, not on the input, so one texture serves every size.
+fn implicit_weight_region(sg: u32, cols: u32, k: usize, n: usize) -> PackParams {
+    let (sg, cols) = (sg as usize, cols as usize);
+    PackParams {
+        ld: n as u32,
+        rows_end: k as u32,
+        cols_end: n as u32,
+        tex_w: (n.div_ceil(4 * sg * cols) * sg * cols) as u32,
+        tex_h: (k.div_ceil(4 * sg).max(1) * 4 * sg) as u32,
+        ..Default::default()
+    }
+}
+
+/// For a model that only infers: stages an HWIO convolution weight [KH, KW, Cin, Cout] into the
+/// texture the implicit-im2col kernel reads, where that kernel takes it (at any input that fits
+/// the texture side), and frees its buffer, as the encoder's GEMM weights are; whether it did. A
+/// convolution that runs another way (an input past the texture side) gets the buffer back
+/// (`matmul::restored`). The work recorded before must not read the weight after this.
+pub fn hold_weight_as_texture(gpu: &Gpu, weight: &Tensor) -> Result<bool> {
+    let &[kh, kw, cin, cout] = weight.shape() else {
+        bail!("hold_weight_as_texture: a convolution weight is [KH, KW, Cin, Cout], got {:?}", weight.shape());
+    };
+    if weight.is_released() {
+        return Ok(false);
+    }
+    let Some(sg) = matmul::subgroup_width_fits(gpu, cout) else { return Ok(false) };
+    let region = implicit_weight_region(sg, matmul::conv_tile_for(gpu, cout).1, kh * kw * cin, cout);
+    if !cin.is_multiple_of(4) || region.tex_h > gpu.max_texture_side() {
+        return Ok(false);
+    }
+    matmul::pack_matrix_cached(gpu, weight, region)?;
+    // The pack finished before the buffer goes (and the next weight's texture takes its memory).
+    gpu.sync()?;
+    weight.release_buffer()?;
+    Ok(true)
+}
+
 /// The implicit-im2col convolution of x already staged as `tx` (`implicit_fits` holds).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv2d_implicit_staged(
@@ -529,15 +569,7 @@ pub(crate) fn conv2d_implicit_staged(
         }
     }
     let n_tex = n.div_ceil(4 * sg_us * cols_us) * sg_us * cols_us;
-    let wp = PackParams {
-        ld: n as u32,
-        rows_end: k as u32,
-        cols_end: n as u32,
-        tex_w: n_tex as u32,
-        tex_h: kpad as u32,
-        ..Default::default()
-    };
-    let tb = matmul::pack_matrix_cached(gpu, weight, wp)?;
+    let tb = matmul::pack_matrix_cached(gpu, weight, implicit_weight_region(sg, cols, k, n))?;
     let bias_t = &matmul::bias_binding(gpu, bias)?;
     let key = implicit_key(sg, rows, cols);
     // One pipeline for both outputs binds both, the unused one a stand-in.
@@ -591,6 +623,7 @@ fn conv2d_direct_into(
     bias: Option<&Tensor>,
     y: &Tensor,
 ) -> Result<()> {
+    let weight = &matmul::restored(gpu, weight)?;
     gpu.dispatch(
         &KernelKey::new("conv2d", "conv2d_forward"),
         bytemuck::bytes_of(p),

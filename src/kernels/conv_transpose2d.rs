@@ -107,6 +107,14 @@ pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Op
     let y = gpu.empty(&s.out_shape())?;
     let (pixels, width) = (s.pixels(), s.taps_width());
     let subgroup = matmul::subgroup_gemm_fits(gpu, width);
+    // The direct kernel and the portable GEMM read the weight's buffer.
+    let restored;
+    let weight = if subgroup.is_none() {
+        restored = matmul::restored(gpu, weight)?;
+        &restored
+    } else {
+        weight
+    };
     if gpu.subgroup_size.is_some() && subgroup.is_none() {
         let p = s.params(y.numel(), bias.is_some(), false, 0)?;
         gpu.dispatch(
@@ -140,7 +148,8 @@ pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Op
             )?;
         }
     }
-    let bias_or = bias.unwrap_or(weight);
+    // A stand-in where there is no bias: the weight may be held only as its texture.
+    let bias_or = matmul::bias_binding(gpu, bias)?;
     s.move_taps(
         gpu,
         ["conv_transpose2d_scatter", "conv_transpose2d_scatter_vec4"],
@@ -150,6 +159,27 @@ pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Op
         &[bias_or.ro(8), y.rw(9), taps.rw(10)],
     )?;
     Ok(y)
+}
+
+/// For a model that only infers: stages a transposed convolution's weight [Cin, K, K, Cout]
+/// into the texture its GEMM reads, where the subgroup GEMM takes it (in one K chunk), and frees
+/// its buffer, as `conv2d::hold_weight_as_texture` does; whether it did. The direct kernel and
+/// the portable GEMM get the buffer back (`matmul::restored`).
+pub fn hold_weight_as_texture(gpu: &Gpu, weight: &Tensor) -> Result<bool> {
+    let &[cin, k, _, cout] = weight.shape() else {
+        bail!(
+            "hold_weight_as_texture: a transposed convolution's weight is [Cin, K, K, Cout], got {:?}",
+            weight.shape()
+        );
+    };
+    let Some(region) = matmul::whole_b_operand_region(gpu, cin, k * k * cout) else { return Ok(false) };
+    if weight.is_released() {
+        return Ok(false);
+    }
+    matmul::pack_matrix_cached(gpu, weight, region)?;
+    gpu.sync()?;
+    weight.release_buffer()?;
+    Ok(true)
 }
 
 /// Backward on a GEMM path (the subgroup one with `Some(sg)`, else the portable one): dy gathered

@@ -427,16 +427,47 @@ pub(crate) fn pack_matrix_cached(gpu: &Gpu, src: &Tensor, p: PackParams) -> Resu
         return Ok(t);
     }
     if src.is_released() {
-        bail!(
-            "matmul: a {:?} weight held only as a texture was asked for as a {}x{} operand it was not staged into",
-            src.shape(),
-            p.tex_w,
-            p.tex_h
-        );
+        // A weight held only as its texture, asked for as an operand it was not staged into (a
+        // fallback for an input past the texture side, another tile): packed from its buffer
+        // given back for the purpose, and not cached, so that the staged texture stays the one
+        // the usual path reads.
+        return pack_matrix(gpu, &restored(gpu, src)?, p);
     }
     let t = pack_matrix(gpu, src, p)?;
     src.set_staged(key, t.clone());
     Ok(t)
+}
+
+/// The weight `w` with a buffer: `w` itself, or where its buffer was released (a model that only
+/// infers holds it as its staged texture) a new tensor of the same values unpacked from that
+/// texture (`matmul_unpack`; at `--precision f16` its 16-bit values), for a kernel that reads the
+/// weight some other way. An error where the texture cannot give the whole weight back.
+pub(crate) fn restored(gpu: &Gpu, w: &Tensor) -> Result<Tensor> {
+    if !w.is_released() {
+        return Ok(w.clone());
+    }
+    let whole = w.last_staged().and_then(|(key, tex)| {
+        let p: PackParams =
+            (key.len() == std::mem::size_of::<PackParams>()).then(|| bytemuck::pod_read_unaligned(&key))?;
+        let (rows, cols) = (p.rows_end as usize, p.cols_end as usize);
+        let ld = if p.trans == 1 { rows } else { cols };
+        let covers = p.base == 0 && p.row0 == 0 && p.col0 == 0 && p.ld as usize == ld && rows * cols == w.numel();
+        (covers && p.tex_h as usize >= rows && 4 * p.tex_w as usize >= cols).then_some((p, tex))
+    });
+    let Some((p, tex)) = whole else {
+        bail!(
+            "a {:?} weight held only as a texture cannot be given its buffer back (it was not staged whole)",
+            w.shape()
+        );
+    };
+    let out = gpu.empty(w.shape())?;
+    gpu.dispatch(
+        &KernelKey::new("matmul_pack", "matmul_unpack"),
+        bytemuck::bytes_of(&p),
+        &[tex.sampled(5), out.rw(6)],
+        [p.tex_w.div_ceil(16), p.tex_h.div_ceil(16), 1],
+    )?;
+    Ok(out)
 }
 
 /// Packs region `r` of a Linear weight w [N, K] as a GEMM's B operand (B = w^T).
@@ -458,6 +489,14 @@ fn b_operand_region(gpu: &Gpu, sg: u32, n: usize, (k0, k_end): (usize, usize)) -
         tex_h: kpad as u32,
         ..Default::default()
     }
+}
+
+/// The region a subgroup GEMM stages all of a row-major B [K, N] as, in one K chunk, where that
+/// GEMM takes it (None elsewhere): a transposed convolution's weight [Cin, K*K*Cout].
+pub(crate) fn whole_b_operand_region(gpu: &Gpu, k: usize, n: usize) -> Option<PackParams> {
+    subgroup_gemm_fits(gpu, n)
+        .filter(|&sg| k <= k_chunk_of(gpu, sg))
+        .map(|sg| PackParams { ld: n as u32, ..b_operand_region(gpu, sg, n, (0, k)) })
 }
 
 /// Texels across B's texture (and C's column groups): N padded to whole column tiles.

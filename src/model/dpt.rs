@@ -6,8 +6,10 @@ use anyhow::{bail, Result};
 use super::config::{HeadConfig, OutputKind};
 use super::params::{Conv2d, ConvTranspose2d, Vb};
 use crate::autograd::{Graph, Var};
+use crate::gpu::Gpu;
 use crate::kernels::conv_chain::ResizeFirst;
 use crate::kernels::resample::{bilinear_input_rows, InputRows};
+use crate::kernels::{conv2d, conv_transpose2d};
 
 /// `resConfUnit{1,2}`: conv2(relu(conv1(relu(x)))) + x, no BatchNorm.
 pub struct ResidualConvUnit {
@@ -157,6 +159,38 @@ impl DptHead {
             output_conv2_0: Conv2d::new(&s.pp("output_conv2").pp(0), 1, 1, true)?,
             output_conv2_2: Conv2d::new(&s.pp("output_conv2").pp(2), 1, 0, true)?,
         })
+    }
+
+    /// For a model that only infers: stages every convolution weight into the texture the
+    /// implicit-im2col kernel reads and frees its buffer (`conv2d::hold_weight_as_texture`), as
+    /// the encoder does with its GEMM weights, and the transposed convolutions' into their GEMM's
+    /// (`conv_transpose2d::hold_weight_as_texture`). Returns the bytes of buffer freed.
+    pub fn hold_weights_as_textures(&self, gpu: &Gpu) -> Result<u64> {
+        let mut convs: Vec<&Conv2d> = self.projects.iter().chain(&self.layer_rn).collect();
+        convs.extend(self.resize_layers.iter().filter_map(|r| match r {
+            Resize::Down(c) => Some(c),
+            _ => None,
+        }));
+        for f in &self.refinenet {
+            let units = [&f.res_conf_unit1, &f.res_conf_unit2];
+            convs.extend(units.iter().flat_map(|u| [&u.conv1, &u.conv2]));
+            convs.push(&f.out_conv);
+        }
+        convs.extend([&self.output_conv1, &self.output_conv2_0, &self.output_conv2_2]);
+        let mut freed = 0;
+        for c in convs {
+            if conv2d::hold_weight_as_texture(gpu, &c.weight.value)? {
+                freed += c.weight.value.bytes();
+            }
+        }
+        for r in &self.resize_layers {
+            if let Resize::Up(t) = r {
+                if conv_transpose2d::hold_weight_as_texture(gpu, &t.weight.value)? {
+                    freed += t.weight.value.bytes();
+                }
+            }
+        }
+        Ok(freed)
     }
 
     /// taps: four [B, ph*pw, D] token maps; returns depth at (patch ph, patch pw), with the

@@ -48,7 +48,7 @@ pub struct DepthAnything {
 /// With `infer_only` the encoder's GEMM weights are held as textures block by block.
 fn modules(vb: &Vb, cfg: &ModelConfig, has_mask: bool, infer_only: bool) -> Result<(DinoVisionTransformer, DptHead)> {
     let pretrained = DinoVisionTransformer::new(&vb.pp("pretrained"), &cfg.encoder, has_mask, infer_only)?;
-    let depth_head = DptHead::new(&vb.pp("depth_head"), &cfg.head, cfg.output)?;
+    let depth_head = DptHead::new(&vb.pp("depth_head").inferring(infer_only), &cfg.head, cfg.output)?;
     Ok((pretrained, depth_head))
 }
 
@@ -66,7 +66,8 @@ impl DepthAnything {
     /// `tensors` as it is uploaded: the host copy and the device's are never both whole (the
     /// host copy is not needed after; vitl: 1.3 GB less at its peak). With `infer_only` each
     /// block's GEMM weights are then held as textures as soon as the block is built
-    /// (`Block::hold_weights_as_textures`): a model that will only infer.
+    /// (`Block::hold_weights_as_textures`), and each of the head's convolution weights as soon as
+    /// it is uploaded (`Vb::inferring`): a model that will only infer.
     pub fn from_tensors_taken(
         gpu: &Gpu,
         cfg: &ModelConfig,

@@ -178,15 +178,25 @@ pub struct Vb<'a> {
     tensors: Source<'a>,
     store: &'a ParamStore,
     prefix: String,
+    /// For a model that only infers: each convolution's weight is held as its texture as soon
+    /// as it is uploaded (`Vb::inferring`).
+    infer_only: bool,
 }
 
 impl<'a> Vb<'a> {
     pub fn new(gpu: &'a Gpu, tensors: &'a BTreeMap<String, HostTensor>, store: &'a ParamStore) -> Vb<'a> {
-        Vb { gpu, tensors: Source::Borrowed(tensors), store, prefix: String::new() }
+        Vb { gpu, tensors: Source::Borrowed(tensors), store, prefix: String::new(), infer_only: false }
     }
     /// A builder that takes each tensor out of `tensors` as it uploads it.
     pub fn taking(gpu: &'a Gpu, tensors: &'a RefCell<BTreeMap<String, HostTensor>>, store: &'a ParamStore) -> Vb<'a> {
-        Vb { gpu, tensors: Source::Taken(tensors), store, prefix: String::new() }
+        Vb { gpu, tensors: Source::Taken(tensors), store, prefix: String::new(), infer_only: false }
+    }
+    /// The same builder for a model that will only infer: the convolutions it builds hold their
+    /// weights as the textures their kernels read as soon as each is uploaded
+    /// (`conv2d::hold_weight_as_texture`), so that no more than one such weight is ever held
+    /// twice (vitl's head: 115 MiB of f32 buffers otherwise all uploaded before the first went).
+    pub fn inferring(self, infer_only: bool) -> Vb<'a> {
+        Vb { infer_only, ..self }
     }
     /// The builder one level down: `vb.pp("blocks").pp(3)`.
     pub fn pp(&self, s: impl Display) -> Vb<'a> {
@@ -265,6 +275,9 @@ pub struct Conv2d {
 impl Conv2d {
     pub fn new(vb: &Vb, stride: usize, pad: usize, bias: bool) -> Result<Conv2d> {
         let weight = vb.get("weight", GpuLayout::Conv)?;
+        if vb.infer_only {
+            crate::kernels::conv2d::hold_weight_as_texture(vb.gpu, &weight.value)?;
+        }
         let bias = if bias { Some(vb.get("bias", GpuLayout::Same)?) } else { None };
         Ok(Conv2d { weight, bias, stride, pad })
     }
@@ -292,10 +305,11 @@ pub struct ConvTranspose2d {
 
 impl ConvTranspose2d {
     pub fn new(vb: &Vb) -> Result<ConvTranspose2d> {
-        Ok(ConvTranspose2d {
-            weight: vb.get("weight", GpuLayout::ConvTranspose)?,
-            bias: vb.get("bias", GpuLayout::Same)?,
-        })
+        let weight = vb.get("weight", GpuLayout::ConvTranspose)?;
+        if vb.infer_only {
+            crate::kernels::conv_transpose2d::hold_weight_as_texture(vb.gpu, &weight.value)?;
+        }
+        Ok(ConvTranspose2d { weight, bias: vb.get("bias", GpuLayout::Same)? })
     }
     pub fn forward(&self, g: &crate::autograd::Graph, x: &crate::autograd::Var) -> Result<crate::autograd::Var> {
         g.conv_transpose2d(x, &g.param(&self.weight), Some(&g.param(&self.bias)))
