@@ -526,10 +526,7 @@ pub fn hold_weight_as_texture(gpu: &Gpu, weight: &Tensor) -> Result<bool> {
     if !cin.is_multiple_of(4) || region.tex_h > gpu.max_texture_side() {
         return Ok(false);
     }
-    matmul::pack_matrix_cached(gpu, weight, region)?;
-    // The pack finished before the buffer goes (and the next weight's texture takes its memory).
-    gpu.sync()?;
-    weight.release_buffer()?;
+    matmul::hold_as_texture(gpu, weight, region)?;
     Ok(true)
 }
 

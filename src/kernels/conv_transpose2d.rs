@@ -176,9 +176,7 @@ pub fn hold_weight_as_texture(gpu: &Gpu, weight: &Tensor) -> Result<bool> {
     if weight.is_released() {
         return Ok(false);
     }
-    matmul::pack_matrix_cached(gpu, weight, region)?;
-    gpu.sync()?;
-    weight.release_buffer()?;
+    matmul::hold_as_texture(gpu, weight, region)?;
     Ok(true)
 }
 

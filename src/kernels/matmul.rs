@@ -438,6 +438,16 @@ pub(crate) fn pack_matrix_cached(gpu: &Gpu, src: &Tensor, p: PackParams) -> Resu
     Ok(t)
 }
 
+/// Stages a weight of a model that only infers into `region` and frees its buffer once the
+/// pack has run: from then on it is read only through that texture (`restored` gives the buffer
+/// back for a kernel that reads it some other way).
+pub(crate) fn hold_as_texture(gpu: &Gpu, w: &Tensor, region: PackParams) -> Result<()> {
+    pack_matrix_cached(gpu, w, region)?;
+    // The pack finished before the buffer goes (and the next weight's texture takes its memory).
+    gpu.sync()?;
+    w.release_buffer()
+}
+
 /// The weight `w` with a buffer: `w` itself, or where its buffer was released (a model that only
 /// infers holds it as its staged texture) a new tensor of the same values unpacked from that
 /// texture (`matmul_unpack`; at `--precision f16` its 16-bit values), for a kernel that reads the
