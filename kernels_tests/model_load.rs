@@ -233,7 +233,7 @@ fn saved_checkpoints_round_trip_with_config_and_f_mean() {
         assert_eq!(back.cfg.f_mean, Some(721.5));
         // The same weights in PyTorch layout as the original-layout fixture (f32 now, not f16).
         let (orig, _) = original_tensors();
-        for (k, t) in &back.tensors {
+        for (k, t) in &back.tensors.to_host().unwrap() {
             assert_eq!(&orig[k].shape, &t.shape, "{k}");
             assert_eq!(&orig[k].data, &t.data, "{k}");
         }
@@ -280,4 +280,63 @@ fn grey_rgba_and_16_bit_images_are_read_as_rgb() {
     std::fs::write(dir.join("text.png"), b"hello").unwrap();
     assert!(err_of(load_rgb(&dir.join("text.png"))).contains("text.png"));
     let _ = Path::new("");
+}
+
+#[test]
+fn a_checkpoint_is_read_tensor_by_tensor_from_the_file_it_opened() {
+    let dir = scratch("lazy");
+    let path = dir.join("model.safetensors");
+    let (orig, meta) = original_tensors();
+    write_safetensors(&path, &orig, meta.clone()).unwrap();
+    let ck = open(&path, &LoadOptions::default()).unwrap();
+    // Replaced under its name after it was opened, as a training run writes its checkpoints (a
+    // temporary file and a rename): what is read is still the file that was opened.
+    let mut other = orig.clone();
+    other.values_mut().for_each(|t| t.data.iter_mut().for_each(|v| *v += 1.0));
+    write_safetensors(&path, &other, meta).unwrap();
+    let host = ck.tensors.to_host().unwrap();
+    assert_eq!(host.len(), ck.tensors.len());
+    for (k, t) in &host {
+        assert_eq!(t, &orig[k], "{k}");
+    }
+    let mut tensors = ck.tensors;
+    let name = "depth_head.scratch.output_conv1.weight";
+    assert_eq!(tensors.read(name).unwrap().as_ref(), Some(&orig[name]));
+    assert_eq!(tensors.take(name).unwrap().as_ref(), Some(&orig[name]), "read leaves it in the set");
+    assert!(tensors.take(name).unwrap().is_none(), "take takes it out");
+    // Cut short in place after it was opened: a clear error that names the file and the tensor.
+    let ck = open(&path, &LoadOptions::default()).unwrap();
+    let len = std::fs::metadata(&path).unwrap().len();
+    std::fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(len - 64).unwrap();
+    let e = err_of(ck.tensors.to_host());
+    assert!(e.contains(&path.display().to_string()) && e.contains("cannot read tensor"), "{e}");
+    // The HuggingFace layout's query, key and value, three parts of the file, come out stacked.
+    let hf = open(&fixtures().join("hf"), &LoadOptions::default()).unwrap().tensors.to_host().unwrap();
+    for (k, t) in &hf {
+        assert_eq!(t.shape, orig[k].shape, "{k}");
+        let err = t.data.iter().zip(&orig[k].data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(err < 1e-2, "{k}: {err}");
+    }
+}
+
+#[test]
+fn a_random_model_is_drawn_tensor_by_tensor_with_the_same_values() {
+    use odgpu::model::init::{random_tensors, InitScope, RandomTensors};
+    use odgpu::model::tensor_set::TensorSet;
+    let cfg = ModelConfig::preset("tiny", OutputKind::Metric { max_depth: 80.0 }).unwrap();
+    let want = random_tensors(&cfg, 7, InitScope::All);
+    let set = || TensorSet::random(RandomTensors::new(&cfg, 7, InitScope::All));
+    assert_eq!(set().to_host().unwrap(), want);
+    let mut s = set();
+    assert_eq!(s.len(), want.len());
+    let name = "pretrained.blocks.2.mlp.fc1.weight";
+    assert_eq!(s.read(name).unwrap().as_ref(), Some(&want[name]));
+    // Taken in another order than the stream draws them (names sorted, backwards).
+    for k in want.keys().rev() {
+        assert_eq!(s.take(k).unwrap().as_ref(), Some(&want[k]), "{k}");
+    }
+    assert!(s.is_empty() && s.take(name).unwrap().is_none());
+    let head = TensorSet::random(RandomTensors::new(&cfg, 7, InitScope::Head)).to_host().unwrap();
+    assert_eq!(head, random_tensors(&cfg, 7, InitScope::Head));
+    assert!(head.keys().all(|k| k.starts_with("depth_head.")) && !head.is_empty());
 }

@@ -678,11 +678,9 @@ fn the_default_model_is_the_embedded_encoder_frozen_under_a_fresh_head() {
         assert_eq!((ck.cfg.encoder.clone(), ck.cfg.head.clone()), (tiny.encoder, tiny.head));
         let other = open_embedded(TINY_SYNTH, &opts(1)).unwrap().unwrap();
         let head = "depth_head.scratch.output_conv1.weight";
-        assert_ne!(ck.tensors[head].data, other.tensors[head].data, "the head's seed is the run's");
-        assert_eq!(
-            ck.tensors["pretrained.blocks.3.mlp.fc2.weight"].data,
-            other.tensors["pretrained.blocks.3.mlp.fc2.weight"].data
-        );
+        let (host, other) = (ck.tensors.to_host().unwrap(), other.tensors.to_host().unwrap());
+        assert_ne!(host[head].data, other[head].data, "the head's seed is the run's");
+        assert_eq!(host["pretrained.blocks.3.mlp.fc2.weight"].data, other["pretrained.blocks.3.mlp.fc2.weight"].data);
         assert!(open_embedded("tiny", &opts(0)).unwrap().is_none());
         // Its provenance says what it is and how it was made.
         let p = provenance().unwrap();
@@ -712,7 +710,7 @@ fn the_default_model_is_the_embedded_encoder_frozen_under_a_fresh_head() {
         let trained = tensors(&run.join("checkpoint.safetensors"));
         let saved = odgpu::model::load::open(&run.join("checkpoint.safetensors"), &Default::default()).unwrap();
         assert_eq!(saved.trained_input_size(), Some(cfg.crop.0.min(cfg.crop.1)), "infer's default input");
-        for (k, v) in &ck.tensors {
+        for (k, v) in &host {
             if k.starts_with("pretrained.") {
                 assert_eq!(&trained[k], &v.data, "frozen {k} changed");
             }

@@ -2,6 +2,7 @@
 //! the order of samples, synthetic scenes.
 
 /// SplitMix64: small, seedable, and the same on every platform.
+#[derive(Clone)]
 pub struct Rng(u64);
 
 impl Rng {

@@ -25,31 +25,63 @@ fn fan_in(shape: &[usize]) -> usize {
 /// (weight and bias uniform in +-1/sqrt(fan_in)), encoder linears N(0, 0.02), norms 1/0,
 /// LayerScale 1, embeddings N(0, 0.02).
 pub fn random_tensors(cfg: &ModelConfig, seed: u64, scope: InitScope) -> BTreeMap<String, HostTensor> {
-    let mut rng = Rng::new(seed);
-    let mut out = BTreeMap::new();
-    let all = expected_tensors(cfg);
-    let shapes: BTreeMap<String, Vec<usize>> = all.iter().cloned().collect();
-    for (name, shape) in all {
-        let n: usize = shape.iter().product();
-        let head = name.starts_with("depth_head.");
-        if scope == InitScope::Head && !head {
-            continue;
-        }
-        let data: Vec<f32> = if head {
-            let wname = name.replace(".bias", ".weight");
-            let ws = shapes.get(&wname).unwrap_or(&shape);
-            let bound = 1.0 / (fan_in(ws) as f64).sqrt();
-            (0..n).map(|_| ((rng.uniform() * 2.0 - 1.0) * bound) as f32).collect()
-        } else if name.ends_with("mask_token") {
-            vec![0.0; n]
-        } else if name.contains("norm") && name.ends_with(".weight") || name.ends_with(".gamma") {
-            vec![1.0; n]
-        } else if name.ends_with(".bias") {
-            vec![0.0; n]
-        } else {
-            (0..n).map(|_| (rng.normal() * 0.02).clamp(-0.04, 0.04) as f32).collect()
-        };
-        out.insert(name, HostTensor { shape, data });
+    RandomTensors::new(cfg, seed, scope).collect()
+}
+
+/// The tensors of `random_tensors` one at a time, in checkpoint order (one generator runs through
+/// them all, so each tensor's values depend on its place in that order): a model built from them
+/// as they come never holds them all on the host (`TensorSet::random`).
+#[derive(Clone)]
+pub struct RandomTensors {
+    rng: Rng,
+    /// The tensors still to make, in order, and every tensor's shape (a head bias's bound is its
+    /// weight's fan-in).
+    todo: std::vec::IntoIter<(String, Vec<usize>)>,
+    shapes: BTreeMap<String, Vec<usize>>,
+    scope: InitScope,
+}
+
+impl RandomTensors {
+    pub fn new(cfg: &ModelConfig, seed: u64, scope: InitScope) -> RandomTensors {
+        let all = expected_tensors(cfg);
+        let shapes = all.iter().cloned().collect();
+        RandomTensors { rng: Rng::new(seed), todo: all.into_iter(), shapes, scope }
     }
-    out
+
+    /// The names and shapes of the tensors still to come, without drawing them.
+    pub fn names_and_shapes(self) -> impl Iterator<Item = (String, Vec<usize>)> {
+        let scope = self.scope;
+        self.todo.filter(move |(n, _)| scope == InitScope::All || n.starts_with("depth_head."))
+    }
+}
+
+impl Iterator for RandomTensors {
+    type Item = (String, HostTensor);
+
+    fn next(&mut self) -> Option<(String, HostTensor)> {
+        loop {
+            let (name, shape) = self.todo.next()?;
+            let n: usize = shape.iter().product();
+            let head = name.starts_with("depth_head.");
+            if self.scope == InitScope::Head && !head {
+                continue;
+            }
+            let rng = &mut self.rng;
+            let data: Vec<f32> = if head {
+                let wname = name.replace(".bias", ".weight");
+                let ws = self.shapes.get(&wname).unwrap_or(&shape);
+                let bound = 1.0 / (fan_in(ws) as f64).sqrt();
+                (0..n).map(|_| ((rng.uniform() * 2.0 - 1.0) * bound) as f32).collect()
+            } else if name.ends_with("mask_token") {
+                vec![0.0; n]
+            } else if name.contains("norm") && name.ends_with(".weight") || name.ends_with(".gamma") {
+                vec![1.0; n]
+            } else if name.ends_with(".bias") {
+                vec![0.0; n]
+            } else {
+                (0..n).map(|_| (rng.normal() * 0.02).clamp(-0.04, 0.04) as f32).collect()
+            };
+            return Some((name, HostTensor { shape, data }));
+        }
+    }
 }

@@ -1,14 +1,15 @@
 //! Opening a model from disk: a HuggingFace folder, a `.safetensors` file in original or HF names,
 //! an odgpu checkpoint (config in its metadata) or a DINOv2 backbone alone (fresh head).
 
-use std::collections::BTreeMap;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
 use super::config::{ModelConfig, OutputKind};
 use super::init::{random_tensors, InitScope};
-use super::weights::{canonicalise, layout_names, read_safetensors, HostTensor, Layout, StateDict};
+use super::tensor_set::TensorSet;
+use super::weights::{canonicalise, index_safetensors, layout_names, Layout, StateDict};
 use super::{DepthAnything, CONFIG_METADATA_KEY};
 use crate::gpu::Gpu;
 
@@ -33,7 +34,8 @@ pub const TRAIN_CROP_KEY: &str = "train_crop";
 /// A checkpoint read, renamed and checked, ready to build.
 pub struct Checkpoint {
     pub cfg: ModelConfig,
-    pub tensors: BTreeMap<String, HostTensor>,
+    /// In canonical names; a file's values are read only as the model takes each tensor.
+    pub tensors: TensorSet,
     pub layout: Layout,
     pub file: PathBuf,
     /// Where the config came from (for the log).
@@ -41,16 +43,18 @@ pub struct Checkpoint {
     /// The head was freshly initialised (a backbone-only file).
     pub fresh_head: bool,
     /// The safetensors header's metadata (odgpu writes its run position there).
-    pub metadata: std::collections::HashMap<String, String>,
+    pub metadata: HashMap<String, String>,
 }
 
 impl Checkpoint {
+    /// The model to train (it keeps the checkpoint's tensors on the host).
     pub fn build(&self, gpu: &Gpu) -> Result<DepthAnything> {
-        DepthAnything::from_tensors(gpu, &self.cfg, &self.tensors)
+        DepthAnything::from_tensors(gpu, &self.cfg, &self.tensors.to_host()?)
     }
-    /// The model for inference only (`infer`, `eval`, Python's `Model`): the checkpoint's tensors
-    /// taken as they are uploaded and the encoder's GEMM weights held as textures block by block
-    /// (`DepthAnything::from_tensors_taken`), so no weight is held twice. It cannot be trained.
+    /// The model for inference only (`infer`, `eval`, Python's `Model`): each of the checkpoint's
+    /// tensors read from the file only as it is uploaded and the encoder's GEMM weights held as
+    /// textures block by block (`DepthAnything::from_tensors_taken`), so no weight is held twice
+    /// and the host never holds more than a tensor of the file. It cannot be trained.
     pub fn into_inference_model(self, gpu: &Gpu) -> Result<DepthAnything> {
         DepthAnything::from_tensors_taken(gpu, &self.cfg, self.tensors, true)
     }
@@ -126,17 +130,29 @@ pub fn open(path: &Path, opts: &LoadOptions) -> Result<Checkpoint> {
     } else {
         bail!("{}: no such model file or folder", path.display());
     };
-    from_state_dict(read_safetensors(&file)?, &file, hf_config.as_deref(), opts)
+    let (tensors, metadata) = index_safetensors(&file)?;
+    from_tensor_set(tensors, metadata, &file, hf_config.as_deref(), opts)
 }
 
 /// A checkpoint from tensors already read (`file` names them; `hf_config` is a config.json
 /// beside them).
 pub fn from_state_dict(sd: StateDict, file: &Path, hf_config: Option<&Path>, opts: &LoadOptions) -> Result<Checkpoint> {
+    from_tensor_set(TensorSet::from_host(sd.tensors), sd.metadata, file, hf_config, opts)
+}
+
+/// A checkpoint from a file's tensors, read or not, and its metadata: named, sized and checked
+/// from the names and shapes alone.
+fn from_tensor_set(
+    set: TensorSet,
+    metadata: HashMap<String, String>,
+    file: &Path,
+    hf_config: Option<&Path>,
+    opts: &LoadOptions,
+) -> Result<Checkpoint> {
     let file = file.to_path_buf();
-    let metadata = sd.metadata.clone();
-    let names = sd.tensors.keys().map(|s| s.as_str()).collect();
+    let names = set.names().collect();
     let layout = Layout::detect(&names, &file)?;
-    let (mut cfg, config_source) = resolve_config(&sd, layout, hf_config, &file, opts)?;
+    let (mut cfg, config_source) = resolve_config(&set, &metadata, layout, hf_config, &file, opts)?;
     if let Some(f) = opts.f_mean {
         cfg.f_mean = Some(f);
     }
@@ -146,7 +162,7 @@ pub fn from_state_dict(sd: StateDict, file: &Path, hf_config: Option<&Path>, opt
         cfg.output = OutputKind::Metric { max_depth: m };
     }
     cfg.validate().with_context(|| format!("{}", file.display()))?;
-    let mut tensors = canonicalise(sd, layout, &cfg, &file)?;
+    let mut tensors = canonicalise(set, layout, &cfg, &file)?;
     let fresh_head = !layout.has_head();
     if fresh_head {
         tensors.extend(random_tensors(&cfg, opts.head_seed, InitScope::Head));
@@ -155,7 +171,8 @@ pub fn from_state_dict(sd: StateDict, file: &Path, hf_config: Option<&Path>, opt
 }
 
 fn resolve_config(
-    sd: &StateDict,
+    set: &TensorSet,
+    metadata: &HashMap<String, String>,
     layout: Layout,
     hf_config: Option<&Path>,
     file: &Path,
@@ -165,7 +182,7 @@ fn resolve_config(
     if let Some(p) = &opts.preset {
         return Ok((ModelConfig::preset(p, default_output())?, format!("--preset {p}")));
     }
-    if let Some(json) = sd.metadata.get(CONFIG_METADATA_KEY) {
+    if let Some(json) = metadata.get(CONFIG_METADATA_KEY) {
         let c = ModelConfig::from_json(json)
             .with_context(|| format!("{}: metadata {CONFIG_METADATA_KEY}", file.display()))?;
         return Ok((c, "the file's metadata".into()));
@@ -175,17 +192,16 @@ fn resolve_config(
         let c = ModelConfig::from_hf_json(&text).with_context(|| format!("{}", cj.display()))?;
         return Ok((c, cj.display().to_string()));
     }
-    let c = infer_from_shapes(sd, layout, file, default_output())?;
+    let c = infer_from_shapes(set, layout, file, default_output())?;
     Ok((c, "the tensor shapes (head width 64 assumed)".into()))
 }
 
 /// Sizes from the tensors themselves: width from the position embedding, blocks by counting,
 /// heads from the DINOv2 head width of 64, taps from the preset of that width.
-fn infer_from_shapes(sd: &StateDict, layout: Layout, file: &Path, output: OutputKind) -> Result<ModelConfig> {
+fn infer_from_shapes(set: &TensorSet, layout: Layout, file: &Path, output: OutputKind) -> Result<ModelConfig> {
     let shape = |canonical: &str| -> Option<Vec<usize>> {
         let names = layout_names(canonical, layout)?;
-        let t = sd.tensors.get(names.first()?)?;
-        Some(t.shape.clone())
+        Some(set.shape(names.first()?)?.to_vec())
     };
     let need = |canonical: &str| -> Result<Vec<usize>> {
         let n = layout_names(canonical, layout).and_then(|v| v.first().cloned()).unwrap_or_default();

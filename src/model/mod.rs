@@ -7,6 +7,7 @@ pub mod load;
 pub mod params;
 pub mod preprocess;
 pub mod pretrained;
+pub mod tensor_set;
 pub mod vit;
 pub mod weights;
 
@@ -20,6 +21,7 @@ use crate::gpu::Gpu;
 pub use config::{ModelConfig, OutputKind};
 use dpt::DptHead;
 use params::{ParamStore, Vb};
+use tensor_set::TensorSet;
 use vit::DinoVisionTransformer;
 use weights::HostTensor;
 
@@ -63,20 +65,20 @@ impl DepthAnything {
     }
 
     /// Builds the model from canonical tensors as `from_tensors` does, taking each out of
-    /// `tensors` as it is uploaded: the host copy and the device's are never both whole (the
-    /// host copy is not needed after; vitl: 1.3 GB less at its peak). With `infer_only` each
+    /// `tensors` as it is uploaded (reading it from its file, or drawing it, only then): the host
+    /// never holds the weights whole beside the device's copy (vitl: 1.3 GB less at its peak). With `infer_only` each
     /// block's GEMM weights are then held as textures as soon as the block is built
     /// (`Block::hold_weights_as_textures`), and each of the head's convolution weights as soon as
     /// it is uploaded (`Vb::inferring`): a model that will only infer.
     pub fn from_tensors_taken(
         gpu: &Gpu,
         cfg: &ModelConfig,
-        tensors: BTreeMap<String, HostTensor>,
+        tensors: TensorSet,
         infer_only: bool,
     ) -> Result<DepthAnything> {
         cfg.validate()?;
         let store = ParamStore::default();
-        let has_mask = tensors.contains_key("pretrained.mask_token");
+        let has_mask = tensors.contains("pretrained.mask_token");
         let tensors = std::cell::RefCell::new(tensors);
         let (pretrained, depth_head) = modules(&Vb::taking(gpu, &tensors, &store), cfg, has_mask, infer_only)?;
         Ok(DepthAnything { cfg: cfg.clone(), pretrained, depth_head, store })
@@ -85,7 +87,7 @@ impl DepthAnything {
     /// A randomly initialised model (benchmarks, tests), deterministic in `seed`; with
     /// `infer_only` built as `from_tensors_taken` says, as `odgpu infer` builds a checkpoint.
     pub fn random_with(gpu: &Gpu, cfg: &ModelConfig, seed: u64, infer_only: bool) -> Result<DepthAnything> {
-        let tensors = init::random_tensors(cfg, seed, init::InitScope::All);
+        let tensors = TensorSet::random(init::RandomTensors::new(cfg, seed, init::InitScope::All));
         DepthAnything::from_tensors_taken(gpu, cfg, tensors, infer_only)
     }
 

@@ -8,6 +8,7 @@ use std::rc::Rc;
 
 use anyhow::{bail, Context, Result};
 
+use super::tensor_set::TensorSet;
 use super::weights::HostTensor;
 use crate::autograd::Param;
 use crate::gpu::Gpu;
@@ -166,9 +167,9 @@ impl ParamStore {
 enum Source<'a> {
     /// Read and left in place (training keeps its checkpoint's tensors).
     Borrowed(&'a BTreeMap<String, HostTensor>),
-    /// Taken out as each is uploaded, so the host copy of the weights shrinks as the device's
-    /// grows and the two are never held whole together (`DepthAnything::from_tensors_taken`).
-    Taken(&'a RefCell<BTreeMap<String, HostTensor>>),
+    /// Taken out as each is uploaded (and read from its file only then), so the host never holds
+    /// the weights whole beside the device's copy (`DepthAnything::from_tensors_taken`).
+    Taken(&'a RefCell<TensorSet>),
 }
 
 /// A view of the canonical tensors under a name prefix.
@@ -188,7 +189,7 @@ impl<'a> Vb<'a> {
         Vb { gpu, tensors: Source::Borrowed(tensors), store, prefix: String::new(), infer_only: false }
     }
     /// A builder that takes each tensor out of `tensors` as it uploads it.
-    pub fn taking(gpu: &'a Gpu, tensors: &'a RefCell<BTreeMap<String, HostTensor>>, store: &'a ParamStore) -> Vb<'a> {
+    pub fn taking(gpu: &'a Gpu, tensors: &'a RefCell<TensorSet>, store: &'a ParamStore) -> Vb<'a> {
         Vb { gpu, tensors: Source::Taken(tensors), store, prefix: String::new(), infer_only: false }
     }
     /// The same builder for a model that will only infer: the convolutions it builds hold their
@@ -220,7 +221,7 @@ impl<'a> Vb<'a> {
                 (t.shape.clone(), layout.to_gpu(t))
             }
             Source::Taken(map) => {
-                let t = map.borrow_mut().remove(&full).with_context(missing)?;
+                let t = map.borrow_mut().take(&full)?.with_context(missing)?;
                 (t.shape.clone(), layout.into_gpu(t))
             }
         };

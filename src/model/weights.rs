@@ -9,6 +9,7 @@ use anyhow::{bail, Context, Result};
 use safetensors::{Dtype, SafeTensors};
 
 use super::config::ModelConfig;
+use super::tensor_set::{Entry, TensorSet};
 
 /// A host tensor in PyTorch layout.
 #[derive(Clone, Debug, PartialEq)]
@@ -89,13 +90,20 @@ fn f16_to_f32(h: u16) -> f32 {
     f32::from_bits(bits)
 }
 
-/// Reads a `.safetensors` file, converting F32, F16, BF16 and F64 tensors to f32. The header
-/// first, then one tensor at a time straight into its f32 vector: reading the whole file and
-/// converting it after held every weight twice (a vitl checkpoint: 2.7 GB for 1.3 GB of weights).
-/// The header is checked as the safetensors crate checks it (`parse_safetensors`, which the test
-/// holds this to on the fuzz corpus) before anything sized by it is allocated.
+/// Reads a `.safetensors` file, converting F32, F16, BF16 and F64 tensors to f32: the header
+/// (`index_safetensors`), then one tensor at a time straight into its f32 vector.
 pub fn read_safetensors(path: &Path) -> Result<StateDict> {
-    use std::io::{Read, Seek, SeekFrom};
+    let (set, metadata) = index_safetensors(path)?;
+    Ok(StateDict { tensors: set.to_host()?, metadata })
+}
+
+/// The tensors of a `.safetensors` file, each read only when it is taken (`TensorSet`), and the
+/// header's metadata. The header is checked as the safetensors crate checks it
+/// (`parse_safetensors`, which the test holds `read_safetensors` to on the fuzz corpus) before
+/// anything sized by it is allocated, and every tensor must be a float type, so that a file that
+/// indexes cleanly fails later only if it is changed in place meanwhile.
+pub fn index_safetensors(path: &Path) -> Result<(TensorSet, HashMap<String, String>)> {
+    use std::io::Read;
     let invalid = |why: String| anyhow::anyhow!("{}: not a valid safetensors file ({why})", path.display());
     let mut file = std::fs::File::open(path).with_context(|| format!("cannot read {}", path.display()))?;
     let file_len = file.metadata().with_context(|| format!("cannot read {}", path.display()))?.len();
@@ -135,28 +143,26 @@ pub fn read_safetensors(path: &Path) -> Result<StateDict> {
             file_len - 8 - n
         )));
     }
-    let mut tensors = BTreeMap::new();
-    let mut raw = Vec::new();
-    file.seek(SeekFrom::Start(8 + n)).with_context(|| format!("cannot read {}", path.display()))?;
-    for (name, info) in infos {
-        raw.resize(info.data_offsets.1 - info.data_offsets.0, 0);
-        file.read_exact(&mut raw).with_context(|| format!("cannot read {}", path.display()))?;
-        let data = floats_of(&raw, info.dtype).map_err(|other| {
-            anyhow::anyhow!(
-                "{}: tensor {name} has dtype {other:?}; only float tensors can be model weights",
-                path.display()
-            )
-        })?;
-        tensors.insert(name, HostTensor { shape: info.shape.clone(), data });
+    if let Some((name, info)) = infos.iter().find(|(_, i)| floats_of(&[], i.dtype).is_err()) {
+        bail!("{}: tensor {name} has dtype {:?}; only float tensors can be model weights", path.display(), info.dtype);
     }
-    Ok(StateDict { tensors, metadata: meta.metadata().clone().unwrap_or_default() })
+    let data_start = 8 + n;
+    let tensors: Vec<_> = infos
+        .iter()
+        .map(|(name, i)| {
+            let (s, e) = i.data_offsets;
+            (name.clone(), i.shape.clone(), i.dtype, data_start + s as u64, data_start + e as u64)
+        })
+        .collect();
+    let metadata = meta.metadata().clone().unwrap_or_default();
+    Ok((TensorSet::in_file(path, file, tensors), metadata))
 }
 
 /// The safetensors crate's bound on a header (100 MB).
 const MAX_HEADER_BYTES: u64 = 100_000_000;
 
 /// A tensor's little-endian bytes as f32, or the dtype where it is not a float.
-fn floats_of(raw: &[u8], dtype: Dtype) -> std::result::Result<Vec<f32>, Dtype> {
+pub(crate) fn floats_of(raw: &[u8], dtype: Dtype) -> std::result::Result<Vec<f32>, Dtype> {
     Ok(match dtype {
         Dtype::F32 => raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
         Dtype::F16 => raw.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
@@ -394,21 +400,16 @@ fn list(title: &str, items: &[String], out: &mut String) {
     }
 }
 
-/// Renames `sd` (in `layout`) to canonical names, checking every tensor `cfg` expects is there with
-/// its shape and nothing else is. Head tensors a backbone-only layout lacks are left out (the caller
+/// Renames `set` (in `layout`) to canonical names, checking every tensor `cfg` expects is there with
+/// its shape and nothing else is (from the shapes alone: no values are read). Head tensors a backbone-only layout lacks are left out (the caller
 /// initialises them). Tensors the model never reads (`mask_token`) may be absent.
-pub fn canonicalise(
-    sd: StateDict,
-    layout: Layout,
-    cfg: &ModelConfig,
-    file: &Path,
-) -> Result<BTreeMap<String, HostTensor>> {
-    let mut src = sd.tensors;
+pub fn canonicalise(mut set: TensorSet, layout: Layout, cfg: &ModelConfig, file: &Path) -> Result<TensorSet> {
+    let mut src = std::mem::take(set.entries_mut());
     let mut out = BTreeMap::new();
     let mut bad = Mismatches::default();
     for (name, shape) in expected_tensors(cfg) {
         let Some(names) = layout_names(&name, layout) else { continue };
-        let parts: Vec<Option<HostTensor>> = names.iter().map(|n| src.remove(n)).collect();
+        let parts: Vec<Option<Entry>> = names.iter().map(|n| src.remove(n)).collect();
         if parts.iter().any(|p| p.is_none()) {
             if !name.ends_with("mask_token") {
                 let absent: Vec<&str> =
@@ -417,7 +418,7 @@ pub fn canonicalise(
             }
             continue;
         }
-        let parts: Vec<HostTensor> = parts.into_iter().map(|p| p.unwrap()).collect();
+        let parts: Vec<Entry> = parts.into_iter().map(|p| p.unwrap()).collect();
         // Stack q, k, v by rows (dim 0); a single tensor is itself.
         let rows: usize = parts.iter().map(|p| p.shape.first().copied().unwrap_or(1)).sum();
         let mut shape_got = parts[0].shape.clone();
@@ -433,12 +434,12 @@ pub fn canonicalise(
             bad.misshaped.push(format!("{}: expected {:?}, found {:?}", names.join(" + "), shape, got));
             continue;
         }
-        let data: Vec<f32> = parts.into_iter().flat_map(|p| p.data).collect();
-        out.insert(name, HostTensor { shape, data });
+        out.insert(name, Entry::stacked(parts, shape));
     }
     bad.unexpected = src.into_iter().map(|(k, t)| format!("{k} {:?}", t.shape)).collect();
     if bad.missing.is_empty() && bad.unexpected.is_empty() && bad.misshaped.is_empty() {
-        return Ok(out);
+        *set.entries_mut() = out;
+        return Ok(set);
     }
     let mut msg = format!(
         "{}: does not match the model ({}, {} blocks of width {}, taps {:?})",
