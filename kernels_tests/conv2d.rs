@@ -164,7 +164,8 @@ fn conv2d_chain_matches_reference() {
     // map passed as the next convolution's staged input texture on the subgroup path: a residual
     // conv unit (two 3x3, ReLU before each, plus the input), a fusion block's upsample and 1x1,
     // and the output tail's resize, 3x3, ReLU and 1x1 (whole and as a band of rows, as an
-    // output too large for one buffer runs), with strides, batches and channels past one tile.
+    // output too large for one buffer runs), with strides, batches and channels past one tile;
+    // resizes four output pixels at a time and one at a time.
     use odgpu::kernels::conv_chain::{conv2d_chain_forward, ConvStep, ResizeFirst};
     use odgpu::reference::{elementwise as ew, resample as rs};
     // (batch, h, w, cin), resize, steps as (kernel, cout, stride, pad, relu), residual
@@ -181,6 +182,10 @@ fn conv2d_chain_matches_reference() {
         ),
         ([1, 12, 10, 4], None, vec![(3, 72, 2, 1, true), (3, 4, 1, 1, true), (1, 8, 1, 0, false)], false),
         ([1, 6, 5, 4], Some(ResizeFirst::whole(9, 7, false)), vec![(3, 4, 1, 1, true)], false),
+        // Source steps of 0.6, the most that four output pixels a row at a time take
+        // (`resize_x4_fits`), one group of four short at the row's end.
+        ([1, 4, 9, 8], Some(ResizeFirst::whole(6, 15, false)), vec![(1, 4, 1, 0, false)], false),
+        ([2, 3, 13, 4], Some(ResizeFirst::whole(5, 21, true)), vec![(1, 4, 1, 0, false)], false),
     ];
     with_each_gpu(|gpu| {
         for (i, (xd, resize, steps, with_residual)) in cases.iter().enumerate() {

@@ -249,3 +249,54 @@ fn resize_bicubic_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builti
     }
     y[idx] = acc;
 }
+
+// resize_bilinear_forward_texture four output pixels of a row at a time (ox0 .. ox0 + 3, one
+// texel of channels each): their horizontal taps lie in the four input columns from ox0's first
+// (where the source step is at most 2/3, `resize_x4_fits`), so each invocation loads those four
+// texels of both input rows, 8 loads for 4 outputs where one pixel at a time takes 16. On llvmpipe
+// every storage load whose address differs between lanes is a per-lane scalar loop, and the
+// loads were the resize's cost (7 % of a vits forward).
+fn pick4(v0: vec4<f32>, v1: vec4<f32>, v2: vec4<f32>, v3: vec4<f32>, k: u32) -> vec4<f32> {
+    return select(select(select(v0, v1, k == 1u), v2, k == 2u), v3, k == 3u);
+}
+
+@compute @workgroup_size(64)
+fn resize_bilinear_forward_texture_x4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = index(gid, nwg);
+    let c4s = p.channels / 4u;
+    let groups = (p.out_w + 3u) / 4u;
+    // p.total counts the texels of whole groups: rows * groups * 4 * c4s.
+    if (idx >= p.total / 16u) { return; }
+    let c = idx % c4s;
+    let g = (idx / c4s) % groups;
+    let r = idx / (c4s * groups);
+    let oy = p.row0 + r % p.out_rows;
+    let b = r / p.out_rows;
+    let ty = linear_taps(oy, p.in_h, linear_scale(p.in_h, p.out_h));
+    let sw = linear_scale(p.in_w, p.out_w);
+    let ox0 = 4u * g;
+    let base = linear_taps(ox0, p.in_w, sw).i0;
+    let last = p.in_w - 1u;
+    let row0 = (b * p.in_rows + ty.i0 - p.in_row0) * p.in_w;
+    let row1 = (b * p.in_rows + ty.i1 - p.in_row0) * p.in_w;
+    let col0 = base;
+    let col1 = min(base + 1u, last);
+    let col2 = min(base + 2u, last);
+    let col3 = min(base + 3u, last);
+    // Both rows blended first: each output then picks two of the four blended columns.
+    let wy = ty.w1;
+    let v0 = (1.0 - wy) * x4[(row0 + col0) * c4s + c] + wy * x4[(row1 + col0) * c4s + c];
+    let v1 = (1.0 - wy) * x4[(row0 + col1) * c4s + c] + wy * x4[(row1 + col1) * c4s + c];
+    let v2 = (1.0 - wy) * x4[(row0 + col2) * c4s + c] + wy * x4[(row1 + col2) * c4s + c];
+    let v3 = (1.0 - wy) * x4[(row0 + col3) * c4s + c] + wy * x4[(row1 + col3) * c4s + c];
+    let y = b * p.out_rows + r % p.out_rows;
+    for (var j = 0u; j < 4u; j = j + 1u) {
+        let ox = ox0 + j;
+        if (ox < p.out_w) {
+            let tx = linear_taps(ox, p.in_w, sw);
+            let a = pick4(v0, v1, v2, v3, tx.i0 - base);
+            let e = pick4(v0, v1, v2, v3, tx.i1 - base);
+            textureStore(resized, vec2<u32>(ox * c4s + c, y), (1.0 - tx.w1) * a + tx.w1 * e);
+        }
+    }
+}

@@ -206,6 +206,17 @@ pub(crate) fn resize_bilinear_rows_into_texture(
             tex.size()
         );
     }
+    if resize_x4_fits(i[2], out_w, align_corners) {
+        // Whole groups of four output pixels a row (the last group's extra pixels are not stored).
+        let total = i[0] * rows * out_w.div_ceil(4) * 4 * i[3];
+        let p = band_params(x, input, out_h, out_w, row0, rows, align_corners, total)?;
+        return gpu.dispatch(
+            &KernelKey::new("resample", "resize_bilinear_forward_texture_x4"),
+            bytemuck::bytes_of(&p),
+            &[x.ro(3), tex.storage(5)],
+            grid_1d(total / 16, 64),
+        );
+    }
     let total = i[0] * rows * out_w * i[3];
     let p = band_params(x, input, out_h, out_w, row0, rows, align_corners, total)?;
     gpu.dispatch(
@@ -214,6 +225,20 @@ pub(crate) fn resize_bilinear_rows_into_texture(
         &[x.ro(3), tex.storage(5)],
         grid_1d(total / 4, 64),
     )
+}
+
+/// Whether `resize_bilinear_forward_texture_x4` takes a resize from `in_w` to `out_w` columns: the
+/// taps of four consecutive output pixels lie in four input columns where the source step is at
+/// most 2/3 (every upsampling by 1.5 or more, as all of the DPT head's). 0.6 leaves the float
+/// arithmetic of the taps room: the span is then at most floor(frac + 1.8) + 1 <= 3 columns past
+/// the first.
+pub fn resize_x4_fits(in_w: usize, out_w: usize, align_corners: bool) -> bool {
+    let step = match (align_corners, out_w) {
+        (true, 0 | 1) => return false,
+        (true, _) => (in_w - 1) as f64 / (out_w - 1) as f64,
+        (false, _) => in_w as f64 / out_w as f64,
+    };
+    step <= 0.6
 }
 
 /// Writes (or adds) dx [B, H, W, C] from dy [B, OH, OW, C].
