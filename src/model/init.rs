@@ -51,8 +51,13 @@ impl RandomTensors {
     /// The names and shapes of the tensors still to come, without drawing them.
     pub fn names_and_shapes(self) -> impl Iterator<Item = (String, Vec<usize>)> {
         let scope = self.scope;
-        self.todo.filter(move |(n, _)| scope == InitScope::All || n.starts_with("depth_head."))
+        self.todo.filter(move |(n, _)| in_scope(scope, n))
     }
+}
+
+/// Whether `scope` draws the tensor `name` (the head's scope: `depth_head.*` only).
+fn in_scope(scope: InitScope, name: &str) -> bool {
+    scope == InitScope::All || name.starts_with("depth_head.")
 }
 
 impl Iterator for RandomTensors {
@@ -62,10 +67,10 @@ impl Iterator for RandomTensors {
         loop {
             let (name, shape) = self.todo.next()?;
             let n: usize = shape.iter().product();
-            let head = name.starts_with("depth_head.");
-            if self.scope == InitScope::Head && !head {
+            if !in_scope(self.scope, &name) {
                 continue;
             }
+            let head = name.starts_with("depth_head.");
             let rng = &mut self.rng;
             let data: Vec<f32> = if head {
                 let wname = name.replace(".bias", ".weight");

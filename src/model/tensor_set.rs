@@ -127,13 +127,17 @@ impl TensorSet {
     /// None when the set has no such tensor.
     pub fn take(&mut self, name: &str) -> Result<Option<HostTensor>> {
         let Some(entry) = self.entries.remove(name) else { return Ok(None) };
-        let mut data = Vec::with_capacity(entry.shape.iter().product());
+        // A tensor of one part (all but HF's stacked query, key and value) moves in whole.
+        let mut data: Vec<f32> = Vec::new();
         for part in entry.parts {
-            match part {
-                Part::Values(v) if data.is_empty() => data = v,
-                Part::Values(v) => data.extend_from_slice(&v),
-                Part::InFile { dtype, start, end } => data.extend(self.read_file(name, dtype, start, end)?),
-                Part::Random => data.extend(self.draw(name)?),
+            let values = match part {
+                Part::Values(v) => v,
+                Part::InFile { dtype, start, end } => self.read_file(name, dtype, start, end)?,
+                Part::Random => self.draw(name)?,
+            };
+            match data.is_empty() {
+                true => data = values,
+                false => data.extend_from_slice(&values),
             }
         }
         Ok(Some(HostTensor { shape: entry.shape, data }))
