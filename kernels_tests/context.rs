@@ -230,3 +230,77 @@ fn guard_zones_make_a_read_past_a_tensors_end_nan() {
         assert!(got[9..].iter().all(|v| v.is_nan()), "past a's end: {:?}", &got[9..]);
     });
 }
+
+/// `ODGPU_POOL_TRACE` (`gpu::pool_trace`): a traced pass of the tiny model lists every buffer and
+/// texture its pools hand out and take back, and the lines add up to what the pools hold.
+/// (CI also replays a vits pass's trace with tools/pool_sim.py, which checks its replay of the
+/// pools' policies against every line.)
+#[test]
+fn the_pool_trace_lists_every_take_and_return_and_adds_up_to_what_the_pools_hold() {
+    use std::collections::HashMap;
+    odgpu::logging::init_for_tests();
+    let dir = std::env::temp_dir().join(format!("odgpu-pool-trace-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("trace.txt");
+    let adapter = std::env::var("ODGPU_ADAPTER").ok();
+    let options =
+        odgpu::gpu::DeviceOptions { pool_trace: Some(path.clone()), ..odgpu::gpu::DeviceOptions::from_env().unwrap() };
+    let gpu = match odgpu::gpu::Gpu::with_options(adapter.as_deref(), &options) {
+        Ok(g) => g,
+        Err(e) => panic!("kernel tests need a GPU adapter (CI={}): {e:#}", std::env::var("CI").unwrap_or_default()),
+    };
+    odgpu::bench::infer::bench_infer(&gpu, "tiny", 70, 98, 1, false).unwrap();
+    let trace = std::fs::read_to_string(&path).unwrap();
+    let mut lines = trace.lines();
+    assert_eq!(lines.next(), Some(format!("texel_bytes {}", gpu.precision.texel_bytes()).as_str()));
+    // id -> class (buffers) or bytes (textures) of what is taken and not yet returned.
+    let (mut buffers, mut textures) = (HashMap::new(), HashMap::new());
+    let (mut next_buffer, mut next_texture) = (1u64, 1u64);
+    let (mut created, mut held, mut marks, mut reused) = (0u64, 0u64, Vec::new(), 0);
+    for line in lines {
+        let w: Vec<&str> = line.split(' ').collect();
+        match (w[0], w.get(2).copied()) {
+            ("mark", _) => marks.push(line["mark ".len()..].to_string()),
+            ("buffer", Some("take")) => {
+                let (id, bytes, class): (u64, u64, u64) =
+                    (w[1].parse().unwrap(), w[3].parse().unwrap(), w[4].parse().unwrap());
+                assert_eq!(id, next_buffer, "{line}: buffer ids count up");
+                next_buffer += 1;
+                assert!(class >= bytes, "{line}");
+                if w[5] == "new" {
+                    created += 1;
+                    held += class;
+                } else {
+                    assert_eq!(w[5], "reused", "{line}");
+                    reused += 1;
+                }
+                buffers.insert(id, class);
+            }
+            ("buffer", Some(what @ ("free" | "destroy"))) => {
+                let class =
+                    buffers.remove(&w[1].parse::<u64>().unwrap()).unwrap_or_else(|| panic!("{line}: not taken"));
+                if what == "destroy" {
+                    held -= class;
+                }
+            }
+            ("texture", Some("take")) => {
+                let id: u64 = w[1].parse().unwrap();
+                assert_eq!(id, next_texture, "{line}: texture ids count up");
+                next_texture += 1;
+                let texels = w[3].parse::<u64>().unwrap() * w[4].parse::<u64>().unwrap();
+                textures.insert(id, texels * gpu.precision.texel_bytes());
+            }
+            ("texture", Some("free")) => {
+                textures.remove(&w[1].parse::<u64>().unwrap()).unwrap_or_else(|| panic!("{line}: not taken"));
+            }
+            _ => panic!("not a pool trace line: {line:?}"),
+        }
+    }
+    assert_eq!(marks, ["built", "pass 0 encoder", "pass 0 head", "pass 1 encoder", "pass 1 head"]);
+    assert_eq!(created, gpu.buffers_created(), "buffers the trace says were created");
+    assert!(reused > 0, "the second pass reuses the first's buffers");
+    assert_eq!(held, gpu.memory().0, "bytes the pool holds by the trace");
+    assert_eq!(buffers.values().sum::<u64>(), gpu.buffer_live_bytes(), "bytes in live tensors by the trace");
+    assert_eq!(textures.values().sum::<u64>(), gpu.texture_live_bytes(), "bytes in live textures by the trace");
+    let _ = std::fs::remove_dir_all(&dir);
+}

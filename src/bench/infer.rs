@@ -81,6 +81,7 @@ pub fn bench_infer(
     let model = DepthAnything::random_with(gpu, &cfg, 1, true)?;
     gpu.sync()?;
     let (weights_bytes, released_bytes) = model.store.bytes();
+    gpu.trace_mark("built");
     let rss_loaded = super::peak_rss_bytes();
     let image: Vec<f32> = (0..3 * height * width).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
     let x = gpu.upload(&[1, 3, height, width], &image)?;
@@ -96,9 +97,11 @@ pub fn bench_infer(
         gpu.reset_peak_memory();
         let base = gpu.memory().1;
         let t0 = Instant::now();
+        gpu.trace_mark(&format!("pass {rep} encoder"));
         let taps = model.pretrained.forward_taps(&g, &xv)?;
         gpu.sync()?;
         let t1 = Instant::now();
+        gpu.trace_mark(&format!("pass {rep} head"));
         encoder_peak = encoder_peak.max(gpu.memory().1 - base);
         gpu.reset_peak_memory();
         let base = gpu.memory().1;

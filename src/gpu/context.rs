@@ -11,6 +11,7 @@ use anyhow::{anyhow, bail, Context, Result};
 
 use super::guard::{self, SharedGuard, Zone, GUARD_BYTES};
 use super::pool::BufferPool;
+use super::pool_trace::PoolTrace;
 use super::precision::Precision;
 use super::shaders::{KernelKey, ShaderSource};
 use super::texture::TexturePool;
@@ -80,7 +81,7 @@ impl LimitsChoice {
 
 /// How a device is opened: the kernel families allowed, the limits and the guard zones
 /// (`gpu::guard`).
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct DeviceOptions {
     /// false runs the portable kernels even where the adapter has subgroups.
     pub subgroups: bool,
@@ -91,11 +92,14 @@ pub struct DeviceOptions {
     pub guard: bool,
     /// The staged operands' storage (`--precision` of infer and bench infer).
     pub precision: Precision,
+    /// Where the pools write every buffer and texture they hand out and take back
+    /// (`ODGPU_POOL_TRACE`, `gpu::pool_trace`).
+    pub pool_trace: Option<std::path::PathBuf>,
 }
 
 impl DeviceOptions {
     /// What the environment asks for: `ODGPU_KERNELS` the family, `ODGPU_LIMITS` the limits and
-    /// `ODGPU_GUARD` the guard zones.
+    /// `ODGPU_GUARD` the guard zones, `ODGPU_POOL_TRACE` the pools' trace.
     pub fn from_env() -> Result<DeviceOptions> {
         let family = KernelChoice::from_env()?;
         Ok(DeviceOptions {
@@ -104,6 +108,7 @@ impl DeviceOptions {
             limits: LimitsChoice::from_env()?,
             guard: guard::guard_from_env()?,
             precision: Precision::F32,
+            pool_trace: std::env::var_os("ODGPU_POOL_TRACE").filter(|p| !p.is_empty()).map(Into::into),
         })
     }
 }
@@ -606,6 +611,10 @@ impl Gpu {
                 false => eprintln!("odgpu: ignoring the tuning file {}: {why}; the default tiles run", path.display()),
             }
         }
+        let trace = options.pool_trace.as_deref().map(PoolTrace::create).transpose()?;
+        if let Some(t) = &trace {
+            t.line(format_args!("texel_bytes {}", options.precision.texel_bytes()));
+        }
         let uniform_align = limits.min_uniform_buffer_offset_alignment as u64;
         let uniform_ring = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("uniform ring"),
@@ -632,8 +641,8 @@ impl Gpu {
             limits,
             pipelines: RefCell::new(HashMap::new()),
             layouts: RefCell::new(HashMap::new()),
-            pool: Rc::new(RefCell::new(BufferPool::default())),
-            textures: Rc::new(RefCell::new(TexturePool::new(options.precision.texel_bytes()))),
+            pool: Rc::new(RefCell::new(BufferPool::traced(trace.clone()))),
+            textures: Rc::new(RefCell::new(TexturePool::new(options.precision.texel_bytes(), trace))),
             uniform_ring,
             uniform_align,
             recorder: RefCell::new(Recorder {

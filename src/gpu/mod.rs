@@ -3,6 +3,7 @@
 pub mod context;
 pub mod guard;
 pub mod pool;
+pub mod pool_trace;
 pub mod precision;
 pub mod rss;
 pub mod shaders;

@@ -3,6 +3,9 @@
 //! it takes it.
 
 use std::collections::BTreeMap;
+use std::rc::Rc;
+
+use super::pool_trace::PoolTrace;
 
 /// Free buffers by size class, and what the pool holds on the device.
 #[derive(Default)]
@@ -15,6 +18,8 @@ pub struct BufferPool {
     pub peak_live_bytes: u64,
     /// Buffers created (a steady training loop stops creating them after its first step).
     pub created: u64,
+    /// Where every take and return is written (`ODGPU_POOL_TRACE`).
+    pub(crate) trace: Option<Rc<PoolTrace>>,
 }
 
 /// Rounds a request up to its class: 256-byte granules below 64 KiB, then eight classes per
@@ -30,6 +35,10 @@ pub fn size_class(bytes: u64) -> u64 {
 }
 
 impl BufferPool {
+    pub(crate) fn traced(trace: Option<Rc<PoolTrace>>) -> BufferPool {
+        BufferPool { trace, ..Default::default() }
+    }
+
     /// A free buffer for a tensor of `class`, with the class it belongs to: the smallest free one
     /// of that class or up to twice its size (tensors bind their own byte count, not the
     /// buffer's, so a larger buffer serves). Taking only exact classes held a third more than

@@ -28,6 +28,8 @@ struct Storage {
     /// With guard zones on (`gpu::guard`): the zone after the tensor's bytes, and the shared
     /// state that checks it when the tensor is dropped.
     guard: Option<(SharedGuard, Zone)>,
+    /// Its id in the pool's trace (0 untraced).
+    trace_id: u64,
 }
 
 impl Drop for Storage {
@@ -40,7 +42,11 @@ impl Drop for Storage {
             if let Some((guard, zone)) = self.guard.take() {
                 guard.borrow_mut().retire(&b, zone);
             }
-            self.pool.borrow_mut().give_back(self.class, b);
+            let mut pool = self.pool.borrow_mut();
+            if let Some(trace) = &pool.trace {
+                trace.line(format_args!("buffer {} free", self.trace_id));
+            }
+            pool.give_back(self.class, b);
         }
     }
 }
@@ -140,7 +146,11 @@ impl Tensor {
         }
         if !self.storage.released.replace(true) {
             self.buffer().destroy();
-            self.storage.pool.borrow_mut().note_released(self.storage.class);
+            let mut pool = self.storage.pool.borrow_mut();
+            if let Some(trace) = &pool.trace {
+                trace.line(format_args!("buffer {} destroy", self.storage.trace_id));
+            }
+            pool.note_released(self.storage.class);
         }
         Ok(())
     }
@@ -191,6 +201,7 @@ impl Gpu {
         }
         let wanted = size_class(bytes);
         let taken = self.pool.borrow_mut().take(wanted);
+        let how = if taken.is_some() { "reused" } else { "new" };
         let (class, buffer) = match taken {
             Some(found) => found,
             None => {
@@ -198,6 +209,14 @@ impl Gpu {
                 self.pool.borrow_mut().note_created(wanted);
                 (wanted, b)
             }
+        };
+        let trace_id = match &self.pool.borrow().trace {
+            Some(trace) => {
+                let id = trace.new_buffer_id();
+                trace.line(format_args!("buffer {id} take {bytes} {class} {how}"));
+                id
+            }
+            None => 0,
         };
         // A zone only where the binding with it still fits the device's limit.
         let room = buffer.size().min(self.max_binding_bytes());
@@ -215,6 +234,7 @@ impl Gpu {
                 half: RefCell::new(None),
                 released: Cell::new(false),
                 guard,
+                trace_id,
             }),
             shape: shape.to_vec(),
         })
@@ -303,10 +323,20 @@ impl Gpu {
         let p = self.pool.borrow();
         (p.held_bytes, p.peak_live_bytes)
     }
+    /// Bytes of the pool's buffers (by size class) in live tensors now.
+    pub fn buffer_live_bytes(&self) -> u64 {
+        self.pool.borrow().live_bytes
+    }
     pub fn reset_peak_memory(&self) {
         self.pool.borrow_mut().reset_peak();
     }
     pub fn buffers_created(&self) -> u64 {
         self.pool.borrow().created
+    }
+    /// Writes `mark <text>` into the pools' trace, where there is one (`gpu::pool_trace`).
+    pub fn trace_mark(&self, text: &str) {
+        if let Some(trace) = &self.pool.borrow().trace {
+            trace.line(format_args!("mark {text}"));
+        }
     }
 }

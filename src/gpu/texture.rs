@@ -9,6 +9,7 @@ use std::rc::Rc;
 use anyhow::{bail, Result};
 
 use super::context::{Access, Bind, Gpu, Resource};
+use super::pool_trace::PoolTrace;
 use super::Tensor;
 
 pub(crate) struct TexturePool {
@@ -21,11 +22,12 @@ pub(crate) struct TexturePool {
     pub live_bytes: u64,
     /// The most bytes of textures in use at once.
     pub peak_live_bytes: u64,
+    trace: Option<Rc<PoolTrace>>,
 }
 
 impl TexturePool {
-    pub(crate) fn new(texel_bytes: u64) -> TexturePool {
-        TexturePool { free: HashMap::new(), texel_bytes, held_bytes: 0, live_bytes: 0, peak_live_bytes: 0 }
+    pub(crate) fn new(texel_bytes: u64, trace: Option<Rc<PoolTrace>>) -> TexturePool {
+        TexturePool { free: HashMap::new(), texel_bytes, held_bytes: 0, live_bytes: 0, peak_live_bytes: 0, trace }
     }
 }
 
@@ -33,12 +35,17 @@ struct TextureStorage {
     inner: Option<(wgpu::Texture, wgpu::TextureView)>,
     size: (u32, u32),
     pool: Rc<RefCell<TexturePool>>,
+    /// Its id in the pool's trace (0 untraced).
+    trace_id: u64,
 }
 
 impl Drop for TextureStorage {
     fn drop(&mut self) {
         if let Some(t) = self.inner.take() {
             let mut pool = self.pool.borrow_mut();
+            if let Some(trace) = &pool.trace {
+                trace.line(format_args!("texture {} free", self.trace_id));
+            }
             pool.live_bytes -= self.size.0 as u64 * self.size.1 as u64 * pool.texel_bytes;
             pool.free.entry(self.size).or_default().push(t);
         }
@@ -116,6 +123,7 @@ impl Gpu {
             bail!("a {width}x{height} texture is outside this device's 1..{max} texture size");
         }
         let reused = self.textures.borrow_mut().free.get_mut(&(width, height)).and_then(|v| v.pop());
+        let how = if reused.is_some() { "reused" } else { "new" };
         let texel = self.precision.texel_bytes();
         let bytes = width as u64 * height as u64 * texel;
         let inner = match reused {
@@ -130,9 +138,22 @@ impl Gpu {
         let mut pool = self.textures.borrow_mut();
         pool.live_bytes += bytes;
         pool.peak_live_bytes = pool.peak_live_bytes.max(pool.live_bytes);
+        let trace_id = match &pool.trace {
+            Some(trace) => {
+                let id = trace.new_texture_id();
+                trace.line(format_args!("texture {id} take {width} {height} {how}"));
+                id
+            }
+            None => 0,
+        };
         drop(pool);
         Ok(Texture {
-            storage: TextureStorage { inner: Some(inner), size: (width, height), pool: self.textures.clone() },
+            storage: TextureStorage {
+                inner: Some(inner),
+                size: (width, height),
+                pool: self.textures.clone(),
+                trace_id,
+            },
         })
     }
 }
