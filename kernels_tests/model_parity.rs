@@ -128,9 +128,10 @@ fn banded_output_head_matches_the_whole_one() {
     // binding), the last stage runs in bands of rows with a one-row halo: the tiny model's
     // 518x518 output takes nine bands by default, five under an 8 MiB binding limit (and no band
     // budget), and 18 in 2 MiB bands (the last shifted inwards); none may change the depth of the
-    // whole map. path_1 (296x296x16, 5.6 MB) is made in bands too (resize, out_conv and
-    // output_conv1 over each band's window) by default (two bands) and in 2 MiB bands (three),
-    // but whole under the 8 MiB binding limit alone.
+    // whole map. path_1 is made in bands too, by default and in 2 MiB bands: within each of the
+    // tail's bands, resize, out_conv and output_conv1 over the window of path_1 rows that band
+    // reads, so output_conv1's map (296x296x16, 5.6 MB) is never whole; both are whole under the
+    // 8 MiB binding limit alone (the tail in bands).
     with_gpu(|gpu| {
         let ck = open(&fixtures().join("original.safetensors"), &LoadOptions::default()).unwrap();
         let model = ck.build(gpu).unwrap();
@@ -162,8 +163,9 @@ fn banded_output_head_matches_the_whole_one() {
 #[test]
 fn the_banded_tail_reads_rows_of_a_map_too_large_to_bind() {
     // vitl at 1036x1036: output_conv1's 592x592x128 map (171 MiB) is over a 128 MiB binding, so
-    // each band of the tail resizes a copy of the rows it reads. Here the tiny preset at 518x518
-    // (a 296x296x16 map, 5.6 MB) under a 4 MiB binding limit, against the whole head.
+    // each band of the tail resizes rows of it from a buffer that holds only those rows (made
+    // for the band from its window of path_1). Here the tiny preset at 518x518 (a 296x296x16
+    // map, 5.6 MB) under a 4 MiB binding limit, against the whole head.
     use odgpu::model::{DepthAnything, ModelConfig, OutputKind};
     with_each_gpu(|gpu| {
         let cfg = ModelConfig::preset("tiny", OutputKind::Metric { max_depth: 80.0 }).unwrap();

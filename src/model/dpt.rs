@@ -5,7 +5,7 @@ use anyhow::{bail, Result};
 
 use super::config::{HeadConfig, OutputKind};
 use super::params::{Conv2d, ConvTranspose2d, Vb};
-use crate::autograd::{Graph, Var};
+use crate::autograd::{ChainStep, Graph, Var};
 use crate::gpu::Gpu;
 use crate::kernels::conv_chain::ResizeFirst;
 use crate::kernels::resample::{bilinear_input_rows, InputRows};
@@ -238,6 +238,10 @@ impl DptHead {
         } else {
             drop((path4, path3, path2));
         }
+        let (h, w) = (patch * ph, patch * pw);
+        if let Some(depth) = self.stage1_and_tail_in_bands(g, &fused, h, w)? {
+            return Ok(HeadOutput { depth, paths });
+        }
         let out = match self.stage1_in_bands(g, &fused)? {
             Some(out) => out,
             None => {
@@ -256,7 +260,7 @@ impl DptHead {
                 out
             }
         };
-        let depth = self.output_tail(g, &out, patch * ph, patch * pw)?;
+        let depth = self.output_tail(g, &out, h, w)?;
         Ok(HeadOutput { depth, paths })
     }
 
@@ -267,20 +271,12 @@ impl DptHead {
     /// one chain over its window, so that path_1 and output_conv1's staged input exist only a band
     /// at a time; output_conv1's output, half path_1's channels, is assembled whole for the tail.
     fn stage1_in_bands(&self, g: &Graph, fused: &Var) -> Result<Option<Var>> {
-        let (b, h, w, c) = (fused.shape()[0], 2 * fused.shape()[1], 2 * fused.shape()[2], fused.shape()[3]);
-        let out_conv = &self.refinenet[0].out_conv;
-        let oc1 = &self.output_conv1;
-        let params = [&out_conv.weight, out_conv.bias.as_ref().unwrap(), &oc1.weight, oc1.bias.as_ref().unwrap()];
-        let recording = g.records(&[fused]) || params.iter().any(|p| g.records(&[&g.param(p)]));
-        let row_bytes = (w * c * 4) as u64;
-        let budget = g.gpu.band_bytes();
-        if recording || b != 1 || h as u64 * row_bytes <= budget || budget < 3 * row_bytes {
-            return Ok(None);
-        }
-        let steps = [out_conv.step(g, false), oc1.step(g, false)];
-        let c_out = oc1.weight.value.shape()[3];
+        let Some(max_rows) = self.stage1_band_rows(g, fused) else { return Ok(None) };
+        let (h, w) = (2 * fused.shape()[1], 2 * fused.shape()[2]);
+        let steps = self.stage1_steps(g);
+        let c_out = self.output_conv1.weight.value.shape()[3];
         let out = g.gpu.empty(&[1, h, w, c_out])?;
-        for (r0, r1, a, window) in bands(h, (budget / row_bytes) as usize) {
+        for (r0, r1, a, window) in bands(h, max_rows) {
             let (x, input) = resize_input(g, fused, h, a, window)?;
             let rows = ResizeFirst { out_h: h, out_w: w, row0: a, rows: window, align_corners: true, input };
             let x = g.conv2d_chain(&x, Some(rows), &steps, None)?;
@@ -290,13 +286,40 @@ impl DptHead {
         Ok(Some(g.constant(out)))
     }
 
-    /// bilinear to (h, w) -> output_conv2 -> sigmoid x max_depth (or ReLU), on `out`
-    /// [B, 8ph, 8pw, F/2]. Where nothing records and a full-resolution map would exceed
-    /// `Gpu::band_bytes` (4 MiB, never more than one binding), it runs in bands of output rows,
-    /// each with one row of halo on either side for the 3x3 convolution: these are the head's
-    /// largest maps, and a band's are freed before the next is made.
-    fn output_tail(&self, g: &Graph, out: &Var, h: usize, w: usize) -> Result<Var> {
-        let (b, c) = (out.shape()[0], out.shape()[3]);
+    /// The rows a window of `stage1_in_bands` may take, where path_1 is made in bands (nothing
+    /// records, one image, path_1 over `Gpu::band_bytes`); None where it is made whole.
+    fn stage1_band_rows(&self, g: &Graph, fused: &Var) -> Option<usize> {
+        let (b, h, w, c) = (fused.shape()[0], 2 * fused.shape()[1], 2 * fused.shape()[2], fused.shape()[3]);
+        let out_conv = &self.refinenet[0].out_conv;
+        let oc1 = &self.output_conv1;
+        let params = [&out_conv.weight, out_conv.bias.as_ref().unwrap(), &oc1.weight, oc1.bias.as_ref().unwrap()];
+        let recording = g.records(&[fused]) || params.iter().any(|p| g.records(&[&g.param(p)]));
+        let row_bytes = (w * c * 4) as u64;
+        let budget = g.gpu.band_bytes();
+        if recording || b != 1 || h as u64 * row_bytes <= budget || budget < 3 * row_bytes {
+            return None;
+        }
+        Some((budget / row_bytes) as usize)
+    }
+
+    /// refinenet1's out_conv and output_conv1, the chain after path_1's resize.
+    fn stage1_steps(&self, g: &Graph) -> [ChainStep; 2] {
+        [self.refinenet[0].out_conv.step(g, false), self.output_conv1.step(g, false)]
+    }
+
+    /// The tail's chain (output_conv2: the 3x3 conv, then ReLU and the 1x1 conv), and the rows a
+    /// band's window may take where the tail of a [b, .., .., c] map to (h, w) runs in bands
+    /// (None where it runs whole): where nothing records and a full-resolution map would exceed
+    /// `Gpu::band_bytes` or one binding.
+    fn tail_plan(
+        &self,
+        g: &Graph,
+        b: usize,
+        c: usize,
+        recording: bool,
+        h: usize,
+        w: usize,
+    ) -> Result<([ChainStep; 2], Option<usize>)> {
         let widest = c.max(self.cfg.head_hidden);
         let row_bytes = (w * widest * 4) as u64;
         let limit = g.gpu.max_binding_bytes();
@@ -304,14 +327,12 @@ impl DptHead {
         let c0 = &self.output_conv2_0;
         let c2 = &self.output_conv2_2;
         let params = [&c0.weight, c0.bias.as_ref().unwrap(), &c2.weight, c2.bias.as_ref().unwrap()];
-        let recording = g.records(&[out]) || params.iter().any(|p| g.records(&[&g.param(p)]));
-        // The resize, the 3x3 conv, and ReLU then the 1x1 conv: one chain.
+        let recording = recording || params.iter().any(|p| g.records(&[&g.param(p)]));
         let steps = [c0.step(g, false), c2.step(g, true)];
         let whole_fits = (b * h) as u64 * row_bytes <= limit;
         // Bands take one image at a time: a batch that fits one binding runs whole.
         if recording || (whole_fits && (b > 1 || h as u64 * row_bytes <= budget)) {
-            let x = g.conv2d_chain(out, Some(ResizeFirst::whole(h, w, true)), &steps, None)?;
-            return self.activate(g, &x);
+            return Ok((steps, None));
         }
         if b != 1 {
             bail!("a {h}x{w} output needs banded inference, which takes one image at a time (batch {b})");
@@ -320,6 +341,66 @@ impl DptHead {
         if max_rows < 3 {
             bail!("a {w}-pixel-wide output row does not fit this device's {} MiB buffer binding", limit >> 20);
         }
+        Ok((steps, Some(max_rows)))
+    }
+
+    /// output_conv1 and the tail together, in the tail's bands of output rows, where both would
+    /// run in bands: each band's rows of output_conv1's output are made from their own window of
+    /// path_1 (resize, out_conv and output_conv1 as one chain, as in `stage1_in_bands`) and read
+    /// straight by the band's resize, so that map (vits at 518x518: 296x296x32, 11 MiB, the
+    /// pass's largest buffer, which no free buffer of the pool could serve) is never whole. The
+    /// rows where two bands' windows meet are computed for both. None (nothing run) elsewhere.
+    fn stage1_and_tail_in_bands(&self, g: &Graph, fused: &Var, h: usize, w: usize) -> Result<Option<Var>> {
+        if self.stage1_band_rows(g, fused).is_none() {
+            return Ok(None);
+        }
+        let (h1, w1) = (2 * fused.shape()[1], 2 * fused.shape()[2]);
+        let c_out = self.output_conv1.weight.value.shape()[3];
+        let (tail, Some(max_rows)) = self.tail_plan(g, 1, c_out, false, h, w)? else { return Ok(None) };
+        let stage1 = self.stage1_steps(g);
+        // output_conv1's rows that each band's resize reads, and around them the window of path_1
+        // rows its 3x3 convolution needs (its first and last rows, computed against the window's
+        // zero padding, are read only where they are the map's own edge): one height for every
+        // band (the largest; shifted inwards at the map's end), so each band's staged maps are
+        // the same size and the texture pool hands them back from band to band.
+        let reads = |a: usize, window: usize| {
+            let (first, end) = bilinear_input_rows(h1, h, a, window, true);
+            (first.saturating_sub(1), (end + 1).min(h1))
+        };
+        let s_rows =
+            bands(h, max_rows).map(|(_, _, a, window)| reads(a, window)).map(|(s0, s1)| s1 - s0).max().unwrap_or(0);
+        let depth = g.gpu.empty(&[1, h, w, 1])?;
+        for (r0, r1, a, window) in bands(h, max_rows) {
+            let s0 = reads(a, window).0.min(h1 - s_rows);
+            let s1 = s0 + s_rows;
+            let (x, input) = resize_input(g, fused, h1, s0, s1 - s0)?;
+            let rows = ResizeFirst { out_h: h1, out_w: w1, row0: s0, rows: s1 - s0, align_corners: true, input };
+            let out = g.conv2d_chain(&x, Some(rows), &stage1, None)?;
+            drop(x);
+            let input = Some(InputRows { height: h1, first: s0 });
+            let rows = ResizeFirst { out_h: h, out_w: w, row0: a, rows: window, align_corners: true, input };
+            let x = g.conv2d_chain(&out, Some(rows), &tail, None)?;
+            drop(out);
+            let x = self.activate(g, &x)?;
+            // Rows of the band that are its own (the others only fed the 3x3 convolution).
+            g.gpu.copy_elements(&x.value, (r0 - a) * w, &depth, r0 * w, (r1 - r0) * w)?;
+        }
+        Ok(Some(g.constant(depth)))
+    }
+
+    /// bilinear to (h, w) -> output_conv2 -> sigmoid x max_depth (or ReLU), on `out`
+    /// [B, 8ph, 8pw, F/2]. Where nothing records and a full-resolution map would exceed
+    /// `Gpu::band_bytes` (4 MiB, never more than one binding), it runs in bands of output rows,
+    /// each with one row of halo on either side for the 3x3 convolution: these are the head's
+    /// largest maps, and a band's are freed before the next is made.
+    fn output_tail(&self, g: &Graph, out: &Var, h: usize, w: usize) -> Result<Var> {
+        let (b, c) = (out.shape()[0], out.shape()[3]);
+        // The resize, the 3x3 conv, and ReLU then the 1x1 conv: one chain.
+        let (steps, max_rows) = self.tail_plan(g, b, c, g.records(&[out]), h, w)?;
+        let Some(max_rows) = max_rows else {
+            let x = g.conv2d_chain(out, Some(ResizeFirst::whole(h, w, true)), &steps, None)?;
+            return self.activate(g, &x);
+        };
         let depth = g.gpu.empty(&[1, h, w, 1])?;
         for (r0, r1, a, window) in bands(h, max_rows) {
             let (x, input) = resize_input(g, out, h, a, window)?;
