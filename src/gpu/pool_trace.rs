@@ -26,7 +26,8 @@ pub struct PoolTrace {
 }
 
 impl PoolTrace {
-    /// A trace into `path` (created, or emptied).
+    /// A trace into `path` (created, or emptied): `DeviceOptions::pool_trace`, which
+    /// `ODGPU_POOL_TRACE` sets.
     pub fn create(path: &Path) -> Result<Rc<PoolTrace>> {
         let file = File::create(path).with_context(|| format!("cannot create the pool trace {}", path.display()))?;
         Ok(Rc::new(PoolTrace {
@@ -35,14 +36,6 @@ impl PoolTrace {
             next_buffer: Cell::new(0),
             next_texture: Cell::new(0),
         }))
-    }
-
-    /// The trace `ODGPU_POOL_TRACE` asks for, if any.
-    pub fn from_env() -> Result<Option<Rc<PoolTrace>>> {
-        match std::env::var_os("ODGPU_POOL_TRACE") {
-            Some(p) if !p.is_empty() => Ok(Some(PoolTrace::create(Path::new(&p))?)),
-            _ => Ok(None),
-        }
     }
 
     pub(crate) fn new_buffer_id(&self) -> u64 {

@@ -113,7 +113,7 @@ pub struct HeadOutput {
     /// [B, 14 ph, 14 pw, 1]: metres for metric models, relative values otherwise.
     pub depth: Var,
     /// path_4, path_3, path_2, path_1 (path_1 left out where it was made only in bands:
-    /// `DptHead::stage1_in_bands`).
+    /// `DptHead::stage1_and_tail_in_bands`).
     pub paths: Vec<Var>,
 }
 
@@ -242,53 +242,29 @@ impl DptHead {
         if let Some(depth) = self.stage1_and_tail_in_bands(g, &fused, h, w)? {
             return Ok(HeadOutput { depth, paths });
         }
-        let out = match self.stage1_in_bands(g, &fused)? {
-            Some(out) => out,
-            None => {
-                let size = (2 * fused.shape()[1], 2 * fused.shape()[2]);
-                let path1 = g.conv2d_chain(
-                    &fused,
-                    Some(ResizeFirst::whole(size.0, size.1, true)),
-                    &[r[0].out_conv.step(g, false)],
-                    None,
-                )?;
-                drop(fused);
-                let out = self.output_conv1.forward(g, &path1)?;
-                if keep {
-                    paths.push(path1);
-                }
-                out
-            }
-        };
+        let size = (2 * fused.shape()[1], 2 * fused.shape()[2]);
+        let path1 = g.conv2d_chain(
+            &fused,
+            Some(ResizeFirst::whole(size.0, size.1, true)),
+            &[r[0].out_conv.step(g, false)],
+            None,
+        )?;
+        drop(fused);
+        let out = self.output_conv1.forward(g, &path1)?;
+        if keep {
+            paths.push(path1);
+        }
         let depth = self.output_tail(g, &out, h, w)?;
         Ok(HeadOutput { depth, paths })
     }
 
-    /// output_conv1(refinenet1's resize and out_conv of `fused`) in bands of rows, where nothing
-    /// records and path_1 (twice `fused`'s size, `features` channels: 296x296x64 for vits at
-    /// 518x518, 22 MB, the largest map after the last stage's) would exceed `Gpu::band_bytes`;
-    /// None (nothing run) elsewhere. Each band runs resize, out_conv and the 3x3 output_conv1 as
-    /// one chain over its window, so that path_1 and output_conv1's staged input exist only a band
-    /// at a time; output_conv1's output, half path_1's channels, is assembled whole for the tail.
-    fn stage1_in_bands(&self, g: &Graph, fused: &Var) -> Result<Option<Var>> {
-        let Some(max_rows) = self.stage1_band_rows(g, fused) else { return Ok(None) };
-        let (h, w) = (2 * fused.shape()[1], 2 * fused.shape()[2]);
-        let steps = self.stage1_steps(g);
-        let c_out = self.output_conv1.weight.value.shape()[3];
-        let out = g.gpu.empty(&[1, h, w, c_out])?;
-        for (r0, r1, a, window) in bands(h, max_rows) {
-            let (x, input) = resize_input(g, fused, h, a, window)?;
-            let rows = ResizeFirst { out_h: h, out_w: w, row0: a, rows: window, align_corners: true, input };
-            let x = g.conv2d_chain(&x, Some(rows), &steps, None)?;
-            // Rows of the band that are its own (the others only fed the 3x3 convolution).
-            g.gpu.copy_elements(&x.value, (r0 - a) * w * c_out, &out, r0 * w * c_out, (r1 - r0) * w * c_out)?;
-        }
-        Ok(Some(g.constant(out)))
-    }
-
-    /// The rows a window of `stage1_in_bands` may take, where path_1 is made in bands (nothing
-    /// records, one image, path_1 over `Gpu::band_bytes`); None where it is made whole.
-    fn stage1_band_rows(&self, g: &Graph, fused: &Var) -> Option<usize> {
+    /// Whether path_1 (twice `fused`'s size, `features` channels: 296x296x64 for vits at 518x518,
+    /// 22 MB) is made in bands: where nothing records, for one image, and path_1 would exceed
+    /// `Gpu::band_bytes` (a band is at least 3 rows). Its bands are the tail's
+    /// (`stage1_and_tail_in_bands`): the tail's full-resolution map is always the larger (at
+    /// least 196 x features/2 bytes per patch against path_1's 64 x features), so where path_1
+    /// is banded the tail is too.
+    fn path1_in_bands(&self, g: &Graph, fused: &Var) -> bool {
         let (b, h, w, c) = (fused.shape()[0], 2 * fused.shape()[1], 2 * fused.shape()[2], fused.shape()[3]);
         let out_conv = &self.refinenet[0].out_conv;
         let oc1 = &self.output_conv1;
@@ -296,10 +272,7 @@ impl DptHead {
         let recording = g.records(&[fused]) || params.iter().any(|p| g.records(&[&g.param(p)]));
         let row_bytes = (w * c * 4) as u64;
         let budget = g.gpu.band_bytes();
-        if recording || b != 1 || h as u64 * row_bytes <= budget || budget < 3 * row_bytes {
-            return None;
-        }
-        Some((budget / row_bytes) as usize)
+        !(recording || b != 1 || h as u64 * row_bytes <= budget || budget < 3 * row_bytes)
     }
 
     /// refinenet1's out_conv and output_conv1, the chain after path_1's resize.
@@ -346,12 +319,12 @@ impl DptHead {
 
     /// output_conv1 and the tail together, in the tail's bands of output rows, where both would
     /// run in bands: each band's rows of output_conv1's output are made from their own window of
-    /// path_1 (resize, out_conv and output_conv1 as one chain, as in `stage1_in_bands`) and read
+    /// path_1 (resize, out_conv and output_conv1 as one chain over the window) and read
     /// straight by the band's resize, so that map (vits at 518x518: 296x296x32, 11 MiB, the
     /// pass's largest buffer, which no free buffer of the pool could serve) is never whole. The
     /// rows where two bands' windows meet are computed for both. None (nothing run) elsewhere.
     fn stage1_and_tail_in_bands(&self, g: &Graph, fused: &Var, h: usize, w: usize) -> Result<Option<Var>> {
-        if self.stage1_band_rows(g, fused).is_none() {
+        if !self.path1_in_bands(g, fused) {
             return Ok(None);
         }
         let (h1, w1) = (2 * fused.shape()[1], 2 * fused.shape()[2]);
