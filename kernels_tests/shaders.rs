@@ -72,16 +72,13 @@ fn tiled_matmul_validates_for_every_tile_and_operand() {
 fn subgroup_matmul_validates_for_every_subgroup_size() {
     for sg in [4, 8, 16, 32, 64, 128] {
         for (rows, cols) in [(8, 1), (32, 2)] {
-            let text = subgroup_key(sg, rows, cols).source().text;
-            let m = validate(&format!("matmul_subgroup sg={sg} tile={rows}x{cols}"), &text, true);
-            assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
-            for gelu in [false, true] {
-                let text = odgpu::kernels::matmul::texture_out_subgroup_key(sg, rows, cols, gelu).source().text;
-                validate(
-                    &format!("matmul_subgroup into a texture sg={sg} tile={rows}x{cols} gelu={gelu}"),
-                    &text,
-                    true,
-                );
+            for lane_loop in [false, true] {
+                let what = format!("sg={sg} tile={rows}x{cols} lane loop={lane_loop}");
+                let text = subgroup_key(sg, rows, cols, lane_loop).source().text;
+                let m = validate(&format!("matmul_subgroup {what}"), &text, true);
+                assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
+                let text = odgpu::kernels::matmul::scaled_subgroup_key(sg, rows, cols, true, lane_loop).source().text;
+                validate(&format!("matmul_subgroup with column scale {what}"), &text, true);
             }
         }
     }
@@ -113,9 +110,12 @@ fn subgroup_attention_validates_for_the_sizes_it_runs_at() {
     use odgpu::kernels::attention_subgroup_backward::{subgroup_backward_key, Side};
     for (sg, hd4) in [(4, 16), (8, 16), (16, 16), (8, 8), (4, 4)] {
         for tex in [false, true] {
-            let text = attention_key(sg, 16, hd4, tex).source().text;
-            let m = validate(&format!("attention_subgroup sg={sg} hd4={hd4} texture out={tex}"), &text, true);
-            assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
+            for lane_loop in [false, true] {
+                let text = attention_key(sg, 16, hd4, tex, lane_loop).source().text;
+                let what = format!("sg={sg} hd4={hd4} texture out={tex} lane loop={lane_loop}");
+                let m = validate(&format!("attention_subgroup {what}"), &text, true);
+                assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
+            }
         }
         for side in [Side::Query, Side::Key] {
             let key = subgroup_backward_key(side, sg, 16, hd4);
@@ -129,7 +129,7 @@ fn subgroup_attention_validates_for_the_sizes_it_runs_at() {
 #[test]
 fn subgroup_matmul_needs_the_subgroup_capability() {
     // The fallback exists because this kernel cannot run without subgroups.
-    let text = subgroup_key(8, 8, 1).source().text;
+    let text = subgroup_key(8, 8, 1, false).source().text;
     let module = naga::front::wgsl::parse_str(&text).unwrap();
     let r = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
         .validate(&module);

@@ -5,14 +5,15 @@
 //
 // One workgroup is one subgroup of SG lanes and computes ROWS rows x 4*SG columns; lane l owns
 // the four columns 4*(wid.x*SG + l) ... Per K chunk of 4*SG, lane l loads a *different* texel of
-// each A row (k = k0 + 4l .. +3); subgroupBroadcast from each constant lane j then hands every
-// lane the A values of k0 + 4j .. +3, which meet the lane's own B texels. Textures, not storage
+// each A row (k = k0 + 4l .. +3); subgroupShuffle from each lane j (subgroupBroadcast from a
+// constant lane in the convolutions' unrolled form) then hands every lane the A values of
+// k0 + 4j .. +3, which meet the lane's own B texels. Textures, not storage
 // buffers: on llvmpipe a texture load is vectorised, while a storage-buffer load whose address
 // differs between lanes is a per-lane scalar loop (measured 5x slower for this kernel).
 //
-// Prepended by src/kernels/matmul.rs: const SG, ROWS, SCALE_COLS, GELU_OUT. The body marked GENERATED is written out
-// there, unrolled over rows and lanes: subgroupBroadcast needs a constant lane, and llvmpipe
-// keeps private arrays indexed in loops in memory.
+// Prepended by src/kernels/matmul.rs: const SG, ROWS, SCALE_COLS. The body marked GENERATED is written out
+// there, unrolled over rows (llvmpipe keeps private arrays indexed in loops in memory), with a loop
+// over the shuffled lanes (the convolutions, which share the body, unroll the lanes too).
 
 struct Params {
     m: u32,        // rows of this tile that exist
@@ -23,6 +24,10 @@ struct Params {
     alpha: f32,
     c_base: u32,   // first element of this batch entry's C
     c_row0: u32,   // first C row of this tile
+    out_mode: u32, // 0: C goes to c (store4); 1: to out_tex (store_texel); 2: to out_tex through GELU
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -38,7 +43,7 @@ struct Params {
 @group(0) @binding(7) var<storage, read> col_scale: array<f32>;
 
 // The bias and column scale of a lane's four columns, loaded once per column group (the
-// GENERATED body calls col_terms, or bias_terms, after the K loop) instead of once per row in
+// GENERATED body calls col_terms after the K loop) instead of once per row in
 // the store: on llvmpipe each storage load whose address differs between lanes is a per-lane
 // scalar loop.
 struct ColTerms {
@@ -60,11 +65,6 @@ fn bias4(col0: u32) -> vec4<f32> {
     return vec4<f32>(bias_at(col0), bias_at(col0 + 1u), bias_at(col0 + 2u), bias_at(col0 + 3u));
 }
 
-// The texture output's terms: it has no column scale (and no binding for one).
-fn bias_terms(col0: u32) -> ColTerms {
-    return ColTerms(bias4(col0), vec4<f32>(1.0));
-}
-
 fn col_terms(col0: u32) -> ColTerms {
     return ColTerms(bias4(col0), vec4<f32>(scale_at(col0), scale_at(col0 + 1u), scale_at(col0 + 2u), scale_at(col0 + 3u)));
 }
@@ -77,18 +77,20 @@ fn store4(row: u32, col0: u32, v: vec4<f32>, t: ColTerms) {
     c[o] = y;
 }
 
-// The kernels with a texture output store C as the next GEMM's packed A operand instead of in c:
-// texel (col/4, c_row0 + row) holds four columns of a row, zero past n (the next GEMM's K
-// padding), with GELU applied when GELU_OUT. So fc1's output becomes fc2's operand with no
+// A dispatch with a texture output (out_mode 1 or 2) stores C as the next GEMM's packed A operand
+// instead of in c: texel (col/4, c_row0 + row) holds four columns of a row, zero past n (the next
+// GEMM's K padding), with GELU applied in mode 2. So fc1's output becomes fc2's operand with no
 // hidden-layer buffer and no pack pass between them. The store is one texel per lane, where
-// store4 is four scalar stores.
+// store4 is four scalar stores. One pipeline serves every mode (the dispatch binds a stand-in for
+// the output it does not use): on lavapipe each pipeline of this unrolled kernel keeps 25-30 MB
+// of compiled code and LLVM state resident for as long as it lives.
 @group(0) @binding(8) var out_tex: texture_storage_2d<rgba32float, write>;
 
 //@INCLUDE erf
 
 fn out_elem(col: u32, v: f32) -> f32 {
     if (col >= p.n) { return 0.0; }
-    if (GELU_OUT) { return gelu(v); }
+    if (p.out_mode == 2u) { return gelu(v); }
     return v;
 }
 
@@ -97,6 +99,10 @@ fn store_texel(row: u32, col0: u32, v: vec4<f32>, t: ColTerms) {
     let y = p.alpha * v + t.bias;
     let o = vec4<f32>(out_elem(col0, y.x), out_elem(col0 + 1u, y.y), out_elem(col0 + 2u, y.z), out_elem(col0 + 3u, y.w));
     textureStore(out_tex, vec2<u32>(col0 / 4u, p.c_row0 + row), o);
+}
+
+fn store_out(row: u32, col0: u32, v: vec4<f32>, t: ColTerms) {
+    if (p.out_mode == 0u) { store4(row, col0, v, t); } else { store_texel(row, col0, v, t); }
 }
 
 @compute @workgroup_size(SG)

@@ -44,7 +44,7 @@ pub struct TuneArgs {
     #[arg(long, default_value_t = 0.10)]
     margin: f64,
     /// Keep a shape's own tile only where it saves this share of the pass's time in the tuned
-    /// kernels (on lavapipe each extra tile holds some 25-60 MB of compiled pipelines).
+    /// kernels (on lavapipe each extra tile holds up to about 30 MB of compiled pipelines).
     #[arg(long, default_value_t = 0.01)]
     min_gain: f64,
     /// Try the candidates that blew up or failed before on this driver again.

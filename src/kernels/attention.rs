@@ -147,10 +147,10 @@ fn subgroup_rows(gpu: &Gpu, head_dim: usize) -> u32 {
     rows
 }
 
-/// The subgroup forward's body, unrolled over rows, broadcast lanes and column groups.
-/// `texture_out` stores O as the projection's operand texture and no log-sum-exp (inference:
+/// The subgroup forward's body, unrolled over rows and column groups, and over broadcast lanes
+/// unless `lane_loop`. `texture_out` stores O as the projection's operand texture and no log-sum-exp (inference:
 /// only a backward reads it).
-fn subgroup_body(sg: u32, rows: u32, hd4: u32, texture_out: bool) -> String {
+fn subgroup_body(sg: u32, rows: u32, hd4: u32, texture_out: bool, lane_loop: bool) -> String {
     let store = if texture_out { "store_row_texel" } else { "store_row" };
     let groups = hd4 / sg; // vec4 texels of a head per lane, for Q and for O
     let mut s = String::from("    let row0 = wid.x * ROWS;\n    let h = wid.y;\n");
@@ -168,19 +168,40 @@ fn subgroup_body(sg: u32, rows: u32, hd4: u32, texture_out: bool) -> String {
     for r in 0..rows {
         s.push_str(&format!("        var s{r} = vec4<f32>(0.0);\n"));
     }
-    // S = Q K^T: the dims of chunk c, lane j are 4*(c*SG + j) .. +3.
-    for c in 0..groups {
-        for j in 0..sg {
+    // S = Q K^T: the dims of chunk c, lane j are 4*(c*SG + j) .. +3. With `lane_loop`
+    // (`KernelPlan::lane_loop`) the broadcast lanes are a loop (subgroupShuffle from lane j): as
+    // fast on lavapipe (`bench kernels` attention_forward) with an eighth of the code, and
+    // lavapipe keeps a pipeline's compiled code resident for its life (vits 518: 4 MB where the
+    // unrolled form held 33).
+    if lane_loop {
+        for c in 0..groups {
+            s.push_str("        for (var j = 0u; j < SG; j = j + 1u) {\n");
             for t in 0..4 {
                 s.push_str(&format!(
-                    "        let k{c}_{j}_{t} = textureLoad(tkt, vec2<u32>(kx, h * HD4 * 4u + {}u), 0);\n",
-                    4 * (c * sg + j) + t
+                    "            let k{t} = textureLoad(tkt, vec2<u32>(kx, h * HD4 * 4u + 4u * ({c}u * SG + j) + {t}u), 0);\n"
                 ));
             }
             for r in 0..rows {
                 s.push_str(&format!(
-                    "        {{ let a = subgroupBroadcast(q{r}_{c}, {j}u); s{r} = s{r} + a.x * k{c}_{j}_0 + a.y * k{c}_{j}_1 + a.z * k{c}_{j}_2 + a.w * k{c}_{j}_3; }}\n"
+                    "            {{ let a = subgroupShuffle(q{r}_{c}, j); s{r} = s{r} + a.x * k0 + a.y * k1 + a.z * k2 + a.w * k3; }}\n"
                 ));
+            }
+            s.push_str("        }\n");
+        }
+    } else {
+        for c in 0..groups {
+            for j in 0..sg {
+                for t in 0..4 {
+                    s.push_str(&format!(
+                        "        let k{c}_{j}_{t} = textureLoad(tkt, vec2<u32>(kx, h * HD4 * 4u + {}u), 0);\n",
+                        4 * (c * sg + j) + t
+                    ));
+                }
+                for r in 0..rows {
+                    s.push_str(&format!(
+                        "        {{ let a = subgroupBroadcast(q{r}_{c}, {j}u); s{r} = s{r} + a.x * k{c}_{j}_0 + a.y * k{c}_{j}_1 + a.z * k{c}_{j}_2 + a.w * k{c}_{j}_3; }}\n"
+                    ));
+                }
             }
         }
     }
@@ -199,23 +220,44 @@ fn subgroup_body(sg: u32, rows: u32, hd4: u32, texture_out: bool) -> String {
         }
     }
     // O += P V: keys 4j .. 4j+3 of the block come from lane j.
-    for j in 0..sg {
+    if lane_loop {
+        s.push_str("        for (var j = 0u; j < SG; j = j + 1u) {\n");
         for c in 0..groups {
             for t in 0..4 {
                 s.push_str(&format!(
-                    "        let v{j}_{c}_{t} = textureLoad(tv, vec2<u32>(h * HD4 + {c}u * SG + lane, kb * 4u * SG + {}u), 0);\n",
-                    4 * j + t
+                    "            let v{c}_{t} = textureLoad(tv, vec2<u32>(h * HD4 + {c}u * SG + lane, kb * 4u * SG + 4u * j + {t}u), 0);\n"
                 ));
             }
         }
         for r in 0..rows {
-            s.push_str(&format!("        {{ let pb = subgroupBroadcast(e{r}, {j}u);"));
+            s.push_str(&format!("            {{ let pb = subgroupShuffle(e{r}, j);"));
             for c in 0..groups {
                 s.push_str(&format!(
-                    " o{r}_{c} = o{r}_{c} + pb.x * v{j}_{c}_0 + pb.y * v{j}_{c}_1 + pb.z * v{j}_{c}_2 + pb.w * v{j}_{c}_3;"
+                    " o{r}_{c} = o{r}_{c} + pb.x * v{c}_0 + pb.y * v{c}_1 + pb.z * v{c}_2 + pb.w * v{c}_3;"
                 ));
             }
             s.push_str(" }\n");
+        }
+        s.push_str("        }\n");
+    } else {
+        for j in 0..sg {
+            for c in 0..groups {
+                for t in 0..4 {
+                    s.push_str(&format!(
+                        "        let v{j}_{c}_{t} = textureLoad(tv, vec2<u32>(h * HD4 + {c}u * SG + lane, kb * 4u * SG + {}u), 0);\n",
+                        4 * j + t
+                    ));
+                }
+            }
+            for r in 0..rows {
+                s.push_str(&format!("        {{ let pb = subgroupBroadcast(e{r}, {j}u);"));
+                for c in 0..groups {
+                    s.push_str(&format!(
+                        " o{r}_{c} = o{r}_{c} + pb.x * v{j}_{c}_0 + pb.y * v{j}_{c}_1 + pb.z * v{j}_{c}_2 + pb.w * v{j}_{c}_3;"
+                    ));
+                }
+                s.push_str(" }\n");
+            }
         }
     }
     s.push_str("    }\n");
@@ -233,10 +275,13 @@ fn subgroup_body(sg: u32, rows: u32, hd4: u32, texture_out: bool) -> String {
 
 /// The subgroup forward's key (public for the shader validation test); `texture_out` stores O
 /// as the projection GEMM's operand texture (`store_row_texel`) instead of into a buffer.
-pub fn subgroup_key(sg: u32, rows: u32, hd4: u32, texture_out: bool) -> KernelKey {
+pub fn subgroup_key(sg: u32, rows: u32, hd4: u32, texture_out: bool, lane_loop: bool) -> KernelKey {
     KernelKey::new("attention_subgroup", "attention_subgroup_forward")
         .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst HD4: u32 = {hd4}u;\n"))
-        .with_generated(|a| subgroup_body(a[0], a[1], a[2], a[3] == 1), [sg, rows, hd4, texture_out as u32])
+        .with_generated(
+            |a| subgroup_body(a[0], a[1], a[2], a[3] & 1 == 1, a[3] & 2 == 2),
+            [sg, rows, hd4, texture_out as u32 | (lane_loop as u32) << 1],
+        )
 }
 
 /// Where the subgroup forward writes O.
@@ -287,7 +332,7 @@ fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: 
     let (sg_us, rows) = (sg as usize, subgroup_rows(gpu, s.head_dim) as usize);
     let keys_pad = s.tokens.div_ceil(4 * sg_us) * 4 * sg_us;
     let (d, ld) = (s.dim(), 3 * s.dim());
-    let key = subgroup_key(sg, rows as u32, hd4, matches!(out, AttnOut::Texture(_)));
+    let key = subgroup_key(sg, rows as u32, hd4, matches!(out, AttnOut::Texture(_)), gpu.plan().lane_loop);
     for b in 0..s.batch {
         let tq = s.rows_texture_padded(gpu, qkv, b, ld, 0, s.tokens.div_ceil(rows) * rows)?;
         let tv = s.rows_texture_padded(gpu, qkv, b, ld, 2 * d, keys_pad)?;

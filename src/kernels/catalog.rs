@@ -120,10 +120,10 @@ fn subgroup_keys(sg: u32) -> Vec<KernelKey> {
     let limits = wgpu::Limits::default();
     for c in candidates(TunedKernel::Gemm, Some(sg), &limits) {
         if let Config::Tile(rows, c) = c {
-            keys.push(matmul::scaled_subgroup_key(sg, rows, c, false));
-            keys.push(matmul::scaled_subgroup_key(sg, rows, c, true));
-            keys.push(matmul::texture_out_subgroup_key(sg, rows, c, false));
-            keys.push(matmul::texture_out_subgroup_key(sg, rows, c, true));
+            for lane_loop in [false, true] {
+                keys.push(matmul::scaled_subgroup_key(sg, rows, c, false, lane_loop));
+                keys.push(matmul::scaled_subgroup_key(sg, rows, c, true, lane_loop));
+            }
             keys.push(conv2d::weight_grad_key(sg, rows, c));
         }
     }
@@ -136,7 +136,9 @@ fn subgroup_keys(sg: u32) -> Vec<KernelKey> {
         for c in candidates(TunedKernel::Attention, Some(sg), &limits) {
             if let Config::Rows(rows) = c {
                 for texture_out in [false, true] {
-                    keys.push(attention_subgroup_key(sg, rows, hd4, texture_out));
+                    for lane_loop in [false, true] {
+                        keys.push(attention_subgroup_key(sg, rows, hd4, texture_out, lane_loop));
+                    }
                 }
             }
         }
@@ -151,17 +153,15 @@ fn subgroup_keys(sg: u32) -> Vec<KernelKey> {
         let (rows, cols) = plan.gemm_tile;
         // `gemm_tile_for` narrows to one column group where two would leave columns idle.
         for c in [cols, 1] {
-            keys.push(matmul::scaled_subgroup_key(sg, rows, c, false));
-            keys.push(matmul::scaled_subgroup_key(sg, rows, c, true));
-            keys.push(matmul::texture_out_subgroup_key(sg, rows, c, false));
-            keys.push(matmul::texture_out_subgroup_key(sg, rows, c, true));
+            keys.push(matmul::scaled_subgroup_key(sg, rows, c, false, plan.lane_loop));
+            keys.push(matmul::scaled_subgroup_key(sg, rows, c, true, plan.lane_loop));
             keys.push(conv2d::weight_grad_key(sg, rows, c));
         }
         let (rows, cols) = plan.conv_tile;
         keys.push(conv2d::implicit_key(sg, rows, cols));
         for hd4 in HEAD_DIMS4.into_iter().filter(|h| h.is_multiple_of(sg)) {
             for texture_out in [false, true] {
-                keys.push(attention_subgroup_key(sg, plan.attention_rows, hd4, texture_out));
+                keys.push(attention_subgroup_key(sg, plan.attention_rows, hd4, texture_out, plan.lane_loop));
             }
             let rows = plan.attention_backward_rows(hd4 / sg);
             keys.push(subgroup_backward_key(Side::Query, sg, rows, hd4));

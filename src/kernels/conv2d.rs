@@ -346,7 +346,7 @@ pub fn implicit_key(sg: u32, rows: u32, cols: u32) -> KernelKey {
     KernelKey::new("conv2d_subgroup", "conv2d_subgroup_forward")
         .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\n"))
         .with_generated(
-            |a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitA, "store_out", Some("col_terms")),
+            |a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitA, "store_out", Some("col_terms"), false),
             [sg, rows, cols, 0],
         )
 }
@@ -379,7 +379,7 @@ pub fn weight_grad_key(sg: u32, rows: u32, cols: u32) -> KernelKey {
     KernelKey::new("conv2d_subgroup_weight", "conv2d_subgroup_backward_weight")
         .with_consts(format!("const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\n"))
         .with_generated(
-            |a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitB, "store4", None),
+            |a| matmul::subgroup_body(a[0], a[1], a[2], Operands::ImplicitB, "store4", None, false),
             [sg, rows, cols, 0],
         )
 }

@@ -63,6 +63,9 @@ struct TileParams {
     alpha: f32,
     c_base: u32,
     c_row0: u32,
+    /// 0: into C; 1: into an operand texture; 2: the same through GELU (shaders/matmul_subgroup.wgsl).
+    out_mode: u32,
+    _pad: [u32; 3],
 }
 
 /// Shape of one matmul: C[batch] = alpha * op(A) @ op(B) (+ bias) (+ C).
@@ -180,6 +183,7 @@ pub(crate) fn subgroup_body(
     operands: Operands,
     store: &str,
     col_terms: Option<&str>,
+    lane_loop: bool,
 ) -> String {
     let mut s = String::from("    let row0 = wid.y * ROWS;\n");
     for c in 0..cols {
@@ -234,7 +238,35 @@ pub(crate) fn subgroup_body(
     // up to 21 December) keeps twice as many vectors live across the row updates: with 32x2
     // tiles on lavapipe the Linear GEMMs ran about 7 % slower (their time over the unchanged
     // attention's, three profiled vits 518 runs each, 1.86-1.88 against 1.73-1.76).
-    for j in 0..sg {
+    // With `lane_loop` (the adapter's plan, `KernelPlan::lane_loop`) the packed GEMM loops over
+    // the broadcast lanes and takes lane j's A texels with subgroupShuffle: the same speed on
+    // lavapipe as eight unrolled subgroupBroadcasts (fc1, fc2 and qkv by `bench kernels`, three
+    // runs each in turn, 17.1 against 17.1 GFLOP/s) with an eighth of the code, and lavapipe
+    // keeps a pipeline's compiled code and LLVM state resident for the pipeline's life: 27 MB
+    // where the unrolled form held 43 (vits 518, bench infer's growth per pipeline, 23 December).
+    let lane_loop = lane_loop && operands == Operands::Packed;
+    if lane_loop {
+        s.push_str("        for (var j = 0u; j < SG; j = j + 1u) {\n");
+        for c in 0..cols {
+            for t in 0..4 {
+                s.push_str(&format!(
+                    "            let b{t}_{c} = textureLoad(tb, vec2<u32>(col4_{c}, k0 + 4u * j + {t}u), 0);\n"
+                ));
+            }
+            for r in 0..rows {
+                s.push_str(&format!(
+                    "            {{ let s = subgroupShuffle(a{r}, j); \
+                     acc{r}_{c} = acc{r}_{c} + s.x * b0_{c} + s.y * b1_{c} + s.z * b2_{c} + s.w * b3_{c}; }}\n"
+                ));
+            }
+        }
+        s.push_str("        }\n");
+    }
+    // The implicit-im2col operands stay unrolled over the lanes: the convolution's loop form ran
+    // about 15 % slower on lavapipe (`bench kernels` conv2d_3x3, three runs each in turn), and it
+    // saved 6 MB.
+    let unrolled_lanes = if lane_loop { 0 } else { sg };
+    for j in 0..unrolled_lanes {
         for c in 0..cols {
             for t in 0..4 {
                 let q = 4 * j + t;
@@ -277,36 +309,22 @@ pub(crate) fn subgroup_body(
     s
 }
 
-/// The subgroup kernel's key for one subgroup size and tile height (public for the shader
-/// validation test).
-pub fn subgroup_key(sg: u32, rows: u32, cols: u32) -> KernelKey {
-    scaled_subgroup_key(sg, rows, cols, false)
+/// The subgroup kernel's key for one subgroup size and tile height, its lanes unrolled or a
+/// loop (`KernelPlan::lane_loop`; public for the shader validation test). One pipeline stores
+/// into C or into the next GEMM's operand texture, as the dispatch's `out_mode` says.
+pub fn subgroup_key(sg: u32, rows: u32, cols: u32, lane_loop: bool) -> KernelKey {
+    scaled_subgroup_key(sg, rows, cols, false, lane_loop)
 }
 
-/// The same with the per-column scale in the store (`SCALE_COLS`).
-pub fn scaled_subgroup_key(sg: u32, rows: u32, cols: u32, scale_cols: bool) -> KernelKey {
+/// The same with the per-column scale in the store (`SCALE_COLS`; C outputs only).
+pub fn scaled_subgroup_key(sg: u32, rows: u32, cols: u32, scale_cols: bool, lane_loop: bool) -> KernelKey {
     KernelKey::new("matmul_subgroup", "matmul_subgroup_forward")
         .with_consts(format!(
-            "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst SCALE_COLS: bool = {scale_cols};\n\
-             const GELU_OUT: bool = false;\n"
+            "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst SCALE_COLS: bool = {scale_cols};\n"
         ))
         .with_generated(
-            |a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store4", Some("col_terms")),
-            [sg, rows, cols, 0],
-        )
-}
-
-/// The kernel that stores its output as the next GEMM's packed A operand (`store_texel`), with
-/// GELU applied when `gelu`.
-pub fn texture_out_subgroup_key(sg: u32, rows: u32, cols: u32, gelu: bool) -> KernelKey {
-    KernelKey::new("matmul_subgroup", "matmul_subgroup_forward")
-        .with_consts(format!(
-            "const SG: u32 = {sg}u;\nconst ROWS: u32 = {rows}u;\nconst SCALE_COLS: bool = false;\n\
-             const GELU_OUT: bool = {gelu};\n"
-        ))
-        .with_generated(
-            |a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store_texel", Some("bias_terms")),
-            [sg, rows, cols, 1],
+            |a| subgroup_body(a[0], a[1], a[2], Operands::Packed, "store_out", Some("col_terms"), a[3] == 1),
+            [sg, rows, cols, lane_loop as u32],
         )
 }
 
@@ -684,20 +702,29 @@ pub(crate) fn gemm_tiles(
     let k_chunk = k_chunk_of(gpu, sg);
     let m_chunk = (side / rows) * rows;
     let n_tex = b_operand_width(gpu, sg, n);
-    let key = match out {
-        GemmOut::Buffer(_) => scaled_subgroup_key(sg, rows as u32, cols as u32, col_scale.is_some()),
-        GemmOut::Texture { tex, gelu } => {
-            let (w, h) = tex.size();
-            if k > k_chunk || m > h as usize || (w as usize) < n.div_ceil(4) || accumulate || col_scale.is_some() {
-                bail!("matmul: a {m}x{n} (K {k}) GEMM cannot store into a {w}x{h} operand texture");
-            }
-            texture_out_subgroup_key(sg, rows as u32, cols as u32, gelu)
+    let key = scaled_subgroup_key(sg, rows as u32, cols as u32, col_scale.is_some(), gpu.plan().lane_loop);
+    if let GemmOut::Texture { tex, .. } = out {
+        let (w, h) = tex.size();
+        if k > k_chunk || m > h as usize || (w as usize) < n.div_ceil(4) || accumulate || col_scale.is_some() {
+            bail!("matmul: a {m}x{n} (K {k}) GEMM cannot store into a {w}x{h} operand texture");
         }
-    };
+    }
     if col_scale.is_some() && k > k_chunk {
         bail!("matmul: a column-scaled GEMM must fit one K chunk ({k} > {k_chunk})");
     }
     let bias_t = &bias_binding(gpu, bias)?;
+    // One pipeline for both outputs binds both, the unused one a stand-in.
+    let (stand_in_c, stand_in_tex);
+    let (c, out_tex, out_mode) = match out {
+        GemmOut::Buffer(c) => {
+            stand_in_tex = gpu.texture(1, 1)?;
+            (c, &stand_in_tex, 0)
+        }
+        GemmOut::Texture { tex, gelu } => {
+            stand_in_c = gpu.empty(&[4])?;
+            (&stand_in_c, tex, if gelu { 2 } else { 1 })
+        }
+    };
     for k0 in (0..k.max(1)).step_by(k_chunk) {
         let k_end = (k0 + k_chunk).min(k);
         let b_region = b_operand_region(gpu, sg, n, (k0, k_end));
@@ -725,22 +752,23 @@ pub(crate) fn gemm_tiles(
                 alpha,
                 c_base: c_base as u32,
                 c_row0: m0 as u32,
+                out_mode,
+                _pad: [0; 3],
             };
             let groups = [n_tex.div_ceil(sg_us * cols) as u32, m_count.div_ceil(rows) as u32, 1];
-            match out {
-                GemmOut::Buffer(c) => gpu.dispatch(
-                    &key,
-                    bytemuck::bytes_of(&p),
-                    &[bias_t.ro(3), c.rw(4), ta.sampled(5), tb.sampled(6), col_scale.unwrap_or(bias_t).ro(7)],
-                    groups,
-                )?,
-                GemmOut::Texture { tex, .. } => gpu.dispatch(
-                    &key,
-                    bytemuck::bytes_of(&p),
-                    &[bias_t.ro(3), ta.sampled(5), tb.sampled(6), tex.storage(8)],
-                    groups,
-                )?,
-            }
+            gpu.dispatch(
+                &key,
+                bytemuck::bytes_of(&p),
+                &[
+                    bias_t.ro(3),
+                    c.rw(4),
+                    ta.sampled(5),
+                    tb.sampled(6),
+                    col_scale.unwrap_or(bias_t).ro(7),
+                    out_tex.storage(8),
+                ],
+                groups,
+            )?;
         }
     }
     Ok(())

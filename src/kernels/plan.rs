@@ -32,6 +32,14 @@ pub struct KernelPlan {
     /// rows, clamped to 8 ..= `attention_backward_max_rows`.
     pub attention_backward_row_groups: u32,
     pub attention_backward_max_rows: u32,
+    /// The packed subgroup GEMM and the attention forward loop over the lanes they broadcast
+    /// from (`subgroupShuffle` from lane j) instead of unrolling them (`subgroupBroadcast` from
+    /// each constant lane): an eighth of the code at 8 lanes. lavapipe runs both forms at the
+    /// same speed and keeps every pipeline's code resident (vits 518 at f16: 284 MB peak against
+    /// 331-341), while SwiftShader ran the loop form slower (vits 518 f16 37.4 s against 29.9,
+    /// 430 MB against 396, 23 December); a GPU's compiler is not measured, so it keeps the
+    /// unrolled form.
+    pub lane_loop: bool,
     /// The portable (workgroup-memory) GEMM.
     pub tiled_tile: TiledTile,
     pub source: PlanSource,
@@ -49,6 +57,7 @@ const SAFE_DEFAULT: KernelPlan = KernelPlan {
     attention_rows: 8,
     attention_backward_row_groups: 8,
     attention_backward_max_rows: 8,
+    lane_loop: false,
     tiled_tile: TiledTile { wg: 16, rm: 1, cn: 1, bk: 16 },
     source: PlanSource::Default,
 };
@@ -68,6 +77,7 @@ const LAVAPIPE: KernelPlan = KernelPlan {
     attention_rows: 32,
     attention_backward_row_groups: 64,
     attention_backward_max_rows: 32,
+    lane_loop: true,
     tiled_tile: TiledTile { wg: 8, rm: 2, cn: 2, bk: 16 },
     source: PlanSource::Measured("lavapipe"),
 };
@@ -85,6 +95,7 @@ const SWIFTSHADER: KernelPlan = KernelPlan {
     attention_rows: 8,
     attention_backward_row_groups: 8,
     attention_backward_max_rows: 8,
+    lane_loop: false,
     tiled_tile: TiledTile { wg: 8, rm: 2, cn: 2, bk: 16 },
     source: PlanSource::Measured("SwiftShader"),
 };
