@@ -4,8 +4,9 @@
 // One workgroup is one subgroup of SG lanes and computes ROWS query rows of one head. Keys come
 // in blocks of 4*SG: lane l owns keys kb + 4l .. 4l+3, so S = Q K^T gives each lane a vec4 of
 // scores per row. The row max and sum over the block are subgroup reductions. For O += P V, lane
-// l owns the vec4 columns d4 = c*SG + l of the head (c < HD4/SG), and subgroupShuffle from
-// lane j, in a loop over j, hands every lane the probabilities of keys 4j .. 4j+3.
+// l owns the vec4 columns d4 = c*SG + l of the head (c < HD4/SG), and subgroupBroadcast from
+// each constant lane j (subgroupShuffle from lane j where the lanes are a loop) hands every lane
+// the probabilities of keys 4j .. 4j+3.
 //
 // Inputs are textures staged by matmul_pack.wgsl, zero-padded: tq (D/4 x rows padded to ROWS)
 // and tv (D/4 x keys padded to 4*SG) hold texel (h*HD4 + d4, token); tkt (keys/4 x D) holds K
@@ -13,7 +14,8 @@
 //
 // Prepended by src/kernels/attention.rs: const SG, ROWS, HD4. The body marked GENERATED is
 // written out there, unrolled over rows and column groups (llvmpipe keeps private arrays indexed
-// in loops in memory), with a loop over the shuffled lanes.
+// in loops in memory), and over the broadcast lanes or, where KernelPlan::lane_loop says
+// (lavapipe), with a loop over them.
 
 //@INCLUDE attention_params
 

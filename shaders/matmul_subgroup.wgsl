@@ -5,15 +5,16 @@
 //
 // One workgroup is one subgroup of SG lanes and computes ROWS rows x 4*SG columns; lane l owns
 // the four columns 4*(wid.x*SG + l) ... Per K chunk of 4*SG, lane l loads a *different* texel of
-// each A row (k = k0 + 4l .. +3); subgroupShuffle from each lane j (subgroupBroadcast from a
-// constant lane in the convolutions' unrolled form) then hands every lane the A values of
-// k0 + 4j .. +3, which meet the lane's own B texels. Textures, not storage
+// each A row (k = k0 + 4l .. +3); subgroupBroadcast from each constant lane j (or, where the
+// adapter's plan loops over the lanes, subgroupShuffle from lane j) then hands every lane the A
+// values of k0 + 4j .. +3, which meet the lane's own B texels. Textures, not storage
 // buffers: on llvmpipe a texture load is vectorised, while a storage-buffer load whose address
 // differs between lanes is a per-lane scalar loop (measured 5x slower for this kernel).
 //
 // Prepended by src/kernels/matmul.rs: const SG, ROWS, SCALE_COLS. The body marked GENERATED is written out
-// there, unrolled over rows (llvmpipe keeps private arrays indexed in loops in memory), with a loop
-// over the shuffled lanes (the convolutions, which share the body, unroll the lanes too).
+// there, unrolled over rows (llvmpipe keeps private arrays indexed in loops in memory) and over
+// the broadcast lanes, or with a loop over the lanes where KernelPlan::lane_loop says (lavapipe;
+// the convolutions, which share the body, always unroll them).
 
 struct Params {
     m: u32,        // rows of this tile that exist
@@ -82,8 +83,8 @@ fn store4(row: u32, col0: u32, v: vec4<f32>, t: ColTerms) {
 // GEMM's K padding), with GELU applied in mode 2. So fc1's output becomes fc2's operand with no
 // hidden-layer buffer and no pack pass between them. The store is one texel per lane, where
 // store4 is four scalar stores. One pipeline serves every mode (the dispatch binds a stand-in for
-// the output it does not use): on lavapipe each pipeline of this unrolled kernel keeps 25-30 MB
-// of compiled code and LLVM state resident for as long as it lives.
+// the output it does not use): on lavapipe each pipeline of this kernel keeps 25-30 MB of
+// compiled code and LLVM state resident for as long as it lives.
 @group(0) @binding(8) var out_tex: texture_storage_2d<rgba32float, write>;
 
 //@INCLUDE erf

@@ -148,8 +148,8 @@ fn subgroup_rows(gpu: &Gpu, head_dim: usize) -> u32 {
 }
 
 /// The subgroup forward's body, unrolled over rows and column groups, and over broadcast lanes
-/// unless `lane_loop`. `texture_out` stores O as the projection's operand texture and no log-sum-exp (inference:
-/// only a backward reads it).
+/// unless `lane_loop`. `texture_out` stores O as the projection's operand texture and no
+/// log-sum-exp (inference: only a backward reads it).
 fn subgroup_body(sg: u32, rows: u32, hd4: u32, texture_out: bool, lane_loop: bool) -> String {
     let store = if texture_out { "store_row_texel" } else { "store_row" };
     let groups = hd4 / sg; // vec4 texels of a head per lane, for Q and for O

@@ -169,9 +169,10 @@ pub(crate) enum Operands {
     ImplicitB,
 }
 
-/// The GEMM body, unrolled over the rows, the lane's column groups and the SG broadcast lanes;
-/// `store` is the WGSL function that stores a lane's vec4 of a row (`store4`, or `store_texel`
-/// for a texture output). With `col_terms`, that WGSL function of a column group's first column
+/// The GEMM body, unrolled over the rows, the lane's column groups and the SG broadcast lanes
+/// (the lanes a loop instead with `lane_loop`, for packed operands only); `store` is the WGSL
+/// function that stores a lane's vec4 of a row (`store4`, `store_texel` for a texture output,
+/// or `store_out`, which picks one of the two by the dispatch's parameters). With `col_terms`, that WGSL function of a column group's first column
 /// gives the per-column terms of the store (bias, column scale) once per column group, and the
 /// store takes them as a fourth argument: loaded in the store they were loaded again for every
 /// row, and on llvmpipe each storage load whose address differs between lanes is a per-lane
