@@ -8,6 +8,7 @@ use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::attention_subgroup_backward::attention_subgroup_backward;
+use super::lanes::for_each_lane;
 use super::matmul::{self, PackParams};
 use super::matmul_tiled::{matmul_tiled_into, BatchLayout, OperandA, TiledGemm};
 use super::softmax::{self, LsePlacement};
@@ -173,37 +174,28 @@ fn subgroup_body(sg: u32, rows: u32, hd4: u32, texture_out: bool, lane_loop: boo
     // fast on lavapipe (`bench kernels` attention_forward) with an eighth of the code, and
     // lavapipe keeps a pipeline's compiled code resident for its life (vits 518: 4 MB where the
     // unrolled form held 33).
-    if lane_loop {
-        for c in 0..groups {
-            s.push_str("        for (var j = 0u; j < SG; j = j + 1u) {\n");
+    for c in 0..groups {
+        for_each_lane(&mut s, sg, lane_loop, |s, lane| {
+            let i = lane.indent();
+            let k: Vec<String> = (0..4).map(|t| lane.name(&format!("k{c}_{t}"))).collect();
             for t in 0..4 {
                 s.push_str(&format!(
-                    "            let k{t} = textureLoad(tkt, vec2<u32>(kx, h * HD4 * 4u + 4u * ({c}u * SG + j) + {t}u), 0);\n"
+                    "{i}let {} = textureLoad(tkt, vec2<u32>(kx, h * HD4 * 4u + {}), 0);\n",
+                    k[t as usize],
+                    lane.offset(4, 4 * c * sg + t)
                 ));
             }
             for r in 0..rows {
                 s.push_str(&format!(
-                    "            {{ let a = subgroupShuffle(q{r}_{c}, j); s{r} = s{r} + a.x * k0 + a.y * k1 + a.z * k2 + a.w * k3; }}\n"
+                    "{i}{{ let a = {}; s{r} = s{r} + a.x * {} + a.y * {} + a.z * {} + a.w * {}; }}\n",
+                    lane.take(&format!("q{r}_{c}")),
+                    k[0],
+                    k[1],
+                    k[2],
+                    k[3]
                 ));
             }
-            s.push_str("        }\n");
-        }
-    } else {
-        for c in 0..groups {
-            for j in 0..sg {
-                for t in 0..4 {
-                    s.push_str(&format!(
-                        "        let k{c}_{j}_{t} = textureLoad(tkt, vec2<u32>(kx, h * HD4 * 4u + {}u), 0);\n",
-                        4 * (c * sg + j) + t
-                    ));
-                }
-                for r in 0..rows {
-                    s.push_str(&format!(
-                        "        {{ let a = subgroupBroadcast(q{r}_{c}, {j}u); s{r} = s{r} + a.x * k{c}_{j}_0 + a.y * k{c}_{j}_1 + a.z * k{c}_{j}_2 + a.w * k{c}_{j}_3; }}\n"
-                    ));
-                }
-            }
-        }
+        });
     }
     // Online softmax over the block.
     for r in 0..rows {
@@ -220,46 +212,32 @@ fn subgroup_body(sg: u32, rows: u32, hd4: u32, texture_out: bool, lane_loop: boo
         }
     }
     // O += P V: keys 4j .. 4j+3 of the block come from lane j.
-    if lane_loop {
-        s.push_str("        for (var j = 0u; j < SG; j = j + 1u) {\n");
+    for_each_lane(&mut s, sg, lane_loop, |s, lane| {
+        let i = lane.indent();
+        let v = |c: u32, t: u32| lane.name(&format!("v{c}_{t}"));
         for c in 0..groups {
             for t in 0..4 {
                 s.push_str(&format!(
-                    "            let v{c}_{t} = textureLoad(tv, vec2<u32>(h * HD4 + {c}u * SG + lane, kb * 4u * SG + 4u * j + {t}u), 0);\n"
+                    "{i}let {} = textureLoad(tv, vec2<u32>(h * HD4 + {c}u * SG + lane, kb * 4u * SG + {}), 0);\n",
+                    v(c, t),
+                    lane.offset(4, t)
                 ));
             }
         }
         for r in 0..rows {
-            s.push_str(&format!("            {{ let pb = subgroupShuffle(e{r}, j);"));
+            s.push_str(&format!("{i}{{ let pb = {};", lane.take(&format!("e{r}"))));
             for c in 0..groups {
                 s.push_str(&format!(
-                    " o{r}_{c} = o{r}_{c} + pb.x * v{c}_0 + pb.y * v{c}_1 + pb.z * v{c}_2 + pb.w * v{c}_3;"
+                    " o{r}_{c} = o{r}_{c} + pb.x * {} + pb.y * {} + pb.z * {} + pb.w * {};",
+                    v(c, 0),
+                    v(c, 1),
+                    v(c, 2),
+                    v(c, 3)
                 ));
             }
             s.push_str(" }\n");
         }
-        s.push_str("        }\n");
-    } else {
-        for j in 0..sg {
-            for c in 0..groups {
-                for t in 0..4 {
-                    s.push_str(&format!(
-                        "        let v{j}_{c}_{t} = textureLoad(tv, vec2<u32>(h * HD4 + {c}u * SG + lane, kb * 4u * SG + {}u), 0);\n",
-                        4 * j + t
-                    ));
-                }
-            }
-            for r in 0..rows {
-                s.push_str(&format!("        {{ let pb = subgroupBroadcast(e{r}, {j}u);"));
-                for c in 0..groups {
-                    s.push_str(&format!(
-                        " o{r}_{c} = o{r}_{c} + pb.x * v{j}_{c}_0 + pb.y * v{j}_{c}_1 + pb.z * v{j}_{c}_2 + pb.w * v{j}_{c}_3;"
-                    ));
-                }
-                s.push_str(" }\n");
-            }
-        }
-    }
+    });
     s.push_str("    }\n");
     for r in 0..rows {
         s.push_str(&format!("    let inv{r} = 1.0 / l{r};\n"));

@@ -7,6 +7,7 @@ use std::rc::Rc;
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
+use super::lanes::{for_each_lane, Lane};
 use super::matmul_tiled::{matmul_tiled_into, BatchLayout, OperandA, TiledGemm};
 use super::{attention, ensure_u32, flag, layernorm};
 use crate::gpu::{Bind, Gpu, KernelKey, Tensor, Texture};
@@ -245,56 +246,47 @@ pub(crate) fn subgroup_body(
     // runs each in turn, 17.1 against 17.1 GFLOP/s) with an eighth of the code, and lavapipe
     // keeps a pipeline's compiled code and LLVM state resident for the pipeline's life: 27 MB
     // where the unrolled form held 43 (vits 518, bench infer's growth per pipeline, 23 December).
-    let lane_loop = lane_loop && operands == Operands::Packed;
-    if lane_loop {
-        s.push_str("        for (var j = 0u; j < SG; j = j + 1u) {\n");
-        for c in 0..cols {
-            for t in 0..4 {
-                s.push_str(&format!(
-                    "            let b{t}_{c} = textureLoad(tb, vec2<u32>(col4_{c}, k0 + 4u * j + {t}u), 0);\n"
-                ));
-            }
-            for r in 0..rows {
-                s.push_str(&format!(
-                    "            {{ let s = subgroupShuffle(a{r}, j); \
-                     acc{r}_{c} = acc{r}_{c} + s.x * b0_{c} + s.y * b1_{c} + s.z * b2_{c} + s.w * b3_{c}; }}\n"
-                ));
-            }
-        }
-        s.push_str("        }\n");
-    }
     // The implicit-im2col operands stay unrolled over the lanes: the convolution's loop form ran
     // about 15 % slower on lavapipe (`bench kernels` conv2d_3x3, three runs each in turn), and it
     // saved 6 MB.
-    let unrolled_lanes = if lane_loop { 0 } else { sg };
-    for j in 0..unrolled_lanes {
+    let lane_loop = lane_loop && operands == Operands::Packed;
+    for_each_lane(&mut s, sg, lane_loop, |s, lane| {
+        let i = lane.indent();
         for c in 0..cols {
+            let b: Vec<String> = (0..4).map(|t| lane.name(&format!("b{t}_{c}"))).collect();
             for t in 0..4 {
-                let q = 4 * j + t;
-                if operands == Operands::ImplicitB && c == 0 {
-                    // The output pixel of k row q: the same for every lane and column group.
-                    s.push_str(&format!(
-                        "        let q{q} = p.k_base + k0 + {q}u; let qok{q} = q{q} < p.k_end; let qx{q} = q{q} % p.out_w; \
-                         let qt{q} = q{q} / p.out_w; let qy{q} = i32((qt{q} % p.out_h) * p.stride) - i32(p.pad); \
-                         let qxs{q} = i32(qx{q} * p.stride) - i32(p.pad); let qrow{q} = i32((qt{q} / p.out_h) * p.in_h);\n"
-                    ));
-                }
-                let load = match operands {
-                    Operands::ImplicitB => {
+                let load = match (operands, lane) {
+                    (Operands::ImplicitB, Lane::Fixed(j)) => {
+                        let q = 4 * j + t;
+                        if c == 0 {
+                            // The output pixel of k row q: the same for every lane and column group.
+                            s.push_str(&format!(
+                                "{i}let q{q} = p.k_base + k0 + {q}u; let qok{q} = q{q} < p.k_end; let qx{q} = q{q} % p.out_w; \
+                                 let qt{q} = q{q} / p.out_w; let qy{q} = i32((qt{q} % p.out_h) * p.stride) - i32(p.pad); \
+                                 let qxs{q} = i32(qx{q} * p.stride) - i32(p.pad); let qrow{q} = i32((qt{q} / p.out_h) * p.in_h);\n"
+                            ));
+                        }
                         format!("load_im2col(qok{q} & bok{c}, qrow{q}, qy{q}, qxs{q}, bky{c}, bkx{c}, bc4_{c})")
                     }
-                    _ => format!("textureLoad(tb, vec2<u32>(col4_{c}, k0 + {q}u), 0)"),
+                    (Operands::ImplicitB, Lane::Loop) => {
+                        unreachable!("the implicit B operand is unrolled over the lanes")
+                    }
+                    _ => format!("textureLoad(tb, vec2<u32>(col4_{c}, k0 + {}), 0)", lane.offset(4, t)),
                 };
-                s.push_str(&format!("        let b{j}_{t}_{c} = {load};\n"));
+                s.push_str(&format!("{i}let {} = {load};\n", b[t as usize]));
             }
             for r in 0..rows {
                 s.push_str(&format!(
-                    "        {{ let s = subgroupBroadcast(a{r}, {j}u); \
-                     acc{r}_{c} = acc{r}_{c} + s.x * b{j}_0_{c} + s.y * b{j}_1_{c} + s.z * b{j}_2_{c} + s.w * b{j}_3_{c}; }}\n"
+                    "{i}{{ let s = {}; acc{r}_{c} = acc{r}_{c} + s.x * {} + s.y * {} + s.z * {} + s.w * {}; }}\n",
+                    lane.take(&format!("a{r}")),
+                    b[0],
+                    b[1],
+                    b[2],
+                    b[3]
                 ));
             }
         }
-    }
+    });
     s.push_str("    }\n");
     let terms_arg = |c: u32| if col_terms.is_some() { format!(", terms{c}") } else { String::new() };
     if let Some(f) = col_terms {

@@ -11,6 +11,7 @@ pub mod conv_chain;
 pub mod conv_transpose2d;
 pub mod elementwise;
 pub mod half;
+pub(crate) mod lanes;
 pub mod layernorm;
 pub mod loss;
 pub mod matmul;
