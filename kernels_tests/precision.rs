@@ -144,9 +144,12 @@ fn f16_on_the_portable_kernels_holds_the_linear_weights_in_16_bits() {
     let after = g16.memory().0;
     assert!(after < held && held - after >= bytes * 4 / 10, "held {held} B before, {after} B after");
     drop(model);
-    let (want, got) = (random_depth(&g32, "tiny", 518), random_depth(&g16, "tiny", 518));
+    // At 182x182: the portable family's depth at 518 is f16_random_tiny_model_at_518's, which
+    // CI runs on it (lavapipe's portable pass); this one runs on SwiftShader's subgroup pass too,
+    // where two portable forwards at 518 took five minutes.
+    let (want, got) = (random_depth(&g32, "tiny", 182), random_depth(&g16, "tiny", 182));
     let (median, max) = relative_errors(&got, &want);
-    eprintln!("f16 against f32, random tiny at 518 (portable): median {median:.2e}, max {max:.2e}");
+    eprintln!("f16 against f32, random tiny at 182 (portable): median {median:.2e}, max {max:.2e}");
     assert!(median <= 1e-3 && max <= 1e-2, "median {median:.2e}, largest {max:.2e}");
     // A random model's depth hardly depends on its encoder, so that the 16-bit weights were
     // read shows in the encoder's last tap: rounded (not equal), and close.
