@@ -1,6 +1,7 @@
 //! `odgpu tune` end to end on the tiny preset: the file it writes is read by a second process,
 //! whose kernels run at the file's tiles; a wrong candidate (the test hook) is refused and
-//! remembered; foreign, outdated and corrupt files are ignored with one line, never a panic.
+//! remembered, and a fast one whose compile takes too much memory (the other hook) is left out;
+//! foreign, outdated and corrupt files are ignored with one line, never a panic.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -88,14 +89,21 @@ fn tune_writes_a_file_that_a_second_process_uses_and_refuses_a_wrong_candidate()
     let (before, _) = bench_tiles(&cache, &[]);
     assert!(!before.is_empty() && before.iter().all(|t| t.ends_with("(plan)")), "{before:?}");
 
-    // Tune, with the test hook corrupting the result of one GEMM candidate.
+    // Tune, with the test hooks corrupting the result of one GEMM candidate and making another
+    // one twice as fast with a compile 100 GB heavier than it took.
     let (o, e) = ok(&odgpu(
         &cache,
         &["tune", "--preset", "tiny", "--size", "56", "--reps", "1"],
-        &[("ODGPU_TUNE_TEST_WRONG", "gemm:16x1")],
+        &[("ODGPU_TUNE_TEST_WRONG", "gemm:16x1"), ("ODGPU_TUNE_TEST_HEAVY", "gemm:16x2")],
     ));
     let text = format!("{o}{e}");
     assert!(text.contains("gemm 16x1: refused: wrong: C element 0"), "{text}");
+    // The heavy one was the fastest by far (so time alone would have chosen it) and is left out.
+    let line = text.lines().find(|l| l.trim_start().starts_with("gemm 16x2: ") && l.contains("per pass"));
+    let line = line.unwrap_or_else(|| panic!("no timing line for gemm 16x2: {text}"));
+    let ratio: f64 = line.split(", ").nth(1).and_then(|r| r.split_whitespace().next()).unwrap().parse().unwrap();
+    assert!(ratio < 0.8 && line.contains("compile +1000"), "{line}");
+    assert!(text.contains("gemm 16x2: left out: its compile took +1000"), "{text}");
     let path = tuning_file(&cache);
     let file = TuningFile::read(&path).unwrap().unwrap();
     assert!(file.refused.iter().any(|r| r.kernel.name() == "gemm" && r.config == "16x1" && r.why.starts_with("wrong")));
@@ -104,7 +112,11 @@ fn tune_writes_a_file_that_a_second_process_uses_and_refuses_a_wrong_candidate()
         let any = any.unwrap_or_else(|| panic!("{kernel}: no choice for any shape: {:?}", file.choices));
         assert!(any.ms > 0.0 && any.default_ms.is_some(), "{any:?}");
     }
-    assert!(!file.choices.iter().any(|c| c.kernel.name() == "gemm" && c.config == "16x1"), "{:?}", file.choices);
+    assert!(
+        !file.choices.iter().any(|c| c.kernel.name() == "gemm" && (c.config == "16x1" || c.config == "16x2")),
+        "{:?}",
+        file.choices
+    );
 
     // A second process reads it: info shows it, every tuned kernel runs at the file's tile (its
     // own shape's where the file has one, else the any-shape tile, which the GEMM may narrow to

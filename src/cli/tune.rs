@@ -47,6 +47,11 @@ pub struct TuneArgs {
     /// kernels (on lavapipe each extra tile holds up to about 30 MB of compiled pipelines).
     #[arg(long, default_value_t = 0.01)]
     min_gain: f64,
+    /// Leave out a tile whose compile took more than this many MB of resident memory above the
+    /// plan's tile's (on SwiftShader a 32-row GEMM's compile took 200 MB more than the plan's
+    /// 16 rows, which every pass then peaks at); its time does not matter then.
+    #[arg(long, default_value_t = 64)]
+    max_extra_mb: u64,
     /// Try the candidates that blew up or failed before on this driver again.
     #[arg(long)]
     retry_refused: bool,
@@ -77,6 +82,7 @@ pub fn run(gpu: &Gpu, device_args: Vec<String>, args: &TuneArgs) -> Result<()> {
         reps: args.reps.max(1),
         margin: args.margin.max(0.0),
         min_gain: args.min_gain.max(0.0),
+        max_extra_mb: args.max_extra_mb,
         retry_refused: args.retry_refused,
         out: args.out.clone(),
         device_args,
@@ -122,16 +128,18 @@ pub struct TuneCandidateArgs {
     reps: usize,
 }
 
-/// The child: prints one `TIME {json}` line per shape of its kernel; an error (exit 1) when the
-/// candidate does not build, is wrong or fails.
+/// The child: prints one `TIME {json}` line per shape of its kernel and one `COMPILE {json}`
+/// line; an error (exit 1) when the candidate does not build, is wrong or fails.
 pub fn run_child(gpu: &Gpu, args: &TuneCandidateArgs) -> Result<()> {
     let kernel = TunedKernel::parse(&args.kernel)?;
     let config = Config::parse(kernel, &args.config)?;
     let text = std::fs::read_to_string(&args.shapes).with_context(|| format!("reading {}", args.shapes.display()))?;
     let shapes: Vec<Tunable> =
         serde_json::from_str(&text).with_context(|| format!("{} is not a list of shapes", args.shapes.display()))?;
-    for t in run_candidate(gpu, kernel, config, &shapes, args.reps)? {
+    let (times, cost) = run_candidate(gpu, kernel, config, &shapes, args.reps)?;
+    for t in times {
         println!("TIME {}", serde_json::to_string(&t)?);
     }
+    println!("COMPILE {}", serde_json::to_string(&cost)?);
     Ok(())
 }

@@ -15,6 +15,11 @@ use crate::reference;
 /// The test hook `kernel:config` (e.g. `gemm:16x1`): that candidate's result is corrupted
 /// before its check, as a wrong kernel's would be, so that a test sees the tuner refuse it.
 pub const WRONG_HOOK_ENV: &str = "ODGPU_TUNE_TEST_WRONG";
+/// The test hook `kernel:config`: that candidate reports half its measured times and a compile
+/// peak 100 GB higher than it took, so that a test sees the tuner leave a fast tile out for the
+/// memory its compile takes.
+pub const HEAVY_HOOK_ENV: &str = "ODGPU_TUNE_TEST_HEAVY";
+const HEAVY_HOOK_MB: u64 = 100_000;
 
 /// Subgroup tiles tried for the GEMM and the convolution: rows per workgroup x vec4 column
 /// groups per lane.
@@ -201,11 +206,36 @@ fn check_case(gpu: &Gpu, kernel: TunedKernel, config: Config) -> Result<usize> {
     }
 }
 
+/// The most resident memory one of the candidate's pipelines took to compile, in MB above the
+/// process's before that compile: what the child measured, None where /proc does not say.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+pub struct CompileCost {
+    pub peak_mb: Option<u64>,
+}
+
+impl CompileCost {
+    /// Takes in the compiles the device measured from index `from` on.
+    fn take(&mut self, gpu: &Gpu, from: usize) {
+        for c in gpu.compiles().iter().skip(from) {
+            if let Some(b) = c.peak_bytes {
+                self.peak_mb = Some(self.peak_mb.unwrap_or(0).max(b >> 20));
+            }
+        }
+    }
+}
+
 /// Median milliseconds of `reps` runs of `f` at the candidate's tiles and at the plan's, in
 /// turn (A B A B ...) after a warm-up run of each, each run waited for. The plan's time taken in
 /// the same process and the same seconds is what makes candidates comparable on a machine
-/// whose speed drifts (this project's VM: 1.5x within minutes).
-fn time_ms(gpu: &Gpu, reps: usize, tiles: &TunedTiles, mut f: impl FnMut() -> Result<()>) -> Result<(f64, f64)> {
+/// whose speed drifts (this project's VM: 1.5x within minutes). The compiles of the candidate's
+/// warm-up go into `cost` (the plan's are measured in the plan's own child).
+fn time_ms(
+    gpu: &Gpu,
+    reps: usize,
+    tiles: &TunedTiles,
+    cost: &mut CompileCost,
+    mut f: impl FnMut() -> Result<()>,
+) -> Result<(f64, f64)> {
     let mut run = |t: &TunedTiles| -> Result<f64> {
         gpu.set_tuning(t.clone());
         let start = std::time::Instant::now();
@@ -214,7 +244,9 @@ fn time_ms(gpu: &Gpu, reps: usize, tiles: &TunedTiles, mut f: impl FnMut() -> Re
         Ok(start.elapsed().as_secs_f64() * 1e3)
     };
     let plan = TunedTiles::default();
+    let compiled = gpu.compiles().len();
     run(tiles)?;
+    cost.take(gpu, compiled);
     run(&plan)?;
     let (mut c, mut p) = (Vec::new(), Vec::new());
     for _ in 0..reps.max(1) {
@@ -230,7 +262,13 @@ fn time_ms(gpu: &Gpu, reps: usize, tiles: &TunedTiles, mut f: impl FnMut() -> Re
 }
 
 /// Times the candidate (`tiles`) and the plan on one recorded shape.
-pub fn time_shape(gpu: &Gpu, shape: &Tunable, reps: usize, tiles: &TunedTiles) -> Result<(f64, f64)> {
+pub fn time_shape(
+    gpu: &Gpu,
+    shape: &Tunable,
+    reps: usize,
+    tiles: &TunedTiles,
+    cost: &mut CompileCost,
+) -> Result<(f64, f64)> {
     match *shape {
         Tunable::Gemm { m, n, k } | Tunable::PortableGemm { m, n, k } => {
             let s = MatmulShape { trans_b: true, ..MatmulShape::new(m, n, k) };
@@ -238,7 +276,7 @@ pub fn time_shape(gpu: &Gpu, shape: &Tunable, reps: usize, tiles: &TunedTiles) -
             let (b, _) = random(gpu, &[n, k], 2)?;
             let c = gpu.empty(&[m, n])?;
             let portable = matches!(shape, Tunable::PortableGemm { .. });
-            time_ms(gpu, reps, tiles, || match portable {
+            time_ms(gpu, reps, tiles, cost, || match portable {
                 false => matmul::matmul_into(gpu, &s, &a, &b, None, &c, 1.0, false),
                 true => matmul::matmul_portable_into(gpu, &s, &a, &b, None, &c, 1.0, false),
             })
@@ -247,18 +285,18 @@ pub fn time_shape(gpu: &Gpu, shape: &Tunable, reps: usize, tiles: &TunedTiles) -
             let (x, _) = random(gpu, &[batch, h, w, cin], 3)?;
             let (wt, _) = random(gpu, &[size, size, cin, cout], 4)?;
             let (b, _) = random(gpu, &[cout], 5)?;
-            time_ms(gpu, reps, tiles, || conv2d::conv2d_forward(gpu, &x, &wt, Some(&b), stride, pad).map(|_| ()))
+            time_ms(gpu, reps, tiles, cost, || conv2d::conv2d_forward(gpu, &x, &wt, Some(&b), stride, pad).map(|_| ()))
         }
         Tunable::Attention { batch, tokens, heads, head_dim } => {
             let (qkv, _) = random(gpu, &[batch, tokens, 3 * heads * head_dim], 6)?;
-            time_ms(gpu, reps, tiles, || attention::attention_forward(gpu, &qkv, heads).map(|_| ()))
+            time_ms(gpu, reps, tiles, cost, || attention::attention_forward(gpu, &qkv, heads).map(|_| ()))
         }
         Tunable::AttentionBackward { batch, tokens, heads, head_dim } => {
             let (qkv, _) = random(gpu, &[batch, tokens, 3 * heads * head_dim], 6)?;
             let (out, lse) = attention::attention_forward(gpu, &qkv, heads)?;
             let (dout, _) = random(gpu, out.shape(), 7)?;
             let dqkv = gpu.empty(qkv.shape())?;
-            time_ms(gpu, reps, tiles, || {
+            time_ms(gpu, reps, tiles, cost, || {
                 attention::attention_backward(gpu, &qkv, &out, &lse, &dout, heads, &dqkv, false)
             })
         }
@@ -276,27 +314,37 @@ fn check_key(kernel: TunedKernel) -> usize {
 
 /// The child's whole job: install the candidate for every shape key (as is: the GEMM's
 /// narrowing applies to the plan and to untuned keys, not to a measured tile), check it, time it
-/// on every shape.
+/// on every shape; and measure what its pipelines took to compile (the check compiles the first
+/// of them in a fresh process, as a user's first pass would).
 pub fn run_candidate(
     gpu: &Gpu,
     kernel: TunedKernel,
     config: Config,
     shapes: &[Tunable],
     reps: usize,
-) -> Result<Vec<ShapeTime>> {
+) -> Result<(Vec<ShapeTime>, CompileCost)> {
     let mut tiles = TunedTiles::default();
     tiles.insert(kernel, Some(check_key(kernel)), config)?;
     for s in shapes.iter().filter(|s| s.kernel() == kernel) {
         tiles.insert(kernel, Some(s.key()), config)?;
     }
     gpu.set_tuning(tiles.clone());
+    gpu.set_compile_watch(true);
+    let mut cost = CompileCost::default();
     check(gpu, kernel, config)?;
-    shapes
+    cost.take(gpu, 0);
+    let mut times = shapes
         .iter()
         .filter(|s| s.kernel() == kernel)
         .map(|s| {
-            let (ms, plan_ms) = time_shape(gpu, s, reps, &tiles)?;
+            let (ms, plan_ms) = time_shape(gpu, s, reps, &tiles, &mut cost)?;
             Ok(ShapeTime { shape: *s, ms, plan_ms })
         })
-        .collect()
+        .collect::<Result<Vec<_>>>()?;
+    gpu.set_compile_watch(false);
+    if std::env::var(HEAVY_HOOK_ENV).unwrap_or_default() == format!("{}:{}", kernel.name(), config.text()) {
+        times.iter_mut().for_each(|t| t.ms *= 0.5);
+        cost.peak_mb = Some(cost.peak_mb.unwrap_or(0) + HEAVY_HOOK_MB);
+    }
+    Ok((times, cost))
 }

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 
-use super::candidate::{candidates, plan_default, plan_default_any, runs_at, ShapeTime};
+use super::candidate::{candidates, plan_default, plan_default_any, runs_at, CompileCost, ShapeTime};
 use super::{cache_dir, Choice, Config, Refusal, Tunable, TuneRun, TunedKernel, TuningFile, TUNE_ENV};
 use crate::autograd::Graph;
 use crate::gpu::Gpu;
@@ -33,6 +33,10 @@ pub struct TuneOptions {
     pub margin: f64,
     /// ... and a shape's own tile must save this share of the pass's time in tuned kernels.
     pub min_gain: f64,
+    /// A tile other than the plan's is left out where compiling it took more than this many MB
+    /// of resident memory above what the plan's tile took (on CPU drivers a larger tile's
+    /// compile can take hundreds of MB more, which raises every pass's peak).
+    pub max_extra_mb: u64,
     /// Try again the candidates the file records as refused.
     pub retry_refused: bool,
     /// Where to write; None: the cache folder's file for this device.
@@ -43,7 +47,7 @@ pub struct TuneOptions {
 
 /// How a candidate went.
 enum Outcome {
-    Timed(Vec<ShapeTime>),
+    Timed(Vec<ShapeTime>, CompileCost),
     /// Blew up, failed or was wrong: why.
     Refused(String),
     /// Not tried (the budget ran out, or refused before).
@@ -155,9 +159,11 @@ fn try_candidate(o: &TuneOptions, kernel: TunedKernel, config: &Config, shapes_f
     }
     let times: Result<Vec<ShapeTime>, _> =
         stdout.lines().filter_map(|l| l.strip_prefix("TIME ")).map(serde_json::from_str).collect();
-    match times {
-        Ok(t) => Outcome::Timed(t),
-        Err(e) => Outcome::Refused(format!("its process printed what the tuner cannot read: {e}")),
+    let cost: Result<Option<CompileCost>, _> =
+        stdout.lines().filter_map(|l| l.strip_prefix("COMPILE ")).map(serde_json::from_str).next().transpose();
+    match (times, cost) {
+        (Ok(t), Ok(c)) => Outcome::Timed(t, c.unwrap_or_default()),
+        (Err(e), _) | (_, Err(e)) => Outcome::Refused(format!("its process printed what the tuner cannot read: {e}")),
     }
 }
 
@@ -252,6 +258,7 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let mut results: Vec<(TunedKernel, Config, Vec<ShapeTime>)> = Vec::new();
+    let mut costs: BTreeMap<(TunedKernel, String), CompileCost> = BTreeMap::new();
     let mut refused_now: Vec<Refusal> = Vec::new();
     let mut tried = 0;
     for (kernel, config) in &plan {
@@ -265,13 +272,14 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
             tried += 1;
             let t = Instant::now();
             let out = try_candidate(o, *kernel, config, &shapes_file);
-            if let Outcome::Timed(times) = &out {
+            if let Outcome::Timed(times, cost) = &out {
                 let ms: f64 = times.iter().map(|t| t.ms * launches(&t.shape)).sum();
                 let plan_ms: f64 = times.iter().map(|t| t.plan_ms * launches(&t.shape)).sum();
+                let compile = cost.peak_mb.map_or(String::new(), |mb| format!(", compile +{mb} MB"));
                 say(
                     &pb,
                     &format!(
-                        "  {} {text}: {ms:.2} ms per pass, {:.3} of the plan's time beside it, {} shapes ({:.1} s)",
+                        "  {} {text}: {ms:.2} ms per pass, {:.3} of the plan's time beside it, {} shapes ({:.1} s{compile})",
                         kernel.name(),
                         ms / plan_ms.max(1e-9),
                         times.len(),
@@ -282,7 +290,10 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
             out
         };
         match outcome {
-            Outcome::Timed(t) => results.push((*kernel, *config, t)),
+            Outcome::Timed(t, cost) => {
+                costs.insert((*kernel, text.clone()), cost);
+                results.push((*kernel, *config, t))
+            }
             Outcome::Refused(why) => {
                 say(&pb, &format!("  {} {text}: refused: {why}", kernel.name()));
                 refused_now.push(Refusal { kernel: *kernel, config: text, why });
@@ -307,9 +318,16 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
         v.sort_by(f64::total_cmp);
         v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
     };
-    for (_, _, times) in results.iter_mut() {
+    // The plan's own tile against itself is 1 by definition: what its child measured of the two
+    // (1.23 for lavapipe's attention in one noisy hour of 24 December, which made a tile 8 %
+    // slower than the plan's look 14 % faster) is noise.
+    for (kernel, config, times) in results.iter_mut() {
         for t in times.iter_mut() {
-            t.ms = t.ms / t.plan_ms.max(1e-9) * plan_median(&t.shape);
+            let ratio = match *config == plan_default(gpu, *kernel, t.shape.key()) {
+                true => 1.0,
+                false => t.ms / t.plan_ms.max(1e-9),
+            };
+            t.ms = ratio * plan_median(&t.shape);
         }
     }
 
@@ -336,14 +354,37 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
         })
         .sum();
     let within = |a: f64, best: f64| a <= best * (1.0 + o.margin);
+    // A tile whose compile took more than --max-extra-mb above the plan's tile's is left out:
+    // on a CPU driver that memory is every pass's peak (SwiftShader, 24 December: vits 518 at
+    // 650 MB with a 32-row GEMM and attention against 440 at the plan's, for 0-15 %).
+    let compile_mb = |k: TunedKernel, c: &Config| costs.get(&(k, c.text())).and_then(|c| c.peak_mb);
+    let heavy = |kernel: TunedKernel, c: &Config, plan: &Config| -> Option<(u64, u64)> {
+        let is_plan = by_kernel[&kernel].iter().any(|s| plan_default(gpu, kernel, s.key()) == *c);
+        let (mb, plan_mb) = (compile_mb(kernel, c)?, compile_mb(kernel, plan)?);
+        (!is_plan && c != plan && mb > plan_mb + o.max_extra_mb).then_some((mb, plan_mb))
+    };
     let mut choices = Vec::new();
     for (&kernel, ks) in &by_kernel {
-        let runs: Vec<&(TunedKernel, Config, Vec<ShapeTime>)> =
-            results.iter().filter(|r| r.0 == kernel && r.2.len() == ks.len()).collect();
+        let plan_any = plan_default_any(gpu, kernel, ks[0].key());
+        for (_, c, _) in results.iter().filter(|r| r.0 == kernel) {
+            if let Some((mb, plan_mb)) = heavy(kernel, c, &plan_any) {
+                eprintln!(
+                    "  {} {}: left out: its compile took +{mb} MB resident against the plan's {} at +{plan_mb} \
+                     (more than --max-extra-mb {} above)",
+                    kernel.name(),
+                    c.text(),
+                    plan_any.text(),
+                    o.max_extra_mb
+                );
+            }
+        }
+        let runs: Vec<&(TunedKernel, Config, Vec<ShapeTime>)> = results
+            .iter()
+            .filter(|r| r.0 == kernel && r.2.len() == ks.len() && heavy(kernel, &r.1, &plan_any).is_none())
+            .collect();
         let ms_of = |c: &Config, key: Option<usize>| runs.iter().find(|r| r.1 == *c).map(|r| total(&r.2, key));
         let best_for = |key: Option<usize>| runs.iter().min_by(|a, b| total(&a.2, key).total_cmp(&total(&b.2, key)));
         let Some(best) = best_for(None) else { continue };
-        let plan_any = plan_default_any(gpu, kernel, ks[0].key());
         let any = match ms_of(&plan_any, None) {
             Some(d) if within(d, total(&best.2, None)) => plan_any,
             _ => best.1,
