@@ -319,8 +319,9 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
         v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
     };
     // The plan's own tile against itself is 1 by definition: what its child measured of the two
-    // (1.23 for lavapipe's attention in one noisy hour of 24 December, which made a tile 8 %
-    // slower than the plan's look 14 % faster) is noise.
+    // is noise (0.91-1.10 on lavapipe in the runs of 24 December; 1.23 in one run with Mesa's
+    // shader cache off, which made an attention tile 8 % slower than the plan's look 14 %
+    // faster).
     for (kernel, config, times) in results.iter_mut() {
         for t in times.iter_mut() {
             let ratio = match *config == plan_default(gpu, *kernel, t.shape.key()) {
