@@ -257,8 +257,8 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
         indicatif::ProgressStyle::with_template("tuning {bar:30} {pos}/{len} {msg} [{elapsed}]")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let mut results: Vec<(TunedKernel, Config, Vec<ShapeTime>)> = Vec::new();
-    let mut costs: BTreeMap<(TunedKernel, String), CompileCost> = BTreeMap::new();
+    // Each timed candidate: its kernel, tile, times per shape and compile memory.
+    let mut results: Vec<(TunedKernel, Config, Vec<ShapeTime>, CompileCost)> = Vec::new();
     let mut refused_now: Vec<Refusal> = Vec::new();
     let mut tried = 0;
     for (kernel, config) in &plan {
@@ -290,10 +290,7 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
             out
         };
         match outcome {
-            Outcome::Timed(t, cost) => {
-                costs.insert((*kernel, text.clone()), cost);
-                results.push((*kernel, *config, t))
-            }
+            Outcome::Timed(t, cost) => results.push((*kernel, *config, t, cost)),
             Outcome::Refused(why) => {
                 say(&pb, &format!("  {} {text}: refused: {why}", kernel.name()));
                 refused_now.push(Refusal { kernel: *kernel, config: text, why });
@@ -308,7 +305,7 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
     // Each candidate's time as a ratio to the plan's taken beside it, times the plan's median
     // over every child: a candidate measured while the machine was slow is not penalised.
     let mut plan_times: BTreeMap<Tunable, Vec<f64>> = BTreeMap::new();
-    for (_, _, times) in &results {
+    for (_, _, times, _) in &results {
         for t in times {
             plan_times.entry(t.shape).or_default().push(t.plan_ms);
         }
@@ -322,7 +319,7 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
     // is noise (0.91-1.10 on lavapipe in the runs of 24 December; 1.23 in one run with Mesa's
     // shader cache off, which made an attention tile 8 % slower than the plan's look 14 %
     // faster).
-    for (kernel, config, times) in results.iter_mut() {
+    for (kernel, config, times, _) in results.iter_mut() {
         for t in times.iter_mut() {
             let ratio = match *config == plan_default(gpu, *kernel, t.shape.key()) {
                 true => 1.0,
@@ -358,7 +355,8 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
     // A tile whose compile took more than --max-extra-mb above the plan's tile's is left out:
     // on a CPU driver that memory is every pass's peak (SwiftShader, 24 December: vits 518 at
     // 650 MB with a 32-row GEMM and attention against 440 at the plan's, for 0-15 %).
-    let compile_mb = |k: TunedKernel, c: &Config| costs.get(&(k, c.text())).and_then(|c| c.peak_mb);
+    let compile_mb =
+        |k: TunedKernel, c: &Config| results.iter().find(|r| r.0 == k && r.1 == *c).and_then(|r| r.3.peak_mb);
     let heavy = |kernel: TunedKernel, c: &Config, plan: &Config| -> Option<(u64, u64)> {
         let is_plan = by_kernel[&kernel].iter().any(|s| plan_default(gpu, kernel, s.key()) == *c);
         let (mb, plan_mb) = (compile_mb(kernel, c)?, compile_mb(kernel, plan)?);
@@ -367,7 +365,7 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
     let mut choices = Vec::new();
     for (&kernel, ks) in &by_kernel {
         let plan_any = plan_default_any(gpu, kernel, ks[0].key());
-        for (_, c, _) in results.iter().filter(|r| r.0 == kernel) {
+        for (_, c, _, _) in results.iter().filter(|r| r.0 == kernel) {
             if let Some((mb, plan_mb)) = heavy(kernel, c, &plan_any) {
                 eprintln!(
                     "  {} {}: left out: its compile took +{mb} MB resident against the plan's {} at +{plan_mb} \
@@ -379,7 +377,7 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
                 );
             }
         }
-        let runs: Vec<&(TunedKernel, Config, Vec<ShapeTime>)> = results
+        let runs: Vec<_> = results
             .iter()
             .filter(|r| r.0 == kernel && r.2.len() == ks.len() && heavy(kernel, &r.1, &plan_any).is_none())
             .collect();
@@ -423,7 +421,7 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
         file.refused.push(r.clone());
     }
     // A candidate that ran now is no longer refused.
-    file.refused.retain(|r| !results.iter().any(|(k, c, _)| *k == r.kernel && c.text() == r.config));
+    file.refused.retain(|r| !results.iter().any(|(k, c, _, _)| *k == r.kernel && c.text() == r.config));
     file.runs.push(TuneRun {
         what: format!(
             "{} {}x{}, {}",
