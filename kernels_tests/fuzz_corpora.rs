@@ -29,6 +29,24 @@ fn every_corpus_file_loads_or_is_refused_without_a_panic() {
     assert!(panics.is_empty(), "loaders panicked on:\n{}", panics.join("\n"));
 }
 
+/// The image corpus's bombs (sizes past `io::image`'s limits, from a header's claim alone or a
+/// real decompression bomb) are refused by size, before their pixels are allocated.
+#[test]
+fn every_image_bomb_is_refused_as_too_large() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus/image");
+    let mut bombs = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let f = e.unwrap().path();
+        if f.file_name().unwrap().to_string_lossy().starts_with("bomb_") {
+            bombs += 1;
+            let err = load("image", &std::fs::read(&f).unwrap()).expect_err(&f.display().to_string());
+            let msg = format!("{err:#}");
+            assert!(msg.contains("image too large") && msg.contains("100 megapixels"), "{}: {msg}", f.display());
+        }
+    }
+    assert!(bombs >= 4, "{}: {bombs} bomb_* files (tools/make_fuzz_seeds.py writes four)", dir.display());
+}
+
 #[test]
 fn the_seed_files_load() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus");

@@ -20,6 +20,7 @@ mod drivers;
 mod elementwise;
 mod eval;
 mod fuzz_corpora;
+mod hostile_images;
 mod layernorm;
 mod loss;
 mod matmul;

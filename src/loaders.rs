@@ -9,8 +9,18 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 
 /// The loaders by name (the fuzz targets' names and the corpus folders').
-pub const LOADERS: [&str; 9] =
-    ["safetensors", "config_json", "depth_png", "depth_npy", "depth_pfm", "kitti_calib", "velodyne", "rig", "manifest"];
+pub const LOADERS: [&str; 10] = [
+    "image",
+    "safetensors",
+    "config_json",
+    "depth_png",
+    "depth_npy",
+    "depth_pfm",
+    "kitti_calib",
+    "velodyne",
+    "rig",
+    "manifest",
+];
 
 /// The two files of a KITTI calibration are fed as one input, split at the first line `----`.
 pub const CALIB_SEPARATOR: &str = "\n----\n";
@@ -34,6 +44,9 @@ fn put(dir: &Path, name: &str, bytes: &[u8]) -> Result<PathBuf> {
 pub fn load(name: &str, bytes: &[u8]) -> Result<()> {
     let dir = scratch()?;
     match name {
+        // A photo as `odgpu infer`, the training loaders, stereo and Python's read_image read it:
+        // PNG or JPEG by its bytes whatever the name, its EXIF orientation applied.
+        "image" => crate::io::image::load_rgb(&put(&dir, "image.png", bytes)?).map(|_| ()),
         "safetensors" => {
             // What `--model FILE.safetensors` does: parse, detect the layout, read the config
             // from the metadata (or infer it from the shapes), rename and check every tensor.

@@ -1,5 +1,7 @@
 """Seed inputs of the fuzz corpora (fuzz/corpus/<loader>/seed_*): one small valid file per
-loader, for libFuzzer to mutate. Needs numpy, safetensors and pillow.
+loader, for libFuzzer to mutate, and for images the hostile files a loader must refuse
+(bomb_*: sizes past io::image's limits, refused before a pixel is decoded; exif_*: EXIF blocks
+cut short or mangled, read as no orientation or refused). Needs numpy, safetensors and pillow.
 
     python tools/make_fuzz_seeds.py            # from the repository root
 """
@@ -14,7 +16,8 @@ from safetensors.numpy import save_file
 
 C = "fuzz/corpus"
 FIX = "kernels_tests/fixtures/dav2_tiny/"
-LOADERS = ["safetensors", "config_json", "depth_png", "depth_npy", "depth_pfm", "kitti_calib", "velodyne", "rig",
+# (Rerunning it rewrites seed_f16.safetensors with the same tensors and a reordered header.)
+LOADERS = ["image", "safetensors", "config_json", "depth_png", "depth_npy", "depth_pfm", "kitti_calib", "velodyne", "rig",
            "manifest"]
 for name in LOADERS:
     os.makedirs(f"{C}/{name}", exist_ok=True)
@@ -56,3 +59,65 @@ open(f"{C}/rig/seed_rig.txt", "w").write(
     "T_cam_lidar_top: 0 -1 0 0 0 0 -1 -0.3 1 0 0 0\n")
 open(f"{C}/manifest/seed_train.txt", "w").write(
     "# image sparse dense focal\na/0.png a/s0.png a/d0.png 721.5\nb/1.png b/s1.png - 300 # sparse only\n")
+
+# Images: PNG (8- and 16-bit, grey, RGBA, an eXIf chunk) and JPEG (with an EXIF orientation).
+import io
+import zlib
+rng = np.random.default_rng(0)
+rgb = rng.integers(0, 256, (6, 5, 3), dtype=np.uint8)
+Image.fromarray(rgb).save(f"{C}/image/seed_rgb.png")
+Image.fromarray(rgb).convert("RGBA").save(f"{C}/image/seed_rgba.png")
+Image.fromarray((rng.integers(0, 65536, (4, 7))).astype(np.uint16)).save(f"{C}/image/seed_grey16.png")
+exif6 = Image.Exif()
+exif6[0x0112] = 6
+Image.fromarray(rgb).save(f"{C}/image/seed_exif6.png", exif=exif6)
+Image.fromarray(rgb).save(f"{C}/image/seed_exif6.jpg", exif=exif6, quality=90)
+Image.fromarray(rgb).save(f"{C}/image/seed_plain.jpg", quality=90)
+
+
+def png_chunk(kind, data):
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+def png(w, h, depth, color, idat):
+    ihdr = struct.pack(">IIBBBBB", w, h, depth, color, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + png_chunk(b"IHDR", ihdr) + png_chunk(b"IDAT", idat) + png_chunk(b"IEND", b"")
+
+
+# A header's claim alone (30 GB of RGB from 68 bytes), and a real decompression bomb: a 1-bit
+# 20000 x 20000 image (400 megapixels, 4.8 GB as f32 RGB) whose zeros deflate to 49 KB.
+open(f"{C}/image/bomb_claims_100000x100000.png", "wb").write(png(100000, 100000, 8, 2, zlib.compress(b"\0" * 16)))
+row = b"\0" * (1 + 20000 // 8)
+z = zlib.compressobj(9)
+idat = b"".join(z.compress(row) for _ in range(20000)) + z.flush()
+open(f"{C}/image/bomb_deflate_20000x20000.png", "wb").write(png(20000, 20000, 1, 0, idat))
+# 16-bit RGBA at 12000 x 12000: 144 megapixels, 1.15 GB as decoded.
+open(f"{C}/image/bomb_claims_12000x12000_rgba16.png", "wb").write(png(12000, 12000, 16, 6, zlib.compress(b"\0" * 64)))
+
+
+def jpeg_claiming(w, h):
+    """A small JPEG whose SOF0 frame header is rewritten to claim w x h."""
+    b = io.BytesIO()
+    Image.fromarray(rgb).save(b, "JPEG", quality=90)
+    j = bytearray(b.getvalue())
+    sof = j.index(b"\xff\xc0")
+    j[sof + 5:sof + 9] = struct.pack(">HH", h, w)
+    return bytes(j)
+
+
+open(f"{C}/image/bomb_jpeg_65500x65500.jpg", "wb").write(jpeg_claiming(65500, 65500))
+# EXIF blocks cut short and mangled: the APP1 segment's length past the file, the TIFF header
+# cut, an orientation of 9 (no such value), an IFD offset pointing past the block.
+j = open(f"{C}/image/seed_exif6.jpg", "rb").read()
+app1 = j.index(b"\xff\xe1")
+open(f"{C}/image/exif_app1_cut.jpg", "wb").write(j[:app1 + 20])
+cut = bytearray(j)
+cut[app1 + 2:app1 + 4] = struct.pack(">H", 0xFFFF)
+open(f"{C}/image/exif_app1_length_past_end.jpg", "wb").write(bytes(cut))
+exif9 = Image.Exif()
+exif9[0x0112] = 9
+Image.fromarray(rgb).save(f"{C}/image/exif_orientation_9.jpg", exif=exif9)
+tiff = j.index(b"Exif\0\0") + 6
+bad_ifd = bytearray(j)
+bad_ifd[tiff + 4:tiff + 8] = b"\xff\xff\xff\x00" if bad_ifd[tiff] == ord("M") else b"\x00\xff\xff\xff"
+open(f"{C}/image/exif_ifd_past_end.jpg", "wb").write(bytes(bad_ifd))

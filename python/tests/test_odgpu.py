@@ -274,6 +274,15 @@ def test_images_read_as_the_cli_reads_them():
     assert any(name for _, name, _, _ in odgpu.adapters())
 
 
+def test_an_image_claiming_a_hundred_thousand_pixels_a_side_is_refused_and_python_lives():
+    # A 68-byte PNG whose header claims 100000 x 100000 (30 GB of RGB): refused by its claim,
+    # before a pixel is allocated, with the file and the size named; the process goes on.
+    bomb = ROOT / "kernels_tests" / "fixtures" / "hostile" / "claims_100000x100000.png"
+    with pytest.raises(odgpu.OdgpuError, match=r"claims_100000x100000.png: image too large.*100000 x 100000"):
+        odgpu.read_image(bomb)
+    assert odgpu.read_image(FIXTURES / "odd.png").dtype == np.float32
+
+
 def test_a_phone_photo_is_read_the_way_it_is_shown():
     # Orientation 6 (a portrait phone photo): stored 32x48 on its side, shown as the 48x32 upright
     # picture (tools/make_orientation_fixtures.py), as PIL's exif_transpose and OpenCV show it.

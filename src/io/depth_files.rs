@@ -145,11 +145,9 @@ pub fn write_png16(path: &Path, d: &DepthMap) -> Result<usize> {
 
 /// Reads a KITTI uint16 depth PNG into metres (0 stays 0: invalid).
 pub fn read_png16(path: &Path) -> Result<DepthMap> {
-    let img = image::ImageReader::open(path)
-        .with_context(|| format!("cannot open {}", path.display()))?
-        .with_guessed_format()
-        .with_context(|| format!("cannot read {}", path.display()))?
-        .decode()
+    // Bounded as every image odgpu reads is (a header may claim any size).
+    let decoder = super::image::open_decoder(path)?;
+    let img = image::DynamicImage::from_decoder(decoder)
         .map_err(|e| anyhow::anyhow!("{}: cannot decode the PNG ({e})", path.display()))?;
     let image::DynamicImage::ImageLuma16(g) = img else {
         bail!("{}: a depth PNG must be single-channel 16-bit (KITTI format), got {:?}", path.display(), img.color());

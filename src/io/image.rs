@@ -36,19 +36,72 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
     load_rgb_oriented(path, Orientation::AsShown)
 }
 
-/// Reads a PNG or JPEG: 8- or 16-bit, grey, grey+alpha, RGB or RGBA (alpha is dropped, grey is
-/// replicated, 16-bit keeps its precision), with its EXIF orientation applied or not.
-pub fn load_rgb_oriented(path: &Path, orientation: Orientation) -> Result<RgbImage> {
+/// The largest image odgpu decodes, in pixels: 100 megapixels, above any camera a robot or a
+/// phone carries (a 100 MP medium-format sensor is 11648 x 8736). The decoded file then takes at
+/// most 800 MB (RGBA, 16 bits a channel) and its f32 RGB copy 1.2 GB.
+pub const MAX_IMAGE_PIXELS: u64 = 100_000_000;
+/// The longest side odgpu decodes, in pixels (a panorama may be long and thin).
+pub const MAX_IMAGE_SIDE: u32 = 65_535;
+/// What one decoder may allocate beyond the image itself is bounded by `image`'s own limit; this
+/// is that limit, the decoded image included: 100 MP of RGBA at 16 bits, and some room.
+pub const MAX_DECODER_BYTES: u64 = 1 << 30;
+
+/// Opens `path` for decoding with odgpu's limits set, after checking the size the file's header
+/// claims against them. Every image odgpu reads goes through here: `image`'s decoders allocate
+/// the whole output from the header's claim before reading a pixel (a 74-byte PNG can claim
+/// 100000 x 100000, 30 GB of RGB), and `DynamicImage::from_decoder` checks no allocation limit.
+pub fn open_decoder(path: &Path) -> Result<impl image::ImageDecoder + use<>> {
     use image::ImageDecoder;
-    let reader = image::ImageReader::open(path)
+    let mut reader = image::ImageReader::open(path)
         .with_context(|| format!("cannot open image {}", path.display()))?
         .with_guessed_format()
         .with_context(|| format!("cannot read image {}", path.display()))?;
     if reader.format().is_none() {
         bail!("{}: not a PNG or JPEG image", path.display());
     }
-    let decode_error = |e: image::ImageError| anyhow::anyhow!("{}: cannot decode the image ({e})", path.display());
-    let mut decoder = reader.into_decoder().map_err(decode_error)?;
+    // The header is read without limits (no decoder allocates by the image's size before
+    // read_image), so that a refusal can name the size claimed; the limits are set after it.
+    reader.no_limits();
+    let mut decoder = reader.into_decoder().map_err(|e| decode_error(path, e))?;
+    let (w, h) = decoder.dimensions();
+    check_size(path, w, h, decoder.total_bytes())?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(MAX_DECODER_BYTES);
+    decoder.set_limits(limits).map_err(|e| decode_error(path, e))?;
+    Ok(decoder)
+}
+
+/// Refuses a claimed size over the limits, naming the file and the size.
+pub fn check_size(path: &Path, width: u32, height: u32, decoded_bytes: u64) -> Result<()> {
+    let pixels = width as u64 * height as u64;
+    if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE || pixels > MAX_IMAGE_PIXELS || decoded_bytes > MAX_DECODER_BYTES
+    {
+        return Err(too_large(path, (width, height)));
+    }
+    Ok(())
+}
+
+fn too_large(path: &Path, (w, h): (u32, u32)) -> anyhow::Error {
+    let claim = format!("its header claims {w} x {h} pixels ({:.1} megapixels)", w as f64 * h as f64 / 1e6);
+    anyhow::anyhow!(
+        "{}: image too large: {claim}; odgpu reads images of at most {} megapixels and {MAX_IMAGE_SIDE} pixels a side",
+        path.display(),
+        MAX_IMAGE_PIXELS / 1_000_000
+    )
+}
+
+fn decode_error(path: &Path, e: image::ImageError) -> anyhow::Error {
+    anyhow::anyhow!("{}: cannot decode the image ({e})", path.display())
+}
+
+/// Reads a PNG or JPEG: 8- or 16-bit, grey, grey+alpha, RGB or RGBA (alpha is dropped, grey is
+/// replicated, 16-bit keeps its precision), with its EXIF orientation applied or not. An image
+/// over `MAX_IMAGE_PIXELS` or `MAX_IMAGE_SIDE` is refused before it is decoded.
+pub fn load_rgb_oriented(path: &Path, orientation: Orientation) -> Result<RgbImage> {
+    use image::ImageDecoder;
+    let mut decoder = open_decoder(path)?;
     // A malformed EXIF block reads as no orientation (as OpenCV), a failed read is an error.
     let transform = match orientation {
         Orientation::AsShown => decoder.orientation().map_err(|e| {
@@ -59,7 +112,7 @@ pub fn load_rgb_oriented(path: &Path, orientation: Orientation) -> Result<RgbIma
         })?,
         Orientation::AsStored => image::metadata::Orientation::NoTransforms,
     };
-    let mut img = image::DynamicImage::from_decoder(decoder).map_err(decode_error)?;
+    let mut img = image::DynamicImage::from_decoder(decoder).map_err(|e| decode_error(path, e))?;
     img.apply_orientation(transform);
     let (width, height) = (img.width() as usize, img.height() as usize);
     if width == 0 || height == 0 {
