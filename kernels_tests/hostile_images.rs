@@ -97,8 +97,20 @@ fn infer_over_a_folder_names_the_bomb_and_writes_the_rest() {
     let out = dir.join("out");
     let model = crate::model_parity::fixtures().join("hf");
     let o = odgpu(&[
-        "infer", "--model", s(&model), "--input", s(&input), "--output", s(&out), "--format", "npy",
-        "--input-size", "140", "--color", s(&dir.join("colors")), "--side-by-side",
+        "infer",
+        "--model",
+        s(&model),
+        "--input",
+        s(&input),
+        "--output",
+        s(&out),
+        "--format",
+        "npy",
+        "--input-size",
+        "140",
+        "--color",
+        s(&dir.join("colors")),
+        "--side-by-side",
     ]);
     let err = exited_with_error(&o);
     refused(&err, "bomb.png");
@@ -122,7 +134,14 @@ fn the_training_loader_skips_the_bomb_naming_it_and_keeps_the_other_sample() {
     odgpu::io::depth_files::write_png16(&dir.join("sparse.png"), &depth).unwrap();
     std::fs::write(dir.join("train.txt"), "bomb.png sparse.png - 300\ngood.png sparse.png - 300\n").unwrap();
     let ds = odgpu::data::dataset::Dataset::from_manifest(&dir.join("train.txt")).unwrap();
-    let aug = Augment { crop: (28, 28), random_crop: false, flip: false, scale_min: 1.0, scale_max: 1.0, ..Default::default() };
+    let aug = Augment {
+        crop: (28, 28),
+        random_crop: false,
+        flip: false,
+        scale_min: 1.0,
+        scale_max: 1.0,
+        ..Default::default()
+    };
     let b = odgpu::train::loader::make_batch(&[ds], &[(0, 0), (0, 1)], &aug, 300.0, 0);
     assert_eq!(b.size, 1, "the good sample is in the batch");
     assert_eq!(b.skipped.len(), 1, "{:?}", b.skipped);

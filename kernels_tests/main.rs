@@ -19,6 +19,7 @@ mod docs;
 mod drivers;
 mod elementwise;
 mod eval;
+mod full_disk;
 mod fuzz_corpora;
 mod hostile_images;
 mod layernorm;

@@ -81,7 +81,7 @@ fn step_schedule_follows_the_cosine_in_fractional_epochs_after_its_warm_up() {
 
 /// Two tiny synthetic sequences (street dense, orchard sparse) of two frames each, prepared, in
 /// `root`/data; returns their specs and the mean focal length.
-fn tiny_data(gpu: &odgpu::gpu::Gpu, root: &std::path::Path) -> (Vec<DataSpec>, f64) {
+pub(crate) fn tiny_data(gpu: &odgpu::gpu::Gpu, root: &std::path::Path) -> (Vec<DataSpec>, f64) {
     let _ = std::fs::remove_dir_all(root);
     let data = root.join("data");
     let sc = SynthConfig {
@@ -465,6 +465,76 @@ fn ctrl_c_saves_the_cli_run_and_resume_continues_it() {
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && stderr.contains("not an odgpu run"), "{stderr}");
     assert!(!empty.join("data").exists());
+}
+
+/// A second process on a folder whose run is going is refused at start, naming the first's
+/// process id, whether it resumes or overwrites (which would have removed the first's files);
+/// once the first is killed (SIGKILL: no chance to clean up) the folder is free again.
+#[test]
+fn a_second_process_is_refused_while_a_run_trains_and_a_killed_run_holds_nothing() {
+    let root = std::env::temp_dir().join(format!("odgpu-lock-{}", std::process::id()));
+    let specs = with_gpu(|gpu| tiny_data(gpu, &root).0);
+    let run = root.join("run");
+    let mut args: Vec<String> = ["train", "--out", run.to_str().unwrap(), "--model", "tiny", "--crop", "84x112"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    for s in &specs {
+        let spec = format!("{}:{}", s.path.display(), s.supervision);
+        args.extend(["--data".into(), spec.clone(), "--val".into(), spec]);
+    }
+    args.extend(
+        ["--batch", "2", "--micro-batch", "1", "--lr", "1e-3", "--epochs", "500"].iter().map(|s| s.to_string()),
+    );
+    let odgpu = || std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"));
+    let mut first = odgpu().args(&args).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let opt = run.join("optimizer.safetensors");
+    let t = std::time::Instant::now();
+    while !opt.is_file() {
+        assert!(t.elapsed().as_secs() < 300, "no checkpoint after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    let lock = std::fs::read_to_string(run.join(odgpu::train::lock::LOCK_FILE)).unwrap();
+    assert_eq!(lock.trim(), first.id().to_string(), "the lock file names its holder");
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let out = run.to_str().unwrap();
+    for second in [
+        vec!["train", "--out", out, "--resume"],
+        [&args[..], &["--overwrite".to_string()]].concat().iter().map(|s| s.as_str()).collect(),
+    ] {
+        // Waited for 60 s at most: without the lock it would train beside the first.
+        let mut child = odgpu()
+            .args(&second)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let t = std::time::Instant::now();
+        while child.try_wait().unwrap().is_none() {
+            if t.elapsed().as_secs() > 60 {
+                child.kill().unwrap();
+                first.kill().unwrap();
+                panic!("{second:?} ran beside the first run for 60 s");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        let o = child.wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{second:?} ran beside the first run: {stderr}");
+        assert!(
+            stderr.contains(&format!("process {} is training in this run folder", first.id())),
+            "{second:?}: {stderr}"
+        );
+        assert!(t.elapsed().as_secs() < 30, "refused at start, not after {:?}", t.elapsed());
+        assert!(std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().starts_with(&metrics));
+        assert!(opt.is_file(), "{second:?} removed the first run's files");
+    }
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let meta = odgpu::model::weights::read_safetensors(&opt).unwrap().metadata;
+    let epochs = (meta["epoch"].parse::<usize>().unwrap() + 1).to_string();
+    let o = odgpu().args(["train", "--out", out, "--resume", "--epochs", &epochs]).output().unwrap();
+    assert!(o.status.success(), "after SIGKILL the lock is free: {}", String::from_utf8_lossy(&o.stderr));
 }
 
 #[test]

@@ -244,6 +244,9 @@ pub fn run(gpu: &Gpu, comm: &Comm, a: &TrainArgs) -> Result<()> {
     if a.resume && !config.is_file() {
         bail!("--resume: {} is not an odgpu run (it has no config.json)", a.out.display());
     }
+    // Before anything in the folder is read, cleared or generated: a second process on a folder
+    // whose run is going is refused here, naming the other's process id.
+    let _lock = if comm.is_root() { Some(odgpu::train::RunLock::acquire(&a.out)?) } else { None };
     if a.resume && a.data.is_empty() && a.model.is_none() {
         return resume_saved(gpu, comm, a, &config);
     }

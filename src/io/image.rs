@@ -76,7 +76,10 @@ pub fn open_decoder(path: &Path) -> Result<impl image::ImageDecoder + use<>> {
 /// Refuses a claimed size over the limits, naming the file and the size.
 pub fn check_size(path: &Path, width: u32, height: u32, decoded_bytes: u64) -> Result<()> {
     let pixels = width as u64 * height as u64;
-    if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE || pixels > MAX_IMAGE_PIXELS || decoded_bytes > MAX_DECODER_BYTES
+    if width > MAX_IMAGE_SIDE
+        || height > MAX_IMAGE_SIDE
+        || pixels > MAX_IMAGE_PIXELS
+        || decoded_bytes > MAX_DECODER_BYTES
     {
         return Err(too_large(path, (width, height)));
     }

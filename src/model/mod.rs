@@ -121,6 +121,11 @@ impl DepthAnything {
     /// Writes the weights in the original DAv2 names and PyTorch layout, with the config (and its
     /// f_mean) in the metadata, through a temporary file.
     pub fn save(&self, gpu: &Gpu, path: &Path, extra: &[(&str, String)]) -> Result<()> {
+        crate::io::write_atomic(path, &self.checkpoint_bytes(gpu, extra)?)
+    }
+
+    /// The checkpoint `save` writes, as bytes.
+    pub fn checkpoint_bytes(&self, gpu: &Gpu, extra: &[(&str, String)]) -> Result<Vec<u8>> {
         if self.store.is_empty() {
             bail!("the model has no parameters to save");
         }
@@ -131,7 +136,7 @@ impl DepthAnything {
         for (k, v) in extra {
             meta.insert(k.to_string(), v.clone());
         }
-        weights::write_safetensors(path, &tensors, meta)
+        weights::safetensors_bytes(&tensors, meta)
     }
 
     pub fn parameter_count(&self) -> usize {

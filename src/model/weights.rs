@@ -201,6 +201,11 @@ pub fn write_safetensors(
     tensors: &BTreeMap<String, HostTensor>,
     metadata: HashMap<String, String>,
 ) -> Result<()> {
+    crate::io::write_atomic(path, &safetensors_bytes(tensors, metadata)?)
+}
+
+/// A safetensors file's bytes: the tensors as float32, with `metadata`.
+pub fn safetensors_bytes(tensors: &BTreeMap<String, HostTensor>, metadata: HashMap<String, String>) -> Result<Vec<u8>> {
     let bytes: Vec<(String, Vec<u8>, Vec<usize>)> =
         tensors.iter().map(|(k, t)| (k.clone(), bytemuck::cast_slice(&t.data).to_vec(), t.shape.clone())).collect();
     let views: Vec<(String, safetensors::tensor::TensorView)> = bytes
@@ -208,8 +213,7 @@ pub fn write_safetensors(
         .map(|(k, b, s)| Ok((k.clone(), safetensors::tensor::TensorView::new(Dtype::F32, s.clone(), b)?)))
         .collect::<std::result::Result<_, safetensors::SafeTensorError>>()
         .map_err(|e| anyhow::anyhow!("cannot serialise tensors: {e}"))?;
-    let data = safetensors::serialize(views, Some(metadata)).map_err(|e| anyhow::anyhow!("cannot serialise: {e}"))?;
-    crate::io::write_atomic(path, &data)
+    safetensors::serialize(views, Some(metadata)).map_err(|e| anyhow::anyhow!("cannot serialise: {e}"))
 }
 
 /// Every tensor of a model in canonical names with PyTorch shapes, in checkpoint order.

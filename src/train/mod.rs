@@ -7,9 +7,11 @@
 mod exchange;
 pub mod head_init;
 pub mod loader;
+pub mod lock;
 mod run;
 
 pub use exchange::{ExchangeCost, StepTally};
+pub use lock::RunLock;
 pub use run::{check_new_run, read_records, remove_run, train, RUN_FILES};
 
 use std::collections::BTreeMap;

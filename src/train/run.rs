@@ -17,9 +17,9 @@ use crate::data::dataset::{mean_focal, Dataset};
 use crate::dist::Comm;
 use crate::eval::Metrics;
 use crate::gpu::Gpu;
-use crate::io::write_atomic;
+use crate::io::{append_line, write_atomic, write_atomic_together};
 use crate::model::load::{open, Checkpoint, LoadOptions};
-use crate::model::weights::{read_safetensors, write_safetensors, HostTensor};
+use crate::model::weights::{read_safetensors, safetensors_bytes, HostTensor};
 
 /// Runs (or, with `resume`, continues) training into `out`, calling `report` with progress.
 /// When `stop` is set (Ctrl-C), the run saves itself at the next optimiser step and returns
@@ -46,6 +46,8 @@ pub fn train(
             report(msg)
         }
     };
+    // One process a run folder (rank 0 holds it for a job of several: the others write nothing).
+    let _lock = if comm.is_root() { Some(super::RunLock::acquire(out)?) } else { None };
     let files = RunFiles::new(out);
     // Rank 0 alone prepares the folder; the others follow its decision whether to resume.
     let resume = if comm.is_root() { open_folder(cfg, out, &files, resume, report)? } else { resume };
@@ -604,11 +606,13 @@ impl Trainer<'_> {
         }
         let w = self.gpu.to_vec(&self.weights.value)?;
         state.insert("loss_weights".into(), HostTensor { shape: vec![3], data: w });
-        write_safetensors(&files.optimizer, &state, meta.iter().cloned().collect())?;
+        let optimizer = safetensors_bytes(&state, meta.iter().cloned().collect())?;
         let mut extra: Vec<(&str, String)> = meta.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
         // infer's default network input for this model (see Checkpoint::trained_input_size).
         extra.push((crate::model::load::TRAIN_CROP_KEY, format!("{}x{}", self.cfg.crop.0, self.cfg.crop.1)));
-        self.model.save(self.gpu, &files.checkpoint, &extra)
+        let checkpoint = self.model.checkpoint_bytes(self.gpu, &extra)?;
+        // Both written before either replaces the last pair: a full disk keeps that pair whole.
+        write_atomic_together(&[(&files.optimizer, &optimizer), (&files.checkpoint, &checkpoint)])
     }
 
     /// Copies the checkpoint to best.safetensors when `r` (just validated) has the lowest mean
@@ -668,16 +672,6 @@ fn per_set_line(r: &Record) -> String {
         return sets[0].clone();
     }
     format!("{}; mean AbsRel {:.4}", sets.join(", "), r.metrics.abs_rel)
-}
-
-fn append_line(path: &Path, line: &str) -> Result<()> {
-    use std::io::Write;
-    let mut f = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(path)
-        .with_context(|| format!("cannot append to {}", path.display()))?;
-    writeln!(f, "{line}").with_context(|| format!("cannot append to {}", path.display()))
 }
 
 /// The records of a run's metrics.jsonl (none when it has none yet).
