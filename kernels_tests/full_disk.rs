@@ -75,7 +75,11 @@ impl Disk {
 
     /// What a write past the room says.
     fn full_error(&self) -> &'static str {
-        if self.mounted { "No space left on device" } else { "File too large" }
+        if self.mounted {
+            "No space left on device"
+        } else {
+            "File too large"
+        }
     }
 
     fn odgpu(&self, args: &[&str]) -> Output {
@@ -130,10 +134,8 @@ fn a_save_onto_a_full_disk_fails_naming_the_file_keeps_the_last_run_whole_and_re
     let mut disk = Disk::new("train");
     let run = disk.dir.join("run");
     let out = run.to_str().unwrap().to_string();
-    let mut args: Vec<String> = ["train", "--out", &out, "--model", "tiny", "--crop", "84x112"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    let mut args: Vec<String> =
+        ["train", "--out", &out, "--model", "tiny", "--crop", "84x112"].iter().map(|s| s.to_string()).collect();
     for s in &specs {
         let spec = format!("{}:{}", s.path.display(), s.supervision);
         args.extend(["--data".into(), spec.clone(), "--val".into(), spec]);
@@ -187,8 +189,15 @@ fn infer_onto_a_full_disk_fails_naming_the_file_and_leaves_no_depth_file() {
     for name in ["d.npy", "d.png", "d.pfm"] {
         let out = disk.dir.join(name);
         let o = disk.odgpu(&[
-            "infer", "--model", model.to_str().unwrap(), "--input", image.to_str().unwrap(), "--output",
-            out.to_str().unwrap(), "--input-size", "70",
+            "infer",
+            "--model",
+            model.to_str().unwrap(),
+            "--input",
+            image.to_str().unwrap(),
+            "--output",
+            out.to_str().unwrap(),
+            "--input-size",
+            "70",
         ]);
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(1), "{err}");

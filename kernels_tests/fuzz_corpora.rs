@@ -30,9 +30,10 @@ fn every_corpus_file_loads_or_is_refused_without_a_panic() {
 }
 
 /// The image corpus's bombs (sizes past `io::image`'s limits, from a header's claim alone or a
-/// real decompression bomb) are refused by size, before their pixels are allocated.
+/// real decompression bomb, and files too small to hold the size they claim) are refused from
+/// their headers, before their pixels are allocated.
 #[test]
-fn every_image_bomb_is_refused_as_too_large() {
+fn every_image_bomb_is_refused_from_its_header() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus/image");
     let mut bombs = 0;
     for e in std::fs::read_dir(&dir).unwrap() {
@@ -41,10 +42,16 @@ fn every_image_bomb_is_refused_as_too_large() {
             bombs += 1;
             let err = load("image", &std::fs::read(&f).unwrap()).expect_err(&f.display().to_string());
             let msg = format!("{err:#}");
-            assert!(msg.contains("image too large") && msg.contains("100 megapixels"), "{}: {msg}", f.display());
+            let too_large = msg.contains("image too large") && msg.contains("100 megapixels");
+            let cannot_hold = msg.contains("truncated or a decompression bomb") && msg.contains("cannot hold");
+            assert!(too_large || cannot_hold, "{}: {msg}", f.display());
         }
     }
-    assert!(bombs >= 4, "{}: {bombs} bomb_* files (tools/make_fuzz_seeds.py writes four)", dir.display());
+    assert!(
+        bombs >= 7,
+        "{}: {bombs} bomb_* files (tools/make_fuzz_seeds.py writes five, the fuzzer found two)",
+        dir.display()
+    );
 }
 
 #[test]

@@ -61,6 +61,27 @@ fn the_size_limits_are_a_hundred_megapixels_and_65535_a_side() {
 }
 
 #[test]
+fn a_file_too_small_for_its_claim_is_refused_and_the_densest_real_coding_is_not() {
+    use image::ImageFormat::{Jpeg, Png};
+    use odgpu::io::image::check_can_hold;
+    let p = Path::new("x");
+    // The densest deflate there is: 20000 x 20000 zeros at 1 bit, zlib level 9, in 48685 bytes
+    // (tools/make_fuzz_seeds.py's bomb_deflate), 1027:1 where deflate's limit is 1032:1.
+    assert!(check_can_hold(p, Some(Png), 48_685, 20_000, 20_000, 1).is_ok());
+    assert!(check_can_hold(p, Some(Png), 68, 9000, 9000, 24).is_err());
+    assert!(check_can_hold(p, Some(Png), 68, 64, 64, 24).is_ok(), "small images always pass");
+    // A JPEG's floor is 2 bits an 8x8 block (baseline), 1 (a progressive DC scan).
+    assert!(check_can_hold(p, Some(Jpeg), 693, 8197, 7430, 24).is_err(), "the fuzzer's 61-megapixel filler");
+    assert!(check_can_hold(p, Some(Jpeg), 8197 * 7430 / 512, 8197, 7430, 24).is_ok());
+    let e = format!(
+        "{:#}",
+        load_rgb(&Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus/image/bomb_jpeg_8197x7430_in_693_bytes.jpg"))
+            .unwrap_err()
+    );
+    assert!(e.contains("693 bytes cannot hold the 8197 x 7430 pixels"), "{e}");
+}
+
+#[test]
 fn the_library_refuses_the_bomb_as_an_image_and_as_a_depth_png() {
     let e = format!("{:#}", load_rgb(&bomb()).unwrap_err());
     refused(&e, "claims_100000x100000.png");

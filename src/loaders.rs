@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 
 /// The loaders by name (the fuzz targets' names and the corpus folders').
-pub const LOADERS: [&str; 10] = [
+pub const LOADERS: [&str; 13] = [
     "image",
     "safetensors",
     "config_json",
@@ -20,6 +20,9 @@ pub const LOADERS: [&str; 10] = [
     "velodyne",
     "rig",
     "manifest",
+    "run_config",
+    "metrics",
+    "tuning",
 ];
 
 /// The two files of a KITTI calibration are fed as one input, split at the first line `----`.
@@ -73,6 +76,14 @@ pub fn load(name: &str, bytes: &[u8]) -> Result<()> {
         "velodyne" => crate::lidar::velodyne::read_bin(&put(&dir, "scan.bin", bytes)?).map(|_| ()),
         "rig" => crate::data::calib::Rig::read(&put(&dir, "rig.txt", bytes)?).map(|_| ()),
         "manifest" => crate::data::dataset::Dataset::from_manifest(&put(&dir, "train.txt", bytes)?).map(|_| ()),
+        // A run folder's own files, as `odgpu train --resume` reads them.
+        "run_config" => crate::train::TrainConfig::read(&put(&dir, "config.json", bytes)?).map(|_| ()),
+        "metrics" => crate::train::read_records(&put(&dir, "metrics.jsonl", bytes)?).map(|_| ()),
+        // The tuning file every device opening reads: parsed, then each choice's tile checked.
+        "tuning" => match crate::tune::table::TuningFile::read(&put(&dir, "tune.json", bytes)?)? {
+            Some(f) => f.tiles(Some(8), &wgpu::Limits::default()).map(|_| ()),
+            None => bail!("the tuning file vanished"),
+        },
         other => bail!("no loader {other:?}; the loaders are {}", LOADERS.join(", ")),
     }
 }

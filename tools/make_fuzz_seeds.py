@@ -18,7 +18,7 @@ C = "fuzz/corpus"
 FIX = "kernels_tests/fixtures/dav2_tiny/"
 # (Rerunning it rewrites seed_f16.safetensors with the same tensors and a reordered header.)
 LOADERS = ["image", "safetensors", "config_json", "depth_png", "depth_npy", "depth_pfm", "kitti_calib", "velodyne", "rig",
-           "manifest"]
+           "manifest", "run_config", "metrics", "tuning"]
 for name in LOADERS:
     os.makedirs(f"{C}/{name}", exist_ok=True)
 
@@ -95,6 +95,10 @@ open(f"{C}/image/bomb_deflate_20000x20000.png", "wb").write(png(20000, 20000, 1,
 open(f"{C}/image/bomb_claims_12000x12000_rgba16.png", "wb").write(png(12000, 12000, 16, 6, zlib.compress(b"\0" * 64)))
 
 
+# Within the size limits but too small to hold its claim (9000 x 9000 RGB from 68 bytes).
+open(f"{C}/image/bomb_png_9000x9000_in_68_bytes.png", "wb").write(png(9000, 9000, 8, 2, zlib.compress(b"\0" * 16)))
+
+
 def jpeg_claiming(w, h):
     """A small JPEG whose SOF0 frame header is rewritten to claim w x h."""
     b = io.BytesIO()
@@ -106,6 +110,8 @@ def jpeg_claiming(w, h):
 
 
 open(f"{C}/image/bomb_jpeg_65500x65500.jpg", "wb").write(jpeg_claiming(65500, 65500))
+# (bomb_jpeg_8197x7430_in_693_bytes.jpg and bomb_jpeg_fuzzer_timeout.jpg are the fuzzer's: 700-byte
+# JPEGs that zune-jpeg filled out to 61 megapixels, 5 s and 1.3 GB each, before check_can_hold.)
 # EXIF blocks cut short and mangled: the APP1 segment's length past the file, the TIFF header
 # cut, an orientation of 9 (no such value), an IFD offset pointing past the block.
 j = open(f"{C}/image/seed_exif6.jpg", "rb").read()
@@ -121,3 +127,32 @@ tiff = j.index(b"Exif\0\0") + 6
 bad_ifd = bytearray(j)
 bad_ifd[tiff + 4:tiff + 8] = b"\xff\xff\xff\x00" if bad_ifd[tiff] == ord("M") else b"\x00\xff\xff\xff"
 open(f"{C}/image/exif_ifd_past_end.jpg", "wb").write(bytes(bad_ifd))
+
+# A run folder's config.json and metrics.jsonl, as odgpu train writes them (a tiny synthetic run).
+sets = [{"path": "data/train/street", "supervision": "dense"}, {"path": "data/train/orchard", "supervision": "sparse"}]
+run_config = {
+    "train": sets, "val": [{**d, "path": d["path"].replace("train", "val")} for d in sets], "model": "tiny",
+    "max_depth": 80.0, "loss": "consistency", "silog": "paper", "loss_weights": "learned", "con_max_depth": None,
+    "lr": 0.001, "weight_decay": 0.01, "t_max": 4.0, "eta_min": 1e-8, "lr_schedule": "epoch", "warmup_steps": 0,
+    "clip": 1.0, "batch": 2, "micro_batch": 2, "epochs": 4, "crop": [84, 112], "augment": "paper", "seed": 0,
+    "unfreeze_last": 0, "threads": 2, "save_every": 0,
+    "train_files": [{"samples": 16, "bytes": 4351963, "hash": "ea92b78f5dffd7ce"},
+                    {"samples": 16, "bytes": 2441998, "hash": "1a0a95c717e45d9f"}]}
+open(f"{C}/run_config/seed_config.json", "w").write(json.dumps(run_config, indent=2))
+m = {"d1": 0.5, "d2": 0.8, "d3": 0.9, "abs_rel": 0.2, "sq_rel": 1.5, "rmse": 5.0, "rmse_log": 0.3, "log10": 0.1,
+     "silog": 0.25}
+rec = {"step": 0, "epoch": 0, "loss": None, "alpha": 1.2, "beta": 1.2, "gamma": 0.5, "lr": 0.001, **m,
+       "sets": {"orchard": m, "street": m}, "seconds": 1.6}
+open(f"{C}/metrics/seed_metrics.jsonl", "w").write(
+    json.dumps(rec) + "\n" + json.dumps({**rec, "step": 16, "epoch": 1, "loss": 0.4, "seconds": 8.5}) + "\n")
+# A tuning file as odgpu tune writes it (format 1).
+tuning = {"format": 1, "odgpu": "0.1.0",
+          "device": {"name": "llvmpipe (LLVM 15.0.6, 256 bits)", "driver": "llvmpipe", "driver_info": "Mesa 22.3.6",
+                     "backend": "Vulkan", "vendor": 65541, "device": 0, "subgroup_size": 8},
+          "runs": [{"what": "vits 518x518, inference", "seconds": 59.0, "candidates_tried": 19}],
+          "choices": [{"kernel": "gemm", "shape": 384, "config": "32x2", "ms": 10.5, "default_config": "32x2",
+                       "default_ms": 10.5},
+                      {"kernel": "attention", "shape": None, "config": "32", "ms": 3.0, "default_config": "32",
+                       "default_ms": None}],
+          "refused": [{"kernel": "conv", "config": "48x2", "why": "compile +56 MB"}]}
+open(f"{C}/tuning/seed_tuning.json", "w").write(json.dumps(tuning, indent=2))

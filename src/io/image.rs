@@ -62,9 +62,13 @@ pub fn open_decoder(path: &Path) -> Result<impl image::ImageDecoder + use<>> {
     // The header is read without limits (no decoder allocates by the image's size before
     // read_image), so that a refusal can name the size claimed; the limits are set after it.
     reader.no_limits();
+    let format = reader.format();
     let mut decoder = reader.into_decoder().map_err(|e| decode_error(path, e))?;
     let (w, h) = decoder.dimensions();
     check_size(path, w, h, decoder.total_bytes())?;
+    let file_bytes = std::fs::metadata(path).with_context(|| format!("cannot read image {}", path.display()))?.len();
+    let stored_bits = decoder.original_color_type().bits_per_pixel() as u64;
+    check_can_hold(path, format, file_bytes, w, h, stored_bits)?;
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_IMAGE_SIDE);
     limits.max_image_height = Some(MAX_IMAGE_SIDE);
@@ -82,6 +86,42 @@ pub fn check_size(path: &Path, width: u32, height: u32, decoded_bytes: u64) -> R
         || decoded_bytes > MAX_DECODER_BYTES
     {
         return Err(too_large(path, (width, height)));
+    }
+    Ok(())
+}
+
+/// Deflate expands at most 1032 times (a run of one byte, 258 bytes per 2-bit code); a PNG's
+/// stored stream is its pixels at their stored bit depth. This is that bound with some room.
+pub const PNG_MAX_EXPANSION: u64 = 1100;
+/// A baseline JPEG codes each 8x8 block in at least 2 bits (a DC difference and an end of
+/// block), a progressive one its DC scan in at least 1 bit a block: 512 pixels a byte at best.
+/// This is that bound with room to spare.
+pub const JPEG_MAX_PIXELS_PER_BYTE: u64 = 1024;
+
+/// Refuses a file too small to hold the pixels its header claims: truncated, or a decompression
+/// bomb within the size limits (a 700-byte JPEG claiming 8197 x 7430, which the decoder fills
+/// out to 61 megapixels: 5 s and 1.3 GB here before anything could fail). Such a file could
+/// only decode to filler, never to the photo it claims.
+pub fn check_can_hold(
+    path: &Path,
+    format: Option<image::ImageFormat>,
+    file_bytes: u64,
+    width: u32,
+    height: u32,
+    stored_bits_per_pixel: u64,
+) -> Result<()> {
+    let pixels = width as u64 * height as u64;
+    let at_least = match format {
+        Some(image::ImageFormat::Png) => (pixels * stored_bits_per_pixel / 8) / PNG_MAX_EXPANSION,
+        Some(image::ImageFormat::Jpeg) => pixels / JPEG_MAX_PIXELS_PER_BYTE,
+        _ => 0,
+    };
+    if file_bytes < at_least {
+        bail!(
+            "{}: truncated or a decompression bomb: {file_bytes} bytes cannot hold the {width} x {height} pixels \
+             its header claims (such an image takes at least {at_least} bytes)",
+            path.display()
+        );
     }
     Ok(())
 }

@@ -1,0 +1,5 @@
+#![no_main]
+// odgpu's run_config loader on arbitrary bytes: an error is fine, a panic or a hang is a finding.
+libfuzzer_sys::fuzz_target!(|data: &[u8]| {
+    let _ = odgpu::loaders::load("run_config", data);
+});
