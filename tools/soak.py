@@ -38,6 +38,8 @@ def status(pid):
         for line in f:
             if line.startswith("VmRSS:"):
                 rss = int(line.split()[1])
+    if not rss:
+        raise ProcessLookupError(pid)  # exiting: a zombie has no resident set
     return rss, len(os.listdir(f"/proc/{pid}/fd"))
 
 
@@ -75,9 +77,9 @@ def infer(a):
         marks[last[0]] = last[1]
     for m in sorted(marks):
         print(f"  at output {m:5d}: {marks[m][0] / 1024:7.1f} MB resident, {marks[m][1]} descriptors")
-    if 100 in marks and last:
-        print(f"  output {last[0]} (the last sample) against output 100: "
-              f"{100 * (last[1][0] / marks[100][0] - 1):+.2f} % resident")
+    # (The last sample may fall in the process's teardown, which frees as it goes.)
+    if 100 in marks and good - 10 in marks:
+        print(f"  output {good - 10} against output 100: {100 * (marks[good - 10][0] / marks[100][0] - 1):+.2f} % resident")
     written = {p.stem for p in out.glob("*.npy")}
     want = {Path(n).stem for n in os.listdir(src)} - {Path(n).stem for n in broken}
     ok = written == want
