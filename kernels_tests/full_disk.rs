@@ -133,20 +133,7 @@ fn a_save_onto_a_full_disk_fails_naming_the_file_keeps_the_last_run_whole_and_re
     let specs = with_gpu(|gpu| crate::train::tiny_data(gpu, &data).0);
     let mut disk = Disk::new("train");
     let run = disk.dir.join("run");
-    let out = run.to_str().unwrap().to_string();
-    let mut args: Vec<String> =
-        ["train", "--out", &out, "--model", "tiny", "--crop", "84x112"].iter().map(|s| s.to_string()).collect();
-    for s in &specs {
-        let spec = format!("{}:{}", s.path.display(), s.supervision);
-        args.extend(["--data".into(), spec.clone(), "--val".into(), spec]);
-    }
-    args.extend(["--batch", "2", "--micro-batch", "1", "--lr", "1e-3"].iter().map(|s| s.to_string()));
-    let with_epochs = |n: &str| {
-        let mut a = args.clone();
-        a.extend(["--epochs".to_string(), n.to_string()]);
-        a
-    };
-    let first = with_epochs("1");
+    let first = crate::train::tiny_cli_args(&run, &specs, "1");
     let o = disk.odgpu(&first.iter().map(|s| s.as_str()).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let kept = ["checkpoint.safetensors", "optimizer.safetensors", "best.safetensors", "metrics.jsonl"];
@@ -157,7 +144,7 @@ fn a_save_onto_a_full_disk_fails_naming_the_file_keeps_the_last_run_whole_and_re
     let room = before[1].len() as u64 + (128 << 10);
     assert!(before[0].len() as u64 > room, "the checkpoint ({} bytes) must not fit in {room}", before[0].len());
     disk.fill_leaving(room);
-    let resume = [with_epochs("2"), vec!["--resume".to_string()]].concat();
+    let resume = [crate::train::tiny_cli_args(&run, &specs, "2"), vec!["--resume".to_string()]].concat();
     let resume: Vec<&str> = resume.iter().map(|s| s.as_str()).collect();
     let o = disk.odgpu(&resume);
     let err = String::from_utf8_lossy(&o.stderr).to_string();

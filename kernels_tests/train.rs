@@ -106,6 +106,20 @@ pub(crate) fn tiny_data(gpu: &odgpu::gpu::Gpu, root: &std::path::Path) -> (Vec<D
     (specs, f_mean)
 }
 
+/// `odgpu train`'s arguments for a tiny run into `run` on `specs` (training and validation).
+pub(crate) fn tiny_cli_args(run: &std::path::Path, specs: &[DataSpec], epochs: &str) -> Vec<String> {
+    let mut v: Vec<String> = ["train", "--out", run.to_str().unwrap(), "--model", "tiny", "--crop", "84x112"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    for s in specs {
+        let spec = format!("{}:{}", s.path.display(), s.supervision);
+        v.extend(["--data".into(), spec.clone(), "--val".into(), spec]);
+    }
+    v.extend(["--batch", "2", "--micro-batch", "1", "--lr", "1e-3", "--epochs", epochs].iter().map(|s| s.to_string()));
+    v
+}
+
 fn tiny_config(specs: Vec<DataSpec>) -> TrainConfig {
     TrainConfig {
         train: specs.clone(),
@@ -375,20 +389,7 @@ fn ctrl_c_saves_the_cli_run_and_resume_continues_it() {
     let root = std::env::temp_dir().join(format!("odgpu-ctrlc-{}", std::process::id()));
     let specs = with_gpu(|gpu| tiny_data(gpu, &root).0);
     let run = root.join("run");
-    let args = |epochs: &str| {
-        let mut v: Vec<String> = ["train", "--out", run.to_str().unwrap(), "--model", "tiny", "--crop", "84x112"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        for s in &specs {
-            let spec = format!("{}:{}", s.path.display(), s.supervision);
-            v.extend(["--data".into(), spec.clone(), "--val".into(), spec]);
-        }
-        v.extend(
-            ["--batch", "2", "--micro-batch", "1", "--lr", "1e-3", "--epochs", epochs].iter().map(|s| s.to_string()),
-        );
-        v
-    };
+    let args = |epochs: &str| tiny_cli_args(&run, &specs, epochs);
     let child = std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"))
         .args(args("500"))
         .stderr(std::process::Stdio::piped())
@@ -475,17 +476,7 @@ fn a_second_process_is_refused_while_a_run_trains_and_a_killed_run_holds_nothing
     let root = std::env::temp_dir().join(format!("odgpu-lock-{}", std::process::id()));
     let specs = with_gpu(|gpu| tiny_data(gpu, &root).0);
     let run = root.join("run");
-    let mut args: Vec<String> = ["train", "--out", run.to_str().unwrap(), "--model", "tiny", "--crop", "84x112"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    for s in &specs {
-        let spec = format!("{}:{}", s.path.display(), s.supervision);
-        args.extend(["--data".into(), spec.clone(), "--val".into(), spec]);
-    }
-    args.extend(
-        ["--batch", "2", "--micro-batch", "1", "--lr", "1e-3", "--epochs", "500"].iter().map(|s| s.to_string()),
-    );
+    let args = tiny_cli_args(&run, &specs, "500");
     let odgpu = || std::process::Command::new(env!("CARGO_BIN_EXE_odgpu"));
     let mut first = odgpu().args(&args).stderr(std::process::Stdio::null()).spawn().unwrap();
     let opt = run.join("optimizer.safetensors");
