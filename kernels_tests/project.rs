@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use glam::{DMat4, DVec3, DVec4};
-use odgpu::data::calib::{mat4_from_3x4, KittiCalib, Rig};
+use odgpu::io::calib::{mat4_from_3x4, KittiCalib, Rig};
 use odgpu::io::depth_files::{read_npy, read_png16, DepthMap};
 use odgpu::lidar::occlusion::OcclusionFilter;
 use odgpu::lidar::project::{project, Cloud, ProjectOptions};

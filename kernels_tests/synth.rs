@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use odgpu::bench::prep::bench_prep;
-use odgpu::data::calib::{KittiCalib, Rig};
+use odgpu::io::calib::{KittiCalib, Rig};
 use odgpu::io::depth_files::read_png16;
 use odgpu::lidar::velodyne::read_bin;
 use odgpu::synth::lidar::LidarFaults;
@@ -62,7 +62,7 @@ fn synth_is_deterministic_and_writes_the_kitti_layout() {
         let k = KittiCalib::read(&d, 2).unwrap_err();
         // No calib_velo_to_cam.txt: the rig file describes the three LiDARs instead.
         assert!(format!("{k:#}").contains("calib_velo_to_cam.txt"));
-        let kv = odgpu::data::calib::KeyValues::read(&d.join("calib_cam_to_cam.txt")).unwrap();
+        let kv = odgpu::io::calib::KeyValues::read(&d.join("calib_cam_to_cam.txt")).unwrap();
         let p2 = kv.mat3x4("P_rect_02").unwrap();
         let p3 = kv.mat3x4("P_rect_03").unwrap();
         assert!((p2.x_axis.x - s.focal).abs() < 1e-9);

@@ -71,10 +71,10 @@ pub fn load(name: &str, bytes: &[u8]) -> Result<()> {
             let (c2c, v2c) = text.split_once(CALIB_SEPARATOR).unwrap_or((&text, ""));
             put(&dir, "calib_cam_to_cam.txt", c2c.as_bytes())?;
             put(&dir, "calib_velo_to_cam.txt", v2c.as_bytes())?;
-            crate::data::calib::KittiCalib::read(&dir, 2).map(|_| ())
+            crate::io::calib::KittiCalib::read(&dir, 2).map(|_| ())
         }
         "velodyne" => crate::lidar::velodyne::read_bin(&put(&dir, "scan.bin", bytes)?).map(|_| ()),
-        "rig" => crate::data::calib::Rig::read(&put(&dir, "rig.txt", bytes)?).map(|_| ()),
+        "rig" => crate::io::calib::Rig::read(&put(&dir, "rig.txt", bytes)?).map(|_| ()),
         "manifest" => crate::data::dataset::Dataset::from_manifest(&put(&dir, "train.txt", bytes)?).map(|_| ()),
         // A run folder's own files, as `odgpu train --resume` reads them.
         "run_config" => crate::train::TrainConfig::read(&put(&dir, "config.json", bytes)?).map(|_| ()),

@@ -273,7 +273,7 @@ fn project<'py>(
     let pts = points_from_array(points)?;
     let (matrix, w, h) = match (calib, proj) {
         (Some(dir), None) => {
-            let c = odgpu::data::calib::KittiCalib::read(&dir, cam).map_err(engine_error)?;
+            let c = odgpu::io::calib::KittiCalib::read(&dir, cam).map_err(engine_error)?;
             (c.velo_to_image(), width.unwrap_or(c.cam.width), height.unwrap_or(c.cam.height))
         }
         (None, Some(m)) => {

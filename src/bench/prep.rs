@@ -6,7 +6,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-use crate::data::calib::Rig;
+use crate::io::calib::Rig;
 use crate::eval::regions::{depth_edges, EDGE_RADIUS, EDGE_STEP};
 use crate::gpu::Gpu;
 use crate::io::depth_files::read_png16;

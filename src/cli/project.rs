@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use glam::DMat4;
 
-use odgpu::data::calib::{KittiCalib, Rig};
+use odgpu::io::calib::{KittiCalib, Rig};
 use odgpu::dist::Comm;
 use odgpu::io::depth_files::{write_depth_map, DepthFormat};
 use odgpu::lidar::occlusion::OcclusionFilter;

@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
-use odgpu::data::calib::KeyValues;
+use odgpu::io::calib::KeyValues;
 use odgpu::dist::Comm;
 use odgpu::gpu::Gpu;
 use odgpu::io::depth_files::{read_depth_map, write_depth_map, write_png16, DepthFormat};

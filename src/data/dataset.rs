@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
-use super::calib::KeyValues;
+use crate::io::calib::KeyValues;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Sample {

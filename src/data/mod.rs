@@ -1,6 +1,5 @@
-//! Data on disk: calibration files, training datasets and their augmentation.
+//! Data on disk: training datasets and their augmentation (calibration files: `io::calib`).
 
 pub mod augment;
-pub mod calib;
 pub mod dataset;
 pub mod prepare;

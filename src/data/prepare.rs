@@ -6,7 +6,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-use super::calib::Rig;
+use crate::io::calib::Rig;
 use super::dataset::{DENSE, IMAGES, SPARSE};
 use crate::gpu::Gpu;
 use crate::io::depth_files::write_png16;

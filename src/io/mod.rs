@@ -1,8 +1,7 @@
-//! Files odgpu writes and reads: images (`image`), depth maps (`depth_files`), colour previews
-//! (`colormap`), and the
-//! temporary-file-and-rename rule every writer follows.
+//! Files odgpu writes and reads: images (`image`), depth maps (`depth_files`), camera and LiDAR
+//! calibration (`calib`), and the temporary-file-and-rename rule every writer follows.
 
-pub mod colormap;
+pub mod calib;
 pub mod depth_files;
 pub mod image;
 

@@ -7,7 +7,7 @@ use std::path::Path;
 use anyhow::Result;
 use glam::{DMat4, DVec4};
 
-use crate::data::calib::Rig;
+use crate::io::calib::Rig;
 
 use crate::io::depth_files::DepthMap;
 

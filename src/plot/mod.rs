@@ -1,4 +1,5 @@
-//! The PNG charts a person reads: a run's training curves and the demo's comparison of arms,
+//! The PNG charts a person reads (a run's training curves, `train::curves`; the demo's comparison
+//! of arms) and the colour previews of depth maps (`colormap`),
 //! drawn with plotters in a font the binary carries (DejaVu Sans cut to Latin-1 by
 //! `tools/subset_font.sh`), so they have text on a machine without fonts.
 
@@ -9,7 +10,7 @@ use anyhow::{anyhow, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::train::Record;
+pub mod colormap;
 
 static FONT_BYTES: &[u8] = include_bytes!("DejaVuSans-subset.ttf");
 const FONT: &str = "sans-serif";
@@ -69,88 +70,61 @@ fn span(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
     Some((lo - pad, hi + pad))
 }
 
-/// One panel of lines against the optimiser step: each series a name and its points.
-struct Lines<'a> {
-    title: &'a str,
-    y_desc: &'a str,
-    series: Vec<(String, Vec<(f64, f64)>)>,
+/// One panel of lines against the optimiser step: each series a name and its points, and
+/// optionally one series on a second axis at the right (drawn dashed).
+pub struct Lines {
+    pub title: String,
+    pub y_desc: String,
+    pub series: Vec<(String, Vec<(f64, f64)>)>,
+    /// The right axis's name and its series.
+    pub secondary: Option<(String, Vec<(f64, f64)>)>,
 }
 
-/// A run's curves as `metrics.jsonl` has them, one point per validation (the epoch ends):
-/// the training loss (the epoch's mean); per validation set AbsRel and RMSE; the factors of the
-/// loss terms (alpha, beta, gamma) with the learning rate on a second axis. Grey verticals mark
-/// the epochs. `name` titles it (the run folder's name).
-pub fn training_curves(path: &Path, name: &str, records: &[Record]) -> Result<()> {
-    let step = |r: &Record| r.step as f64;
-    let sets: Vec<String> = records.last().map(|r| r.sets.keys().cloned().collect()).unwrap_or_default();
-    let per_set = |f: fn(&crate::eval::Metrics) -> f64| -> Vec<(String, Vec<(f64, f64)>)> {
-        let mut out: Vec<(String, Vec<(f64, f64)>)> = sets
-            .iter()
-            .map(|s| (s.clone(), records.iter().filter_map(|r| r.sets.get(s).map(|m| (step(r), f(m)))).collect()))
-            .collect();
-        if sets.len() != 1 {
-            out.push(("mean".into(), records.iter().map(|r| (step(r), f(&r.metrics))).collect()));
-        }
-        out
-    };
-    let panels = [
-        Lines {
-            title: "training loss (mean of each epoch)",
-            y_desc: "loss",
-            series: vec![(
-                "training loss".into(),
-                records.iter().filter_map(|r| r.loss.map(|l| (step(r), l))).collect(),
-            )],
-        },
-        Lines { title: "validation AbsRel (lower is better)", y_desc: "AbsRel", series: per_set(|m| m.abs_rel) },
-        Lines { title: "validation RMSE", y_desc: "RMSE (m)", series: per_set(|m| m.rmse) },
-        Lines {
-            title: "loss-term factors (left) and learning rate (right, dashed)",
-            y_desc: "factor",
-            series: vec![
-                ("alpha (sparse SiLog)".into(), records.iter().map(|r| (step(r), r.alpha)).collect()),
-                ("beta (dense SiLog)".into(), records.iter().map(|r| (step(r), r.beta)).collect()),
-                ("gamma (L_con)".into(), records.iter().map(|r| (step(r), r.gamma)).collect()),
-            ],
-        },
-    ];
-    let last_step = records.last().map_or(1.0, step).max(1.0);
-    let epochs: Vec<(f64, usize)> = records.iter().filter(|r| r.epoch > 0).map(|r| (step(r), r.epoch)).collect();
-    let lr: Vec<(f64, f64)> = records.iter().map(|r| (step(r), r.lr)).collect();
-    render(path, 960, 1180, |root| {
-        let root = root.titled(&format!("odgpu train: {name}"), (FONT, 24)).map_err(err("the title"))?;
+/// Panels of lines stacked vertically under `title`, against the optimiser step, with a grey
+/// vertical and its label at each of `marks` (the ends of the epochs).
+pub fn line_panels(path: &Path, title: &str, panels: &[Lines], marks: &[(f64, String)]) -> Result<()> {
+    let last_step = panels
+        .iter()
+        .flat_map(|p| p.series.iter().chain(&p.secondary).flat_map(|s| s.1.iter().map(|q| q.0)))
+        .fold(1.0f64, f64::max);
+    render(path, 960, 40 + 285 * panels.len().max(1), |root| {
+        let root = root.titled(title, (FONT, 24)).map_err(err("the title"))?;
         let areas = root.split_evenly((panels.len(), 1));
-        for (k, (panel, area)) in panels.iter().zip(&areas).enumerate() {
+        for (panel, area) in panels.iter().zip(&areas) {
             let Some((y0, y1)) = span(panel.series.iter().flat_map(|s| s.1.iter().map(|p| p.1))) else {
                 area.draw(&Text::new(format!("{}: nothing yet", panel.title), (60, 40), (FONT, 16)))
-                    .map_err(err(panel.title))?;
+                    .map_err(err(&panel.title))?;
                 continue;
             };
             let mut chart = ChartBuilder::on(area)
-                .caption(panel.title, (FONT, 17))
+                .caption(&panel.title, (FONT, 17))
                 .margin(10)
                 .x_label_area_size(38)
                 .y_label_area_size(70)
-                .right_y_label_area_size(if k == 3 { 80 } else { 0 })
+                .right_y_label_area_size(if panel.secondary.is_some() { 80 } else { 0 })
                 .build_cartesian_2d(0.0..last_step * 1.06, y0..y1)
-                .map_err(err(panel.title))?
-                .set_secondary_coord(0.0..last_step * 1.06, 0.0..span(lr.iter().map(|p| p.1)).map_or(1.0, |s| s.1));
+                .map_err(err(&panel.title))?
+                .set_secondary_coord(
+                    0.0..last_step * 1.06,
+                    0.0..panel.secondary.as_ref().and_then(|s| span(s.1.iter().map(|p| p.1))).map_or(1.0, |s| s.1),
+                );
             chart
                 .configure_mesh()
                 .x_desc("optimiser step (grey: end of each epoch)")
-                .y_desc(panel.y_desc)
+                .y_desc(&panel.y_desc)
                 .x_label_formatter(&|v| format!("{v:.0}"))
                 .label_style((FONT, 13))
                 .axis_desc_style((FONT, 14))
                 .light_line_style(RGBColor(235, 235, 235))
                 .draw()
-                .map_err(err(panel.title))?;
-            for &(x, e) in &epochs {
+                .map_err(err(&panel.title))?;
+            for (x, mark) in marks {
+                let x = *x;
                 let grey = RGBColor(170, 170, 170);
-                chart.draw_series(LineSeries::new([(x, y0), (x, y1)], grey)).map_err(err(panel.title))?;
+                chart.draw_series(LineSeries::new([(x, y0), (x, y1)], grey)).map_err(err(&panel.title))?;
                 chart
                     .draw_series([Text::new(
-                        format!("epoch {e} "),
+                        format!("{mark} "),
                         (x, y1 - (y1 - y0) * 0.01),
                         // Left of its line, so the last epoch's label stays inside the chart.
                         TextStyle::from((FONT, 12).into_font()).color(&grey).pos(
@@ -160,38 +134,39 @@ pub fn training_curves(path: &Path, name: &str, records: &[Record]) -> Result<()
                             ),
                         ),
                     )])
-                    .map_err(err(panel.title))?;
+                    .map_err(err(&panel.title))?;
             }
             for (i, (label, pts)) in panel.series.iter().enumerate() {
                 let c = colour(i);
                 chart
                     .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))
-                    .map_err(err(panel.title))?
+                    .map_err(err(&panel.title))?
                     .label(label)
                     .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], c.stroke_width(2)));
-                chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled()))).map_err(err(panel.title))?;
+                chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled()))).map_err(err(&panel.title))?;
             }
-            if k == 3 {
+            if let Some((name, points)) = &panel.secondary {
                 chart
                     .configure_secondary_axes()
-                    .y_desc("learning rate")
+                    .y_desc(name)
                     .label_style((FONT, 13))
                     .axis_desc_style((FONT, 14))
                     .y_label_formatter(&|v| format!("{v:.1e}"))
                     .draw()
-                    .map_err(err(panel.title))?;
+                    .map_err(err(&panel.title))?;
                 let black = RGBColor(60, 60, 60);
                 chart
-                    .draw_secondary_series(DashedLineSeries::new(lr.iter().copied(), 6, 4, black.stroke_width(2)))
-                    .map_err(err(panel.title))?
-                    .label("learning rate")
+                    .draw_secondary_series(DashedLineSeries::new(points.iter().copied(), 6, 4, black.stroke_width(2)))
+                    .map_err(err(&panel.title))?
+                    .label(name)
                     .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], black.stroke_width(2)));
             }
-            // The factors start at 1.2, 1.2 and 0.5: their legend goes between them. Elsewhere
-            // it sits top right but 22 px down, below the row of epoch labels, so that the last
-            // epoch's label (left of its line, near the right edge) is not under it; its width
-            // is estimated from the longest label at the 13 px font.
-            let corner = if k == 3 {
+            // A panel with a second axis has its legend between the axes (the training curves'
+            // factors start at 1.2, 1.2 and 0.5, the legend goes between them). Elsewhere it
+            // sits top right but 22 px down, below the row of marks' labels, so that the last
+            // mark's label (left of its line, near the right edge) is not under it; its width is
+            // estimated from the longest label at the 13 px font.
+            let corner = if panel.secondary.is_some() {
                 SeriesLabelPosition::MiddleRight
             } else {
                 let width = chart.plotting_area().dim_in_pixel().0 as i32;
@@ -205,7 +180,7 @@ pub fn training_curves(path: &Path, name: &str, records: &[Record]) -> Result<()
                 .background_style(WHITE.mix(0.85))
                 .border_style(RGBColor(180, 180, 180))
                 .draw()
-                .map_err(err(panel.title))?;
+                .map_err(err(&panel.title))?;
         }
         Ok(())
     })
@@ -349,45 +324,9 @@ mod tests {
             .count()
     }
 
-    fn record(step: u64, epoch: usize, loss: Option<f64>, abs_rel: f64) -> Record {
-        let m = crate::eval::Metrics { abs_rel, rmse: abs_rel * 20.0, ..Default::default() };
-        Record {
-            step,
-            epoch,
-            loss,
-            alpha: 1.2,
-            beta: 1.2,
-            gamma: 0.5,
-            lr: 1e-3 / (epoch + 1) as f64,
-            metrics: m,
-            sets: [("orchard".to_string(), m), ("street".to_string(), m)].into_iter().collect(),
-            seconds: 0.0,
-        }
-    }
-
     #[test]
     fn the_carried_font_parses() {
         assert!(plotters::style::register_font("odgpu-test", FontStyle::Normal, FONT_BYTES).is_ok());
-    }
-
-    #[test]
-    fn training_curves_have_a_titled_panel_per_figure_with_text() {
-        let dir = std::env::temp_dir().join("odgpu_plot_curves");
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("curves.png");
-        let recs = [record(0, 0, None, 0.5), record(16, 1, Some(0.4), 0.35), record(32, 2, Some(0.2), 0.25)];
-        training_curves(&path, "run-x", &recs).unwrap();
-        let img = image::open(&path).unwrap();
-        assert_eq!((img.width(), img.height()), (960, 1180));
-        // The title band holds text (the font rendered), and every panel holds ink.
-        assert!(inked(&path, 0..30) > 200, "no title text");
-        for k in 0..4 {
-            let top = 40 + k * 280;
-            assert!(inked(&path, top..top + 30) > 100, "panel {k} has no caption");
-        }
-        // A run with only its first record (no loss yet) still draws.
-        training_curves(&path, "run-x", &recs[..1]).unwrap();
-        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

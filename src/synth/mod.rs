@@ -12,7 +12,7 @@ use anyhow::{bail, Context, Result};
 use glam::{DMat3, DMat4, DVec3, DVec4};
 use serde::{Deserialize, Serialize};
 
-use crate::data::calib::{fmt3x4, RectCamera, Rig};
+use crate::io::calib::{fmt3x4, RectCamera, Rig};
 use crate::io::depth_files::{write_png, write_png16, DepthMap};
 use crate::io::write_atomic;
 use crate::lidar::velodyne::write_bin;

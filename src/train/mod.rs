@@ -4,6 +4,7 @@
 //! with cosine annealing and gradient clipping, validation before the first step and after every
 //! epoch, checkpoints written through temporary files, and an exact resume from any saved step.
 
+pub mod curves;
 mod exchange;
 pub mod head_init;
 pub mod loader;

@@ -483,7 +483,7 @@ impl Run<'_> {
         records.push(r);
         let out = self.out;
         let name = out.file_name().map_or_else(|| out.display().to_string(), |n| n.to_string_lossy().into_owned());
-        crate::plot::training_curves(&out.join("curves.png"), &name, records)
+        super::curves::training_curves(&out.join("curves.png"), &name, records)
     }
 }
 

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use anyhow::{bail, Result};
 
-use odgpu::io::colormap::{render, robust_range, Colormap, Preview, Values};
+use odgpu::plot::colormap::{render, robust_range, Colormap, Preview, Values};
 use odgpu::io::image::RgbImage;
 use odgpu::plot::{draw_labels, Anchor};
 
@@ -24,7 +24,7 @@ pub struct Frame {
 const GAP: usize = 6;
 const TITLE: usize = 26;
 const HEADER: usize = 22;
-/// The colour bar's rows under a rendered map (as `io::colormap::render` draws it).
+/// The colour bar's rows under a rendered map (as `plot::colormap::render` draws it).
 const BAR: usize = 56;
 
 /// Writes the figure: a row per frame, columns image, exact depth, LiDAR points, the arms.

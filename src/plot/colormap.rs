@@ -240,19 +240,19 @@ pub fn render(depth: &[f32], width: usize, height: usize, p: &Preview) -> Result
                     for y in top + 14..top + 19 {
                         put(&mut out, x, y, [0, 0, 0]);
                     }
-                    labels.push((label, (x as i32, (top + 20) as i32), crate::plot::Anchor::Centre));
+                    labels.push((label, (x as i32, (top + 20) as i32), super::Anchor::Centre));
                 }
                 let unit = match p.values {
                     Values::Metres => "depth, m (near: warm, far: dark)",
                     Values::Relative => "relative inverse depth (not metres)",
                 };
-                labels.push((unit.to_string(), (x0 as i32, (top + 35) as i32), crate::plot::Anchor::Left));
+                labels.push((unit.to_string(), (x0 as i32, (top + 35) as i32), super::Anchor::Left));
             }
             None => {
-                labels.push(("no valid depth".to_string(), (x0 as i32, (top + 20) as i32), crate::plot::Anchor::Left))
+                labels.push(("no valid depth".to_string(), (x0 as i32, (top + 20) as i32), super::Anchor::Left))
             }
         }
-        crate::plot::draw_labels(&mut out, w, h, &labels, 12)?;
+        super::draw_labels(&mut out, w, h, &labels, 12)?;
     }
     Ok((out, w, h))
 }
@@ -260,7 +260,7 @@ pub fn render(depth: &[f32], width: usize, height: usize, p: &Preview) -> Result
 /// Writes the preview as an 8-bit RGB PNG (atomically).
 pub fn write_preview(path: &Path, depth: &[f32], width: usize, height: usize, p: &Preview) -> Result<()> {
     let (rgb, w, h) = render(depth, width, height, p)?;
-    super::depth_files::write_png(path, w, h, image::ExtendedColorType::Rgb8, &rgb)
+    crate::io::depth_files::write_png(path, w, h, image::ExtendedColorType::Rgb8, &rgb)
 }
 
 /// The depth alone, colour-mapped by robust percentiles, as an 8-bit RGB PNG (atomically).
