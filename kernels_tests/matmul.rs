@@ -58,12 +58,12 @@ fn matmul_is_correct_with_every_tile_shape() {
     // The tile real GPUs get (8x1) and others, run here on the subgroup path.
     with_gpu(|gpu| {
         for tile in [(8, 1), (12, 3), (5, 2), (32, 2)] {
-            gpu.set_gemm_tile(Some(tile));
+            gpu.tiles.set_gemm_tile(Some(tile));
             for (i, s) in awkward().into_iter().enumerate().step_by(3) {
                 check(gpu, s, i % 2 == 0, i % 4 == 0, 40 + i as u64);
             }
         }
-        gpu.set_gemm_tile(None);
+        gpu.tiles.set_gemm_tile(None);
     });
 }
 

@@ -51,7 +51,8 @@ fn every_shader_validates_with_naga() {
 
 #[test]
 fn tiled_matmul_validates_for_every_tile_and_operand() {
-    use odgpu::kernels::matmul_tiled::{tiled_key, TiledTile};
+    use odgpu::kernels::matmul_tiled::tiled_key;
+    use odgpu::tiles::TiledTile;
     for (wg, rm, cn, bk) in [(16, 1, 1, 16), (8, 2, 2, 16), (4, 1, 2, 8), (16, 2, 2, 8)] {
         let t = TiledTile { wg, rm, cn, bk };
         for (a_mode, gelu, relu, scale, half) in [

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use odgpu::tune::TuningFile;
+use odgpu::tiles::TuningFile;
 
 use crate::model_parity::fixtures;
 
@@ -144,8 +144,8 @@ fn tune_writes_a_file_that_a_second_process_uses_and_refuses_a_wrong_candidate()
         }
     }
     // A file that says what the plan never would: per shape 16x2, for any other 8x1.
-    let gemm_choice = |shape: Option<usize>, config: &str| odgpu::tune::Choice {
-        kernel: odgpu::tune::TunedKernel::Gemm,
+    let gemm_choice = |shape: Option<usize>, config: &str| odgpu::tiles::Choice {
+        kernel: odgpu::tiles::TunedKernel::Gemm,
         shape,
         config: config.into(),
         ms: 1.0,
@@ -201,8 +201,8 @@ fn foreign_outdated_and_corrupt_tuning_files_are_ignored_with_one_line() {
         (
             "a tile out of range",
             Box::new(|f| {
-                f.choices.push(odgpu::tune::Choice {
-                    kernel: odgpu::tune::TunedKernel::Gemm,
+                f.choices.push(odgpu::tiles::Choice {
+                    kernel: odgpu::tiles::TunedKernel::Gemm,
                     shape: None,
                     config: "99x9".into(),
                     ms: 1.0,

@@ -27,6 +27,7 @@ pub mod reference;
 pub mod rng;
 pub mod stereo;
 pub mod synth;
+pub mod tiles;
 pub mod train;
 pub mod tune;
 

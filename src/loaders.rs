@@ -80,8 +80,8 @@ pub fn load(name: &str, bytes: &[u8]) -> Result<()> {
         "run_config" => crate::train::TrainConfig::read(&put(&dir, "config.json", bytes)?).map(|_| ()),
         "metrics" => crate::train::read_records(&put(&dir, "metrics.jsonl", bytes)?).map(|_| ()),
         // The tuning file every device opening reads: parsed, then each choice's tile checked.
-        "tuning" => match crate::tune::table::TuningFile::read(&put(&dir, "tune.json", bytes)?)? {
-            Some(f) => f.tiles(Some(8), &wgpu::Limits::default()).map(|_| ()),
+        "tuning" => match crate::tiles::TuningFile::read(&put(&dir, "tune.json", bytes)?)? {
+            Some(f) => f.tiles(Some(8), &crate::tiles::TileLimits::WEBGPU).map(|_| ()),
             None => bail!("the tuning file vanished"),
         },
         other => bail!("no loader {other:?}; the loaders are {}", LOADERS.join(", ")),

@@ -77,6 +77,9 @@ impl Worker {
                         return;
                     }
                 };
+                if let Some(note) = gpu.tiles.tuning_status().ignored_note() {
+                    eprintln!("{note}");
+                }
                 let _ = ready_tx.send(Ok(gpu.report.name.clone()));
                 let mut models = Models { by_id: HashMap::new() };
                 // Ends when every sender (the registry's and the models') is gone.

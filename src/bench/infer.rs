@@ -50,7 +50,7 @@ pub struct InferBench {
     pub kernels: Vec<(&'static str, u32, f64)>,
     /// With `profile`: the configuration each tuned kernel ran at (kernel, shape key, tile and
     /// where it came from: the tuning file or the plan).
-    pub tiles: Vec<(crate::tune::TunedKernel, usize, String)>,
+    pub tiles: Vec<(crate::tiles::TunedKernel, usize, String)>,
     /// What one whole forward pass and the depth's readback asked of the host (no timing syncs
     /// in between, as `odgpu infer` runs it).
     pub host: HostCounts,
@@ -136,7 +136,7 @@ pub fn bench_infer(
         let depth = model.predict(&g, &g.constant(x.clone()))?;
         gpu.to_vec(&depth.value)?;
         kernels = gpu.profile();
-        tiles = gpu.tiles_used();
+        tiles = gpu.tiles.tiles_used();
         gpu.set_profiling(false);
     }
     Ok(InferBench {

@@ -30,7 +30,7 @@ pub struct TrainBench {
     pub kernels: Vec<(&'static str, u32, f64)>,
     /// With `profile`: the configuration each tuned kernel ran at (kernel, shape key, tile and
     /// where it came from: the tuning file or the plan).
-    pub tiles: Vec<(crate::tune::TunedKernel, usize, String)>,
+    pub tiles: Vec<(crate::tiles::TunedKernel, usize, String)>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -156,7 +156,7 @@ pub fn bench_train(
         t.optimizer_step(1e-5)?;
         gpu.sync()?;
         kernels = gpu.profile();
-        tiles = gpu.tiles_used();
+        tiles = gpu.tiles.tiles_used();
         gpu.set_profiling(false);
     }
     Ok(TrainBench {

@@ -7,7 +7,7 @@ use clap::{Args, Subcommand};
 
 use odgpu::gpu::context::CompileStat;
 use odgpu::gpu::Gpu;
-use odgpu::kernels::matmul_tiled::TiledTile;
+use odgpu::tiles::TiledTile;
 
 #[derive(Args)]
 pub struct BenchArgs {
@@ -99,7 +99,7 @@ enum BenchWhat {
 }
 
 fn parse_tiled_tile(s: &str) -> std::result::Result<TiledTile, String> {
-    odgpu::kernels::matmul_tiled::parse_tiled_tile(s).map_err(|e| e.to_string())
+    odgpu::tiles::parse_tiled_tile(s).map_err(|e| e.to_string())
 }
 
 /// The compiles `bench infer` measured (each was also reported on stderr as it ran): the total,
@@ -193,7 +193,7 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
             Ok(())
         }
         BenchWhat::Infer { preset, size, width, reps, profile, gemm_tile, precision: _ } => {
-            gpu.set_gemm_tile(gemm_tile);
+            gpu.tiles.set_gemm_tile(gemm_tile);
             print_adapter_line(gpu);
             let b = odgpu::bench::infer::bench_infer(gpu, &preset, size, width.unwrap_or(size), reps.max(1), profile)?;
             let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
@@ -247,7 +247,7 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
             Ok(())
         }
         BenchWhat::Train { preset, crop, micro_batch, unfreeze_last, reps, profile, gemm_tile } => {
-            gpu.set_gemm_tile(gemm_tile);
+            gpu.tiles.set_gemm_tile(gemm_tile);
             print_adapter_line(gpu);
             let crop = super::train::parse_crop(&crop)?;
             let b =
@@ -278,8 +278,8 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
             Ok(())
         }
         BenchWhat::Kernels { reps, filter, gemm_tile, tiled_tile } => {
-            gpu.set_gemm_tile(gemm_tile);
-            gpu.set_tiled_tile(tiled_tile);
+            gpu.tiles.set_gemm_tile(gemm_tile);
+            gpu.tiles.set_tiled_tile(tiled_tile);
             print_adapter_line(gpu);
             let rows = odgpu::bench::kernels::bench_kernels(gpu, reps.max(1), filter.as_deref())?;
             println!("{:<20} {:<44} {:>10} {:>10} {:>15}", "kernel", "shape", "wall ms", "gpu ms", "rate (wall)");
@@ -294,7 +294,7 @@ pub fn run(gpu: &Gpu, a: BenchArgs) -> Result<()> {
 }
 
 /// With `--profile`: the tile each tuned kernel ran at, by shape key, and where it came from.
-fn print_tiles(tiles: &[(odgpu::tune::TunedKernel, usize, String)]) {
+fn print_tiles(tiles: &[(odgpu::tiles::TunedKernel, usize, String)]) {
     if tiles.is_empty() {
         return;
     }

@@ -73,15 +73,15 @@ pub fn run(open_gpu: impl FnOnce() -> Result<Gpu>) -> Result<()> {
             String::new()
         }
     );
-    println!("tiles: {}", gpu.plan().describe());
+    println!("tiles: {}", gpu.tiles.plan().describe());
     print_tuning(&gpu);
     Ok(())
 }
 
 /// The tuning file: where it is, whether it is used, and its table.
 fn print_tuning(gpu: &Gpu) {
-    use odgpu::tune::{TuningFile, TuningStatus};
-    match gpu.tuning_status() {
+    use odgpu::tiles::{TuningFile, TuningStatus};
+    match gpu.tiles.tuning_status() {
         TuningStatus::Off => println!("tuning: off (ODGPU_TUNE=off); the tiles above run"),
         TuningStatus::NoCacheDir => {
             println!("tuning: no cache folder (set XDG_CACHE_HOME or HOME); the tiles above run")
@@ -104,7 +104,7 @@ fn print_tuning(gpu: &Gpu) {
 }
 
 /// kernel, shape key, winner and its time against the plan's.
-pub fn print_choices(choices: &[odgpu::tune::Choice]) {
+pub fn print_choices(choices: &[odgpu::tiles::Choice]) {
     println!(
         "  {:<20} {:<14} {:>10} {:>11} {:>10} {:>11} {:>8}",
         "kernel", "shape", "tuned", "ms/pass", "default", "ms/pass", "speedup"

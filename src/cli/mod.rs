@@ -99,8 +99,14 @@ fn open_gpu(device: &DeviceArgs, comm: &Comm) -> Result<Gpu> {
         options.limits = l;
     }
     options.precision = device.precision;
+    let gpu = open_device(adapter, &options, comm)?;
+    note_ignored_tuning(&gpu);
+    Ok(gpu)
+}
+
+fn open_device(adapter: &Option<String>, options: &DeviceOptions, comm: &Comm) -> Result<Gpu> {
     if comm.is_distributed() {
-        let gpu = Gpu::for_rank(adapter.as_deref(), comm.local_rank(), &options)?;
+        let gpu = Gpu::for_rank(adapter.as_deref(), comm.local_rank(), options)?;
         let r = &gpu.report;
         eprintln!(
             "{}adapter [{}] {} (local rank {} of {})",
@@ -113,13 +119,21 @@ fn open_gpu(device: &DeviceArgs, comm: &Comm) -> Result<Gpu> {
         return Ok(gpu);
     }
     let wanted = adapter.clone().or_else(|| std::env::var(ADAPTER_ENV).ok()).filter(|s| !s.trim().is_empty());
-    Gpu::with_options(wanted.as_deref(), &options)
+    Gpu::with_options(wanted.as_deref(), options)
+}
+
+/// One line where the device's tuning file was found but not used, and why (every command: the
+/// tiles it runs are not the tuned ones).
+fn note_ignored_tuning(gpu: &Gpu) {
+    if let Some(note) = gpu.tiles.tuning_status().ignored_note() {
+        eprintln!("{note}");
+    }
 }
 
 /// One line from `infer` and `train` on a device without a tuning file: the defaults run, and
 /// how to tune (rank 0 only).
 fn note_untuned(gpu: &Gpu, comm: &Comm) {
-    if let odgpu::tune::TuningStatus::Missing(path) = gpu.tuning_status() {
+    if let odgpu::tiles::TuningStatus::Missing(path) = gpu.tiles.tuning_status() {
         if comm.rank() == 0 {
             eprintln!(
                 "odgpu: no tuning file for {} ({}): the default tiles run; `odgpu tune` measures this device's \

@@ -9,7 +9,7 @@ use clap::Args;
 use odgpu::gpu::Gpu;
 use odgpu::tune::candidate::run_candidate;
 use odgpu::tune::run::{tune, TuneOptions};
-use odgpu::tune::{Config, Tunable, TunedKernel};
+use odgpu::tiles::{Config, Tunable, TunedKernel};
 
 #[derive(Args)]
 pub struct TuneArgs {

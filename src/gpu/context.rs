@@ -15,8 +15,7 @@ use super::pool_trace::PoolTrace;
 use super::precision::Precision;
 use super::shaders::{KernelKey, ShaderSource};
 use super::texture::TexturePool;
-use crate::kernels::matmul_tiled::TiledTile;
-use crate::kernels::plan::KernelPlan;
+use crate::tiles::{DeviceIdentity, KernelPlan, TileLimits, Tiles};
 
 /// Environment variable naming the adapter to use (an index from `odgpu info` or a substring of
 /// the adapter's name, case-insensitive). `--adapter` on the command line sets the same thing.
@@ -316,19 +315,12 @@ pub struct Gpu {
     /// Subgroup size the subgroup kernels are specialised for; `None` where subgroups are off or
     /// the adapter's size is not fixed (then the portable kernels run).
     pub subgroup_size: Option<u32>,
-    /// The tiles the kernels run at on this adapter.
-    plan: KernelPlan,
     /// The format of the staging textures (`gpu::precision`).
     pub precision: Precision,
-    /// What the tuning file for this device says, over the plan (`crate::tune`).
-    pub(crate) tuned: RefCell<crate::tune::TunedTiles>,
-    pub(crate) tuning_status: RefCell<crate::tune::TuningStatus>,
+    /// The tiles the kernels run at: the plan for this adapter and its tuning file (`crate::tiles`).
+    pub tiles: Tiles,
     /// The device as a tuning file names it.
-    pub identity: crate::tune::DeviceIdentity,
-    /// While recording (`odgpu tune`): the shapes of every tunable kernel launched.
-    pub(crate) tunables: RefCell<Option<Vec<crate::tune::Tunable>>>,
-    /// While profiling: the configuration each tuned kernel ran at, by kernel and shape key.
-    pub(crate) tiles_used: RefCell<Option<std::collections::BTreeMap<(crate::tune::TunedKernel, usize), String>>>,
+    pub identity: DeviceIdentity,
     pipelines: RefCell<HashMap<KernelKey, Rc<Pipeline>>>,
     layouts: RefCell<HashMap<Vec<(u32, Access)>, Rc<wgpu::BindGroupLayout>>>,
     pub(crate) pool: Rc<RefCell<BufferPool>>,
@@ -336,8 +328,6 @@ pub struct Gpu {
     uniform_ring: wgpu::Buffer,
     uniform_align: u64,
     recorder: RefCell<Recorder>,
-    gemm_tile: Cell<Option<(u32, u32)>>,
-    tiled_tile: Cell<Option<TiledTile>>,
     binding_limit: Cell<Option<u64>>,
     band_budget: Cell<u64>,
     /// What the host has asked of the device so far.
@@ -595,7 +585,7 @@ impl Gpu {
                 b
             },
         });
-        let identity = crate::tune::DeviceIdentity {
+        let identity = DeviceIdentity {
             name: info.name.clone(),
             driver: info.driver.clone(),
             driver_info: info.driver_info.clone(),
@@ -604,13 +594,8 @@ impl Gpu {
             device: info.device,
             subgroup_size,
         };
-        let (tuned, tuning_status) = crate::tune::load_for(&identity, subgroup_size, &limits);
-        if let crate::tune::TuningStatus::Ignored(path, why) = &tuning_status {
-            match path.as_os_str().is_empty() {
-                true => eprintln!("odgpu: {why}; the default tiles run"),
-                false => eprintln!("odgpu: ignoring the tuning file {}: {why}; the default tiles run", path.display()),
-            }
-        }
+        // Read here, reported by the caller (`Tiles::tuning_status`): opening a device prints nothing.
+        let (tuned, tuning_status) = crate::tiles::load_for(&identity, subgroup_size, &tile_limits(&limits));
         let trace = options.pool_trace.as_deref().map(PoolTrace::create).transpose()?;
         if let Some(t) = &trace {
             t.line(format_args!("texel_bytes {}", options.precision.texel_bytes()));
@@ -631,13 +616,9 @@ impl Gpu {
             },
             subgroup_size,
             adapter_limits: offered,
-            plan: KernelPlan::for_adapter(&info.name, &info.driver, subgroup_size),
+            tiles: Tiles::new(KernelPlan::for_adapter(&info.name, &info.driver, subgroup_size), tuned, tuning_status),
             precision: options.precision,
-            tuned: RefCell::new(tuned),
-            tuning_status: RefCell::new(tuning_status),
             identity,
-            tunables: RefCell::new(None),
-            tiles_used: RefCell::new(None),
             limits,
             pipelines: RefCell::new(HashMap::new()),
             layouts: RefCell::new(HashMap::new()),
@@ -652,8 +633,6 @@ impl Gpu {
                 dispatches: 0,
                 staged_write_bytes: 0,
             }),
-            gemm_tile: Cell::new(None),
-            tiled_tile: Cell::new(None),
             counts: Cell::new(HostCounts::default()),
             profile: RefCell::new(None),
             device_error,
@@ -665,12 +644,6 @@ impl Gpu {
             device,
             queue,
         })
-    }
-
-    /// Overrides the subgroup GEMM's tile (rows per workgroup, vec4 column groups per lane);
-    /// `None` restores the default for the adapter (kernels::matmul::gemm_tile).
-    pub fn set_gemm_tile(&self, tile: Option<(u32, u32)>) {
-        self.gemm_tile.set(tile.filter(|&(r, c)| r > 0 && c > 0));
     }
 
     /// Host-to-device writes plus device-to-host readbacks so far.
@@ -708,23 +681,9 @@ impl Gpu {
         self.counts.set(c);
     }
 
-    /// The tiles the kernels run at on this adapter (`kernels::plan`).
-    pub fn plan(&self) -> &KernelPlan {
-        &self.plan
-    }
-
-    pub fn gemm_tile_override(&self) -> Option<(u32, u32)> {
-        self.gemm_tile.get()
-    }
-
-    /// Overrides the portable GEMM's tile; `None` restores the adapter's default
-    /// (kernels::matmul_tiled::tiled_tile).
-    pub fn set_tiled_tile(&self, tile: Option<TiledTile>) {
-        self.tiled_tile.set(tile);
-    }
-
-    pub fn tiled_tile_override(&self) -> Option<TiledTile> {
-        self.tiled_tile.get()
+    /// The limits a tile must keep within on this device.
+    pub fn tile_limits(&self) -> TileLimits {
+        tile_limits(&self.limits)
     }
 
     /// The kernel family in use, as `odgpu info` and the benchmarks name it.
@@ -1039,7 +998,7 @@ impl Gpu {
     /// waited for alone, so the totals are exact per kernel but the whole runs slower.
     pub fn set_profiling(&self, on: bool) {
         self.profile.replace(on.then(HashMap::new));
-        self.tiles_used.replace(on.then(Default::default));
+        self.tiles.watch_tiles(on);
     }
 
     /// (entry point, dispatches, seconds) since profiling started, slowest first.
@@ -1343,6 +1302,15 @@ impl Gpu {
     }
 }
 
+/// The tile limits of a device opened with `limits`.
+fn tile_limits(limits: &wgpu::Limits) -> TileLimits {
+    TileLimits {
+        workgroup_storage_bytes: limits.max_compute_workgroup_storage_size,
+        invocations_per_workgroup: limits.max_compute_invocations_per_workgroup,
+        workgroup_side: limits.max_compute_workgroup_size_x.min(limits.max_compute_workgroup_size_y),
+    }
+}
+
 /// The side a texture asked for with `side` texels is allocated with: the next side that is not
 /// a power of two where one fits (1 -> 3, 2 -> 3, 16 -> 17). llvmpipe compiles a pipeline once
 /// for each mix of power-of-two and other sides among the textures bound to it (its sampler and
@@ -1360,7 +1328,12 @@ fn allocated_side(side: u32, max: u32) -> u32 {
 
 #[cfg(test)]
 mod tests {
-    use super::allocated_side;
+    use super::{allocated_side, tile_limits, TileLimits};
+
+    #[test]
+    fn the_tiles_webgpu_limits_are_wgpus_defaults() {
+        assert_eq!(tile_limits(&wgpu::Limits::default()), TileLimits::WEBGPU);
+    }
 
     #[test]
     fn no_allocated_texture_side_is_a_power_of_two_where_a_larger_one_fits() {

@@ -14,7 +14,7 @@ use super::matmul_tiled::{matmul_tiled_into, BatchLayout, OperandA, TiledGemm};
 use super::softmax::{self, LsePlacement};
 use super::{ensure_shape, ensure_u32, flag};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
-use crate::tune::{Config, Tunable, TunedKernel};
+use crate::tiles::{Config, Tunable, TunedKernel};
 
 /// The Params of the attention shaders (shaders/common/attention_params.wgsl).
 #[repr(C)]
@@ -138,13 +138,13 @@ impl AttentionShape {
 }
 
 /// Query rows per workgroup of the subgroup forward: more rows amortise each lane's key and
-/// value texel loads (the adapter's kernel plan, `kernels::plan`).
+/// value texel loads (the adapter's kernel plan, `tiles::plan`).
 fn subgroup_rows(gpu: &Gpu, head_dim: usize) -> u32 {
-    let (rows, from) = match gpu.tuned.borrow().attention.get(head_dim) {
+    let (rows, from) = match gpu.tiles.tuned().attention.get(head_dim) {
         Some((r, exact)) => (r, if exact { "tuned" } else { "tuned, any shape" }),
-        None => (gpu.plan().attention_rows, "plan"),
+        None => (gpu.tiles.plan().attention_rows, "plan"),
     };
-    gpu.note_tile(TunedKernel::Attention, head_dim, Config::Rows(rows), from);
+    gpu.tiles.note_tile(TunedKernel::Attention, head_dim, Config::Rows(rows), from);
     rows
 }
 
@@ -305,12 +305,12 @@ pub(crate) fn attention_into_texture(gpu: &Gpu, qkv: &Tensor, heads: usize, tex:
 /// The forward on the subgroup path, where the head dim splits evenly over the lanes.
 fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: AttnOut) -> Result<bool> {
     let Some(sg) = subgroup_fits(gpu, s) else { return Ok(false) };
-    gpu.note_tunable(Tunable::Attention { batch: s.batch, tokens: s.tokens, heads: s.heads, head_dim: s.head_dim });
+    gpu.tiles.note_tunable(Tunable::Attention { batch: s.batch, tokens: s.tokens, heads: s.heads, head_dim: s.head_dim });
     let hd4 = (s.head_dim / 4) as u32;
     let (sg_us, rows) = (sg as usize, subgroup_rows(gpu, s.head_dim) as usize);
     let keys_pad = s.tokens.div_ceil(4 * sg_us) * 4 * sg_us;
     let (d, ld) = (s.dim(), 3 * s.dim());
-    let key = subgroup_key(sg, rows as u32, hd4, matches!(out, AttnOut::Texture(_)), gpu.plan().lane_loop);
+    let key = subgroup_key(sg, rows as u32, hd4, matches!(out, AttnOut::Texture(_)), gpu.tiles.plan().lane_loop);
     for b in 0..s.batch {
         let tq = s.rows_texture_padded(gpu, qkv, b, ld, 0, s.tokens.div_ceil(rows) * rows)?;
         let tv = s.rows_texture_padded(gpu, qkv, b, ld, 2 * d, keys_pad)?;

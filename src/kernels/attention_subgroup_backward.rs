@@ -6,17 +6,17 @@ use anyhow::Result;
 
 use super::attention::{subgroup_fits, AttentionShape, Params};
 use crate::gpu::{Gpu, KernelKey, Tensor};
-use crate::tune::{Config, Tunable, TunedKernel};
+use crate::tiles::{Config, Tunable, TunedKernel};
 
 /// Held rows per workgroup. More rows amortise each lane's texel loads over more products, at
 /// the price of registers and code: each row holds four (query) or six (key) vec4 per column
-/// group, so the adapter's kernel plan bounds rows x column groups (`kernels::plan`).
+/// group, so the adapter's kernel plan bounds rows x column groups (`tiles::plan`).
 fn backward_rows(gpu: &Gpu, head_dim: usize, groups: u32) -> u32 {
-    let (rows, from) = match gpu.tuned.borrow().attention_backward.get(head_dim) {
+    let (rows, from) = match gpu.tiles.tuned().attention_backward.get(head_dim) {
         Some((r, exact)) => (r, if exact { "tuned" } else { "tuned, any shape" }),
-        None => (gpu.plan().attention_backward_rows(groups), "plan"),
+        None => (gpu.tiles.plan().attention_backward_rows(groups), "plan"),
     };
-    gpu.note_tile(TunedKernel::AttentionBackward, head_dim, Config::Rows(rows), from);
+    gpu.tiles.note_tile(TunedKernel::AttentionBackward, head_dim, Config::Rows(rows), from);
     rows
 }
 
@@ -174,7 +174,7 @@ pub(crate) fn attention_subgroup_backward(
     accumulate: bool,
 ) -> Result<bool> {
     let Some(sg) = subgroup_fits(gpu, s) else { return Ok(false) };
-    gpu.note_tunable(Tunable::AttentionBackward {
+    gpu.tiles.note_tunable(Tunable::AttentionBackward {
         batch: s.batch,
         tokens: s.tokens,
         heads: s.heads,

@@ -6,12 +6,10 @@
 
 use super::attention::subgroup_key as attention_subgroup_key;
 use super::attention_subgroup_backward::{subgroup_backward_key, Side};
-use super::matmul_tiled::{tiled_key, TiledTile};
-use super::plan::KernelPlan;
+use super::matmul_tiled::tiled_key;
 use super::{conv2d, layernorm, matmul};
 use crate::gpu::shaders::{shader_text, KernelKey, SHADER_FILES};
-use crate::tune::candidate::candidates;
-use crate::tune::{Config, TunedKernel};
+use crate::tiles::{candidates, Config, KernelPlan, TileLimits, TiledTile, TunedKernel};
 
 /// The subgroup widths adapters report: 4 to 16 on CPU drivers and mobile GPUs, 32 on NVIDIA,
 /// Apple and RDNA in wave32, 64 on GCN and RDNA in wave64, 128 on some Adreno.
@@ -92,7 +90,7 @@ fn portable_keys() -> Vec<KernelKey> {
     }
     let mut tiles: Vec<TiledTile> = KernelPlan::every(None).iter().map(|p| p.tiled_tile).collect();
     // And every tile `odgpu tune` may pick.
-    for c in candidates(TunedKernel::PortableGemm, None, &wgpu::Limits::default()) {
+    for c in candidates(TunedKernel::PortableGemm, None, &TileLimits::WEBGPU) {
         if let Config::Tiled(t) = c {
             tiles.push(t);
         }
@@ -117,7 +115,7 @@ fn portable_keys() -> Vec<KernelKey> {
 /// `odgpu tune` may pick.
 fn subgroup_keys(sg: u32) -> Vec<KernelKey> {
     let mut keys = vec![layernorm::subgroup_key(sg), layernorm::packed_subgroup_key(sg)];
-    let limits = wgpu::Limits::default();
+    let limits = TileLimits::WEBGPU;
     for c in candidates(TunedKernel::Gemm, Some(sg), &limits) {
         if let Config::Tile(rows, c) = c {
             for lane_loop in [false, true] {

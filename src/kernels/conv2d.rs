@@ -9,7 +9,7 @@ use super::matmul::{self, Operands, PackParams};
 use super::matmul_tiled::{matmul_tiled_into, Geometry, OperandA, TiledGemm};
 use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
 use crate::gpu::{Gpu, KernelKey, Tensor, Texture};
-use crate::tune::Tunable;
+use crate::tiles::Tunable;
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -544,7 +544,7 @@ pub(crate) fn conv2d_implicit_staged(
     relu_input: bool,
 ) -> Result<()> {
     let (m, n, k) = (s.batch * s.out_h() * s.out_w(), s.cout, s.kh * s.kw * s.cin);
-    gpu.note_tunable(Tunable::Conv {
+    gpu.tiles.note_tunable(Tunable::Conv {
         batch: s.batch,
         h: s.in_h,
         w: s.in_w,

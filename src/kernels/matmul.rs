@@ -11,7 +11,7 @@ use super::lanes::{for_each_lane, Lane};
 use super::matmul_tiled::{matmul_tiled_into, BatchLayout, OperandA, TiledGemm};
 use super::{attention, ensure_u32, flag, layernorm};
 use crate::gpu::{Bind, Gpu, KernelKey, Tensor, Texture};
-use crate::tune::{Config, Tunable, TunedKernel};
+use crate::tiles::{Config, Tunable, TunedKernel};
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -96,25 +96,25 @@ impl MatmulShape {
 
 /// Tile of the subgroup kernel: rows per workgroup, and vec4 column groups per lane. Each row
 /// amortises the lane's B texel loads and each column group the A broadcasts; the adapter's
-/// kernel plan says how far that pays (`kernels::plan`, with the measurements).
+/// kernel plan says how far that pays (`tiles::plan`, with the measurements).
 /// `Gpu::set_gemm_tile` overrides it (`odgpu bench kernels --gemm-tile 24x2` for tuning on a new
 /// adapter).
 pub fn gemm_tile(gpu: &Gpu) -> (u32, u32) {
-    gpu.gemm_tile_override().unwrap_or(gpu.plan().gemm_tile)
+    gpu.tiles.gemm_tile_override().unwrap_or(gpu.tiles.plan().gemm_tile)
 }
 
 /// Tile of the implicit-im2col convolution (forward and input gradient) with `cout` output
 /// channels (M is the output pixels): under the override (`Gpu::set_gemm_tile`) `gemm_tile`,
 /// else the tuning file's for this Cout or for any, else the plan's.
 pub fn conv_tile_for(gpu: &Gpu, cout: usize) -> (u32, u32) {
-    if let Some(t) = gpu.gemm_tile_override() {
+    if let Some(t) = gpu.tiles.gemm_tile_override() {
         return t;
     }
-    let (tile, from) = match gpu.tuned.borrow().conv.get(cout) {
+    let (tile, from) = match gpu.tiles.tuned().conv.get(cout) {
         Some((t, exact)) => (t, if exact { "tuned" } else { "tuned, any shape" }),
-        None => (gpu.plan().conv_tile, "plan"),
+        None => (gpu.tiles.plan().conv_tile, "plan"),
     };
-    gpu.note_tile(TunedKernel::Conv, cout, Config::Tile(tile.0, tile.1), from);
+    gpu.tiles.note_tile(TunedKernel::Conv, cout, Config::Tile(tile.0, tile.1), from);
     tile
 }
 
@@ -124,22 +124,22 @@ pub fn conv_tile_for(gpu: &Gpu, cout: usize) -> (u32, u32) {
 /// DPT head ran half idle at 32x2). Every packer of an operand asks with its consumer's N, so
 /// operand and GEMM agree on the rows.
 pub fn gemm_tile_for(gpu: &Gpu, n: usize) -> (u32, u32) {
-    if let Some(t) = gpu.gemm_tile_override() {
+    if let Some(t) = gpu.tiles.gemm_tile_override() {
         return t;
     }
-    let tuned = gpu.tuned.borrow().gemm.get(n);
+    let tuned = gpu.tiles.tuned().gemm.get(n);
     let (tile, from) = match tuned {
         Some((t, true)) => (t, "tuned"),
         Some((t, false)) => (narrowed(gpu, t, n), "tuned, any shape"),
-        None => (narrowed(gpu, gpu.plan().gemm_tile, n), "plan"),
+        None => (narrowed(gpu, gpu.tiles.plan().gemm_tile, n), "plan"),
     };
-    gpu.note_tile(TunedKernel::Gemm, n, Config::Tile(tile.0, tile.1), from);
+    gpu.tiles.note_tile(TunedKernel::Gemm, n, Config::Tile(tile.0, tile.1), from);
     tile
 }
 
 /// The plan's tile for N, narrowed: what runs without a tuning file or override.
 pub fn plan_gemm_tile_for(gpu: &Gpu, n: usize) -> (u32, u32) {
-    narrowed(gpu, gpu.plan().gemm_tile, n)
+    narrowed(gpu, gpu.tiles.plan().gemm_tile, n)
 }
 
 /// `(rows, cols)` narrowed to one column group for N where two would leave over a quarter of
@@ -688,14 +688,14 @@ pub(crate) fn gemm_tiles(
         // The store writes vec4s of C (subgroup_gemm_fits routes other widths elsewhere).
         bail!("matmul: the subgroup GEMM needs N and the C offset a multiple of 4 (N {n}, offset {c_base})");
     }
-    gpu.note_tunable(Tunable::Gemm { m, n, k });
+    gpu.tiles.note_tunable(Tunable::Gemm { m, n, k });
     let (rows, cols) = gemm_tile_for(gpu, n);
     let (sg_us, rows, cols) = (sg as usize, rows as usize, cols as usize);
     let side = gpu.max_texture_side() as usize;
     let k_chunk = k_chunk_of(gpu, sg);
     let m_chunk = (side / rows) * rows;
     let n_tex = b_operand_width(gpu, sg, n);
-    let key = scaled_subgroup_key(sg, rows as u32, cols as u32, col_scale.is_some(), gpu.plan().lane_loop);
+    let key = scaled_subgroup_key(sg, rows as u32, cols as u32, col_scale.is_some(), gpu.tiles.plan().lane_loop);
     if let GemmOut::Texture { tex, .. } = out {
         let (w, h) = tex.size();
         if k > k_chunk || m > h as usize || (w as usize) < n.div_ceil(4) || accumulate || col_scale.is_some() {

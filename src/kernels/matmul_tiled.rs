@@ -7,7 +7,7 @@ use bytemuck::{Pod, Zeroable};
 
 use super::{ensure_u32, flag};
 use crate::gpu::{Gpu, KernelKey, Tensor};
-use crate::tune::{Config, Tunable, TunedKernel};
+use crate::tiles::{Config, TiledTile, Tunable, TunedKernel};
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable, Default)]
@@ -137,63 +137,26 @@ impl<'a> TiledGemm<'a> {
     }
 }
 
-/// The tile: invocations per side of the workgroup, vec4 row groups and vec4 column groups per
-/// invocation, and the K step staged at once.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct TiledTile {
-    pub wg: u32,
-    pub rm: u32,
-    pub cn: u32,
-    pub bk: u32,
-}
-
-impl TiledTile {
-    pub fn rows(&self) -> usize {
-        (4 * self.rm * self.wg) as usize
-    }
-    pub fn cols(&self) -> usize {
-        (4 * self.cn * self.wg) as usize
-    }
-    /// Workgroup memory the tile stages, in bytes.
-    pub fn shared_bytes(&self) -> u32 {
-        16 * self.bk * self.wg * (self.rm + self.cn)
-    }
-}
-
-/// The tile: the adapter's kernel plan's (`kernels::plan`: an unmeasured GPU gets the common
+/// The tile: the adapter's kernel plan's (`tiles::plan`: an unmeasured GPU gets the common
 /// WebGPU shape, 16x16 invocations of 4x4 outputs, a 64x64 tile, K steps of 16, 8 KiB of
-/// workgroup memory). `Gpu::set_tiled_tile` overrides it (`odgpu bench kernels --tiled-tile
+/// workgroup memory). `Tiles::set_tiled_tile` overrides it (`odgpu bench kernels --tiled-tile
 /// WGxRMxCNxBK` for tuning on a new adapter).
 pub fn tiled_tile(gpu: &Gpu) -> TiledTile {
-    gpu.tiled_tile_override().unwrap_or(gpu.plan().tiled_tile)
+    gpu.tiles.tiled_tile_override().unwrap_or(gpu.tiles.plan().tiled_tile)
 }
 
 /// The tile for a GEMM `n` columns wide: the override, the tuning file's for this N or for any,
 /// the plan's.
 pub fn tiled_tile_for(gpu: &Gpu, n: usize) -> TiledTile {
-    if let Some(t) = gpu.tiled_tile_override() {
+    if let Some(t) = gpu.tiles.tiled_tile_override() {
         return t;
     }
-    let (tile, from) = match gpu.tuned.borrow().portable_gemm.get(n) {
+    let (tile, from) = match gpu.tiles.tuned().portable_gemm.get(n) {
         Some((t, exact)) => (t, if exact { "tuned" } else { "tuned, any shape" }),
-        None => (gpu.plan().tiled_tile, "plan"),
+        None => (gpu.tiles.plan().tiled_tile, "plan"),
     };
-    gpu.note_tile(TunedKernel::PortableGemm, n, Config::Tiled(tile), from);
+    gpu.tiles.note_tile(TunedKernel::PortableGemm, n, Config::Tiled(tile), from);
     tile
-}
-
-/// Parses `WGxRMxCNxBK` (e.g. `16x1x1x16`).
-pub fn parse_tiled_tile(text: &str) -> Result<TiledTile> {
-    let parts: Vec<u32> = text.split('x').map(|p| p.trim().parse::<u32>()).collect::<Result<_, _>>().map_err(|_| {
-        anyhow::anyhow!("the tiled GEMM tile '{text}' is not WGxRMxCNxBK (four whole numbers, e.g. 16x1x1x16)")
-    })?;
-    let [wg, rm, cn, bk] = parts[..] else {
-        bail!("the tiled GEMM tile '{text}' is not WGxRMxCNxBK (four whole numbers, e.g. 16x1x1x16)");
-    };
-    if !(1..=32).contains(&wg) || !(1..=4).contains(&rm) || !(1..=4).contains(&cn) || !(1..=64).contains(&bk) {
-        bail!("the tiled GEMM tile '{text}' is out of range (WG 1-32, RM and CN 1-4, BK 1-64)");
-    }
-    Ok(TiledTile { wg, rm, cn, bk })
 }
 
 /// The kernel's key for one tile and one set of specialisations (public for the shader
@@ -209,7 +172,7 @@ pub fn tiled_key(t: TiledTile, a_mode: u32, gelu_a: bool, relu_a: bool, scale_co
 
 /// Runs one portable GEMM.
 pub fn matmul_tiled_into(gpu: &Gpu, g: &TiledGemm) -> Result<()> {
-    gpu.note_tunable(Tunable::PortableGemm { m: g.m, n: g.n, k: g.k });
+    gpu.tiles.note_tunable(Tunable::PortableGemm { m: g.m, n: g.n, k: g.k });
     let t = tiled_tile_for(gpu, g.n);
     if t.shared_bytes() > gpu.limits.max_compute_workgroup_storage_size
         || t.wg * t.wg > gpu.limits.max_compute_invocations_per_workgroup

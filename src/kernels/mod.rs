@@ -17,7 +17,6 @@ pub mod loss;
 pub mod matmul;
 pub mod matmul_tiled;
 pub mod optim;
-pub mod plan;
 pub mod reduce;
 pub mod resample;
 pub mod softmax;

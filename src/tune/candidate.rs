@@ -5,12 +5,11 @@
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
-use super::{Config, Tunable, TunedKernel, TunedTiles};
 use crate::gpu::{Gpu, Tensor};
 use crate::kernels::matmul::{self, MatmulShape};
-use crate::kernels::matmul_tiled::TiledTile;
 use crate::kernels::{attention, conv2d};
 use crate::reference;
+use crate::tiles::{Config, Tunable, TunedKernel, TunedTiles};
 
 /// The test hook `kernel:config` (e.g. `gemm:16x1`): that candidate's result is corrupted
 /// before its check, as a wrong kernel's would be, so that a test sees the tuner refuse it.
@@ -21,34 +20,9 @@ pub const WRONG_HOOK_ENV: &str = "ODGPU_TUNE_TEST_WRONG";
 pub const HEAVY_HOOK_ENV: &str = "ODGPU_TUNE_TEST_HEAVY";
 const HEAVY_HOOK_MB: u64 = 100_000;
 
-/// Subgroup tiles tried for the GEMM and the convolution: rows per workgroup x vec4 column
-/// groups per lane.
-const TILES: [(u32, u32); 8] = [(8, 1), (8, 2), (16, 1), (16, 2), (32, 1), (32, 2), (48, 1), (48, 2)];
-/// Attention rows (queries held per workgroup; keys or queries for the backward).
-const ROWS: [u32; 3] = [8, 16, 32];
-/// Portable GEMM tiles, WG x RM x CN x BK: the plans' and the common WebGPU shapes around them.
-const TILED: [TiledTile; 5] = [
-    TiledTile { wg: 8, rm: 1, cn: 1, bk: 16 },
-    TiledTile { wg: 8, rm: 2, cn: 2, bk: 16 },
-    TiledTile { wg: 8, rm: 4, cn: 4, bk: 8 },
-    TiledTile { wg: 16, rm: 1, cn: 1, bk: 16 },
-    TiledTile { wg: 16, rm: 2, cn: 2, bk: 8 },
-];
-
-/// Every candidate of `kernel` that fits a device with `subgroup` lanes and `limits` (what the
-/// tuner tries, and what `kernels::catalog` lists for the shader test).
-pub fn candidates(kernel: TunedKernel, subgroup: Option<u32>, limits: &wgpu::Limits) -> Vec<Config> {
-    let all: Vec<Config> = match kernel {
-        TunedKernel::Gemm | TunedKernel::Conv => TILES.iter().map(|&(r, c)| Config::Tile(r, c)).collect(),
-        TunedKernel::Attention | TunedKernel::AttentionBackward => ROWS.iter().map(|&r| Config::Rows(r)).collect(),
-        TunedKernel::PortableGemm => TILED.iter().map(|&t| Config::Tiled(t)).collect(),
-    };
-    all.into_iter().filter(|c| c.fits(subgroup, limits)).collect()
-}
-
 /// What the kernel plan runs for shape key `key` without a tuning file.
 pub fn plan_default(gpu: &Gpu, kernel: TunedKernel, key: usize) -> Config {
-    let plan = gpu.plan();
+    let plan = gpu.tiles.plan();
     match kernel {
         TunedKernel::Gemm => {
             let (r, c) = matmul::plan_gemm_tile_for(gpu, key);
@@ -68,7 +42,7 @@ pub fn plan_default(gpu: &Gpu, kernel: TunedKernel, key: usize) -> Config {
 /// at `key` (the first shape's).
 pub fn plan_default_any(gpu: &Gpu, kernel: TunedKernel, key: usize) -> Config {
     match kernel {
-        TunedKernel::Gemm => Config::Tile(gpu.plan().gemm_tile.0, gpu.plan().gemm_tile.1),
+        TunedKernel::Gemm => Config::Tile(gpu.tiles.plan().gemm_tile.0, gpu.tiles.plan().gemm_tile.1),
         k => plan_default(gpu, k, key),
     }
 }
@@ -139,7 +113,7 @@ fn hooked(kernel: TunedKernel, config: &Config, mut got: Vec<f32>) -> Vec<f32> {
 pub fn check(gpu: &Gpu, kernel: TunedKernel, config: Config) -> Result<()> {
     gpu.set_profiling(true);
     let key = check_case(gpu, kernel, config);
-    let used = gpu.tiles_used();
+    let used = gpu.tiles.tiles_used();
     gpu.set_profiling(false);
     let key = key?;
     let ran = used.iter().any(|(k, sk, c)| *k == kernel && *sk == key && c.starts_with(&format!("{} ", config.text())));
@@ -237,7 +211,7 @@ fn time_ms(
     mut f: impl FnMut() -> Result<()>,
 ) -> Result<(f64, f64)> {
     let mut run = |t: &TunedTiles| -> Result<f64> {
-        gpu.set_tuning(t.clone());
+        gpu.tiles.set_tuning(t.clone());
         let start = std::time::Instant::now();
         f()?;
         gpu.sync()?;
@@ -253,7 +227,7 @@ fn time_ms(
         c.push(run(tiles)?);
         p.push(run(&plan)?);
     }
-    gpu.set_tuning(tiles.clone());
+    gpu.tiles.set_tuning(tiles.clone());
     let median = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
@@ -328,7 +302,7 @@ pub fn run_candidate(
     for s in shapes.iter().filter(|s| s.kernel() == kernel) {
         tiles.insert(kernel, Some(s.key()), config)?;
     }
-    gpu.set_tuning(tiles.clone());
+    gpu.tiles.set_tuning(tiles.clone());
     gpu.set_compile_watch(true);
     let mut cost = CompileCost::default();
     check(gpu, kernel, config)?;

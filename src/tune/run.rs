@@ -10,11 +10,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 
-use super::candidate::{candidates, plan_default, plan_default_any, runs_at, CompileCost, ShapeTime};
-use super::{cache_dir, Choice, Config, Refusal, Tunable, TuneRun, TunedKernel, TuningFile, TUNE_ENV};
+use super::candidate::{plan_default, plan_default_any, runs_at, CompileCost, ShapeTime};
 use crate::autograd::Graph;
 use crate::gpu::Gpu;
 use crate::model::{DepthAnything, ModelConfig, OutputKind};
+use crate::tiles::{
+    cache_dir, candidates, Choice, Config, Refusal, Tunable, TuneRun, TunedKernel, TuningFile, TUNE_ENV,
+};
 
 pub struct TuneOptions {
     pub preset: String,
@@ -56,7 +58,7 @@ enum Outcome {
 
 /// The shapes of the tunable kernels one forward pass (and a training step) launches.
 pub fn record_shapes(gpu: &Gpu, o: &TuneOptions) -> Result<Vec<(Tunable, usize)>> {
-    gpu.record_tunables(true);
+    gpu.tiles.record_tunables(true);
     let shapes = (|| -> Result<Vec<(Tunable, usize)>> {
         let cfg = ModelConfig::preset(&o.preset, OutputKind::Metric { max_depth: 80.0 })?;
         let p = cfg.encoder.patch;
@@ -75,9 +77,9 @@ pub fn record_shapes(gpu: &Gpu, o: &TuneOptions) -> Result<Vec<(Tunable, usize)>
         if o.train {
             crate::bench::train::bench_train(gpu, &o.preset, (o.height, o.width), 1, 1, 1, false)?;
         }
-        Ok(gpu.recorded_tunables())
+        Ok(gpu.tiles.recorded_tunables())
     })();
-    gpu.record_tunables(false);
+    gpu.tiles.record_tunables(false);
     shapes
 }
 
@@ -236,7 +238,7 @@ pub fn tune(gpu: &Gpu, o: &TuneOptions) -> Result<TuneReport> {
     let mut firsts: Vec<(TunedKernel, Config)> = Vec::new();
     let mut rests: Vec<Vec<(TunedKernel, Config)>> = Vec::new();
     for (&kernel, ks) in &by_kernel {
-        let mut list = candidates(kernel, gpu.subgroup_size, &gpu.limits);
+        let mut list = candidates(kernel, gpu.subgroup_size, &gpu.tile_limits());
         let mut first: Vec<Config> = vec![plan_default_any(gpu, kernel, ks[0].key())];
         for s in ks {
             let d = plan_default(gpu, kernel, s.key());

@@ -8,7 +8,7 @@
 //! Whatever the table says, no tile is unrolled past `MAX_UNROLLED_UPDATES` per K chunk, so a
 //! wide subgroup (64 or 128 lanes) cannot turn a tile into a shader of megabytes.
 
-use super::matmul_tiled::TiledTile;
+use super::tiled::TiledTile;
 
 /// Where a plan's tiles come from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -19,7 +19,7 @@ pub enum PlanSource {
     Default,
 }
 
-/// The tiles of every tiled kernel (`Gpu::plan`).
+/// The tiles of every tiled kernel (`Tiles::plan`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct KernelPlan {
     /// The subgroup GEMM of the Linear layers: rows per workgroup, vec4 column groups per lane.

@@ -12,8 +12,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::kernels::matmul_tiled::{parse_tiled_tile, TiledTile};
-use crate::kernels::plan::MAX_UNROLLED_UPDATES;
+use super::plan::MAX_UNROLLED_UPDATES;
+use super::tiled::{parse_tiled_tile, TiledTile};
+use super::TileLimits;
 
 /// The file format's version.
 pub const FORMAT: u32 = 1;
@@ -122,14 +123,14 @@ impl Config {
 
     /// Whether the device can run it: the subgroup bodies stay within the unroll bound, the
     /// portable tile within the workgroup limits.
-    pub fn fits(&self, subgroup: Option<u32>, limits: &wgpu::Limits) -> bool {
+    pub fn fits(&self, subgroup: Option<u32>, limits: &TileLimits) -> bool {
         match *self {
             Config::Tile(r, c) => subgroup.is_some_and(|sg| r * c * sg <= MAX_UNROLLED_UPDATES),
             Config::Rows(r) => subgroup.is_some_and(|sg| r * (16 / sg).max(1) * sg <= MAX_UNROLLED_UPDATES),
             Config::Tiled(t) => {
-                t.shared_bytes() <= limits.max_compute_workgroup_storage_size
-                    && t.wg * t.wg <= limits.max_compute_invocations_per_workgroup
-                    && t.wg <= limits.max_compute_workgroup_size_x.min(limits.max_compute_workgroup_size_y)
+                t.shared_bytes() <= limits.workgroup_storage_bytes
+                    && t.wg * t.wg <= limits.invocations_per_workgroup
+                    && t.wg <= limits.workgroup_side
             }
         }
     }
@@ -291,7 +292,7 @@ impl TuningFile {
 
     /// The tiles the kernels look up, checked against the device: a choice that does not parse
     /// or does not fit is an error (the file is then not used at all).
-    pub fn tiles(&self, subgroup: Option<u32>, limits: &wgpu::Limits) -> Result<TunedTiles> {
+    pub fn tiles(&self, subgroup: Option<u32>, limits: &TileLimits) -> Result<TunedTiles> {
         let mut t = TunedTiles::default();
         for c in &self.choices {
             let config = Config::parse(c.kernel, &c.config)?;
@@ -338,7 +339,7 @@ impl<T: Copy> Tuned<T> {
     }
 }
 
-/// What the kernels look up (`Gpu::tuned`).
+/// What the kernels look up (`Tiles::tuned`).
 #[derive(Clone, Debug, Default)]
 pub struct TunedTiles {
     pub gemm: Tuned<(u32, u32)>,
@@ -396,6 +397,22 @@ pub enum TuningStatus {
     Set,
 }
 
+impl TuningStatus {
+    /// The line to tell a user whose tuning file was found but not used, and why (None where it
+    /// was used or there was none). The device opens silently; its callers say this.
+    pub fn ignored_note(&self) -> Option<String> {
+        match self {
+            TuningStatus::Ignored(path, why) if path.as_os_str().is_empty() => {
+                Some(format!("odgpu: {why}; the default tiles run"))
+            }
+            TuningStatus::Ignored(path, why) => {
+                Some(format!("odgpu: ignoring the tuning file {}: {why}; the default tiles run", path.display()))
+            }
+            _ => None,
+        }
+    }
+}
+
 /// Reads `ODGPU_TUNE`: unset, empty or `on` uses the file; `off` ignores it.
 pub fn tuning_enabled() -> Result<bool> {
     match std::env::var(TUNE_ENV).unwrap_or_default().trim() {
@@ -406,7 +423,7 @@ pub fn tuning_enabled() -> Result<bool> {
 }
 
 /// The tuning file for `device`, checked: the tiles and what happened, for `Gpu` to hold.
-pub fn load_for(device: &DeviceIdentity, subgroup: Option<u32>, limits: &wgpu::Limits) -> (TunedTiles, TuningStatus) {
+pub fn load_for(device: &DeviceIdentity, subgroup: Option<u32>, limits: &TileLimits) -> (TunedTiles, TuningStatus) {
     match tuning_enabled() {
         Ok(true) => {}
         Ok(false) => return (TunedTiles::default(), TuningStatus::Off),
