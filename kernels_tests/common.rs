@@ -4,7 +4,7 @@
 use std::cell::RefCell;
 use std::rc::Rc;
 
-use odgpu::gpu::context::KernelChoice;
+use odgpu::gpu::KernelChoice;
 use odgpu::gpu::{DeviceOptions, Gpu, Precision, Tensor};
 
 /// The devices a test uses, opened on first use within its outermost `with_*gpu` call and

@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex, OnceLock};
 use anyhow::{anyhow, Result};
 use pyo3::prelude::*;
 
-use odgpu::gpu::context::ADAPTER_ENV;
+use odgpu::gpu::ADAPTER_ENV;
 use odgpu::gpu::{DeviceOptions, Gpu, Precision};
 use odgpu::infer::Predictor;
 

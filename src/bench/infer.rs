@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::Result;
 
 use crate::autograd::Graph;
-use crate::gpu::context::CompileStat;
+use crate::gpu::CompileStat;
 use crate::gpu::{Gpu, HostCounts};
 use crate::model::{DepthAnything, ModelConfig, OutputKind};
 

@@ -6,9 +6,9 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-use crate::io::calib::Rig;
 use crate::eval::regions::{depth_edges, EDGE_RADIUS, EDGE_STEP};
 use crate::gpu::Gpu;
+use crate::io::calib::Rig;
 use crate::io::depth_files::read_png16;
 use crate::io::depth_files::DepthMap;
 use crate::io::image::load_rgb;

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Args, Subcommand};
 
-use odgpu::gpu::context::CompileStat;
+use odgpu::gpu::CompileStat;
 use odgpu::gpu::Gpu;
 use odgpu::tiles::TiledTile;
 

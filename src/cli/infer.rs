@@ -9,11 +9,11 @@ use clap::Args;
 use odgpu::dist::Comm;
 use odgpu::gpu::Gpu;
 use odgpu::infer::{prepare_input, Prediction, Predictor, Prepared};
-use odgpu::plot::colormap::{parse_range, write_preview, Colormap, Preview, Values};
 use odgpu::io::depth_files::{ply_bytes, write_npy, write_pfm, write_png16, DepthFormat, Intrinsics};
 use odgpu::io::image::{load_rgb_oriented, Orientation, RgbImage};
 use odgpu::io::write_atomic;
 use odgpu::model::load::{open, LoadOptions};
+use odgpu::plot::colormap::{parse_range, write_preview, Colormap, Preview, Values};
 
 #[derive(Args)]
 pub struct InferArgs {

@@ -3,11 +3,11 @@
 
 use anyhow::Result;
 
-use odgpu::gpu::context::{limit_needs, ADAPTER_ENV};
+use odgpu::gpu::{limit_needs, ADAPTER_ENV};
 use odgpu::gpu::{list_adapters, Gpu};
 
-fn wgpu_defaults() -> odgpu::gpu::context::WgpuLimits {
-    odgpu::gpu::context::WgpuLimits::default()
+fn wgpu_defaults() -> odgpu::gpu::WgpuLimits {
+    odgpu::gpu::WgpuLimits::default()
 }
 
 /// A limit's value, in MiB where it is a byte count of a MiB or more.

@@ -15,8 +15,8 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 use odgpu::dist::Comm;
-use odgpu::gpu::context::{LimitsChoice, ADAPTER_ENV};
 use odgpu::gpu::{DeviceOptions, Gpu, Precision};
+use odgpu::gpu::{LimitsChoice, ADAPTER_ENV};
 
 #[derive(Parser)]
 #[command(name = "odgpu", version, about = "Metric monocular depth for orchards and vineyards, on any Vulkan GPU")]

@@ -6,8 +6,8 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use glam::DMat4;
 
-use odgpu::io::calib::{KittiCalib, Rig};
 use odgpu::dist::Comm;
+use odgpu::io::calib::{KittiCalib, Rig};
 use odgpu::io::depth_files::{write_depth_map, DepthFormat};
 use odgpu::lidar::occlusion::OcclusionFilter;
 use odgpu::lidar::project::{project, Cloud, ProjectOptions, ProjectStats};

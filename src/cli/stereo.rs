@@ -6,9 +6,9 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
-use odgpu::io::calib::KeyValues;
 use odgpu::dist::Comm;
 use odgpu::gpu::Gpu;
+use odgpu::io::calib::KeyValues;
 use odgpu::io::depth_files::{read_depth_map, write_depth_map, write_png16, DepthFormat};
 use odgpu::io::image::load_rgb;
 use odgpu::stereo::{disparity_to_depth, grey, score, sgm, SgmParams};

@@ -7,9 +7,9 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use odgpu::gpu::Gpu;
+use odgpu::tiles::{Config, Tunable, TunedKernel};
 use odgpu::tune::candidate::run_candidate;
 use odgpu::tune::run::{tune, TuneOptions};
-use odgpu::tiles::{Config, Tunable, TunedKernel};
 
 #[derive(Args)]
 pub struct TuneArgs {

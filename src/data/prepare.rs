@@ -6,9 +6,9 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-use crate::io::calib::Rig;
 use super::dataset::{DENSE, IMAGES, SPARSE};
 use crate::gpu::Gpu;
+use crate::io::calib::Rig;
 use crate::io::depth_files::write_png16;
 use crate::io::image::load_rgb;
 use crate::lidar::occlusion::OcclusionFilter;

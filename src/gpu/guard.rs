@@ -15,7 +15,9 @@ use std::cell::RefCell;
 use std::collections::HashMap;
 use std::rc::Rc;
 
-use anyhow::{bail, Result};
+use anyhow::{anyhow, bail, Result};
+
+use super::device::Gpu;
 
 /// `ODGPU_GUARD=1` opens the device with guard zones (tests and debugging; it costs a copy per
 /// tensor and a readback per sync).
@@ -106,6 +108,91 @@ pub(crate) fn breach(zone: &Zone, writers: &[&'static str], bytes: &[u8]) -> Opt
 /// `GUARD_BYTES` of canary words.
 pub(crate) fn canary_bytes() -> Vec<u8> {
     std::iter::repeat_n(CANARY.to_le_bytes(), (GUARD_BYTES / 4) as usize).flatten().collect()
+}
+
+/// The guard zones' state and the canary their fills copy from.
+pub(super) struct Guard {
+    pub(super) state: SharedGuard,
+    pub(super) canary: wgpu::Buffer,
+}
+
+impl Gpu {
+    /// The guard zones' shared state, where the device has them.
+    pub(crate) fn guard_state(&self) -> Option<SharedGuard> {
+        self.guard.as_ref().map(|g| g.state.clone())
+    }
+
+    /// Records a fill of the guard zone at `start` in `buffer` with the canary (a tensor was
+    /// made there), after the copies of the zones retired so far: the buffer may be one of them.
+    pub(crate) fn fill_guard_zone(&self, buffer: &wgpu::Buffer, start: u64) {
+        let Some(g) = &self.guard else { return };
+        self.record_retired_guard_zones();
+        let mut enc = self.encoder();
+        enc.copy_buffer_to_buffer(&g.canary, 0, buffer, start, Some(GUARD_BYTES));
+    }
+
+    /// An error where `zone_bytes`, read back from `buffer`'s guard zone, is not all canary.
+    pub(crate) fn check_guard_zone(&self, buffer: &wgpu::Buffer, zone: &Zone, zone_bytes: &[u8]) -> Result<()> {
+        let Some(g) = &self.guard else { return Ok(()) };
+        let state = g.state.borrow();
+        let writers = state.writers.get(buffer).map_or(&[][..], |w| w.as_slice());
+        match breach(zone, writers, zone_bytes) {
+            Some(e) => bail!("{e}"),
+            None => Ok(()),
+        }
+    }
+
+    /// Records copies of the retired tensors' zones into readback buffers, for the next sync.
+    pub(super) fn record_retired_guard_zones(&self) {
+        let Some(g) = &self.guard else { return };
+        let mut state = g.state.borrow_mut();
+        if state.retired.is_empty() {
+            return;
+        }
+        let mut enc = self.encoder();
+        for r in std::mem::take(&mut state.retired) {
+            let open = state.copied.last().is_some_and(|c| c.zones.len() < ZONES_PER_READBACK);
+            if !open {
+                let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("guard zones"),
+                    size: GUARD_BYTES * ZONES_PER_READBACK as u64,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                state.copied.push(Copied { staging, zones: Vec::new() });
+            }
+            let c = state.copied.last_mut().expect("a readback buffer");
+            let at = c.zones.len() as u64 * GUARD_BYTES;
+            enc.copy_buffer_to_buffer(&r.buffer, r.zone.start, &c.staging, at, Some(GUARD_BYTES));
+            c.zones.push(r);
+        }
+    }
+
+    /// Reads back the zones copied so far and checks them (the device is idle: the end of
+    /// `sync`). The first breach is the error.
+    pub(super) fn check_copied_guard_zones(&self) -> Result<()> {
+        let Some(g) = &self.guard else { return Ok(()) };
+        let copied = std::mem::take(&mut g.state.borrow_mut().copied);
+        for c in &copied {
+            c.staging.map_async(wgpu::MapMode::Read, .., |_| ());
+        }
+        if copied.is_empty() {
+            return Ok(());
+        }
+        self.device
+            .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
+            .map_err(|e| anyhow!("waiting for the GPU: {e}"))?;
+        for c in &copied {
+            let view = c.staging.get_mapped_range(..).map_err(|e| anyhow!("reading the guard zones: {e:?}"))?;
+            for (i, r) in c.zones.iter().enumerate() {
+                let at = i * GUARD_BYTES as usize;
+                if let Some(e) = breach(&r.zone, &r.writers, &view[at..at + GUARD_BYTES as usize]) {
+                    bail!("{e}");
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]

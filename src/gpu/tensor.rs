@@ -5,10 +5,10 @@ use std::rc::Rc;
 
 use anyhow::{bail, Result};
 
-use super::context::{Access, Bind, Gpu, Resource};
 use super::guard::{SharedGuard, Zone, GUARD_BYTES};
 use super::pool::{size_class, BufferPool};
 use super::texture::Texture;
+use super::{Access, Bind, Gpu, Resource};
 
 struct Storage {
     buffer: Option<wgpu::Buffer>,

@@ -8,9 +8,9 @@ use std::rc::Rc;
 
 use anyhow::{bail, Result};
 
-use super::context::{Access, Bind, Gpu, Resource};
 use super::pool_trace::PoolTrace;
 use super::Tensor;
+use super::{Access, Bind, Gpu, Resource};
 
 pub(crate) struct TexturePool {
     free: HashMap<(u32, u32), Vec<(wgpu::Texture, wgpu::TextureView)>>,

@@ -305,7 +305,12 @@ pub(crate) fn attention_into_texture(gpu: &Gpu, qkv: &Tensor, heads: usize, tex:
 /// The forward on the subgroup path, where the head dim splits evenly over the lanes.
 fn attention_subgroup_forward(gpu: &Gpu, s: &AttentionShape, qkv: &Tensor, out: AttnOut) -> Result<bool> {
     let Some(sg) = subgroup_fits(gpu, s) else { return Ok(false) };
-    gpu.tiles.note_tunable(Tunable::Attention { batch: s.batch, tokens: s.tokens, heads: s.heads, head_dim: s.head_dim });
+    gpu.tiles.note_tunable(Tunable::Attention {
+        batch: s.batch,
+        tokens: s.tokens,
+        heads: s.heads,
+        head_dim: s.head_dim,
+    });
     let hd4 = (s.head_dim / 4) as u32;
     let (sg_us, rows) = (sg as usize, subgroup_rows(gpu, s.head_dim) as usize);
     let keys_pad = s.tokens.div_ceil(4 * sg_us) * 4 * sg_us;

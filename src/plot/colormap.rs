@@ -248,9 +248,7 @@ pub fn render(depth: &[f32], width: usize, height: usize, p: &Preview) -> Result
                 };
                 labels.push((unit.to_string(), (x0 as i32, (top + 35) as i32), super::Anchor::Left));
             }
-            None => {
-                labels.push(("no valid depth".to_string(), (x0 as i32, (top + 20) as i32), super::Anchor::Left))
-            }
+            None => labels.push(("no valid depth".to_string(), (x0 as i32, (top + 20) as i32), super::Anchor::Left)),
         }
         super::draw_labels(&mut out, w, h, &labels, 12)?;
     }

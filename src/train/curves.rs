@@ -104,5 +104,4 @@ mod tests {
         training_curves(&path, "run-x", &recs[..1]).unwrap();
         std::fs::remove_dir_all(&dir).ok();
     }
-
 }

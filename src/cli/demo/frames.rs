@@ -6,8 +6,8 @@ use std::path::Path;
 
 use anyhow::{bail, Result};
 
-use odgpu::plot::colormap::{render, robust_range, Colormap, Preview, Values};
 use odgpu::io::image::RgbImage;
+use odgpu::plot::colormap::{render, robust_range, Colormap, Preview, Values};
 use odgpu::plot::{draw_labels, Anchor};
 
 /// One frame of one domain and what is drawn of it.

@@ -22,11 +22,11 @@ use odgpu::eval::regions::{depth_edges, gaps, EDGE_RADIUS, EDGE_STEP};
 use odgpu::eval::{evaluate, Crop, Metrics};
 use odgpu::gpu::Gpu;
 use odgpu::infer::Predictor;
-use odgpu::plot::colormap::{robust_range, write_preview, Colormap, Preview, Values};
 use odgpu::io::depth_files::{read_png16, DepthMap};
 use odgpu::io::image::load_rgb;
 use odgpu::io::write_atomic;
 use odgpu::model::load::open;
+use odgpu::plot::colormap::{robust_range, write_preview, Colormap, Preview, Values};
 use odgpu::train::{read_records, DataSpec, LossKind, LossWeights, TrainConfig};
 
 mod frames;
