@@ -1,6 +1,7 @@
 //! shaders/attention.wgsl against reference::attention.
 
 use odgpu::kernels::attention as k;
+use odgpu::kernels::vit_fused;
 use odgpu::reference::attention::{self as cpu, Dims};
 
 use crate::common::*;
@@ -175,7 +176,7 @@ fn attention_projection_and_residual_match_reference() {
     // image follow the first's; D = 128 and 64, whole broadcast chunks at 4 to 16 lanes), and a
     // head dim of 8, which the subgroup forward does not take (the buffer path); tokens off the
     // GEMM's row tile.
-    use odgpu::kernels::matmul::{self, MatmulShape};
+    use odgpu::kernels::matmul::MatmulShape;
     use odgpu::reference::matmul as mm;
     with_each_gpu(|gpu| {
         for &(batch, tokens, heads, hd, n) in &[(2, 37, 2, 64, 96), (1, 70, 1, 64, 64), (1, 9, 3, 8, 12)] {
@@ -190,7 +191,7 @@ fn attention_projection_and_residual_match_reference() {
             let s = MatmulShape { trans_b: true, ..MatmulShape::new(batch * tokens, n, dim) };
             let y = mm::matmul_forward(&s, &o, &w, Some(&b));
             let want: Vec<f64> = y.iter().enumerate().map(|(j, v)| res[j] + gamma[j % n] * v).collect();
-            let got = matmul::attention_proj_residual_forward(
+            let got = vit_fused::attention_proj_residual_forward(
                 gpu,
                 &upload(gpu, &[batch, tokens, width], &qkv),
                 heads,

@@ -326,7 +326,7 @@ fn a_weight_held_only_as_its_texture_runs_on_every_path() {
             let kept = upload(gpu, &shape, &w);
             let held = upload(gpu, &shape, &w);
             let bias = upload(gpu, &[cout], &b);
-            let released = k::hold_weight_as_texture(gpu, &held).unwrap();
+            let released = odgpu::kernels::conv2d_subgroup::hold_weight_as_texture(gpu, &held).unwrap();
             assert_eq!(released, gpu.subgroup_size.is_some(), "held as a texture where the subgroup kernels run");
             assert_eq!(held.is_released(), released);
             for (what, d) in [("an input that fits", fits), ("an input past the texture side", wide)] {

@@ -1,11 +1,20 @@
-//! matmul_forward / matmul_pack / matmul_subgroup_forward against reference::matmul.
+//! The GEMM against reference::matmul: matmul_into on either family (the subgroup kernel with its
+//! operands packed by matmul_pack, or the portable tiled kernel), the general kernel
+//! (matmul_general_into), and the fused ViT-block ops.
 
 use odgpu::kernels::matmul::{self, MatmulShape};
+use odgpu::kernels::{matmul_staging, vit_fused};
 use odgpu::reference::matmul as cpu;
 
 use crate::common::*;
 
 fn check(gpu: &odgpu::gpu::Gpu, s: MatmulShape, with_bias: bool, accumulate: bool, seed: u64) {
+    check_kernel(gpu, s, with_bias, accumulate, seed, false)
+}
+
+/// `check` on `matmul_into` (the family the device runs), or with `general` on the naive general
+/// kernel (shaders/matmul.wgsl, the benchmark's baseline).
+fn check_kernel(gpu: &odgpu::gpu::Gpu, s: MatmulShape, with_bias: bool, accumulate: bool, seed: u64, general: bool) {
     let ba = if s.broadcast_a { 1 } else { s.batch };
     let bb = if s.broadcast_b { 1 } else { s.batch };
     let a = rounded(&rand_vec(ba * s.m * s.k, seed));
@@ -17,14 +26,16 @@ fn check(gpu: &odgpu::gpu::Gpu, s: MatmulShape, with_bias: bool, accumulate: boo
     let tbias = upload(gpu, &[s.n], &bias);
     let tc = upload(gpu, &[s.batch, s.m, s.n], &c0);
     let alpha = 0.75;
-    matmul::matmul_into(gpu, &s, &ta, &tb, with_bias.then_some(&tbias), &tc, alpha, accumulate).unwrap();
+    let launch = if general { matmul::matmul_general_into } else { matmul::matmul_into };
+    launch(gpu, &s, &ta, &tb, with_bias.then_some(&tbias), &tc, alpha, accumulate).unwrap();
     let prod = cpu::matmul_forward(&s, &a, &b, None);
     let want: Vec<f64> = (0..prod.len())
         .map(|i| {
             alpha as f64 * prod[i] + if with_bias { bias[i % s.n] } else { 0.0 } + if accumulate { c0[i] } else { 0.0 }
         })
         .collect();
-    let what = format!("matmul {:?} bias={with_bias} acc={accumulate} subgroups={:?}", s, gpu.subgroup_size);
+    let what =
+        format!("matmul {:?} bias={with_bias} acc={accumulate} subgroups={:?} general={general}", s, gpu.subgroup_size);
     // f32 sums of k products of values in [-1, 1]: error grows like sqrt(k) ulps.
     assert_close(&what, &read(gpu, &tc), &want, 1e-5 * (s.k as f64).sqrt() + 1e-6, 1e-5);
 }
@@ -54,16 +65,40 @@ fn matmul_forward_matches_reference_on_awkward_shapes() {
 }
 
 #[test]
-fn matmul_is_correct_with_every_tile_shape() {
-    // The tile real GPUs get (8x1) and others, run here on the subgroup path.
+fn matmul_general_matches_reference_on_awkward_shapes() {
     with_gpu(|gpu| {
-        for tile in [(8, 1), (12, 3), (5, 2), (32, 2)] {
-            gpu.tiles.set_gemm_tile(Some(tile));
+        for (i, s) in awkward().into_iter().enumerate() {
+            check_kernel(gpu, s, i % 2 == 0, i % 3 == 0, 70 + i as u64, true);
+        }
+    });
+}
+
+#[test]
+fn matmul_is_correct_with_every_tile_shape() {
+    // On the subgroup family the tile real GPUs get (8x1) and others; on the portable family its
+    // tiles (WG x RM x CN x BK), the plans' and odd ones.
+    with_gpu(|gpu| {
+        let cases: Vec<Box<dyn Fn()>> = match gpu.subgroup_size {
+            Some(_) => [(8, 1), (12, 3), (5, 2), (32, 2)]
+                .into_iter()
+                .map(|t| Box::new(move || gpu.tiles.set_gemm_tile(Some(t))) as Box<dyn Fn()>)
+                .collect(),
+            None => ["16x1x1x16", "8x2x2x16", "8x4x4x8", "4x1x2x16"]
+                .into_iter()
+                .map(|t| {
+                    let tile = odgpu::tiles::parse_tiled_tile(t).unwrap();
+                    Box::new(move || gpu.tiles.set_tiled_tile(Some(tile))) as Box<dyn Fn()>
+                })
+                .collect(),
+        };
+        for set in cases {
+            set();
             for (i, s) in awkward().into_iter().enumerate().step_by(3) {
                 check(gpu, s, i % 2 == 0, i % 4 == 0, 40 + i as u64);
             }
         }
         gpu.tiles.set_gemm_tile(None);
+        gpu.tiles.set_tiled_tile(None);
     });
 }
 
@@ -166,14 +201,14 @@ fn mlp_scaled_residual_matches_reference() {
                 let want: Vec<f64> = y.iter().enumerate().map(|(j, v)| res[j] + gamma[j % n] * v).collect();
                 let (tx, tnw, tnb) = (upload(gpu, &[m, k], &x), upload(gpu, &[k], &nw), upload(gpu, &[k], &nb));
                 let input = if normed {
-                    matmul::LinearInput::LayerNorm { x: &tx, weight: &tnw, bias: &tnb, eps: 1e-6 }
+                    vit_fused::LinearInput::LayerNorm { x: &tx, weight: &tnw, bias: &tnb, eps: 1e-6 }
                 } else {
-                    matmul::LinearInput::Plain(&tx)
+                    vit_fused::LinearInput::Plain(&tx)
                 };
                 for run in 0..2 {
                     leave_nan_texture(gpu, m, k);
                     leave_nan_texture(gpu, m, hidden);
-                    let got = matmul::mlp_scaled_residual_forward(
+                    let got = vit_fused::mlp_scaled_residual_forward(
                         gpu,
                         input,
                         &upload(gpu, &[hidden, k], &w1),
@@ -215,12 +250,12 @@ fn linear_of_a_layernorm_matches_reference() {
                 let xin = if normed { ln::layernorm_forward(&x, &nw, &nb, 1e-5) } else { x.clone() };
                 let want = cpu::matmul_forward(&s, &xin, &w, Some(&b));
                 let input = if normed {
-                    matmul::LinearInput::LayerNorm { x: &tx, weight: &tnw, bias: &tnb, eps: 1e-5 }
+                    vit_fused::LinearInput::LayerNorm { x: &tx, weight: &tnw, bias: &tnb, eps: 1e-5 }
                 } else {
-                    matmul::LinearInput::Plain(&tx)
+                    vit_fused::LinearInput::Plain(&tx)
                 };
                 leave_nan_texture(gpu, m, k);
-                let got = matmul::linear_forward(gpu, input, &tw, &tb).unwrap();
+                let got = vit_fused::linear_forward(gpu, input, &tw, &tb).unwrap();
                 assert_eq!(got.shape(), &[1, m, n]);
                 let what = format!("linear of {m}x{k} -> {n}, norm {normed}");
                 assert_close(&what, &read(gpu, &got), &want, 1e-5 * (k as f64).sqrt(), 1e-5);
@@ -247,7 +282,7 @@ fn linear_scaled_residual_matches_reference() {
                 let s = MatmulShape { trans_b: true, ..MatmulShape::new(m, n, k) };
                 let y = cpu::matmul_forward(&s, &h, &w, Some(&b));
                 let want: Vec<f64> = y.iter().enumerate().map(|(j, v)| res[j] + gamma[j % n] * v).collect();
-                let got = matmul::linear_scaled_residual_forward(
+                let got = vit_fused::linear_scaled_residual_forward(
                     gpu,
                     &upload(gpu, &[m, k], &x),
                     &upload(gpu, &[n, k], &w),
@@ -263,10 +298,10 @@ fn linear_scaled_residual_matches_reference() {
                 // The same with gamma folded into w's texture and into b (a model that only
                 // infers), staged twice: the second staging must not fold b again.
                 let (tw, tb, tg) = (upload(gpu, &[n, k], &w), upload(gpu, &[n], &b), upload(gpu, &[n], &gamma));
-                let staged = matmul::stage_scaled_linear(gpu, &tw, &tb, &tg).unwrap();
+                let staged = matmul_staging::stage_scaled_linear(gpu, &tw, &tb, &tg).unwrap();
                 assert_eq!(staged, gpu.subgroup_size.is_some() && n % 4 == 0, "{what}: staged with the fold");
-                assert_eq!(matmul::stage_scaled_linear(gpu, &tw, &tb, &tg).unwrap(), staged);
-                let got = matmul::linear_scaled_residual_forward(
+                assert_eq!(matmul_staging::stage_scaled_linear(gpu, &tw, &tb, &tg).unwrap(), staged);
+                let got = vit_fused::linear_scaled_residual_forward(
                     gpu,
                     &upload(gpu, &[m, k], &x),
                     &tw,

@@ -7,10 +7,10 @@ use std::path::{Path, PathBuf};
 use odgpu::autograd::Graph;
 use odgpu::infer::Predictor;
 use odgpu::io::image::load_rgb;
-use odgpu::kernels::matmul;
+use odgpu::kernels::matmul_staging;
+use odgpu::model::host_tensor::HostTensor;
 use odgpu::model::load::{open, LoadOptions};
 use odgpu::model::preprocess::image_to_tensor;
-use odgpu::model::weights::HostTensor;
 
 use crate::common::{assert_close, with_each_gpu, with_gpu};
 
@@ -232,7 +232,7 @@ fn weights_held_as_textures_give_the_same_depth() {
             assert!(linear.iter().all(|t| t.is_released()));
             assert!(gpu.to_vec(&linear[0]).unwrap_err().to_string().contains("held only as a GEMM's texture"));
             // The projection and fc2 carry the LayerScale after them (the order is qkv, proj, fc1, fc2).
-            let folded: Vec<bool> = linear.iter().map(matmul::holds_folded_layerscale).collect();
+            let folded: Vec<bool> = linear.iter().map(matmul_staging::holds_folded_layerscale).collect();
             assert_eq!(
                 folded,
                 [false, true, false, true].repeat(linear.len() / 4),

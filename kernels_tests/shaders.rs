@@ -89,12 +89,12 @@ fn subgroup_matmul_validates_for_every_subgroup_size() {
 fn subgroup_conv_and_layernorm_validate_for_every_subgroup_size() {
     for sg in [4, 8, 16, 32, 64, 128] {
         for (rows, cols) in [(8, 1), (32, 2)] {
-            let text = odgpu::kernels::conv2d::implicit_key(sg, rows, cols).source().text;
+            let text = odgpu::kernels::conv2d_subgroup::implicit_key(sg, rows, cols).source().text;
             let m = validate(&format!("conv2d_subgroup sg={sg} tile={rows}x{cols}"), &text, true);
             assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
         }
         for (rows, cols) in [(8, 1), (32, 2)] {
-            let text = odgpu::kernels::conv2d::weight_grad_key(sg, rows, cols).source().text;
+            let text = odgpu::kernels::conv2d_subgroup::weight_grad_key(sg, rows, cols).source().text;
             let m = validate(&format!("conv2d_subgroup_weight sg={sg} tile={rows}x{cols}"), &text, true);
             assert_eq!(m.entry_points[0].workgroup_size, [sg, 1, 1]);
         }
@@ -222,14 +222,24 @@ fn spirv_val_all(modules: &[(String, Vec<u32>)]) {
 }
 
 #[test]
+fn every_entry_point_is_built_by_some_key() {
+    // An entry point no launcher's key names is dead code that no test runs.
+    use odgpu::kernels::catalog::{entries_not_covered, every_kernel, SUBGROUP_SIZES};
+    let missing = entries_not_covered(&every_kernel(&SUBGROUP_SIZES));
+    assert!(missing.is_empty(), "no key builds {missing:?}");
+    // And the search finds the entry points: with no keys, every one is missing.
+    let all = entries_not_covered(&[]);
+    assert!(all.len() > 70 && all.contains(&"matmul_pack::matmul_unpack".to_string()), "found only {all:?}");
+}
+
+#[test]
 fn every_pipeline_translates_for_vulkan_metal_and_dx12() {
     use odgpu::gpu::Precision;
     // What wgpu does with odgpu's WGSL on each native API, for every specialisation odgpu can
     // build (both families, every subgroup width adapters report, every plan's tiles, fused
     // variants). Translating is not running: the README says which adapters odgpu ran on.
-    use odgpu::kernels::catalog::{every_kernel, files_not_covered, SUBGROUP_SIZES};
+    use odgpu::kernels::catalog::{every_kernel, SUBGROUP_SIZES};
     let keys = every_kernel(&SUBGROUP_SIZES);
-    assert!(files_not_covered(&keys).is_empty(), "no key builds {:?}", files_not_covered(&keys));
     assert!(keys.len() > 300, "only {} pipelines in the catalog", keys.len());
     let mut failures = Vec::new();
     let mut modules = Vec::new();

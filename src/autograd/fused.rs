@@ -6,7 +6,8 @@ use anyhow::{bail, Result};
 use super::{Graph, Var};
 use crate::kernels::conv2d;
 use crate::kernels::conv_chain::{self, ConvStep, ResizeFirst};
-use crate::kernels::matmul::{self, LinearInput};
+use crate::kernels::vit_fused;
+use crate::kernels::vit_fused::LinearInput;
 
 impl Graph<'_> {
     /// residual + gamma * (act(x) @ w^T + b), act = GELU when `gelu_input` else identity:
@@ -25,7 +26,7 @@ impl Graph<'_> {
             let y = self.linear(&h, w, Some(b))?;
             return self.add(residual, &self.mul(&y, gamma)?);
         }
-        let y = matmul::linear_scaled_residual_forward(
+        let y = vit_fused::linear_scaled_residual_forward(
             self.gpu,
             &x.value,
             &w.value,
@@ -52,7 +53,7 @@ impl Graph<'_> {
             return self.linear_scaled_residual(&a, w, b, gamma, residual, false);
         }
         let (w, b, gamma, r) = (&w.value, &b.value, &gamma.value, &residual.value);
-        Ok(self.constant(matmul::attention_proj_residual_forward(self.gpu, &qkv.value, heads, w, b, gamma, r)?))
+        Ok(self.constant(vit_fused::attention_proj_residual_forward(self.gpu, &qkv.value, heads, w, b, gamma, r)?))
     }
 
     /// Linear(LayerNorm(x)): a ViT block's norm1 and qkv (`norm` = LayerNorm weight, bias, eps).
@@ -62,7 +63,7 @@ impl Graph<'_> {
             return self.linear(&self.layernorm(x, nw, nb, eps)?, w, Some(b));
         }
         let input = LinearInput::LayerNorm { x: &x.value, weight: &nw.value, bias: &nb.value, eps };
-        Ok(self.constant(matmul::linear_forward(self.gpu, input, &w.value, &b.value)?))
+        Ok(self.constant(vit_fused::linear_forward(self.gpu, input, &w.value, &b.value)?))
     }
 
     /// residual + gamma * fc2(gelu(fc1(LayerNorm(x)))), the LayerNorm only where `norm` is
@@ -95,7 +96,7 @@ impl Graph<'_> {
             None => LinearInput::Plain(&x.value),
         };
         let (w1, b1, w2, b2) = (&w1.value, &b1.value, &w2.value, &b2.value);
-        let y = matmul::mlp_scaled_residual_forward(self.gpu, input, w1, b1, w2, b2, &gamma.value, &residual.value)?;
+        let y = vit_fused::mlp_scaled_residual_forward(self.gpu, input, w1, b1, w2, b2, &gamma.value, &residual.value)?;
         Ok(self.constant(y))
     }
 

@@ -5,7 +5,10 @@ use anyhow::Result;
 
 use crate::gpu::{Gpu, Tensor};
 use crate::kernels::matmul::MatmulShape;
-use crate::kernels::{attention, conv2d, conv_transpose2d, elementwise, layernorm, matmul, resample, softmax};
+use crate::kernels::{
+    attention, attention_shape, conv2d, conv2d_shape, conv_transpose2d, elementwise, layernorm, matmul, resample,
+    softmax,
+};
 
 pub struct BenchRow {
     pub name: String,
@@ -113,7 +116,7 @@ pub fn bench_kernels(gpu: &Gpu, reps: usize, filter: Option<&str>) -> Result<Vec
     }
     if want("attention") {
         let qkv = random(gpu, &[1, 1369, 3 * 384], 6)?;
-        let s = attention::AttentionShape::of(&qkv, 6)?;
+        let s = attention_shape::AttentionShape::of(&qkv, 6)?;
         let t = time_it(gpu, reps, || attention::attention_forward(gpu, &qkv, 6).map(|_| ()))?;
         push("attention_forward", "1369 tokens, 6 heads x 64".into(), t, Some(s.flops()), None);
         let (out, lse) = attention::attention_forward(gpu, &qkv, 6)?;
@@ -189,14 +192,14 @@ pub fn bench_kernels(gpu: &Gpu, reps: usize, filter: Option<&str>) -> Result<Vec
         let x = random(gpu, &[1, h, w, cin], 13)?;
         let wt = random(gpu, &[k, k, cin, cout], 14)?;
         let b = random(gpu, &[cout], 15)?;
-        let s = conv2d::Conv2dShape::of(&x, &wt, stride, pad)?;
+        let s = conv2d_shape::Conv2dShape::of(&x, &wt, stride, pad)?;
         let t = time_it(gpu, reps, || conv2d::conv2d_forward(gpu, &x, &wt, Some(&b), stride, pad).map(|_| ()))?;
         push(name, format!("{h}x{w}x{cin} -> {cout} ({what})"), t, Some(s.flops()), None);
     }
     if want("conv2d_backward") {
         let x = random(gpu, &[1, 148, 148, 64], 16)?;
         let wt = random(gpu, &[3, 3, 64, 64], 17)?;
-        let s = conv2d::Conv2dShape::of(&x, &wt, 1, 1)?;
+        let s = conv2d_shape::Conv2dShape::of(&x, &wt, 1, 1)?;
         let dy = random(gpu, &s.out_shape(), 18)?;
         let dx = gpu.empty(x.shape())?;
         let dw = gpu.empty(wt.shape())?;

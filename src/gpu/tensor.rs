@@ -20,7 +20,7 @@ struct Storage {
     /// version it was made from: a weight is packed for the matmul once, not every call.
     staged: RefCell<Option<(Vec<u8>, u64, Rc<Texture>)>>,
     /// A copy in 16-bit floats, two to a word, with the version it was made from: a weight the
-    /// portable GEMM reads at `--precision f16` (`matmul::stage_linear_weight`).
+    /// portable GEMM reads at `--precision f16` (`matmul_staging::stage_linear_weight`).
     half: RefCell<Option<(u64, Tensor)>>,
     /// The buffer was destroyed and the staged texture (or the 16-bit copy) is all that is left
     /// (`release_buffer`).

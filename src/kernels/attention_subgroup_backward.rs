@@ -4,7 +4,7 @@
 
 use anyhow::Result;
 
-use super::attention::{subgroup_fits, AttentionShape, Params};
+use super::attention_shape::{subgroup_fits, AttentionShape, Params};
 use crate::gpu::{Gpu, KernelKey, Tensor};
 use crate::tiles::{Config, Tunable, TunedKernel};
 

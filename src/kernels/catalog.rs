@@ -7,7 +7,7 @@
 use super::attention::subgroup_key as attention_subgroup_key;
 use super::attention_subgroup_backward::{subgroup_backward_key, Side};
 use super::matmul_tiled::tiled_key;
-use super::{conv2d, layernorm, matmul};
+use super::{conv2d_subgroup, layernorm, matmul};
 use crate::gpu::shaders::{shader_text, KernelKey, SHADER_FILES};
 use crate::tiles::{candidates, Config, KernelPlan, TileLimits, TiledTile, TunedKernel};
 
@@ -122,12 +122,12 @@ fn subgroup_keys(sg: u32) -> Vec<KernelKey> {
                 keys.push(matmul::scaled_subgroup_key(sg, rows, c, false, lane_loop));
                 keys.push(matmul::scaled_subgroup_key(sg, rows, c, true, lane_loop));
             }
-            keys.push(conv2d::weight_grad_key(sg, rows, c));
+            keys.push(conv2d_subgroup::weight_grad_key(sg, rows, c));
         }
     }
     for c in candidates(TunedKernel::Conv, Some(sg), &limits) {
         if let Config::Tile(rows, c) = c {
-            keys.push(conv2d::implicit_key(sg, rows, c));
+            keys.push(conv2d_subgroup::implicit_key(sg, rows, c));
         }
     }
     for hd4 in HEAD_DIMS4.into_iter().filter(|h| h.is_multiple_of(sg)) {
@@ -153,10 +153,10 @@ fn subgroup_keys(sg: u32) -> Vec<KernelKey> {
         for c in [cols, 1] {
             keys.push(matmul::scaled_subgroup_key(sg, rows, c, false, plan.lane_loop));
             keys.push(matmul::scaled_subgroup_key(sg, rows, c, true, plan.lane_loop));
-            keys.push(conv2d::weight_grad_key(sg, rows, c));
+            keys.push(conv2d_subgroup::weight_grad_key(sg, rows, c));
         }
         let (rows, cols) = plan.conv_tile;
-        keys.push(conv2d::implicit_key(sg, rows, cols));
+        keys.push(conv2d_subgroup::implicit_key(sg, rows, cols));
         for hd4 in HEAD_DIMS4.into_iter().filter(|h| h.is_multiple_of(sg)) {
             for texture_out in [false, true] {
                 keys.push(attention_subgroup_key(sg, plan.attention_rows, hd4, texture_out, plan.lane_loop));
@@ -181,7 +181,19 @@ pub fn every_kernel(subgroup_sizes: &[u32]) -> Vec<KernelKey> {
     keys
 }
 
-/// Shader files that no key of `keys` builds (every file must have at least one).
-pub fn files_not_covered(keys: &[KernelKey]) -> Vec<&'static str> {
-    SHADER_FILES.iter().map(|(f, _)| *f).filter(|f| !keys.iter().any(|k| k.file == *f)).collect()
+/// The entry points of the shader files (`file::entry`) that no key of `keys` builds: every one
+/// must be reachable, or it is dead code no test runs.
+pub fn entries_not_covered(keys: &[KernelKey]) -> Vec<String> {
+    let mut missing = Vec::new();
+    for (file, text) in SHADER_FILES {
+        for (at, _) in text.match_indices("@compute") {
+            let after = &text[at..];
+            let Some(name) = after.find("fn ").map(|f| &after[f + 3..]) else { continue };
+            let entry: String = name.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
+            if !keys.iter().any(|k| k.file == *file && k.entry == entry) {
+                missing.push(format!("{file}::{entry}"));
+            }
+        }
+    }
+    missing
 }

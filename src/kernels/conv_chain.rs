@@ -8,7 +8,9 @@ use std::rc::Rc;
 
 use anyhow::{bail, Result};
 
-use super::conv2d::{self, Conv2dShape, ConvOut};
+use super::conv2d;
+use super::conv2d_shape::Conv2dShape;
+use super::conv2d_subgroup::{self as implicit, ConvOut};
 use super::resample::{self, InputRows};
 use super::{ensure_numel, ensure_shape};
 use crate::gpu::{Gpu, Tensor};
@@ -72,7 +74,7 @@ pub fn conv2d_chain_forward(
     if let Some(r) = residual {
         ensure_shape("conv2d residual", r, &dims)?;
     }
-    let sg = gpu.subgroup_size.filter(|&sg| shapes.iter().all(|s| conv2d::implicit_fits(gpu, s) == Some(sg)));
+    let sg = gpu.subgroup_size.filter(|&sg| shapes.iter().all(|s| implicit::implicit_fits(gpu, s) == Some(sg)));
     let Some(sg) = sg else {
         // Separate passes: the resize into a buffer, each convolution reading the one before.
         let mut y = match resize {
@@ -97,21 +99,21 @@ pub fn conv2d_chain_forward(
     let s0 = &shapes[0];
     let mut staged = match resize {
         Some(r) => {
-            let (w, h) = conv2d::staged_size(s0.batch, s0.in_h, s0.in_w, s0.cin);
+            let (w, h) = implicit::staged_size(s0.batch, s0.in_h, s0.in_w, s0.cin);
             let t = gpu.texture(w, h)?;
             let (rh, rw, a) = (r.out_h, r.out_w, r.align_corners);
             resample::resize_bilinear_rows_into_texture(gpu, x, r.input, rh, rw, r.row0, r.rows, a, &t)?;
             Rc::new(t)
         }
-        None => match conv2d::stage_input(gpu, s0, x)? {
+        None => match implicit::stage_input(gpu, s0, x)? {
             Some(t) => t,
             None => bail!("conv2d chain: {:?} cannot be staged", xs),
         },
     };
     for (s, st) in shapes.iter().zip(steps).take(last) {
-        let (w, h) = conv2d::staged_size(s.batch, s.out_h(), s.out_w(), s.cout);
+        let (w, h) = implicit::staged_size(s.batch, s.out_h(), s.out_w(), s.cout);
         let next = gpu.texture(w, h)?;
-        conv2d::conv2d_implicit_staged(
+        implicit::conv2d_implicit_staged(
             gpu,
             sg,
             s,
@@ -129,7 +131,7 @@ pub fn conv2d_chain_forward(
         gpu.copy(r.buffer(), y.buffer(), r.bytes());
     }
     let (s, st) = (&shapes[last], &steps[last]);
-    conv2d::conv2d_implicit_staged(
+    implicit::conv2d_implicit_staged(
         gpu,
         sg,
         s,

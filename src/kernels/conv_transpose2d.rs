@@ -3,7 +3,10 @@
 use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 
-use super::matmul::{self, GemmOut, PackParams};
+use super::matmul::{self, GemmOut};
+use super::matmul_staging;
+use super::matmul_staging::PackParams;
+use super::matmul_tile;
 use super::matmul_tiled::{matmul_tiled_into, OperandA, TiledGemm};
 use super::{ensure_numel, ensure_shape, ensure_u32, flag, grid_1d, reduce};
 use crate::gpu::{Bind, Gpu, KernelKey, Tensor};
@@ -106,11 +109,11 @@ pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Op
     }
     let y = gpu.empty(&s.out_shape())?;
     let (pixels, width) = (s.pixels(), s.taps_width());
-    let subgroup = matmul::subgroup_gemm_fits(gpu, width);
+    let subgroup = matmul_tile::subgroup_gemm_fits(gpu, width);
     // The direct kernel and the portable GEMM read the weight's buffer.
     let restored;
     let weight = if subgroup.is_none() {
-        restored = matmul::restored(gpu, weight)?;
+        restored = matmul_staging::restored(gpu, weight)?;
         &restored
     } else {
         weight
@@ -130,9 +133,10 @@ pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Op
         // The portable GEMM reads both operands in place.
         None => matmul_tiled_into(gpu, &TiledGemm::new(pixels, width, s.cin, x, weight, &taps))?,
         Some(sg) => {
-            let pack_x = |r: PackParams| matmul::pack_matrix(gpu, x, PackParams { ld: s.cin as u32, ..r });
+            let pack_x = |r: PackParams| matmul_staging::pack_matrix(gpu, x, PackParams { ld: s.cin as u32, ..r });
             // The weight is packed once and reused until the optimizer writes it.
-            let pack_w = |r: PackParams| matmul::pack_matrix_cached(gpu, weight, PackParams { ld: width as u32, ..r });
+            let pack_w =
+                |r: PackParams| matmul_staging::pack_matrix_cached(gpu, weight, PackParams { ld: width as u32, ..r });
             matmul::gemm_tiles(
                 gpu,
                 sg,
@@ -163,8 +167,8 @@ pub fn conv_transpose2d_forward(gpu: &Gpu, x: &Tensor, weight: &Tensor, bias: Op
 
 /// For a model that only infers: stages a transposed convolution's weight [Cin, K, K, Cout]
 /// into the texture its GEMM reads, where the subgroup GEMM takes it (in one K chunk), and frees
-/// its buffer, as `conv2d::hold_weight_as_texture` does; whether it did. The direct kernel and
-/// the portable GEMM get the buffer back (`matmul::restored`).
+/// its buffer, as `conv2d_subgroup::hold_weight_as_texture` does; whether it did. The direct kernel and
+/// the portable GEMM get the buffer back (`matmul_staging::restored`).
 pub fn hold_weight_as_texture(gpu: &Gpu, weight: &Tensor) -> Result<bool> {
     let &[cin, k, _, cout] = weight.shape() else {
         bail!(
@@ -172,11 +176,11 @@ pub fn hold_weight_as_texture(gpu: &Gpu, weight: &Tensor) -> Result<bool> {
             weight.shape()
         );
     };
-    let Some(region) = matmul::whole_b_operand_region(gpu, cin, k * k * cout) else { return Ok(false) };
+    let Some(region) = matmul_staging::whole_b_operand_region(gpu, cin, k * k * cout) else { return Ok(false) };
     if weight.is_released() {
         return Ok(false);
     }
-    matmul::hold_as_texture(gpu, weight, region)?;
+    matmul_staging::hold_as_texture(gpu, weight, region)?;
     Ok(true)
 }
 
@@ -226,9 +230,10 @@ fn conv_transpose2d_backward_gemm(
         }
         return Ok(());
     };
-    let pack_g = |r: PackParams| matmul::pack_matrix(gpu, &g, PackParams { ld: width as u32, ..r });
+    let pack_g = |r: PackParams| matmul_staging::pack_matrix(gpu, &g, PackParams { ld: width as u32, ..r });
     if let Some((dx, acc)) = dx {
-        let pack_wt = |r: PackParams| matmul::pack_matrix(gpu, weight, PackParams { ld: width as u32, trans: 1, ..r });
+        let pack_wt =
+            |r: PackParams| matmul_staging::pack_matrix(gpu, weight, PackParams { ld: width as u32, trans: 1, ..r });
         matmul::gemm_tiles(
             gpu,
             sg,
@@ -245,7 +250,8 @@ fn conv_transpose2d_backward_gemm(
     }
     if let Some((dw, acc)) = dweight {
         // op(A)[ci, pixel] = x[pixel, ci]: x transposed.
-        let pack_xt = |r: PackParams| matmul::pack_matrix(gpu, x, PackParams { ld: s.cin as u32, trans: 1, ..r });
+        let pack_xt =
+            |r: PackParams| matmul_staging::pack_matrix(gpu, x, PackParams { ld: s.cin as u32, trans: 1, ..r });
         matmul::gemm_tiles(
             gpu,
             sg,
@@ -288,7 +294,7 @@ pub fn conv_transpose2d_backward(
         Some(None)
     } else {
         // dx is Cin wide, dW K*K*Cout.
-        matmul::subgroup_gemm_fits(gpu, s.cin).and(matmul::subgroup_gemm_fits(gpu, s.taps_width())).map(Some)
+        matmul_tile::subgroup_gemm_fits(gpu, s.cin).and(matmul_tile::subgroup_gemm_fits(gpu, s.taps_width())).map(Some)
     };
     if let Some(sg) = gemm {
         conv_transpose2d_backward_gemm(gpu, sg, &s, x, weight, dy, dx, dweight)?;

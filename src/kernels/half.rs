@@ -1,5 +1,5 @@
 //! Launcher for shaders/half.wgsl: a tensor's elements as 16-bit floats, two to a u32 word,
-//! for the portable GEMM's weights at `--precision f16` (`matmul::stage_linear_weight`).
+//! for the portable GEMM's weights at `--precision f16` (`matmul_staging::stage_linear_weight`).
 
 use anyhow::Result;
 use bytemuck::{Pod, Zeroable};

@@ -228,7 +228,7 @@ pub fn matmul_tiled_into(gpu: &Gpu, g: &TiledGemm) -> Result<()> {
         b_base: g.b_base as u32,
         _pad: 0,
     };
-    // A weight held in 16 bits (`matmul::stage_linear_weight` at f16) is read from its words.
+    // A weight held in 16 bits (`matmul_staging::stage_linear_weight` at f16) is read from its words.
     let half = g.b.half_copy();
     let b = half.as_ref().unwrap_or(g.b);
     let key = tiled_key(t, a_mode, g.gelu_a, g.relu_a, g.col_scale.is_some(), half.is_some());

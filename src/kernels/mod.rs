@@ -1,12 +1,19 @@
-//! Launchers: one function per WGSL entry point, named as the entry point, with its parameter
-//! struct laid out as the shader's `Params`. Forward launchers return new tensors; backward
-//! launchers write into a given gradient tensor, or add to it when `accumulate` is true
+//! Launchers of the WGSL entry points, each with its parameter struct laid out as the shader's
+//! `Params`. A launcher is named for the operation and direction (`layernorm_forward`,
+//! `conv2d_backward`, `matmul_into`) and picks among its family's entry points (subgroup or
+//! portable, vec4, 1x1, texture), so fewer than half the entry points share a launcher's name.
+//! Every one is named, as a string, in the `KernelKey` of the launcher that dispatches it, so
+//! searching for an entry point's name finds its launcher. Forward launchers return new tensors;
+//! backward launchers write into a given gradient tensor, or add to it when `accumulate` is true
 //! (parameter gradients accumulate, activation gradients are written).
 
 pub mod attention;
+pub mod attention_shape;
 pub mod attention_subgroup_backward;
 pub mod catalog;
 pub mod conv2d;
+pub mod conv2d_shape;
+pub mod conv2d_subgroup;
 pub mod conv_chain;
 pub mod conv_transpose2d;
 pub mod elementwise;
@@ -15,12 +22,15 @@ pub(crate) mod lanes;
 pub mod layernorm;
 pub mod loss;
 pub mod matmul;
+pub mod matmul_staging;
+pub mod matmul_tile;
 pub mod matmul_tiled;
 pub mod optim;
 pub mod reduce;
 pub mod resample;
 pub mod softmax;
 pub mod tokens;
+pub mod vit_fused;
 
 use anyhow::{bail, Result};
 

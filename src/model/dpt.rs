@@ -9,7 +9,7 @@ use crate::autograd::{ChainStep, Graph, Var};
 use crate::gpu::Gpu;
 use crate::kernels::conv_chain::ResizeFirst;
 use crate::kernels::resample::{bilinear_input_rows, InputRows};
-use crate::kernels::{conv2d, conv_transpose2d};
+use crate::kernels::{conv2d_subgroup, conv_transpose2d};
 
 /// `resConfUnit{1,2}`: conv2(relu(conv1(relu(x)))) + x, no BatchNorm.
 pub struct ResidualConvUnit {
@@ -162,7 +162,7 @@ impl DptHead {
     }
 
     /// For a model that only infers: stages every convolution weight into the texture the
-    /// implicit-im2col kernel reads and frees its buffer (`conv2d::hold_weight_as_texture`), as
+    /// implicit-im2col kernel reads and frees its buffer (`conv2d_subgroup::hold_weight_as_texture`), as
     /// the encoder does with its GEMM weights, and the transposed convolutions' into their GEMM's
     /// (`conv_transpose2d::hold_weight_as_texture`). Returns the bytes of buffer freed.
     pub fn hold_weights_as_textures(&self, gpu: &Gpu) -> Result<u64> {
@@ -179,7 +179,7 @@ impl DptHead {
         convs.extend([&self.output_conv1, &self.output_conv2_0, &self.output_conv2_2]);
         let mut freed = 0;
         for c in convs {
-            if conv2d::hold_weight_as_texture(gpu, &c.weight.value)? {
+            if conv2d_subgroup::hold_weight_as_texture(gpu, &c.weight.value)? {
                 freed += c.weight.value.bytes();
             }
         }

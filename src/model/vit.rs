@@ -9,7 +9,7 @@ use super::config::EncoderConfig;
 use super::params::{GpuLayout, LayerNorm, Linear, Vb};
 use crate::autograd::{Graph, Param, Var};
 use crate::gpu::{Gpu, Tensor};
-use crate::kernels::{matmul, resample, tokens};
+use crate::kernels::{matmul_staging, resample, tokens};
 
 /// `patch_embed`: Conv2d(3, D, k=P, s=P) as patchify + Linear.
 pub struct PatchEmbed {
@@ -126,8 +126,8 @@ impl Block {
                 continue;
             }
             let staged = match gamma {
-                Some(g) => matmul::stage_scaled_linear(gpu, w, &l.bias.value, &g.value)?,
-                None => matmul::stage_linear_weight(gpu, w)?,
+                Some(g) => matmul_staging::stage_scaled_linear(gpu, w, &l.bias.value, &g.value)?,
+                None => matmul_staging::stage_linear_weight(gpu, w)?,
             };
             if !staged {
                 continue;

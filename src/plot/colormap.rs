@@ -261,11 +261,6 @@ pub fn write_preview(path: &Path, depth: &[f32], width: usize, height: usize, p:
     crate::io::depth_files::write_png(path, w, h, image::ExtendedColorType::Rgb8, &rgb)
 }
 
-/// The depth alone, colour-mapped by robust percentiles, as an 8-bit RGB PNG (atomically).
-pub fn write_color_png(path: &Path, depth: &[f32], width: usize, height: usize, map: Colormap) -> Result<()> {
-    write_preview(path, depth, width, height, &Preview::plain(map))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

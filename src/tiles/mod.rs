@@ -89,7 +89,7 @@ impl Tiles {
     }
 
     /// Overrides the subgroup GEMM's tile (rows per workgroup, vec4 column groups per lane);
-    /// `None` restores the default for the adapter (`kernels::matmul::gemm_tile`).
+    /// `None` restores the default for the adapter (`kernels::matmul_tile::gemm_tile`).
     pub fn set_gemm_tile(&self, tile: Option<(u32, u32)>) {
         self.gemm_tile.set(tile.filter(|&(r, c)| r > 0 && c > 0));
     }

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::gpu::{Gpu, Tensor};
 use crate::kernels::matmul::{self, MatmulShape};
+use crate::kernels::matmul_tile;
 use crate::kernels::{attention, conv2d};
 use crate::reference;
 use crate::tiles::{Config, Tunable, TunedKernel, TunedTiles};
@@ -25,7 +26,7 @@ pub fn plan_default(gpu: &Gpu, kernel: TunedKernel, key: usize) -> Config {
     let plan = gpu.tiles.plan();
     match kernel {
         TunedKernel::Gemm => {
-            let (r, c) = matmul::plan_gemm_tile_for(gpu, key);
+            let (r, c) = matmul_tile::plan_gemm_tile_for(gpu, key);
             Config::Tile(r, c)
         }
         TunedKernel::Conv => Config::Tile(plan.conv_tile.0, plan.conv_tile.1),
@@ -52,7 +53,7 @@ pub fn plan_default_any(gpu: &Gpu, kernel: TunedKernel, key: usize) -> Config {
 pub fn runs_at(gpu: &Gpu, kernel: TunedKernel, any: Config, key: usize) -> Config {
     match (kernel, any) {
         (TunedKernel::Gemm, Config::Tile(r, c)) => {
-            let (r, c) = matmul::narrowed(gpu, (r, c), key);
+            let (r, c) = matmul_tile::narrowed(gpu, (r, c), key);
             Config::Tile(r, c)
         }
         _ => any,
