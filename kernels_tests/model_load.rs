@@ -6,10 +6,10 @@ use std::path::{Path, PathBuf};
 use odgpu::autograd::Graph;
 use odgpu::infer::{FocalScaling, Predictor};
 use odgpu::io::image::load_rgb;
+use odgpu::model::host_tensor::HostTensor;
 use odgpu::model::load::{open, LoadOptions};
-use odgpu::model::weights::{
-    expected_tensors, parameter_count, parse_safetensors, read_safetensors, write_safetensors, HostTensor, Layout,
-};
+use odgpu::model::names::{expected_tensors, parameter_count};
+use odgpu::model::weights::{parse_safetensors, read_safetensors, write_safetensors, Layout};
 use odgpu::model::{ModelConfig, OutputKind};
 
 use crate::common::with_gpu;

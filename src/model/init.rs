@@ -4,7 +4,8 @@
 use std::collections::BTreeMap;
 
 use super::config::ModelConfig;
-use super::weights::{expected_tensors, HostTensor};
+use super::host_tensor::HostTensor;
+use super::names::expected_tensors;
 use crate::rng::Rng;
 
 #[derive(Clone, Copy, PartialEq, Eq)]

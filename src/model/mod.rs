@@ -2,8 +2,10 @@
 
 pub mod config;
 pub mod dpt;
+pub mod host_tensor;
 pub mod init;
 pub mod load;
+pub mod names;
 pub mod params;
 pub mod preprocess;
 pub mod pretrained;
@@ -20,10 +22,10 @@ use crate::autograd::{Graph, Var};
 use crate::gpu::Gpu;
 pub use config::{ModelConfig, OutputKind};
 use dpt::DptHead;
+use host_tensor::HostTensor;
 use params::{ParamStore, Vb};
 use tensor_set::TensorSet;
 use vit::DinoVisionTransformer;
-use weights::HostTensor;
 
 /// Metadata key of the config JSON in checkpoints odgpu writes.
 pub const CONFIG_METADATA_KEY: &str = "odgpu_config";
@@ -55,7 +57,7 @@ fn modules(vb: &Vb, cfg: &ModelConfig, has_mask: bool, infer_only: bool) -> Resu
 }
 
 impl DepthAnything {
-    /// Builds the model from canonical tensors (see `weights::expected_tensors`).
+    /// Builds the model from canonical tensors (see `names::expected_tensors`).
     pub fn from_tensors(gpu: &Gpu, cfg: &ModelConfig, tensors: &BTreeMap<String, HostTensor>) -> Result<DepthAnything> {
         cfg.validate()?;
         let store = ParamStore::default();

@@ -8,8 +8,8 @@ use std::rc::Rc;
 
 use anyhow::{bail, Context, Result};
 
+use super::host_tensor::HostTensor;
 use super::tensor_set::TensorSet;
-use super::weights::HostTensor;
 use crate::autograd::Param;
 use crate::gpu::Gpu;
 
@@ -194,7 +194,7 @@ impl<'a> Vb<'a> {
     }
     /// The same builder for a model that will only infer: the convolutions it builds hold their
     /// weights as the textures their kernels read as soon as each is uploaded
-    /// (`conv2d::hold_weight_as_texture`), so that no more than one such weight is ever held
+    /// (`conv2d_subgroup::hold_weight_as_texture`), so that no more than one such weight is ever held
     /// twice (vitl's head: 115 MiB of f32 buffers otherwise all uploaded before the first went).
     pub fn inferring(self, infer_only: bool) -> Vb<'a> {
         Vb { infer_only, ..self }
@@ -277,7 +277,7 @@ impl Conv2d {
     pub fn new(vb: &Vb, stride: usize, pad: usize, bias: bool) -> Result<Conv2d> {
         let weight = vb.get("weight", GpuLayout::Conv)?;
         if vb.infer_only {
-            crate::kernels::conv2d::hold_weight_as_texture(vb.gpu, &weight.value)?;
+            crate::kernels::conv2d_subgroup::hold_weight_as_texture(vb.gpu, &weight.value)?;
         }
         let bias = if bias { Some(vb.get("bias", GpuLayout::Same)?) } else { None };
         Ok(Conv2d { weight, bias, stride, pad })

@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, Context, Result};
 use safetensors::Dtype;
 
+use super::host_tensor::{floats_of, HostTensor};
 use super::init::RandomTensors;
-use super::weights::{floats_of, HostTensor};
 
 /// Where a tensor's values are.
 enum Part {

@@ -9,14 +9,9 @@ use anyhow::{bail, Context, Result};
 use safetensors::{Dtype, SafeTensors};
 
 use super::config::ModelConfig;
+use super::host_tensor::{floats_of, HostTensor};
+use super::names::expected_tensors;
 use super::tensor_set::{Entry, TensorSet};
-
-/// A host tensor in PyTorch layout.
-#[derive(Clone, Debug, PartialEq)]
-pub struct HostTensor {
-    pub shape: Vec<usize>,
-    pub data: Vec<f32>,
-}
 
 /// The tensors of one checkpoint file and its string metadata.
 pub struct StateDict {
@@ -71,23 +66,6 @@ impl Layout {
             )
         })
     }
-}
-
-fn f16_to_f32(h: u16) -> f32 {
-    let sign = ((h >> 15) as u32) << 31;
-    let exp = ((h >> 10) & 0x1f) as u32;
-    let man = (h & 0x3ff) as u32;
-    let bits = match (exp, man) {
-        (0, 0) => sign,
-        (0, m) => {
-            // Subnormal: renormalise.
-            let shift = m.leading_zeros() - 21;
-            sign | ((113 - shift) << 23) | (((m << shift) & 0x3ff) << 13)
-        }
-        (31, m) => sign | 0x7f80_0000 | (m << 13),
-        (e, m) => sign | ((e + 112) << 23) | (m << 13),
-    };
-    f32::from_bits(bits)
 }
 
 /// Reads a `.safetensors` file, converting F32, F16, BF16 and F64 tensors to f32: the header
@@ -161,19 +139,6 @@ pub fn index_safetensors(path: &Path) -> Result<(TensorSet, HashMap<String, Stri
 /// The safetensors crate's bound on a header (100 MB).
 const MAX_HEADER_BYTES: u64 = 100_000_000;
 
-/// A tensor's little-endian bytes as f32, or the dtype where it is not a float.
-pub(crate) fn floats_of(raw: &[u8], dtype: Dtype) -> std::result::Result<Vec<f32>, Dtype> {
-    Ok(match dtype {
-        Dtype::F32 => raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-        Dtype::F16 => raw.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
-        Dtype::BF16 => {
-            raw.chunks_exact(2).map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16)).collect()
-        }
-        Dtype::F64 => raw.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
-        other => return Err(other),
-    })
-}
-
 /// The tensors (as f32) and metadata of safetensors `bytes` already in memory, through the
 /// safetensors crate; `path` names them in errors.
 pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<StateDict> {
@@ -214,80 +179,6 @@ pub fn safetensors_bytes(tensors: &BTreeMap<String, HostTensor>, metadata: HashM
         .collect::<std::result::Result<_, safetensors::SafeTensorError>>()
         .map_err(|e| anyhow::anyhow!("cannot serialise tensors: {e}"))?;
     safetensors::serialize(views, Some(metadata)).map_err(|e| anyhow::anyhow!("cannot serialise: {e}"))
-}
-
-/// Every tensor of a model in canonical names with PyTorch shapes, in checkpoint order.
-pub fn expected_tensors(cfg: &ModelConfig) -> Vec<(String, Vec<usize>)> {
-    let e = &cfg.encoder;
-    let h = &cfg.head;
-    let (d, p, f) = (e.embed_dim, e.patch, h.features);
-    let mut v: Vec<(String, Vec<usize>)> = Vec::new();
-    let mut add = |name: String, shape: &[usize]| v.push((name, shape.to_vec()));
-    add("pretrained.cls_token".into(), &[1, 1, d]);
-    add("pretrained.pos_embed".into(), &[1, e.pos_grid * e.pos_grid + 1, d]);
-    add("pretrained.mask_token".into(), &[1, d]);
-    add("pretrained.patch_embed.proj.weight".into(), &[d, 3, p, p]);
-    add("pretrained.patch_embed.proj.bias".into(), &[d]);
-    for i in 0..e.depth {
-        let b = format!("pretrained.blocks.{i}");
-        for (n, s) in [
-            ("norm1.weight", vec![d]),
-            ("norm1.bias", vec![d]),
-            ("attn.qkv.weight", vec![3 * d, d]),
-            ("attn.qkv.bias", vec![3 * d]),
-            ("attn.proj.weight", vec![d, d]),
-            ("attn.proj.bias", vec![d]),
-            ("ls1.gamma", vec![d]),
-            ("norm2.weight", vec![d]),
-            ("norm2.bias", vec![d]),
-            ("mlp.fc1.weight", vec![e.mlp_hidden, d]),
-            ("mlp.fc1.bias", vec![e.mlp_hidden]),
-            ("mlp.fc2.weight", vec![d, e.mlp_hidden]),
-            ("mlp.fc2.bias", vec![d]),
-            ("ls2.gamma", vec![d]),
-        ] {
-            add(format!("{b}.{n}"), &s);
-        }
-    }
-    add("pretrained.norm.weight".into(), &[d]);
-    add("pretrained.norm.bias".into(), &[d]);
-    let oc = h.out_channels;
-    for (i, &c) in oc.iter().enumerate() {
-        add(format!("depth_head.projects.{i}.weight"), &[c, d, 1, 1]);
-        add(format!("depth_head.projects.{i}.bias"), &[c]);
-    }
-    add("depth_head.resize_layers.0.weight".into(), &[oc[0], oc[0], 4, 4]);
-    add("depth_head.resize_layers.0.bias".into(), &[oc[0]]);
-    add("depth_head.resize_layers.1.weight".into(), &[oc[1], oc[1], 2, 2]);
-    add("depth_head.resize_layers.1.bias".into(), &[oc[1]]);
-    add("depth_head.resize_layers.3.weight".into(), &[oc[3], oc[3], 3, 3]);
-    add("depth_head.resize_layers.3.bias".into(), &[oc[3]]);
-    for (i, &c) in oc.iter().enumerate() {
-        add(format!("depth_head.scratch.layer{}_rn.weight", i + 1), &[f, c, 3, 3]);
-    }
-    for k in 1..=4 {
-        let r = format!("depth_head.scratch.refinenet{k}");
-        add(format!("{r}.out_conv.weight"), &[f, f, 1, 1]);
-        add(format!("{r}.out_conv.bias"), &[f]);
-        for u in 1..=2 {
-            for c in 1..=2 {
-                add(format!("{r}.resConfUnit{u}.conv{c}.weight"), &[f, f, 3, 3]);
-                add(format!("{r}.resConfUnit{u}.conv{c}.bias"), &[f]);
-            }
-        }
-    }
-    add("depth_head.scratch.output_conv1.weight".into(), &[f / 2, f, 3, 3]);
-    add("depth_head.scratch.output_conv1.bias".into(), &[f / 2]);
-    add("depth_head.scratch.output_conv2.0.weight".into(), &[h.head_hidden, f / 2, 3, 3]);
-    add("depth_head.scratch.output_conv2.0.bias".into(), &[h.head_hidden]);
-    add("depth_head.scratch.output_conv2.2.weight".into(), &[1, h.head_hidden, 1, 1]);
-    add("depth_head.scratch.output_conv2.2.bias".into(), &[1]);
-    v
-}
-
-/// Number of parameters of a model of this config (mask_token included, as PyTorch counts it).
-pub fn parameter_count(cfg: &ModelConfig) -> usize {
-    expected_tensors(cfg).iter().map(|(_, s)| s.iter().product::<usize>()).sum()
 }
 
 /// The names a canonical tensor has in `layout`: one, or three for the fused qkv (query, key, value
