@@ -1,5 +1,7 @@
 //! Single-image depth: preprocessing, the network, resizing back, the mean canonical camera.
 
+use std::path::Path;
+
 use anyhow::{bail, Result};
 
 use crate::autograd::Graph;
@@ -7,6 +9,7 @@ use crate::gpu::Gpu;
 use crate::io::depth_files::DepthMap;
 use crate::io::image::RgbImage;
 use crate::kernels::resample;
+use crate::model::load::LoadOptions;
 use crate::model::preprocess::image_to_tensor;
 use crate::model::{DepthAnything, OutputKind};
 
@@ -55,7 +58,36 @@ pub struct Predictor<'g> {
     pub input_size: usize,
 }
 
+/// What opening a checkpoint for inference found, for the caller to tell its user.
+pub struct Opened {
+    /// One line: the file, the encoder, the output and where the config came from.
+    pub description: String,
+    /// The head was freshly initialised (a backbone-only checkpoint): the depth is meaningless
+    /// until it is trained.
+    pub fresh_head: bool,
+    /// Why the input size is what it is (`--input-size`, the crop it was trained on, DAv2's 518).
+    pub input_size_from: &'static str,
+}
+
 impl<'g> Predictor<'g> {
+    /// Opens the checkpoint at `path` for inference at `input_size` (None: the short side of the
+    /// crop it was trained on, else 518): every way odgpu predicts from a file (`infer`, `eval
+    /// --model`, the demo, Python's `Model`) comes in here. Each tensor is read from the file
+    /// only as it is uploaded, so the host never holds the model twice (vits: 99 MB, vitl 1.3 GB).
+    pub fn open(
+        gpu: &'g Gpu,
+        path: &Path,
+        opts: &LoadOptions,
+        input_size: Option<usize>,
+    ) -> Result<(Predictor<'g>, Opened)> {
+        let ck = crate::model::load::open(path, opts)?;
+        let description = ck.describe();
+        let fresh_head = ck.fresh_head;
+        let (size, input_size_from) = ck.input_size(input_size);
+        let predictor = Predictor::new(gpu, ck.into_inference_model(gpu)?, size)?;
+        Ok((predictor, Opened { description, fresh_head, input_size_from }))
+    }
+
     pub fn new(gpu: &'g Gpu, model: DepthAnything, input_size: usize) -> Result<Predictor<'g>> {
         let p = model.cfg.encoder.patch;
         if input_size < p || !input_size.is_multiple_of(p) {
@@ -70,6 +102,14 @@ impl<'g> Predictor<'g> {
 
     pub fn is_metric(&self) -> bool {
         matches!(self.model.cfg.output, OutputKind::Metric { .. })
+    }
+
+    /// The depth a metric model's output stops at (None for a relative one).
+    pub fn max_depth(&self) -> Option<f64> {
+        match self.model.cfg.output {
+            OutputKind::Metric { max_depth } => Some(max_depth as f64),
+            OutputKind::Relative => None,
+        }
     }
 
     /// Depth for one image. `focal` is the camera's focal length in pixels at the image's resolution.

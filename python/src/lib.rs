@@ -21,7 +21,7 @@ use odgpu::eval::{evaluate, Crop};
 use odgpu::io::depth_files::DepthMap;
 use odgpu::lidar::occlusion::OcclusionFilter;
 use odgpu::lidar::project::{project as project_clouds, Cloud, ProjectOptions};
-use odgpu::model::load::{open, LoadOptions};
+use odgpu::model::load::LoadOptions;
 use odgpu::stereo::{disparity_to_depth, grey, sgm, SgmParams};
 
 use arrays::{depth_from_array, depth_to_array, image_from_array, matrix_from_array, points_from_array};
@@ -95,13 +95,12 @@ impl Model {
         let opts = LoadOptions { preset, max_depth, relative, f_mean, head_seed: 0 };
         let file = path.clone();
         let (id, metric, input_size, f_mean, description) = worker.run(py, move |gpu, models| {
-            let ck = open(&file, &opts)?;
-            let mut description = ck.describe();
-            if ck.fresh_head {
+            let (p, opened) = odgpu::infer::Predictor::open(gpu, &file, &opts, input_size)?;
+            let mut description = opened.description;
+            if opened.fresh_head {
                 description.push_str(" (the depth is meaningless until the head is trained)");
             }
-            let (size, _) = ck.input_size(input_size);
-            let p = odgpu::infer::Predictor::new(gpu, ck.into_inference_model(gpu)?, size)?;
+            let size = p.input_size;
             let (metric, f_mean) = (p.is_metric(), p.model.cfg.f_mean);
             Ok((models.insert(p), metric, size, f_mean, description))
         })?;

@@ -73,12 +73,10 @@ fn find_pred(pred: &Path, rel: &Path) -> Option<PathBuf> {
 
 /// `odgpu eval --model`: predictions made here, per dataset and over all.
 fn run_model(gpu: &odgpu::gpu::Gpu, a: &EvalArgs, model: &Path, max_depth: f64) -> Result<()> {
-    use odgpu::data::dataset::Supervision;
-    let ck = odgpu::model::load::open(model, &Default::default())?;
-    eprintln!("model {}", ck.describe());
-    let (input_size, why) = ck.input_size(a.input_size);
-    eprintln!("network input lower bound {input_size} ({why})");
-    let p = odgpu::infer::Predictor::new(gpu, ck.into_inference_model(gpu)?, input_size)?;
+    use odgpu::scoring::{score_sample, Label, Scoring};
+    let (p, opened) = odgpu::infer::Predictor::open(gpu, model, &Default::default(), a.input_size)?;
+    eprintln!("model {}", opened.description);
+    eprintln!("network input lower bound {} ({})", p.input_size, opened.input_size_from);
     let mut rows = Vec::new();
     let mut all = Vec::new();
     let mut json = serde_json::Map::new();
@@ -86,28 +84,20 @@ fn run_model(gpu: &odgpu::gpu::Gpu, a: &EvalArgs, model: &Path, max_depth: f64) 
         let spec = odgpu::train::DataSpec::parse(spec)?;
         let mut skipped = Vec::new();
         let ds = spec.load(&mut skipped)?;
-        let (path, sup) = (spec.path.as_path(), ds.supervision);
+        let path = spec.path.as_path();
+        let scoring = Scoring { min_depth: a.min_depth, crop: a.crop, ..Scoring::whole(max_depth) };
         for s in &skipped {
             eprintln!("skipped {s}");
         }
         let mut ms = Vec::new();
         for s in &ds.samples {
             let result = (|| -> Result<Option<Metrics>> {
-                let img = odgpu::io::image::load_rgb(&s.image)?;
-                let gt_path = if sup == Supervision::Dense { s.dense.as_ref().unwrap_or(&s.sparse) } else { &s.sparse };
-                let gt = read_png16(gt_path)?;
-                if (gt.width, gt.height) != (img.width, img.height) {
-                    bail!(
-                        "{} is {}x{} but its image is {}x{}",
-                        gt_path.display(),
-                        gt.width,
-                        gt.height,
-                        img.width,
-                        img.height
-                    );
-                }
-                let pred = p.predict(&img, Some(s.focal))?;
-                Ok(evaluate(&pred.depth, &gt, a.min_depth, max_depth, a.crop))
+                let label_path = ds.label_of(s);
+                let label = read_png16(label_path)?;
+                let name = label_path.display().to_string();
+                let labels = [Label { name: &name, depth: &label }];
+                let scored = score_sample(s, &labels, &scoring, |img, focal| Ok(p.predict(img, Some(focal))?.depth))?;
+                Ok(scored.into_iter().next().flatten())
             })();
             match result {
                 Ok(Some(m)) => ms.push(m),

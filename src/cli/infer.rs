@@ -12,7 +12,7 @@ use odgpu::infer::{prepare_input, Prediction, Predictor, Prepared};
 use odgpu::io::depth_files::{ply_bytes, write_npy, write_pfm, write_png16, DepthFormat, Intrinsics};
 use odgpu::io::image::{load_rgb_oriented, Orientation, RgbImage};
 use odgpu::io::write_atomic;
-use odgpu::model::load::{open, LoadOptions};
+use odgpu::model::load::LoadOptions;
 use odgpu::plot::colormap::{parse_range, write_preview, Colormap, Preview, Values};
 
 #[derive(Args)]
@@ -192,21 +192,17 @@ pub fn run(gpu: &Gpu, comm: &Comm, args: &InferArgs) -> Result<()> {
         head_seed: 0,
     };
     let t0 = Instant::now();
-    let ck = open(&args.model, &opts)?;
+    let (predictor, opened) = Predictor::open(gpu, &args.model, &opts, args.input_size)?;
     let root = comm.is_root();
     if root {
-        eprintln!("model {}", ck.describe());
+        eprintln!("model {}", opened.description);
     }
-    if ck.fresh_head && root {
+    if opened.fresh_head && root {
         eprintln!("warning: the head is freshly initialised (a backbone-only checkpoint): the depth is meaningless until trained");
     }
-    let (input_size, why) = ck.input_size(args.input_size);
     if root {
-        eprintln!("network input lower bound {input_size} ({why})");
+        eprintln!("network input lower bound {} ({})", predictor.input_size, opened.input_size_from);
     }
-    // The host copy of each weight goes as it is uploaded (vits: 99 MB; vitl: 1.3 GB).
-    let model = ck.into_inference_model(gpu)?;
-    let predictor = Predictor::new(gpu, model, input_size)?;
     if root {
         eprintln!("loaded in {:.2} s", t0.elapsed().as_secs_f64());
         // The driver compiles each kernel at its first dispatch, so the first pass is slower;

@@ -18,6 +18,17 @@ pub struct Sample {
     pub focal: f64,
 }
 
+impl Sample {
+    /// The label a model is scored against under `supervision`: the dense depth where the
+    /// dataset has it (and this sample does), else the sparse.
+    pub fn label(&self, supervision: Supervision) -> &Path {
+        match (supervision, &self.dense) {
+            (Supervision::Dense, Some(d)) => d,
+            _ => &self.sparse,
+        }
+    }
+}
+
 /// Whether a dataset supervises with dense depth too.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Supervision {
@@ -40,6 +51,11 @@ pub const SPARSE: &str = "proj_depth/velodyne_raw/image_02";
 pub const DENSE: &str = "proj_depth/stereo/image_02";
 
 impl Dataset {
+    /// The label `s`, one of this dataset's samples, is scored against (`Sample::label`).
+    pub fn label_of<'s>(&self, s: &'s Sample) -> &'s Path {
+        s.label(self.supervision)
+    }
+
     /// Every sequence folder under `root` (or `root` itself) with `image_02/data`, sparse depth in
     /// `proj_depth/velodyne_raw/image_02` and, for `Supervision::Dense`, dense depth in
     /// `proj_depth/stereo/image_02`; the focal length from each sequence's calib_cam_to_cam.txt.

@@ -14,26 +14,28 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use serde::Serialize;
 
-use odgpu::data::dataset::{Dataset, Supervision};
+use odgpu::data::dataset::Dataset;
 use odgpu::dist::Comm;
-use odgpu::eval::regions::{depth_edges, gaps, EDGE_RADIUS, EDGE_STEP};
-use odgpu::eval::{evaluate, Crop, Metrics};
+use odgpu::eval::regions::{EDGE_RADIUS, EDGE_STEP};
+use odgpu::eval::Metrics;
 use odgpu::gpu::Gpu;
 use odgpu::infer::Predictor;
-use odgpu::io::depth_files::{read_png16, DepthMap};
+use odgpu::io::depth_files::read_png16;
 use odgpu::io::image::load_rgb;
 use odgpu::io::write_atomic;
-use odgpu::model::load::open;
 use odgpu::plot::colormap::{robust_range, write_preview, Colormap, Preview, Values};
 use odgpu::train::{read_records, DataSpec, LossKind, LossWeights, TrainConfig};
 
+mod evals;
 mod frames;
 mod stats;
+mod table;
 
+use evals::{exact_depth_path, score, Eval, Figures, EVALS};
 use frames::{write_frames, Frame};
-use stats::{spread, Paired};
+use stats::spread;
+use table::{paired, pairs, render_table};
 
 use super::train::{default_data, run_config, synthetic_config, DataLayout, DEFAULT_LAYOUT, SYNTHETIC_EPOCHS};
 
@@ -142,134 +144,6 @@ fn chosen_arms(names: &[String], cap: f32) -> Result<Vec<(&'static str, ArmChang
         bail!("--arms names no arm; the arms are {}", all.join(", "));
     }
     Ok(chosen)
-}
-
-/// Which pixels of a frame an evaluation scores.
-#[derive(Clone, Copy, PartialEq)]
-enum Region {
-    All,
-    /// Exact depth up to `--near` metres.
-    Near,
-    /// Farther than `--gap` pixels from every LiDAR label.
-    Gaps,
-    /// At the exact depth's edges (`eval::regions::depth_edges`).
-    Edges,
-}
-
-/// One evaluation: its key, what it is, the domain, against the exact depth or the frame's own
-/// labels (stereo for the street, LiDAR for the orchard), and where.
-struct Eval {
-    key: &'static str,
-    title: &'static str,
-    street: bool,
-    exact: bool,
-    region: Region,
-}
-
-/// The evaluations of each arm: the paper's (street frames against their stereo maps, orchard
-/// frames against their LiDAR points), then against the exact depth synth renders, overall and
-/// where the paper says the gain is: in the gaps between LiDAR points, at depth edges, near.
-const EVALS: [Eval; 7] = [
-    Eval { key: "street_stereo", title: "street vs stereo", street: true, exact: false, region: Region::All },
-    Eval { key: "street_exact", title: "street vs exact", street: true, exact: true, region: Region::All },
-    Eval { key: "orchard_lidar", title: "orchard vs LiDAR", street: false, exact: false, region: Region::All },
-    Eval { key: "orchard_exact", title: "orchard vs exact", street: false, exact: true, region: Region::All },
-    Eval { key: "orchard_gaps", title: "orchard gaps", street: false, exact: true, region: Region::Gaps },
-    Eval { key: "orchard_edges", title: "orchard edges", street: false, exact: true, region: Region::Edges },
-    Eval { key: "orchard_near", title: "orchard near", street: false, exact: true, region: Region::Near },
-];
-
-/// One evaluation's figures for one model.
-#[derive(Clone, Copy, Serialize)]
-struct Figures {
-    abs_rel: f64,
-    d1: f64,
-    rmse: f64,
-}
-
-impl From<Metrics> for Figures {
-    fn from(m: Metrics) -> Figures {
-        Figures { abs_rel: m.abs_rel, d1: m.d1, rmse: m.rmse }
-    }
-}
-
-/// The ground truth of one evaluation for one sample: zero outside its region.
-/// `read` gives a depth file's map (the caller keeps each frame's files read once).
-fn truth(
-    ds: &Dataset,
-    s: &odgpu::data::dataset::Sample,
-    e: &Eval,
-    a: &DemoArgs,
-    read: &mut dyn FnMut(&Path) -> Result<DepthMap>,
-) -> Result<DepthMap> {
-    let path = if e.exact {
-        exact_depth_path(&s.image).with_context(|| format!("{}: no exact depth beside it", s.image.display()))?
-    } else {
-        labels_path(ds, s)
-    };
-    let mut gt = read(&path)?;
-    let (w, h) = (gt.width, gt.height);
-    let keep: Option<Vec<bool>> = match e.region {
-        Region::All => None,
-        Region::Near => Some(gt.data.iter().map(|&v| v as f64 <= a.near).collect()),
-        Region::Edges => Some(depth_edges(&gt.data, w, h, EDGE_STEP, EDGE_RADIUS)),
-        Region::Gaps => {
-            let points = read(&s.sparse)?;
-            if (points.width, points.height) != (w, h) {
-                bail!("{}: {}x{}, its exact depth {w}x{h}", s.sparse.display(), points.width, points.height);
-            }
-            Some(gaps(&points.data, w, h, a.gap))
-        }
-    };
-    if let Some(keep) = keep {
-        gt.data.iter_mut().zip(keep).filter(|(_, k)| !k).for_each(|(v, _)| *v = 0.0);
-    }
-    Ok(gt)
-}
-
-/// A sample's own labels: the stereo map of a dense (street) set, else its LiDAR points.
-fn labels_path(ds: &Dataset, s: &odgpu::data::dataset::Sample) -> PathBuf {
-    match ds.supervision {
-        Supervision::Dense => s.dense.clone().unwrap_or(s.sparse.clone()),
-        Supervision::Sparse => s.sparse.clone(),
-    }
-}
-
-/// synth's exact depth of a frame: SEQ/proj_depth/groundtruth/image_02/NAME beside SEQ/image_02/data/NAME.
-fn exact_depth_path(image: &Path) -> Option<PathBuf> {
-    let seq = image.parent()?.parent()?.parent()?;
-    let p = seq.join("proj_depth/groundtruth/image_02").join(image.file_name()?);
-    p.is_file().then_some(p)
-}
-
-/// Mean metrics of `p` over a dataset's frames for each of `evals`: every frame is predicted
-/// once and scored against all of them.
-fn score(p: &Predictor, ds: &Dataset, evals: &[&Eval], a: &DemoArgs) -> Result<Vec<Metrics>> {
-    let mut ms = vec![Vec::new(); evals.len()];
-    for s in &ds.samples {
-        let img = load_rgb(&s.image)?;
-        let pred = p.predict(&img, Some(s.focal))?;
-        // The frame's depth files, each read once for all the evaluations that use it.
-        let mut files: BTreeMap<PathBuf, DepthMap> = BTreeMap::new();
-        let mut read = |path: &Path| -> Result<DepthMap> {
-            if !files.contains_key(path) {
-                files.insert(path.to_path_buf(), read_png16(path)?);
-            }
-            Ok(files[path].clone())
-        };
-        for (m, e) in ms.iter_mut().zip(evals) {
-            m.extend(evaluate(&pred.depth, &truth(ds, s, e, a, &mut read)?, 1e-3, 80.0, Crop::None));
-        }
-    }
-    ms.iter()
-        .zip(evals)
-        .map(|(m, e)| {
-            if m.is_empty() {
-                bail!("{}: no frame with valid ground truth for {}", ds.name, e.title);
-            }
-            Ok(Metrics::mean(m))
-        })
-        .collect()
 }
 
 /// What an arm's run folder holds from an earlier demo into the same `--out`: a demo stopped
@@ -417,14 +291,14 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
                     run_config(gpu, &Comm::solo(), &cfg, &run, false)?;
                 }
             }
-            let ck = open(&run.join("checkpoint.safetensors"), &Default::default())?;
             // At the input the arm was trained at (the short side of its crop; taken from its
             // config, as runs reused from an earlier odgpu may lack the checkpoint's train_crop):
             // the 288x384 frames go in at 210x280, the token grid the head was trained on. A head
             // trained on 224x294 crops scored AbsRel 0.34 (orchard) and 0.31 (street) at an input
             // of 280 (20x27 tokens), against 0.24 and 0.25 at 224, its own grid: the tiny encoder
             // has seen one resolution only.
-            let p = Predictor::new(gpu, ck.into_inference_model(gpu)?, cfg.crop.0.min(cfg.crop.1))?;
+            let checkpoint = run.join("checkpoint.safetensors");
+            let (p, _) = Predictor::open(gpu, &checkpoint, &Default::default(), Some(cfg.crop.0.min(cfg.crop.1)))?;
             // Each evaluation's metrics over the validation sets of its domain, one entry per seed.
             let mut this_seed: BTreeMap<&str, Vec<Metrics>> = BTreeMap::new();
             for (k, (spec, ds)) in sets.iter().enumerate() {
@@ -510,39 +384,6 @@ pub fn run(gpu: &Gpu, a: &DemoArgs) -> Result<()> {
     Ok(())
 }
 
-/// The paired comparisons to report, (a, b, what a - b measures), of the arms that ran: the
-/// paper's question in three differences, and each other arm against the paper's method.
-fn pairs(figures: &BTreeMap<&str, BTreeMap<&str, Vec<Figures>>>) -> Vec<(String, String, String)> {
-    let mut out: Vec<(String, String, String)> = [
-        ("sparse+dense", "sparse", "what the stereo maps add"),
-        ("consistency", "sparse+dense", "what L_con adds beyond them"),
-        ("consistency", "sparse", "the paper's method against its baseline"),
-    ]
-    .iter()
-    .filter(|(x, y, _)| figures.contains_key(x) && figures.contains_key(y))
-    .map(|(x, y, w)| (x.to_string(), y.to_string(), w.to_string()))
-    .collect();
-    if figures.contains_key("consistency") {
-        for arm in figures.keys().filter(|k| k.starts_with("consistency-")) {
-            out.push((arm.to_string(), "consistency".into(), format!("{arm} against the paper's method")));
-        }
-    }
-    out
-}
-
-/// a - b of one figure over the seeds (None when either has no value for the evaluation).
-fn paired(
-    figures: &BTreeMap<&str, BTreeMap<&str, Vec<Figures>>>,
-    a: &str,
-    b: &str,
-    key: &str,
-    pick: fn(&Figures) -> f64,
-) -> Option<Paired> {
-    let (x, y) = (figures.get(a)?.get(key)?, figures.get(b)?.get(key)?);
-    (!x.is_empty() && x.len() == y.len())
-        .then(|| Paired::of(&x.iter().map(pick).collect::<Vec<_>>(), &y.iter().map(pick).collect::<Vec<_>>()))
-}
-
 /// The first validation frame of a set, with its exact depth and LiDAR labels, for frames.png.
 fn frame_of(ds: &Dataset, street: bool) -> Result<Frame> {
     let first = ds.samples.first().with_context(|| format!("{}: no validation frame", ds.name))?;
@@ -558,85 +399,6 @@ fn frame_of(ds: &Dataset, street: bool) -> Result<Frame> {
     })
 }
 
-fn render_table(
-    figures: &BTreeMap<&str, BTreeMap<&str, Vec<Figures>>>,
-    pairs: &[(String, String, String)],
-    seeds: &[u64],
-    epochs: usize,
-    a: &DemoArgs,
-) -> String {
-    let mut md = format!(
-        "{} seed(s) ({}), {epochs} epochs per arm. Street frames against their stereo maps and the \
-         exact depth; orchard frames against their LiDAR points and the exact depth: overall, in the \
-         gaps (farther than {} px from every LiDAR label), at depth edges (a step over {} %, +-{} px) \
-         and near (up to {} m). L_con capped at {} m in the capped arm.\n",
-        seeds.len(),
-        seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", "),
-        a.gap,
-        EDGE_STEP * 100.0,
-        EDGE_RADIUS,
-        a.near,
-        a.con_max_depth,
-    );
-    let header = |first: &str| {
-        let mut h = format!("\n| {first} |");
-        for e in &EVALS {
-            h.push_str(&format!(" {} |", e.title));
-        }
-        h.push_str("\n|---|");
-        h.push_str(&"---|".repeat(EVALS.len()));
-        h.push('\n');
-        h
-    };
-    type Metric = (&'static str, fn(&Figures) -> f64, usize, bool);
-    let metrics: [Metric; 3] = [
-        ("AbsRel (lower is better)", |f| f.abs_rel, 3, true),
-        ("d1 (higher is better)", |f| f.d1, 3, false),
-        ("RMSE, m (lower is better)", |f| f.rmse, 2, true),
-    ];
-    for (title, pick, d, _) in metrics {
-        md.push_str(&format!("\n{title}, {}:\n", if seeds.len() > 1 { "mean +- std over seeds" } else { "one seed" }));
-        md.push_str(&header("arm"));
-        for (arm, by_eval) in figures {
-            md.push_str(&format!("| {arm} |"));
-            for e in &EVALS {
-                let s = spread(by_eval.get(e.key).map(|fs| fs.iter().map(pick).collect()).unwrap_or_default());
-                if seeds.len() > 1 {
-                    md.push_str(&format!(" {:.d$} +- {:.d$} |", s.mean, s.std));
-                } else {
-                    md.push_str(&format!(" {:.d$} |", s.mean));
-                }
-            }
-            md.push('\n');
-        }
-    }
-    if pairs.is_empty() {
-        return md;
-    }
-    for (title, pick, d, lower_is_better) in metrics.into_iter().take(2) {
-        md.push_str(&format!(
-            "\nPaired differences of {title}: a - b on the same scenes and initialisation, mean [95 % t \
-             interval over seeds]; the verdict where the interval excludes 0:\n"
-        ));
-        md.push_str(&header("a - b"));
-        for (x, y, what) in pairs {
-            md.push_str(&format!("| {x} - {y} ({what}) |"));
-            for e in &EVALS {
-                match paired(figures, x, y, e.key, pick) {
-                    Some(p) => {
-                        let v = p.verdict(lower_is_better);
-                        let v = if v == "better" || v == "worse" { format!(" {v}") } else { String::new() };
-                        md.push_str(&format!(" {}{v} |", p.cell(d + 1)));
-                    }
-                    None => md.push_str(" - |"),
-                }
-            }
-            md.push('\n');
-        }
-    }
-    md
-}
-
 /// The first frame of `ds` by the model of `arm`, colour-mapped beside its image, with a colour
 /// bar over the range of the frame's labels; returns the depth.
 fn write_prediction(p: &Predictor, ds: &Dataset, dir: &Path, arm: &str) -> Result<Vec<f32>> {
@@ -645,7 +407,7 @@ fn write_prediction(p: &Predictor, ds: &Dataset, dir: &Path, arm: &str) -> Resul
     let img = load_rgb(&first.image)?;
     let d = p.predict(&img, Some(first.focal))?;
     // One range for every arm's preview of a frame (from its labels), so colours compare.
-    let range = robust_range(&read_png16(&labels_path(ds, first))?.data, Values::Metres);
+    let range = robust_range(&read_png16(ds.label_of(first))?.data, Values::Metres);
     let preview = Preview { map: Colormap::Turbo, values: Values::Metres, range, beside: Some(&img), colour_bar: true };
     write_preview(&dir.join(format!("{}_{arm}.png", ds.name)), &d.depth.data, img.width, img.height, &preview)?;
     std::fs::copy(&first.image, dir.join(format!("{}_rgb.png", ds.name)))
