@@ -6,7 +6,7 @@
 
 use anyhow::Result;
 
-use crate::data::dataset::Dataset;
+use crate::data::dataset::{Dataset, Supervision};
 use crate::io::depth_files::read_png16;
 
 /// The name of the bias that sets a fresh head's output scale (the last conv before the sigmoid).
@@ -28,7 +28,7 @@ pub fn label_geometric_mean(sets: &[Dataset], f_mean: f64, max_depth: f64) -> Re
     let mut logs = Vec::with_capacity(picks);
     for k in 0..picks {
         let s = all[k * all.len() / picks];
-        let path = s.dense.as_ref().unwrap_or(&s.sparse);
+        let path = s.label(Supervision::Dense);
         let map = read_png16(path)?;
         let to_canonical = f_mean / s.focal;
         let (sum, n) = map

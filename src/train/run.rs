@@ -2,8 +2,7 @@
 //! killed or interrupted run continues exactly with `--resume` from what it saved (config.json,
 //! metrics.jsonl, checkpoint.safetensors with optimizer.safetensors, best.safetensors, curves.png).
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
@@ -12,14 +11,14 @@ use anyhow::{bail, Context, Result};
 
 use super::head_init;
 use super::loader::{epoch_batches, micro_batches_per_epoch, LoaderConfig};
+use super::run_files::{Position, RunFiles, RUN_FILES};
 use super::{scheduled_lr, DataListing, Record, StepTally, TrainConfig, Trainer};
 use crate::data::dataset::{mean_focal, Dataset};
 use crate::dist::Comm;
 use crate::eval::Metrics;
 use crate::gpu::Gpu;
-use crate::io::{append_line, write_atomic, write_atomic_together};
-use crate::model::load::{open, Checkpoint, LoadOptions};
-use crate::model::weights::{read_safetensors, safetensors_bytes, HostTensor};
+use crate::io::{append_line, write_atomic};
+use crate::model::load::{open, LoadOptions};
 
 /// Runs (or, with `resume`, continues) training into `out`, calling `report` with progress.
 /// When `stop` is set (Ctrl-C), the run saves itself at the next optimiser step and returns
@@ -487,75 +486,6 @@ impl Run<'_> {
     }
 }
 
-/// Where a run stands: the epoch in progress, the micro-batches of it already trained and their
-/// loss so far. Saved with the optimiser state, it is what lets `--resume` continue exactly.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub(super) struct Position {
-    epoch: usize,
-    batch: usize,
-    loss_sum: f64,
-    loss_n: usize,
-    /// The mean loss of the epoch just finished (saved at an epoch's end, for its record).
-    finished_loss: Option<f64>,
-}
-
-impl Position {
-    fn metadata(&self, step: u64) -> Vec<(String, String)> {
-        // f64's Display is the shortest string that parses back to the same value.
-        [
-            ("step", step.to_string()),
-            ("epoch", self.epoch.to_string()),
-            ("batch", self.batch.to_string()),
-            ("loss_sum", self.loss_sum.to_string()),
-            ("loss_n", self.loss_n.to_string()),
-        ]
-        .into_iter()
-        .chain(self.finished_loss.map(|l| ("finished_loss", l.to_string())))
-        .map(|(k, v)| (k.to_string(), v))
-        .collect()
-    }
-    fn from_metadata(meta: &std::collections::HashMap<String, String>, file: &Path) -> Result<(u64, Position)> {
-        fn get<T: std::str::FromStr>(
-            meta: &std::collections::HashMap<String, String>,
-            k: &str,
-            file: &Path,
-        ) -> Result<T> {
-            meta.get(k)
-                .and_then(|v| v.parse().ok())
-                .with_context(|| format!("{}: no run position ('{k}') in the metadata", file.display()))
-        }
-        Ok((
-            get(meta, "step", file)?,
-            Position {
-                epoch: get(meta, "epoch", file)?,
-                batch: get(meta, "batch", file)?,
-                loss_sum: get(meta, "loss_sum", file)?,
-                loss_n: get(meta, "loss_n", file)?,
-                finished_loss: meta.get("finished_loss").map(|_| get(meta, "finished_loss", file)).transpose()?,
-            },
-        ))
-    }
-}
-
-/// The files of a run folder.
-pub(super) struct RunFiles {
-    metrics: PathBuf,
-    checkpoint: PathBuf,
-    optimizer: PathBuf,
-    best: PathBuf,
-}
-
-/// The files a run writes into its folder (its `data/`, where the default run generates its
-/// data, is not among them).
-pub const RUN_FILES: [&str; 6] = [
-    "config.json",
-    "metrics.jsonl",
-    "checkpoint.safetensors",
-    "optimizer.safetensors",
-    "best.safetensors",
-    "curves.png",
-];
-
 /// A new run may not start in a folder that holds one: it would append its records to the old
 /// run's metrics.jsonl and replace its checkpoint half-way, and neither run would be whole.
 pub fn check_new_run(out: &Path) -> Result<()> {
@@ -579,89 +509,6 @@ pub fn remove_run(out: &Path) -> Result<()> {
         }
     }
     Ok(())
-}
-
-impl RunFiles {
-    fn new(out: &Path) -> RunFiles {
-        RunFiles {
-            metrics: out.join("metrics.jsonl"),
-            checkpoint: out.join("checkpoint.safetensors"),
-            optimizer: out.join("optimizer.safetensors"),
-            best: out.join("best.safetensors"),
-        }
-    }
-}
-
-/// A run's state in its folder.
-impl Trainer<'_> {
-    /// The checkpoint and the optimiser state, each through a temporary file and a rename, both
-    /// stamped with the step and position (a resume checks that they agree).
-    fn save(&self, files: &RunFiles, at: &Position) -> Result<()> {
-        let meta = at.metadata(self.step);
-        let mut state = BTreeMap::new();
-        for (i, p) in self.trainable.iter().enumerate() {
-            let (m, v) = &self.moments[i];
-            state.insert(format!("{}.m", p.name), HostTensor { shape: m.shape().to_vec(), data: self.gpu.to_vec(m)? });
-            state.insert(format!("{}.v", p.name), HostTensor { shape: v.shape().to_vec(), data: self.gpu.to_vec(v)? });
-        }
-        let w = self.gpu.to_vec(&self.weights.value)?;
-        state.insert("loss_weights".into(), HostTensor { shape: vec![3], data: w });
-        let optimizer = safetensors_bytes(&state, meta.iter().cloned().collect())?;
-        let mut extra: Vec<(&str, String)> = meta.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
-        // infer's default network input for this model (see Checkpoint::trained_input_size).
-        extra.push((crate::model::load::TRAIN_CROP_KEY, format!("{}x{}", self.cfg.crop.0, self.cfg.crop.1)));
-        let checkpoint = self.model.checkpoint_bytes(self.gpu, &extra)?;
-        // Both written before either replaces the last pair: a full disk keeps that pair whole.
-        write_atomic_together(&[(&files.optimizer, &optimizer), (&files.checkpoint, &checkpoint)])
-    }
-
-    /// Copies the checkpoint to best.safetensors when `r` (just validated) has the lowest mean
-    /// AbsRel of the run's trained epochs so far (`earlier` are the records before it).
-    fn keep_best(&self, files: &RunFiles, earlier: &[Record], r: &Record) -> Result<bool> {
-        let best_before =
-            earlier.iter().filter(|e| e.epoch > 0).map(|e| e.metrics.abs_rel).fold(f64::INFINITY, f64::min);
-        // A NaN AbsRel never improves.
-        let improves = r.metrics.abs_rel < best_before;
-        if r.epoch == 0 || !improves {
-            return Ok(false);
-        }
-        // The checkpoint was saved from these very weights just before this validation (with the
-        // step and epoch in its metadata): a copy, not a second readback of every parameter.
-        let bytes =
-            std::fs::read(&files.checkpoint).with_context(|| format!("cannot read {}", files.checkpoint.display()))?;
-        write_atomic(&files.best, &bytes)?;
-        Ok(true)
-    }
-
-    /// Loads a saved run's moments, loss weights and step (the weights came with the model from
-    /// the checkpoint `ck`); returns where the run stood.
-    fn restore(&mut self, files: &RunFiles, ck: &Checkpoint) -> Result<Position> {
-        let opt = read_safetensors(&files.optimizer)?;
-        let (step, at) = Position::from_metadata(&opt.metadata, &files.optimizer)?;
-        let (ck_step, ck_at) = Position::from_metadata(&ck.metadata, &files.checkpoint)?;
-        if (ck_step, ck_at.epoch, ck_at.batch) != (step, at.epoch, at.batch) {
-            bail!(
-                "--resume: {} is from step {ck_step} but {} from step {step} (the run was stopped while saving); \
-                 start a new run or restore the pair from a backup",
-                files.checkpoint.display(),
-                files.optimizer.display()
-            );
-        }
-        for (i, p) in self.trainable.iter().enumerate() {
-            let (m, v) = &self.moments[i];
-            for (suffix, dst) in [("m", m), ("v", v)] {
-                let k = format!("{}.{suffix}", p.name);
-                let h = opt.tensors.get(&k).with_context(|| {
-                    format!("{}: no {k} (was the run trained with other --unfreeze-last?)", files.optimizer.display())
-                })?;
-                self.gpu.overwrite(dst, &h.data)?;
-            }
-        }
-        let w = &opt.tensors.get("loss_weights").context("optimizer state without loss_weights")?.data;
-        self.gpu.overwrite(&self.weights.value, w)?;
-        self.step = step;
-        Ok(at)
-    }
 }
 
 /// A validation's metrics per set and their mean, for the progress lines.
