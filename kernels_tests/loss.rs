@@ -33,7 +33,7 @@ fn silog_forward_and_backward_match_reference() {
                 let got = read(gpu, &stats);
                 let sample = |v: &[f64], b: usize| v[b * per..(b + 1) * per].to_vec();
                 let want: Vec<f64> =
-                    (0..samples).map(|b| cpu::silog_forward(&cfg, &sample(&pred, b), &sample(&gt, b))).collect();
+                    (0..samples).map(|b| cpu::silog_forward(&sample(&pred, b), &sample(&gt, b), &cfg)).collect();
                 let what = format!("silog_forward {variant:?} {samples}x{per}");
                 assert_close(&what, &got[..samples], &want, 1e-5, 1e-4);
                 let upstream: Vec<f64> = (0..samples).map(|b| 0.7 - 0.4 * b as f64).collect();
@@ -41,7 +41,7 @@ fn silog_forward_and_backward_match_reference() {
                 let dpred = gpu.empty(&[n]).unwrap();
                 k::silog_backward(gpu, &tp, &tg, &stats, &dloss, &cfg, &dpred, false).unwrap();
                 let want: Vec<f64> = (0..samples)
-                    .flat_map(|b| cpu::silog_backward(&cfg, &sample(&pred, b), &sample(&gt, b), upstream[b]))
+                    .flat_map(|b| cpu::silog_backward(&sample(&pred, b), &sample(&gt, b), upstream[b], &cfg))
                     .collect();
                 let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
                 assert_close(
@@ -70,7 +70,7 @@ fn silog_of_a_sample_with_a_non_finite_prediction_is_nan_and_the_others_are_not(
             let got = read(gpu, &stats.unwrap());
             assert!(got[1].is_nan(), "{bad}: sample 1's loss is {}", got[1]);
             assert!(got[0].is_finite() && got[2].is_finite(), "{bad}: {:?}", &got[..3]);
-            assert!(cpu::silog_forward(&cfg, &pred[300..600], &gt[300..600]).is_nan());
+            assert!(cpu::silog_forward(&pred[300..600], &gt[300..600], &cfg).is_nan());
         }
     });
 }
@@ -107,8 +107,8 @@ fn silog_cpu_backward_matches_finite_differences() {
         let pred = depths(30, 3);
         let mut gt = depths(30, 4);
         gt[3] = 0.0;
-        let fd = finite_diff(&pred, 1e-6, |p| cpu::silog_forward(&cfg, p, &gt));
-        assert_close64(&format!("silog {variant:?}"), &cpu::silog_backward(&cfg, &pred, &gt, 1.0), &fd, 1e-8, 1e-5);
+        let fd = finite_diff(&pred, 1e-6, |p| cpu::silog_forward(p, &gt, &cfg));
+        assert_close64(&format!("silog {variant:?}"), &cpu::silog_backward(&pred, &gt, 1.0, &cfg), &fd, 1e-8, 1e-5);
     }
 }
 
@@ -222,7 +222,7 @@ fn graph_total_loss_gradients_reach_the_prediction_and_the_weights() {
             let composite = |p: &[f64], w: &[f64]| {
                 let part = |v: &[f64], s: usize| v[s * per..(s + 1) * per].to_vec();
                 let loss = |c: &SilogConfig, gt: &[f64]| -> Vec<f64> {
-                    (0..b).map(|s| cpu::silog_forward(c, &part(p, s), &part(gt, s))).collect()
+                    (0..b).map(|s| cpu::silog_forward(&part(p, s), &part(gt, s), c)).collect()
                 };
                 let (ls, ld) = (loss(&cfg, &sparse), loss(&cfg, &dense));
                 let w = [w[0], w[1], w[2]];

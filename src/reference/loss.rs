@@ -20,7 +20,7 @@ fn sums(cfg: &SilogConfig, pred: &[f64], gt: &[f64]) -> (f64, f64, f64) {
 }
 
 /// One sample's loss; NaN when any prediction is not finite (the shader's divergence signal).
-pub fn silog_forward(cfg: &SilogConfig, pred: &[f64], gt: &[f64]) -> f64 {
+pub fn silog_forward(pred: &[f64], gt: &[f64], cfg: &SilogConfig) -> f64 {
     if pred.iter().any(|p| !p.is_finite()) {
         return f64::NAN;
     }
@@ -35,9 +35,10 @@ pub fn silog_forward(cfg: &SilogConfig, pred: &[f64], gt: &[f64]) -> f64 {
     }
 }
 
-pub fn silog_backward(cfg: &SilogConfig, pred: &[f64], gt: &[f64], dloss: f64) -> Vec<f64> {
+/// One sample's dL/dpred times the upstream `dloss`.
+pub fn silog_backward(pred: &[f64], gt: &[f64], dloss: f64, cfg: &SilogConfig) -> Vec<f64> {
     let (n, sd, _) = sums(cfg, pred, gt);
-    let loss = silog_forward(cfg, pred, gt);
+    let loss = silog_forward(pred, gt, cfg);
     let l = cfg.lambda as f64;
     pred.iter()
         .zip(gt)
