@@ -112,7 +112,8 @@ pub fn line_panels(path: &Path, title: &str, panels: &[Lines], marks: &[(f64, St
                 .configure_mesh()
                 .x_desc("optimiser step (grey: end of each epoch)")
                 .y_desc(&panel.y_desc)
-                .x_label_formatter(&|v| format!("{v:.0}"))
+                // Steps are whole: a short run's fractional ticks get no label, not a rounded repeat.
+                .x_label_formatter(&|v| if (v - v.round()).abs() < 1e-9 { format!("{v:.0}") } else { String::new() })
                 .label_style((FONT, 13))
                 .axis_desc_style((FONT, 14))
                 .light_line_style(RGBColor(235, 235, 235))
