@@ -21,6 +21,7 @@ mod elementwise;
 mod eval;
 mod full_disk;
 mod fuzz_corpora;
+mod gpu_failures;
 mod hostile_images;
 mod layernorm;
 mod loss;

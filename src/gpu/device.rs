@@ -78,6 +78,12 @@ pub struct Gpu {
     pub(super) device_error: std::sync::Arc<std::sync::Mutex<Option<String>>>,
     /// Guard zones after every tensor, where the device was opened with them.
     pub(super) guard: Option<Guard>,
+    /// The most bytes the pools may hold on the device (`gpu::memory`).
+    pub(super) memory_budget: Option<u64>,
+    /// Why the device was lost, once it is (`gpu::lost`).
+    pub(super) lost: super::lost::LostSlot,
+    /// The test hook's dispatch count (`ODGPU_LOSE_DEVICE_AFTER`).
+    pub(super) lose_after: Option<u64>,
     /// Whether each new pipeline's compile is measured (and reported on stderr as it happens).
     pub(super) compile_watch: Cell<bool>,
     pub(super) compiles: RefCell<Vec<CompileStat>>,
@@ -172,6 +178,7 @@ impl Gpu {
             trace: wgpu::Trace::Off,
         }))
         .with_context(|| format!("opening device on adapter '{}'", info.name))?;
+        let lost = super::lost::watch(&device);
         let device_error = std::sync::Arc::new(std::sync::Mutex::new(None));
         let slot = device_error.clone();
         device.on_uncaptured_error(std::sync::Arc::new(move |e: wgpu::Error| {
@@ -179,6 +186,8 @@ impl Gpu {
                 wgpu::Error::OutOfMemory { .. } => "the GPU ran out of memory (a smaller --micro-batch, --crop or \
                      --input-size needs less)"
                     .to_string(),
+                // Validation's Display is only "Validation Error": the description says what.
+                wgpu::Error::Validation { description, .. } => format!("the GPU reported an error: {description}"),
                 other => format!("the GPU reported an error: {other}"),
             };
             if let Ok(mut first) = slot.lock() {
@@ -252,6 +261,9 @@ impl Gpu {
             profile: RefCell::new(None),
             device_error,
             guard,
+            memory_budget: options.memory_budget,
+            lost,
+            lose_after: options.lose_after,
             compile_watch: Cell::new(false),
             compiles: RefCell::new(Vec::new()),
             binding_limit: Cell::new(None),

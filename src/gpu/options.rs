@@ -83,11 +83,18 @@ pub struct DeviceOptions {
     /// Where the pools write every buffer and texture they hand out and take back
     /// (`ODGPU_POOL_TRACE`, `gpu::pool_trace`).
     pub pool_trace: Option<std::path::PathBuf>,
+    /// The most device memory odgpu's buffers and textures may hold (`ODGPU_GPU_MEMORY`,
+    /// `gpu::memory`).
+    pub memory_budget: Option<u64>,
+    /// Destroy the device after this many dispatches (`ODGPU_LOSE_DEVICE_AFTER`, a test hook:
+    /// `gpu::lost`).
+    pub lose_after: Option<u64>,
 }
 
 impl DeviceOptions {
     /// What the environment asks for: `ODGPU_KERNELS` the family, `ODGPU_LIMITS` the limits and
-    /// `ODGPU_GUARD` the guard zones, `ODGPU_POOL_TRACE` the pools' trace.
+    /// `ODGPU_GUARD` the guard zones, `ODGPU_POOL_TRACE` the pools' trace, `ODGPU_GPU_MEMORY` the
+    /// memory budget.
     pub fn from_env() -> Result<DeviceOptions> {
         let family = KernelChoice::from_env()?;
         Ok(DeviceOptions {
@@ -97,6 +104,8 @@ impl DeviceOptions {
             guard: guard::guard_from_env()?,
             precision: Precision::F32,
             pool_trace: std::env::var_os("ODGPU_POOL_TRACE").filter(|p| !p.is_empty()).map(Into::into),
+            memory_budget: super::memory::budget_from_env()?,
+            lose_after: super::lost::lose_after_from_env()?,
         })
     }
 }

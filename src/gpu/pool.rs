@@ -73,6 +73,15 @@ impl BufferPool {
         self.peak_live_bytes = self.peak_live_bytes.max(self.live_bytes);
     }
 
+    /// Lets the free buffers go (to make room under the memory budget); what stays held is in
+    /// use. Dropped, not destroyed: work recorded but not yet submitted may still use them, and
+    /// wgpu frees each when the last such work is done.
+    pub(crate) fn release_free(&mut self) {
+        for (class, list) in std::mem::take(&mut self.free) {
+            self.held_bytes -= class * list.len() as u64;
+        }
+    }
+
     pub fn reset_peak(&mut self) {
         self.peak_live_bytes = self.live_bytes;
     }

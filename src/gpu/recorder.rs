@@ -98,6 +98,7 @@ impl Gpu {
 
     /// Records one dispatch of `key` with uniform `params` (binding 0) and `binds` (bindings 1..).
     pub fn dispatch(&self, key: &KernelKey, params: &[u8], binds: &[Bind], groups: [u32; 3]) -> Result<()> {
+        self.check_device()?;
         if !self.check_dispatch(key, binds, groups)? {
             return Ok(());
         }
@@ -142,6 +143,7 @@ impl Gpu {
         if full {
             self.flush();
         }
+        self.lose_if_asked(self.counts.get().dispatches);
         if let Some(started) = compile {
             self.finish_compile_watch(key, started)?;
         }
@@ -240,8 +242,10 @@ impl Gpu {
         self.count(|c| c.waits += 1);
         self.device
             .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
-            .map_err(|e| anyhow!("waiting for the GPU: {e}"))?;
+            .map_err(|e| self.check_device().err().unwrap_or_else(|| anyhow!("waiting for the GPU: {e}")))?;
         self.recorder.borrow_mut().staged_write_bytes = 0;
+        // A lost device also reports errors for the work sent to it: the loss is the cause.
+        self.check_device()?;
         if let Some(e) = self.device_error.lock().ok().and_then(|mut first| first.take()) {
             bail!("{e}");
         }

@@ -205,7 +205,8 @@ impl Gpu {
         let (class, buffer) = match taken {
             Some(found) => found,
             None => {
-                let b = self.create_storage_buffer(wanted);
+                let what = || format!("a buffer for a {shape:?} tensor");
+                let b = self.allocate(wanted, &what, || self.create_storage_buffer(wanted))?;
                 self.pool.borrow_mut().note_created(wanted);
                 (wanted, b)
             }

@@ -29,6 +29,16 @@ impl TexturePool {
     pub(crate) fn new(texel_bytes: u64, trace: Option<Rc<PoolTrace>>) -> TexturePool {
         TexturePool { free: HashMap::new(), texel_bytes, held_bytes: 0, live_bytes: 0, peak_live_bytes: 0, trace }
     }
+
+    /// Lets the free textures go (to make room under the memory budget), as
+    /// `BufferPool::release_free` does its buffers.
+    pub(crate) fn release_free(&mut self) {
+        for (_, list) in std::mem::take(&mut self.free) {
+            for (t, _) in list {
+                self.held_bytes -= t.width() as u64 * t.height() as u64 * self.texel_bytes;
+            }
+        }
+    }
 }
 
 struct TextureStorage {
@@ -129,7 +139,8 @@ impl Gpu {
         let inner = match reused {
             Some(t) => t,
             None => {
-                let t = self.create_texture(width, height);
+                let what = || format!("a {width}x{height} staging texture");
+                let t = self.allocate(bytes, &what, || self.create_texture(width, height))?;
                 // What was allocated, which may be larger than asked (`allocated_side`).
                 self.textures.borrow_mut().held_bytes += t.0.width() as u64 * t.0.height() as u64 * texel;
                 t
