@@ -5,7 +5,7 @@ run it by hand and quote what it prints. Standard library only (and the odgpu mo
 `python`).
 
     python3 tools/soak.py infer --odgpu target/release/odgpu --images 1000 [--broken-every 10]
-    python3 tools/soak.py train --odgpu target/release/odgpu --steps 2000
+    python3 tools/soak.py train --odgpu target/release/odgpu --steps 2000 [--pool-trace FILE]
     python3 tools/soak.py python --calls 1000          # the installed odgpu module
 
 infer: a folder of N copies of a fixture image (every k-th file broken with --broken-every),
@@ -13,7 +13,9 @@ odgpu infer over it with the tiny fixture model; memory when output 100 and outp
 and for --broken-every, that every good file was written, every broken one named once in the
 summary, and the exit code 1.
 train: odgpu train --model tiny on small synthetic data for about --steps optimiser steps;
-memory and descriptors at the end of each epoch (by metrics.jsonl's lines), first epoch against last.
+memory and descriptors at the end of each epoch (by metrics.jsonl's lines), first epoch against last;
+with --pool-trace, also the bytes the buffer and texture pools hold on the device at each epoch's
+end, read back from the pools' trace (ODGPU_POOL_TRACE) at the length it had then.
 python: Model.infer called N times in this process; memory at call 100 and call N.
 """
 
@@ -103,9 +105,13 @@ def train(a):
     epochs = max(2, -(-a.steps // per_epoch))
     cmd = [a.odgpu, "train", "--out", str(run), "--model", "tiny", "--sequences", "2", "--frames", "8",
            "--val-sequences", "1", "--val-frames", "2", "--batch", "2", "--crop", "84x112", "--epochs", str(epochs)]
+    env = dict(os.environ)
+    if a.pool_trace:
+        env["ODGPU_POOL_TRACE"] = a.pool_trace
+    trace_len = lambda: os.path.getsize(a.pool_trace) if a.pool_trace and os.path.exists(a.pool_trace) else 0
     t0 = time.time()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    seen, rows = 0, []
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    seen, rows, cuts = 0, [], []
     while proc.poll() is None:
         try:
             lines = (run / "metrics.jsonl").read_text().splitlines() if (run / "metrics.jsonl").is_file() else []
@@ -116,12 +122,15 @@ def train(a):
             seen = len(lines)
             step = json.loads(lines[-1])["step"]
             rows.append((json.loads(lines[-1])["epoch"], step, s[0], s[1]))
+            cuts.append(trace_len())
         time.sleep(0.1)
     _, stderr = proc.communicate()
     print(f"odgpu train --model tiny, {epochs} epochs: {time.time() - t0:.1f} s, exit {proc.returncode}")
-    for e, step, rss, fds in rows:
+    held = pools_held(a.pool_trace, cuts) if a.pool_trace else [None] * len(rows)
+    for (e, step, rss, fds), h in zip(rows, held):
         if e <= 2 or e % 10 == 0 or e == rows[-1][0]:
-            print(f"  epoch {e:4d} step {step:5d}: {rss / 1024:7.1f} MB resident, {fds} descriptors")
+            pools = "" if h is None else f", pools hold {h[0] / 2**20:.2f} MiB of buffers and {h[1] / 2**20:.2f} MiB of textures"
+            print(f"  epoch {e:4d} step {step:5d}: {rss / 1024:7.1f} MB resident, {fds} descriptors{pools}")
     first = next((r for r in rows if r[0] == 1), None)
     last = rows[-1] if rows else None
     if first and last:
@@ -131,6 +140,32 @@ def train(a):
         print(stderr[-3000:], file=sys.stderr)
     shutil.rmtree(work)
     return proc.returncode
+
+
+def pools_held(path, cuts):
+    """(buffer bytes, texture bytes) the pools hold at each byte offset of their trace in `cuts`:
+    buffers by the class of each one made (`take ... new`) less those destroyed, textures by the
+    size of each one made (they are kept for reuse, never released)."""
+    out, classes, buf, tex, texel = [], {}, 0, 0, 4 * 4
+    with open(path, "rb") as f:
+        data = f.read()
+    pos, at = 0, 0
+    for cut in sorted(cuts) + [len(data)]:
+        cut = max(pos, data.rfind(b"\n", 0, cut) + 1)  # a whole line: the size was read mid-write
+        for line in data[pos:cut].decode().splitlines():
+            w = line.split()
+            if w[0] == "texel_bytes":
+                texel = int(w[1])
+            elif w[0] == "buffer" and w[2] == "take" and w[5] == "new":
+                classes[w[1]] = int(w[4])
+                buf += int(w[4])
+            elif w[0] == "buffer" and w[2] == "destroy":
+                buf -= classes.pop(w[1], 0)
+            elif w[0] == "texture" and w[2] == "take" and w[5] == "new":
+                tex += int(w[3]) * int(w[4]) * texel
+        pos = cut
+        out.append((buf, tex))
+    return out[: len(cuts)]
 
 
 def python(a):
@@ -162,6 +197,7 @@ def main():
     t = sub.add_parser("train")
     t.add_argument("--odgpu", default=str(ROOT / "target/release/odgpu"))
     t.add_argument("--steps", type=int, default=2000)
+    t.add_argument("--pool-trace", help="write the pools' trace here and report what they hold at each epoch")
     y = sub.add_parser("python")
     y.add_argument("--calls", type=int, default=1000)
     a = p.parse_args()
