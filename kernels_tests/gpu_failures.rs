@@ -193,9 +193,10 @@ fn training_out_of_gpu_memory_or_on_a_lost_device_fails_and_keeps_the_last_check
     let _ = std::fs::remove_dir_all(&data);
 }
 
-/// Room for the tiny model, not for its training step at the tests' crop (lavapipe, 25 December:
-/// the resume fails at 15.8 MiB held, making a step's staging texture; it trains at 32M).
-const TRAIN_BUDGET: &str = "16M";
+/// Room for the tiny model's start, not for its training. 25 December: at 16M the resume failed
+/// at 15.8 MiB held on lavapipe but trained on SwiftShader (other tiles, less staging); at 8M it
+/// fails on both. Another adapter may need less again.
+const TRAIN_BUDGET: &str = "8M";
 
 /// After the resume's model is built, before its save (lavapipe, 25 December: the resume makes
 /// between 1000 and 3000 dispatches).
